@@ -1,0 +1,41 @@
+"""mpc-throttle: an automotive electronic throttle from physical model to a 500 Hz loop.
+
+Top-level names load lazily, so ``import mpc_throttle`` stays cheap (no JAX until it is needed):
+
+>>> from mpc_throttle import ThrottleParams
+>>> p = ThrottleParams.preset("aged_350k")
+"""
+
+from __future__ import annotations
+
+import importlib
+from typing import Any
+
+__version__ = "0.1.0"
+
+_LAZY = {
+    "ThrottleParams": "mpc_throttle.model.params",
+    "NormalisedParams": "mpc_throttle.model.params",
+    "ParameterError": "mpc_throttle.model.params",
+    "preset": "mpc_throttle.model.presets",
+    "preset_names": "mpc_throttle.model.presets",
+    "PRESETS": "mpc_throttle.model.presets",
+    "PlantState": "mpc_throttle.model.plant",
+    "simulate": "mpc_throttle.model.plant",
+    "PlantPy": "mpc_throttle.model.plant_py",
+}
+
+__all__ = ["__version__", *_LAZY]
+
+
+def __getattr__(name: str) -> Any:
+    module = _LAZY.get(name)
+    if module is None:
+        raise AttributeError(f"module 'mpc_throttle' has no attribute {name!r}")
+    value = getattr(importlib.import_module(module), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted(__all__)

@@ -1,0 +1,1 @@
+"""Controllers with one interface (see :mod:`.base`)."""
