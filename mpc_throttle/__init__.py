@@ -23,6 +23,13 @@ _LAZY = {
     "PlantState": "mpc_throttle.model.plant",
     "simulate": "mpc_throttle.model.plant",
     "PlantPy": "mpc_throttle.model.plant_py",
+    "ControllerLaw": "mpc_throttle.control.base",
+    "ControllerRunner": "mpc_throttle.control.base",
+    "PID": "mpc_throttle.control.pid",
+    "STR": "mpc_throttle.control.str_",
+    "MRAC": "mpc_throttle.control.mrac",
+    "MPC": "mpc_throttle.control.mpc",
+    "ExplicitMPC": "mpc_throttle.control.empc",
 }
 
 __all__ = ["__version__", *_LAZY]
