@@ -215,6 +215,28 @@ class ThrottleParams:
 
         return preset(name)
 
+    @classmethod
+    def stack(cls, items: Any) -> ThrottleParams:
+        """A batch (for ``jax.vmap`` with ``in_axes=0``): every field an array of len(items)."""
+        items = list(items)
+        if not items or not all(isinstance(it, cls) for it in items):
+            raise ParameterError("stack needs a non-empty sequence of ThrottleParams")
+        return cls(**{n: np.array([np.asarray(getattr(it, n), dtype=float) for it in items])
+                      for n in FIELD_UNITS})
+
+    @property
+    def batch_shape(self) -> tuple[int, ...]:
+        """The common shape of the fields: () for one throttle."""
+        return np.broadcast_shapes(*(np.shape(getattr(self, n)) for n in FIELD_UNITS))
+
+    def unstack(self) -> list[ThrottleParams]:
+        """The single throttles of a 1-D batch made by :meth:`stack`."""
+        shape = self.batch_shape
+        if len(shape) != 1:
+            raise ParameterError(f"unstack needs a 1-D batch, this one has shape {shape}")
+        full = {n: np.broadcast_to(np.asarray(getattr(self, n), dtype=float), shape) for n in FIELD_UNITS}
+        return [type(self)(**{n: float(full[n][i]) for n in FIELD_UNITS}) for i in range(shape[0])]
+
     # ------------------------------------------------------------------ derived quantities
     @property
     def theta_lh(self) -> Any:

@@ -8,18 +8,24 @@ Sources and assumptions (all stated here so that a user can disagree with them p
   Coulomb friction ≈ 0.284 N·m.  With u in percent of 12 V the motor gain is
   K = K_m·(0.12 V/%)/R ≈ 0.031 N·m/%, and the electrical damping K_m·K_b/R adds to the viscous term
   (spec eq. 5): K_fv ≈ 0.0088 + 0.098 ≈ 0.107 N·m·s/rad.  The limp-home region 8°…12° (limp-home
-  angle 10°, within the 5–16° of production throttles) with 0.30 N·m of opening spring torque at
+  angle 10°, within the 5–16° of production throttles) with 0.40 N·m of opening spring torque at
   its lower edge and a stiffer 0.20 N·m/rad lower spring are our assumptions; travel 0°…85°.
 * **aged_350k** — the same throttle after 350,000 km (the customer's field-test unit, spec §3.1).
-  Assumed: Coulomb friction +60 % (deposits on the shaft and wear of the bearing seals), viscous
-  friction ×2 (degraded grease; the electrical part of K_fv is unchanged), spring preloads −12 %
-  and rates −5 % (fatigue), limp-home region shifted +0.6° (seat wear), brush/commutator wear
+  Assumed: Coulomb friction +25 % (deposits on the shaft and wear of the bearing seals), viscous
+  friction ×2 (degraded grease; the electrical part of K_fv is unchanged), spring preloads and
+  rates −5 % (fatigue), limp-home region shifted +0.6° (seat wear), brush/commutator wear
   lowers K by 5 %, deposits add 5 % to J.
 * **hot** — under-bonnet 105 °C, winding ΔT = +85 K: copper resistance +0.39 %/K so R ×1.33 and
   both K and the back-EMF damping fall by that factor; ferrite magnets lose 0.2 %/K of flux (K_m
   ×0.83); thinner grease: viscous ×0.7 and Coulomb ×0.9.
 * **cold** — −30 °C, ΔT = −50 K: R ×0.805, magnets +0.2 %/K (K_m ×1.10); stiff cold grease:
-  viscous ×3 and Coulomb ×1.5.
+  viscous ×3 and Coulomb ×1.25.
+
+In every preset the Coulomb friction stays below both limp-home preloads (T_c < m_lh±).  That is
+the default-position requirement of an E-Gas throttle: unpowered, the springs must overcome
+friction and bring the plate into the limp-home region (the safe state of the Pi loop).  A throttle
+whose friction exceeds a preload sticks outside limp-home when coasting; that is a fault to detect,
+which :class:`ThrottleParams` can still describe, but not a preset.
 """
 
 from __future__ import annotations
@@ -79,7 +85,7 @@ _NEW = dict(
     T_c=0.284,
     theta_lh_minus_deg=8.0,
     theta_lh_plus_deg=12.0,
-    m_lh_minus=0.30,
+    m_lh_minus=0.40,
     m_lh_plus=0.396,
     k_minus=0.20,
     k_plus=0.087,
@@ -104,10 +110,10 @@ _COLD_R = 1.0 - 0.0039 * 50.0
 _SPECS: dict[str, dict[str, float]] = {
     "new": _NEW,
     "aged_350k": _variant(
-        T_c_x=1.6,
+        T_c_x=1.25,
         b_viscous_x=2.0,
-        m_lh_minus_x=0.88,
-        m_lh_plus_x=0.88,
+        m_lh_minus_x=0.95,
+        m_lh_plus_x=0.95,
         k_minus_x=0.95,
         k_plus_x=0.95,
         theta_lh_minus_deg_add=0.6,
@@ -116,7 +122,7 @@ _SPECS: dict[str, dict[str, float]] = {
         J_x=1.05,
     ),
     "hot": _variant(R_x=_HOT_R, K_m_x=1.0 - 0.002 * 85.0, b_viscous_x=0.7, T_c_x=0.9),
-    "cold": _variant(R_x=_COLD_R, K_m_x=1.0 + 0.002 * 50.0, b_viscous_x=3.0, T_c_x=1.5),
+    "cold": _variant(R_x=_COLD_R, K_m_x=1.0 + 0.002 * 50.0, b_viscous_x=3.0, T_c_x=1.25),
 }
 
 PRESETS: dict[str, ThrottleParams] = {name: from_motor(**spec) for name, spec in _SPECS.items()}
