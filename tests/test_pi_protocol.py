@@ -1,0 +1,102 @@
+"""The serial frame protocol: CRC against references, round trips, and fuzzing of the decoder."""
+
+import binascii
+import struct
+
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from deploy_pi import protocol as P
+
+
+def test_crc16_matches_the_catalogue_check_value_and_binascii():
+    # CRC-16/CCITT-FALSE check value from the CRC catalogue (Greg Cook's "reveng" list).
+    assert P.crc16(b"123456789") == 0x29B1
+    data = bytes(range(256)) * 3
+    assert P.crc16(data) == binascii.crc_hqx(data, 0xFFFF)
+
+
+def test_frame_bytes_are_as_documented():
+    f = P.encode_pwm(7, -12.5)
+    assert f[0] == 0xA5 and f[1] == 4 and f[2] == 0x02 and f[3] == 7
+    assert struct.unpack("<f", f[4:8])[0] == -12.5  # little-endian float32 (spec §3.4.1)
+    assert int.from_bytes(f[8:10], "little") == binascii.crc_hqx(f[1:8], 0xFFFF)
+    assert len(P.encode_telemetry(0, 50.0, 10.0, 3)) == 16
+
+
+def test_round_trip_of_every_type():
+    frames = [P.encode_reference(1, 42.0), P.encode_pwm(2, -100.0), P.encode_param(3, 4, 0.25),
+              P.encode_heartbeat(4, 123456), P.encode_command(5, P.Command.CLEAR_FAULTS),
+              P.encode_telemetry(6, 99.5, -3.25, 0x8001), P.encode_fault(7, 0x21, 99999),
+              P.encode_heartbeat(8, 5, pi_side=True)]
+    dec = P.FrameDecoder()
+    out = dec.feed(b"".join(frames))
+    assert [f.seq for f in out] == [1, 2, 3, 4, 5, 6, 7, 8]
+    assert P.decode_payload(out[2]) == (4, 0.25)
+    assert P.decode_payload(out[5]) == (99.5, -3.25, 0x8001)
+    assert P.decode_payload(out[6]) == (0x21, 99999)
+    assert dec.stats.frames == 8 and dec.stats.crc_errors == 0 and dec.pending == 0
+
+
+def test_byte_by_byte_feeding_and_sequence_gaps():
+    dec = P.FrameDecoder()
+    stream = P.encode_reference(0, 1.0) + P.encode_reference(1, 2.0) + P.encode_reference(5, 3.0)
+    out = []
+    for b in stream:
+        out += dec.feed(bytes([b]))
+    assert [P.decode_payload(f)[0] for f in out] == [1.0, 2.0, 3.0]
+    assert dec.stats.seq_gaps == 3
+
+
+def test_corrupt_truncated_and_unknown_frames_are_dropped_and_counted():
+    good = P.encode_reference(9, 33.0)
+    corrupt = bytearray(P.encode_pwm(1, 5.0))
+    corrupt[5] ^= 0x10
+    truncated = P.encode_pwm(2, 6.0)[:7]
+    unknown = P.encode(0x42, 3, b"\x01\x02")
+    wrong_len = P.encode(P.MsgType.PWM, 4, b"\x00\x00")
+    dec = P.FrameDecoder()
+    out = dec.feed(bytes(corrupt) + truncated + unknown + wrong_len + good)
+    assert out == [P.Frame(P.MsgType.REFERENCE, 9, good[4:8])]
+    assert dec.stats.crc_errors >= 2 and dec.stats.unknown_type == 1 and dec.stats.bad_length == 1
+
+
+def test_encoding_errors_are_clear():
+    with pytest.raises(P.ProtocolError, match="payload must be"):
+        P.encode(1, 0, bytes(40))
+    with pytest.raises(P.ProtocolError, match="does not fit"):
+        P.encode_param(0, 300, 1.0)
+
+
+@settings(max_examples=10_000, derandomize=True, deadline=None,
+          suppress_health_check=[HealthCheck.too_slow])
+@given(st.binary(max_size=200), st.lists(st.integers(0, 255), max_size=4))
+def test_decoder_survives_random_bytes(data, cuts):
+    """Random byte strings, fed in random pieces, never raise and leave a bounded buffer."""
+    dec = P.FrameDecoder()
+    pieces, start = [], 0
+    for c in sorted(cuts):
+        pieces.append(data[start:c])
+        start = c
+    pieces.append(data[start:])
+    for piece in pieces:
+        for f in dec.feed(piece):
+            assert f.type in P.PAYLOAD_FORMATS
+            P.decode_payload(f)
+    assert dec.pending <= P.MAX_PAYLOAD + 6
+
+
+@settings(max_examples=2_000, derandomize=True, deadline=None)
+@given(st.lists(st.tuples(st.binary(max_size=40), st.floats(-100, 100, width=32)), min_size=1, max_size=8))
+def test_frames_are_found_behind_any_junk(items):
+    """Every real frame between arbitrary junk is recovered, in order (resynchronisation)."""
+    stream, sent = b"", []
+    for i, (junk, value) in enumerate(items):
+        stream += junk + P.encode_reference(i, value)
+        sent.append((i, value))
+    dec = P.FrameDecoder()
+    got = [(f.seq, P.decode_payload(f)[0]) for f in dec.feed(stream)
+           if f.type == P.MsgType.REFERENCE]
+    it = iter(got)
+    assert all(any(g == s for g in it) for s in sent)  # `sent` is a subsequence of `got`
