@@ -1,0 +1,472 @@
+"""Model predictive control of the compensated throttle: the QP, and the online OSQP law ``MPC``.
+
+**Compensation, then a linear model.**  The static nonlinearities are cancelled from the current
+parameters (:mod:`.compensation`: spring/limp-home feed-forward T_s(θ̂)/K, spec eq. 6, at the
+estimated angle, and the eq. 11 friction compensator), so the plant seen by the MPC is the linear
+part of the smooth model (spec eq. 5) with the spring removed, discretised by ZOH at dt = 2 ms
+(:func:`mpc_throttle.model.smooth.linearise` on the spring-free parameters):
+
+    x⁺ = Φ·x + Γ·(v + d),     x = (θ, ω),     u = u_c + v,     u_c = u_s(θ̂) + u_f(r − θ̂)  [%]
+
+with d [%] an input disturbance (compensation error, residual friction) estimated by a
+steady-state Kalman filter on the augmented state (θ, ω, d): this gives offset-free tracking.
+
+**The QP** (condensed; decision z = (w_1..w_M, s)).  With w = v + d̂ the net input, held over M
+move blocks covering the horizon of N periods, and e = θ − r:
+
+    min  Σ_{k=1}^{N−1} x̃_k'Q x̃_k + x̃_N'P x̃_N + Σ_{j=0}^{N−1} r_u·w_j² + r_Δ·(w_j − w_{j−1})²
+         + ρ₂·s² + ρ₁·s
+    s.t. −100 ≤ w_j + c ≤ 100                       (|u| ≤ 100, c = u_c − d̂)
+         θ_min + m − s ≤ e_k + r ≤ θ_max − m + s    (soft angle limits at selected steps)
+         s ≥ 0
+
+x̃ = (e, ω); P is the DARE solution of (Φ, Γ, Q, r_u) (the unconstrained infinite-horizon tail).
+Everything is affine in the parameter vector p = (e₀, ω₀, w₋₁, c, r):
+
+    min ½ z'Hz + (F·p + f)'z    s.t.   G·z ≤ W + S·p
+
+the one form that the online OSQP law, the explicit law (:mod:`.empc`), the JAX form
+(:mod:`.qp_jax`), the generated C (:mod:`mpc_throttle.codegen`) and the cvxpy reference of the
+tests all solve.  The applied input is u = w₀* + c.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Any, NamedTuple
+
+import numpy as np
+import scipy.linalg
+import scipy.sparse as sp
+
+from ..model.params import ThrottleParams
+from .base import U_MAX
+from .compensation import PY, Compensation, compensation, feedforward
+
+__all__ = [
+    "MPCError",
+    "MPCSettings",
+    "QPForm",
+    "ObserverModel",
+    "MPCState",
+    "MPC",
+    "build_qp",
+    "build_observer",
+    "compensated_model",
+    "NP",
+    "P_E",
+    "P_OMEGA",
+    "P_WPREV",
+    "P_C",
+    "P_R",
+]
+
+#: Indices of the QP parameter vector p = (e₀ [rad], ω₀ [rad/s], w₋₁ [%], c [%], r [rad]).
+P_E, P_OMEGA, P_WPREV, P_C, P_R = range(5)
+NP = 5
+
+
+class MPCError(ValueError):
+    """MPC settings or inputs that cannot work (the message says what was expected and the fix)."""
+
+
+def _check(cond: bool, msg: str) -> None:
+    if not cond:
+        raise MPCError(msg)
+
+
+@dataclass(frozen=True)
+class MPCSettings:
+    """Settings of the throttle MPC (defaults tuned on the ``new`` and ``aged_350k`` presets).
+
+    Attributes:
+        blocks: move-blocking pattern, periods per block; the horizon N = sum(blocks) periods.
+            The default (1, 1, 2, 4, 4, 8) is N = 20 periods = 40 ms with M = 6 moves: long enough
+            to see the plate brake from full speed (≈ 10 ms), short enough for few regions.
+        dt: control period [s].
+        q_theta: weight on the angle error e [1/rad²].
+        q_omega: weight on the angular velocity [s²/rad²].
+        r_u: weight on the net input w [1/%²] (also the R of the terminal DARE, must be > 0).
+        r_du: weight on the input move w_j − w_{j−1} [1/%²].
+        rho_quadratic, rho_linear: quadratic [1/rad²] and exact-penalty linear [1/rad] weights of
+            the angle-limit slack s.
+        angle_margin: soft angle limits sit this far inside the end stops [rad].
+        angle_steps: prediction steps (1…N) at which the angle limits are imposed; the default
+            () means the ends of the move blocks.
+        hard_angle_limits: forbid the slack (s ≤ 0).  The QP can then be infeasible (a plate
+            moving fast at a stop cannot be held inside the limit); the law falls back and counts.
+        sigma_theta: measurement noise of θ for the observer [rad] (ADS1115 noise ≈ 0.004°).
+        sigma_omega: process noise on ω per period [rad/s].
+        sigma_d: random-walk step of the input disturbance per period [%].
+        compensation: the static compensation (spring at the *estimated* angle, eq. 11 friction).
+        eps_abs, eps_rel: OSQP tolerances; polish: OSQP solution polishing.
+        max_iter: OSQP iteration cap per solve (a solve that hits it falls back, and is counted).
+    """
+
+    blocks: tuple[int, ...] = (1, 1, 2, 4, 4, 8)
+    dt: float = 0.002
+    q_theta: float = 2.0e4
+    q_omega: float = 0.5
+    r_u: float = 1.0e-4
+    r_du: float = 2.0e-4
+    rho_quadratic: float = 1.0e6
+    rho_linear: float = 1.0e4
+    angle_margin: float = math.radians(0.5)
+    angle_steps: tuple[int, ...] = ()
+    hard_angle_limits: bool = False
+    sigma_theta: float = math.radians(0.004)
+    sigma_omega: float = 0.05
+    sigma_d: float = 0.05
+    compensation: Compensation = field(default_factory=Compensation)
+    eps_abs: float = 1e-7
+    eps_rel: float = 1e-7
+    polish: bool = True
+    max_iter: int = 4000
+
+    def __post_init__(self) -> None:
+        _check(
+            len(self.blocks) >= 1 and all(isinstance(b, int) and b >= 1 for b in self.blocks),
+            f"blocks must be a tuple of positive integers (periods per move), got {self.blocks!r}",
+        )
+        for name in ("dt", "q_theta", "r_u", "sigma_theta", "sigma_omega", "sigma_d",
+                     "eps_abs", "eps_rel", "rho_quadratic"):
+            v = getattr(self, name)
+            _check(math.isfinite(v) and v > 0, f"{name} must be a finite number > 0, got {v!r}")
+        for name in ("q_omega", "r_du", "rho_linear", "angle_margin"):
+            v = getattr(self, name)
+            _check(math.isfinite(v) and v >= 0, f"{name} must be a finite number ≥ 0, got {v!r}")
+        _check(self.dt <= 0.1, f"dt is in seconds (0.002 for 500 Hz), got {self.dt!r}")
+        n = self.horizon
+        _check(all(isinstance(k, int) and 1 <= k <= n for k in self.angle_steps),
+               f"angle_steps must be prediction steps in 1…{n}, got {self.angle_steps!r}")
+        _check(isinstance(self.max_iter, int) and self.max_iter >= 1,
+               f"max_iter must be a positive integer, got {self.max_iter!r}")
+        _check(isinstance(self.compensation, Compensation),
+               f"compensation must be a Compensation, got {type(self.compensation).__name__}")
+
+    @property
+    def horizon(self) -> int:
+        """N, the prediction horizon in periods."""
+        return int(sum(self.blocks))
+
+    @property
+    def constrained_steps(self) -> tuple[int, ...]:
+        """Steps at which the soft angle limits are imposed."""
+        if self.angle_steps:
+            return tuple(sorted(set(self.angle_steps)))
+        return tuple(int(k) for k in np.cumsum(self.blocks))
+
+
+# --------------------------------------------------------------------------- the linear model
+def compensated_model(params: ThrottleParams, dt: float) -> tuple[np.ndarray, np.ndarray]:
+    """(Φ, Γ) of the spring- and friction-compensated plate at dt [s] (ZOH of spec eq. 5).
+
+    This is :func:`~mpc_throttle.model.smooth.linearise` on the parameters with the spring
+    removed (the feed-forward cancels it), i.e. A = [[0, 1], [0, −K_fv/J]], B = [[0], [K/J]].
+    Computed in closed form here (the same ZOH; tests/test_mpc.py checks against ``linearise``)
+    so that building a law needs no JAX.
+    """
+    a = float(params.K_fv) / float(params.J)
+    b = float(params.K) / float(params.J)
+    ea = math.exp(-a * dt)
+    phi = np.array([[1.0, (1.0 - ea) / a], [0.0, ea]])
+    gamma = np.array([b / a * (dt - (1.0 - ea) / a), b / a * (1.0 - ea)])
+    return phi, gamma
+
+
+class QPForm(NamedTuple):
+    """min ½ z'Hz + (F p + f)'z  s.t.  G z ≤ W + S p   (z = (w_1..w_M, s); p as ``P_*``)."""
+
+    H: np.ndarray
+    F: np.ndarray
+    f: np.ndarray
+    G: np.ndarray
+    W: np.ndarray
+    S: np.ndarray
+    K_lqr: np.ndarray  #: LQR gain of the tail (w = −K_lqr·x̃), the fallback law's feedback
+    phi: np.ndarray
+    gamma: np.ndarray
+
+    @property
+    def nz(self) -> int:
+        return self.H.shape[0]
+
+    @property
+    def m(self) -> int:
+        return self.G.shape[0]
+
+    def q(self, p: np.ndarray) -> np.ndarray:
+        return self.F @ p + self.f
+
+    def b(self, p: np.ndarray) -> np.ndarray:
+        return self.W + self.S @ p
+
+
+def build_qp(params: ThrottleParams, settings: MPCSettings = MPCSettings()) -> QPForm:
+    """The condensed QP of the module docstring for these parameters and settings."""
+    s = settings
+    phi, gamma = compensated_model(params, s.dt)
+    n_h = s.horizon
+    n_b = len(s.blocks)
+    nz = n_b + 1
+    Q = np.diag([s.q_theta, s.q_omega])
+    P = scipy.linalg.solve_discrete_are(phi, gamma[:, None], Q, np.array([[s.r_u]]))
+    K_lqr = (gamma @ P @ phi) / (s.r_u + gamma @ P @ gamma)
+
+    # Prediction X = Sx x0 + Su wfull, x_k for k = 1..N stacked; wfull = T zw (move blocking).
+    Sx = np.zeros((2 * n_h, 2))
+    Su = np.zeros((2 * n_h, n_h))
+    powers = [np.eye(2)]
+    for _ in range(n_h):
+        powers.append(phi @ powers[-1])
+    for k in range(1, n_h + 1):
+        Sx[2 * (k - 1):2 * k] = powers[k]
+        for j in range(k):
+            Su[2 * (k - 1):2 * k, j] = powers[k - 1 - j] @ gamma
+    T = np.zeros((n_h, n_b))
+    start = 0
+    for i, length in enumerate(s.blocks):
+        T[start:start + length, i] = 1.0
+        start += length
+    Qbar = scipy.linalg.block_diag(*([Q] * (n_h - 1) + [P]))
+    Ex = np.zeros((2, NP))
+    Ex[0, P_E] = Ex[1, P_OMEGA] = 1.0
+    D = np.eye(n_h) - np.eye(n_h, k=-1)
+    e1 = np.zeros(n_h)
+    e1[0] = 1.0
+
+    SuT = Su @ T
+    H = np.zeros((nz, nz))
+    F = np.zeros((nz, NP))
+    f = np.zeros(nz)
+    H[:n_b, :n_b] = 2.0 * (SuT.T @ Qbar @ SuT + s.r_u * T.T @ T + s.r_du * T.T @ D.T @ D @ T)
+    F[:n_b] = 2.0 * SuT.T @ Qbar @ Sx @ Ex
+    F[:n_b, P_WPREV] += -2.0 * s.r_du * T.T @ D.T @ e1
+    H[n_b, n_b] = 2.0 * s.rho_quadratic
+    f[n_b] = s.rho_linear
+    H = 0.5 * (H + H.T)
+
+    rows_G, rows_W, rows_S = [], [], []
+
+    def row(g, w, sv):
+        rows_G.append(g)
+        rows_W.append(w)
+        rows_S.append(sv)
+
+    for i in range(n_b):  # w_i + c ≤ 100 and −w_i − c ≤ 100
+        g = np.zeros(nz)
+        g[i] = 1.0
+        sv = np.zeros(NP)
+        sv[P_C] = -1.0
+        row(g, U_MAX, sv)
+        row(-g, U_MAX, -sv)
+    hi = float(params.theta_max) - s.angle_margin
+    lo = float(params.theta_min) + s.angle_margin
+    for k in s.constrained_steps:  # soft angle limits on θ_k = e_k + r
+        a = np.zeros(nz)
+        a[:n_b] = SuT[2 * (k - 1)]
+        bx = Sx[2 * (k - 1)] @ Ex  # e_k's dependence on p through x0
+        g = a.copy()
+        g[n_b] = -1.0
+        sv = -bx.copy()
+        sv[P_R] -= 1.0
+        row(g, hi, sv)  # e_k − s ≤ θmax' − r − bx·p
+        g = -a
+        g[n_b] = -1.0
+        row(g, -lo, -sv)  # −e_k − s ≤ −θmin' + r + bx·p
+    g = np.zeros(nz)
+    g[n_b] = -1.0
+    row(g, 0.0, np.zeros(NP))  # s ≥ 0
+    if s.hard_angle_limits:
+        row(-g, 0.0, np.zeros(NP))  # s ≤ 0
+    return QPForm(H, F, f, np.array(rows_G), np.array(rows_W, dtype=float), np.array(rows_S),
+                  K_lqr, phi, gamma)
+
+
+# --------------------------------------------------------------------------- the observer
+class ObserverModel(NamedTuple):
+    """Augmented model (θ, ω, d) and its steady-state Kalman gain L (filter form)."""
+
+    phi: np.ndarray  # (3, 3)
+    gamma: np.ndarray  # (3,)
+    L: np.ndarray  # (3,)
+
+
+def build_observer(params: ThrottleParams, settings: MPCSettings = MPCSettings()) -> ObserverModel:
+    """Steady-state Kalman filter for x⁺ = Φ x + Γ (v + d), d⁺ = d, y = θ (offset-free MPC).
+
+    Pannocchia & Rawlings (2003): an integrating input disturbance with an observer gives zero
+    steady-state error whenever the closed loop settles, whatever the model error.
+    """
+    phi, gamma = compensated_model(params, settings.dt)
+    Pa = np.zeros((3, 3))
+    Pa[:2, :2] = phi
+    Pa[:2, 2] = gamma
+    Pa[2, 2] = 1.0
+    Ga = np.array([gamma[0], gamma[1], 0.0])
+    C = np.array([[1.0, 0.0, 0.0]])
+    Qn = np.diag([1e-14, settings.sigma_omega ** 2, settings.sigma_d ** 2])
+    Rn = np.array([[settings.sigma_theta ** 2]])
+    Pp = scipy.linalg.solve_discrete_are(Pa.T, C.T, Qn, Rn)
+    L = (Pp @ C.T / (C @ Pp @ C.T + Rn)).ravel()
+    return ObserverModel(Pa, Ga, L)
+
+
+def observe(obs: ObserverModel, xhat: Any, v_prev: Any, y: Any) -> tuple[Any, Any, Any]:
+    """One filter step on scalars (works on floats and JAX scalars): predict with v_prev, correct."""
+    P, G, L = obs.phi, obs.gamma, obs.L
+    th, om, d = xhat
+    th_p = P[0, 0] * th + P[0, 1] * om + P[0, 2] * d + G[0] * v_prev
+    om_p = P[1, 1] * om + P[1, 2] * d + G[1] * v_prev
+    innov = y - th_p
+    return th_p + L[0] * innov, om_p + L[1] * innov, d + L[2] * innov
+
+
+def qp_parameter(params: ThrottleParams, settings: MPCSettings, xhat: Any, v_prev: Any, r: Any,
+                 xp: Any = PY) -> tuple[tuple[Any, ...], Any]:
+    """(p, u_c): the QP parameter vector and the compensation u_c [%] for estimate x̂ and r."""
+    th, om, d = xhat
+    u_c = compensation(params, r, th, settings.compensation, xp)
+    return (th - r, om, v_prev + d, u_c - d, r), u_c
+
+
+def clip_reference(params: ThrottleParams, settings: MPCSettings, r: Any, xp: Any = PY) -> Any:
+    """The reference limited to the soft angle limits [rad]."""
+    return xp.clip(r, params.theta_min + settings.angle_margin, params.theta_max - settings.angle_margin)
+
+
+# --------------------------------------------------------------------------- online OSQP
+class _OSQPSolver:
+    """OSQP set up once on the dense-pattern QP; per step only q and u are updated (warm start).
+
+    All matrix entries are stored explicitly (dense pattern: the QP is small), so a parameter
+    change is an in-place ``update(Px=, Ax=)`` with the same sparsity, never a new setup.
+    """
+
+    def __init__(self, form: QPForm, settings: MPCSettings):
+        import osqp
+
+        self.settings = settings
+        self._triu = np.triu_indices(form.nz)
+        self._form = form
+        P = sp.csc_matrix(np.triu(np.ones((form.nz, form.nz))))
+        P.data = self._px(form)
+        A = sp.csc_matrix(np.ones_like(form.G))
+        A.data = self._ax(form)
+        self.solver = osqp.OSQP()
+        self.solver.setup(
+            P, form.f.copy(), A, np.full(form.m, -np.inf), form.W.copy(),
+            eps_abs=settings.eps_abs, eps_rel=settings.eps_rel, polishing=settings.polish,
+            warm_starting=True, max_iter=settings.max_iter, verbose=False,
+            eps_prim_inf=1e-6, eps_dual_inf=1e-6,
+        )
+        self._P, self._A = P, A
+        self._solved = int(osqp.SolverStatus.OSQP_SOLVED)
+
+    @staticmethod
+    def _px(form: QPForm) -> np.ndarray:
+        # CSC of the upper triangle, column-major: for column j rows 0..j.
+        return np.concatenate([form.H[: j + 1, j] for j in range(form.nz)])
+
+    @staticmethod
+    def _ax(form: QPForm) -> np.ndarray:
+        return form.G.T.ravel().copy()  # column-major, all rows
+
+    def update_form(self, form: QPForm) -> None:
+        """New matrices in place (same pattern): Px, Ax and the vectors' affine maps."""
+        if form.G.shape != self._form.G.shape:
+            raise MPCError(
+                f"the new QP has {form.G.shape} constraints, the solver was set up with "
+                f"{self._form.G.shape}: settings that change the QP's size need a new law"
+            )
+        self._form = form
+        self.solver.update(Px=self._px(form), Ax=self._ax(form))
+
+    def solve(self, p: np.ndarray) -> tuple[np.ndarray, bool]:
+        form = self._form
+        self.solver.update(q=form.F @ p + form.f, u=form.W + form.S @ p)
+        res = self.solver.solve()
+        ok = res.info.status_val == self._solved and bool(np.all(np.isfinite(res.x)))
+        return res.x, ok
+
+
+class MPCState(NamedTuple):
+    """State of the online MPC.
+
+    ``solver`` is the OSQP workspace (a resource handle, updated in place: warm start and
+    matrices); everything else is a value.  ``n_fallback`` counts failed solves.
+    """
+
+    params: ThrottleParams
+    form: QPForm
+    observer: ObserverModel
+    xhat: tuple[float, float, float]  # θ̂ [rad], ω̂ [rad/s], d̂ [%]
+    v_prev: float  # last input beyond the compensation [%]
+    u_prev: float  # last applied input [%]
+    n_fallback: int
+    n_steps: int
+    solver: Any
+
+
+def fallback_input(form: QPForm, p: tuple[float, ...], xp: Any = PY) -> Any:
+    """The safe input when a solve fails: the saturated LQR tail law w = −K·x̃, u = w + c [%]."""
+    w = -(form.K_lqr[0] * p[P_E] + form.K_lqr[1] * p[P_OMEGA])
+    return xp.clip(w + p[P_C], -U_MAX, U_MAX)
+
+
+@dataclass(frozen=True)
+class MPC:
+    """Online MPC: OSQP set up once, vectors updated each period, matrices on a parameter change.
+
+    Use through :class:`~mpc_throttle.control.base.ControllerRunner` in a loop; ``step`` is the
+    reference implementation against which the explicit, JAX and C forms are tested.
+    """
+
+    settings: MPCSettings = field(default_factory=MPCSettings)
+    name: str = "MPC"
+
+    def init(self, params: ThrottleParams, y0: float, r0: float) -> MPCState:
+        form = build_qp(params, self.settings)
+        obs = build_observer(params, self.settings)
+        xhat = (float(y0), 0.0, 0.0)
+        return MPCState(params, form, obs, xhat, 0.0, 0.0, 0, 0, _OSQPSolver(form, self.settings))
+
+    def step(self, state: MPCState, r: float, y: float) -> tuple[MPCState, float]:
+        p_th = state.params
+        s = self.settings
+        xhat = observe(state.observer, state.xhat, state.v_prev, float(y))
+        r_c = clip_reference(p_th, s, float(r))
+        p, u_c = qp_parameter(p_th, s, xhat, state.v_prev, r_c)
+        z, ok = state.solver.solve(np.array(p))
+        if ok:
+            u = min(max(float(z[0]) + p[P_C], -U_MAX), U_MAX)
+        else:
+            u = float(fallback_input(state.form, p))
+        return state._replace(
+            xhat=xhat, v_prev=u - u_c, u_prev=u, n_fallback=state.n_fallback + (not ok),
+            n_steps=state.n_steps + 1,
+        ), u
+
+    def set_params(self, state: MPCState, params: ThrottleParams) -> MPCState:
+        """New parameters: compensation at once, QP matrices updated in place (no re-setup).
+
+        Bumpless: the applied input is kept by re-expressing the previous input beyond the new
+        compensation (v_prev) and the disturbance estimate absorbs the difference.
+        """
+        form = build_qp(params, self.settings)
+        obs = build_observer(params, self.settings)
+        state.solver.update_form(form)
+        return state._replace(params=params, form=form, observer=obs,
+                              xhat=rebase_disturbance(state.params, params, state.xhat))
+
+
+def rebase_disturbance(old: ThrottleParams, new: ThrottleParams, xhat: Any, xp: Any = PY) -> Any:
+    """x̂ with d̂ shifted by the change of the spring feed-forward at θ̂, so u does not jump.
+
+    The estimate d̂ has absorbed the old compensation's error; the new feed-forward corrects
+    part of it, so that part leaves d̂ (the next u is then the same as with the old parameters).
+    """
+    th, om, d = xhat
+    delta = feedforward(new, th, xp) - feedforward(old, th, xp)
+    return (th, om, d - delta)
