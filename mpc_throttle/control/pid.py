@@ -1,0 +1,187 @@
+"""PID with friction and limp-home compensation, anti-windup, bumpless gain changes and scheduling.
+
+The law (one control period h = ``dt``; angles in rad, u in % duty):
+
+    e_k   = r_k − y_k
+    ẏ_k   = a·ẏ_{k−1} + (1 − a)·(y_k − y_{k−1})/h,   a = T_f/(T_f + h)     derivative on the
+                                                                          measurement, filtered
+    v_k   = K_P·e_k + I_k − K_D·ẏ_k + u_s + u_f                           (u_s, u_f: compensation.py,
+    u_k   = sat(v_k) ∈ [−100, 100]                                         spring eq. 6, friction eq. 11)
+
+* **Integrator** I (kept in %, so a change of K_I alone never bumps u), forward Euler
+  I_{k+1} = I_k + K_I·h·e_k, frozen inside the friction dead zone |e| ≤ θ_d (the plate sticks
+  there; integrating would only make it hunt, spec §5.2), and capped to ±100 % (spec §5.4).
+* **Anti-windup** (spec §5.4): ``"backcalc"`` adds (h/T_t)·(u_k − v_k) with T_t = √(T_i·T_d) =
+  √(K_D/K_I) (Åström & Hägglund, *Advanced PID Control* §3.5); ``"clamp"`` stops integrating while
+  the output is saturated and the error would drive it further (conditional integration).
+* **Gain scheduling** below / inside / above the limp-home region [θ_lh-, θ_lh+], by the measured
+  angle, with the three gain sets of :func:`.tuning.pid_schedule`.
+* **Bumpless transfer** (spec eq. 12–13): when the gains in use change (region change or new
+  parameters), the integrator absorbs the difference,
+      I ← I + (K_P,old − K_P,new)·e − (K_D,old − K_D,new)·ẏ
+  which is eq. 13 multiplied by K_I,new (our I is K_I·∫e).  It is applied only while the old
+  output is unsaturated: a saturated u shows no bump either way, and correcting there would
+  charge the integrator with K_P·e of a large error.  New parameters change u_s and u_f as well;
+  ``set_params`` moves that difference into I at the last (r, y).
+
+The same :meth:`PID.step` runs with ``jax.numpy`` (``jit``/``lax.scan``/``vmap``) and, as
+:meth:`PID.step_py`, on plain floats for the Pi (tests/test_pid.py shows both agree).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any, NamedTuple
+
+from ..model.params import ThrottleParams
+from .base import U_MAX
+from .compensation import PY, Compensation, compensation
+from .tuning import PoleSpec, pid_schedule
+
+__all__ = ["PID", "PIDState", "PIDError"]
+
+
+class PIDError(ValueError):
+    """PID settings that cannot work (the message says which and how to fix it)."""
+
+
+class PIDState(NamedTuple):
+    """Explicit PID state (a pytree).
+
+    params: parameters in use; gains: ((K_P, K_I, K_D) below, inside, above limp-home);
+    kp, ki, kd: the gains used at the last step; integ: I [%]; y_prev [rad]; yd: filtered ẏ
+    [rad/s]; r_prev [rad]; u_prev [%].
+    """
+
+    params: ThrottleParams
+    gains: Any
+    kp: Any
+    ki: Any
+    kd: Any
+    integ: Any
+    y_prev: Any
+    yd: Any
+    r_prev: Any
+    u_prev: Any
+
+
+@dataclass(frozen=True)
+class PID:
+    """A PID throttle controller; the default tuning comes from the parameters (:mod:`.tuning`).
+
+    Attributes:
+        dt: control period [s] (500 Hz: 0.002).
+        poles: closed-loop pole specification of the pole-placement tuning.
+        comp: static compensation (spring feed-forward and eq. 11 friction compensator).
+        anti_windup: ``"backcalc"``, ``"clamp"`` or ``"none"``.
+        schedule: separate gains below/inside/above limp-home (False: the "above" set everywhere).
+        derivative_n: N of the derivative filter T_f = T_d/N, T_d = K_D/K_P (dimensionless;
+            Åström & Hägglund's usual range 8–20).
+        integrate_in_deadzone: keep integrating while |e| ≤ θ_d (default False).
+        name: label.
+    """
+
+    dt: float = 0.002
+    poles: PoleSpec = PoleSpec()
+    comp: Compensation = Compensation()
+    anti_windup: str = "backcalc"
+    schedule: bool = True
+    derivative_n: float = 10.0
+    integrate_in_deadzone: bool = False
+    name: str = "PID"
+
+    def __post_init__(self) -> None:
+        if not (isinstance(self.dt, (int, float)) and math.isfinite(self.dt) and 0 < self.dt < 0.1):
+            raise PIDError(f"dt must be a control period in (0, 0.1) s, got {self.dt!r} (500 Hz: 0.002)")
+        if self.anti_windup not in ("backcalc", "clamp", "none"):
+            raise PIDError(f"anti_windup must be 'backcalc', 'clamp' or 'none', got {self.anti_windup!r}")
+        if not (math.isfinite(self.derivative_n) and self.derivative_n > 0):
+            raise PIDError(f"derivative_n must be > 0 (typically 8–20), got {self.derivative_n!r}")
+        if not isinstance(self.comp, Compensation):
+            raise PIDError(f"comp must be a Compensation, got {type(self.comp).__name__}")
+        if not isinstance(self.poles, PoleSpec):
+            raise PIDError(f"poles must be a PoleSpec, got {type(self.poles).__name__}")
+
+    # ------------------------------------------------------------------ tuning
+    def gains(self, p: ThrottleParams, xp: Any = PY) -> Any:
+        """The scheduled gains for parameters p: ((K_P, K_I, K_D) below, inside, above)."""
+        g = pid_schedule(p, self.dt, self.poles, self.comp.spring_at == "measurement", xp)
+        return g if self.schedule else (g[2], g[2], g[2])
+
+    def _select(self, p: ThrottleParams, gains: Any, y: Any, xp: Any) -> tuple[Any, Any, Any]:
+        below = y < p.theta_lh_minus
+        above = y > p.theta_lh_plus
+        return tuple(xp.where(above, gains[2][i], xp.where(below, gains[0][i], gains[1][i])) for i in range(3))
+
+    # ------------------------------------------------------------------ interface
+    def init(self, params: ThrottleParams, y0: Any, r0: Any, xp: Any = None) -> PIDState:
+        """State for a plate at rest at y0 [rad] with reference r0 [rad]: the output starts at
+        the compensation alone (no integral charge), as a plate at rest needs."""
+        xp = _jnp() if xp is None else xp
+        y0 = xp.asarray(y0, dtype=float)
+        r0 = xp.asarray(r0, dtype=float)
+        g = self.gains(params, xp)
+        kp, ki, kd = self._select(params, g, y0, xp)
+        zero = 0.0 * y0
+        u0 = xp.clip(kp * (r0 - y0) + compensation(params, r0, y0, self.comp, xp), -U_MAX, U_MAX)
+        return PIDState(params, g, kp, ki, kd, zero, y0, zero, r0, u0)
+
+    def init_py(self, params: ThrottleParams, y0: float, r0: float) -> PIDState:
+        """The Pi form of :meth:`init` (plain floats)."""
+        return self.init(params, y0, r0, xp=PY)
+
+    def step(self, state: PIDState, r: Any, y: Any, xp: Any = None) -> tuple[PIDState, Any]:
+        """One control period: (new state, u [%])."""
+        xp = _jnp() if xp is None else xp
+        p = state.params
+        h = self.dt
+        e = r - y
+        kp, ki, kd = self._select(p, state.gains, y, xp)
+        tf = kd / (xp.maximum(kp, 1e-12) * self.derivative_n)  # T_f = T_d/N
+        a = tf / (tf + h)
+        yd = a * state.yd + (1.0 - a) * (y - state.y_prev) / h
+        uc = compensation(p, r, y, self.comp, xp)
+
+        # Bumpless transfer (eq. 12–13), only where the old output was not saturated.
+        v_old = state.kp * e + state.integ - state.kd * yd + uc
+        d_int = (state.kp - kp) * e - (state.kd - kd) * yd
+        integ = state.integ + xp.where(xp.abs(v_old) < U_MAX, d_int, 0.0)
+
+        v = kp * e + integ - kd * yd + uc
+        u = xp.clip(v, -U_MAX, U_MAX)
+
+        # Integrator update with anti-windup (spec §5.4).
+        gate = 1.0
+        if not self.integrate_in_deadzone:
+            gate = xp.where(xp.abs(e) > self.comp.friction.theta_d, 1.0, 0.0)
+        if self.anti_windup == "clamp":
+            pushing = xp.logical_or(xp.logical_and(v > U_MAX, e > 0.0), xp.logical_and(v < -U_MAX, e < 0.0))
+            gate = gate * xp.where(pushing, 0.0, 1.0)
+        integ = integ + gate * ki * h * e
+        if self.anti_windup == "backcalc":
+            t_t = xp.sqrt(kd / xp.maximum(ki, 1e-12))
+            integ = integ + xp.minimum(h / xp.maximum(t_t, h), 1.0) * (u - v)
+        integ = xp.clip(integ, -U_MAX, U_MAX)
+        return PIDState(p, state.gains, kp, ki, kd, integ, y, yd, r, u), u
+
+    def step_py(self, state: PIDState, r: float, y: float) -> tuple[PIDState, float]:
+        """The Pi form of :meth:`step`: the same code on plain floats."""
+        return self.step(state, r, y, xp=PY)
+
+    def set_params(self, state: PIDState, params: ThrottleParams, xp: Any = None) -> PIDState:
+        """Take new parameters: new gains (bumpless at the next step, eq. 13) and the change of
+        the compensation at the last (r, y) moved into the integrator."""
+        xp = _jnp() if xp is None else xp
+        old = compensation(state.params, state.r_prev, state.y_prev, self.comp, xp)
+        new = compensation(params, state.r_prev, state.y_prev, self.comp, xp)
+        return state._replace(params=params, gains=self.gains(params, xp), integ=state.integ + old - new)
+
+    def set_params_py(self, state: PIDState, params: ThrottleParams) -> PIDState:
+        return self.set_params(state, params, xp=PY)
+
+
+def _jnp() -> Any:
+    from .._jax import jnp
+
+    return jnp

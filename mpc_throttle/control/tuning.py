@@ -1,0 +1,99 @@
+"""Default tunings derived from the throttle parameters (no numbers per throttle).
+
+After the static compensation of :mod:`.compensation` the plant seen by the feedback is, per
+region of the spring (spec eq. 5–6),
+
+    J·θ'' + K_fv·θ' + k_r·θ = K·u_fb,        k_r = 0 when the spring is cancelled at the
+                                             measurement, else k-, k_lh or k+ of the region.
+
+**PID by pole placement** (Thomasson & Eriksson 2011, the spec's ref. [1]; Åström & Hägglund,
+*Advanced PID Control*, §4.7).  With u_fb = K_P·e + K_I·∫e − K_D·θ' the closed loop has the
+characteristic polynomial
+
+    J·s³ + (K_fv + K·K_D)·s² + (k_r + K·K_P)·s + K·K_I  =  J·(s + α·ω0)·(s² + 2ζ·ω0·s + ω0²)
+
+so  K·K_D = J·(2ζ + α)·ω0 − K_fv,  K·K_P = J·(1 + 2ζα)·ω0² − k_r,  K·K_I = J·α·ω0³.
+
+**Bandwidth rule.** ω0 = n·K_fv/J (a multiple n of the open-loop mechanical pole, so it scales
+with the throttle) but at most ω0·dt ≤ 0.3, the upper end of Åström & Wittenmark's rule of thumb
+ω0·h ≈ 0.1–0.6 (*Computer-Controlled Systems*, §8.3) at which the continuous design still holds
+at the sampling period — at 500 Hz that is 150 rad/s.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+from ..model.params import ThrottleParams
+from .compensation import PY
+
+__all__ = ["TuningError", "PoleSpec", "bandwidth", "pid_pole_placement", "pid_schedule"]
+
+
+class TuningError(ValueError):
+    """A tuning request that cannot be met (the message says why and what to change)."""
+
+
+@dataclass(frozen=True)
+class PoleSpec:
+    """Closed-loop poles of the default tunings.
+
+    Attributes:
+        factor: n in ω0 = n·K_fv/J (dimensionless).
+        max_omega_dt: cap on ω0·dt (dimensionless; 0.3 → 150 rad/s at 500 Hz).
+        zeta: damping of the complex pair (dimensionless).
+        alpha: the real pole at −α·ω0 (dimensionless; it is the integral action's pole).
+    """
+
+    factor: float = 3.0
+    max_omega_dt: float = 0.3
+    zeta: float = 1.0
+    alpha: float = 1.0
+
+    def __post_init__(self) -> None:
+        for name in ("factor", "max_omega_dt", "zeta", "alpha"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+                raise TuningError(f"PoleSpec.{name} must be a positive number, got {v!r}")
+        if self.max_omega_dt > 1.0:
+            raise TuningError(
+                f"max_omega_dt = {self.max_omega_dt} is beyond the sampling rule ω0·h ≤ 0.6; "
+                "a continuous pole-placement design does not hold there (use ≤ 0.6)"
+            )
+
+
+def bandwidth(p: ThrottleParams, dt: float, spec: PoleSpec = PoleSpec(), xp: Any = PY) -> Any:
+    """ω0 [rad/s] = min(n·K_fv/J, max_omega_dt/dt)."""
+    if not dt > 0:
+        raise TuningError(f"the control period dt must be > 0 s, got {dt!r}")
+    return xp.minimum(spec.factor * p.K_fv / p.J, spec.max_omega_dt / dt)
+
+
+def pid_pole_placement(
+    p: ThrottleParams, omega0: Any, spec: PoleSpec = PoleSpec(), k_r: Any = 0.0, xp: Any = PY
+) -> tuple[Any, Any, Any]:
+    """(K_P [%/rad], K_I [%/(rad·s)], K_D [%·s/rad]) placing the poles of the module docstring.
+
+    K_D and K_P are floored at 0: a plant already faster/stiffer than the target needs none.
+    """
+    J, K = p.J, p.K
+    kd = xp.maximum((J * (2.0 * spec.zeta + spec.alpha) * omega0 - p.K_fv) / K, 0.0)
+    kp = xp.maximum((J * (1.0 + 2.0 * spec.zeta * spec.alpha) * omega0 * omega0 - k_r) / K, 0.0)
+    ki = J * spec.alpha * omega0 * omega0 * omega0 / K
+    return kp, ki, kd
+
+
+def pid_schedule(
+    p: ThrottleParams, dt: float, spec: PoleSpec = PoleSpec(), spring_cancelled: bool = True, xp: Any = PY
+) -> tuple[tuple[Any, Any, Any], ...]:
+    """Gains below, inside and above the limp-home region: ((K_P, K_I, K_D) × 3).
+
+    With the spring cancelled at the measurement the three coincide up to the spring mismatch;
+    with feed-forward at the reference, each region's spring rate k_r stays in the loop and the
+    proportional gain is lowered by k_r/K (inside limp-home k_lh is ~100× k+).
+    """
+    w0 = bandwidth(p, dt, spec, xp)
+    rates = (0.0, 0.0, 0.0) if spring_cancelled else (p.k_minus, p.k_lh, p.k_plus)
+    return tuple(pid_pole_placement(p, w0, spec, k, xp) for k in rates)
