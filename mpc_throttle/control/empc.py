@@ -1,0 +1,427 @@
+"""Explicit MPC: the throttle QP of :mod:`.mpc` solved off-line into a piecewise-affine law.
+
+The QP  min ½z'Hz + (F p + f)'z  s.t. G z ≤ W + S p  is a multi-parametric QP in the parameter
+p = (e₀, ω₀, w₋₁, c, r).  For a fixed optimal active set 𝒜 (rows with G_𝒜 of full row rank) the
+KKT conditions are linear in p (Bemporad, Morari, Dua & Pistikopoulos, Automatica 38(1), 2002):
+
+    λ_𝒜(p) = −(G_𝒜 H⁻¹ G_𝒜')⁻¹ (W_𝒜 + S_𝒜 p + G_𝒜 H⁻¹ (F p + f))
+    z(p)   = −H⁻¹ (F p + f + G_𝒜' λ_𝒜(p))
+
+valid on the *critical region*  {p : λ_𝒜(p) ≥ 0,  G_ℐ z(p) ≤ W_ℐ + S_ℐ p}  (a polytope).  The
+regions are found by exploration: solve the QP at a point with DAQP (an active-set solver, so its
+working set is linearly independent), build that region, drop its redundant rows by LP, then step
+just across every facet and repeat where no region covers the new point (the geometric
+facet-crossing of Tøndel, Johansen & Bemporad, 2003).  A dense sample of the box then checks for
+gaps and fills any it finds.  Everything is done in box-normalised coordinates ξ = (p − p̄)/Δp ∈
+[−1, 1]⁵ so that the LPs and steps are well scaled.
+
+The law keeps only what the loop needs: per region, its facets (A ξ ≤ b) and the first move
+w₀ = g·ξ + g₀; the applied input is u = w₀ + c.  Point location checks the last region first, then
+all regions in order.  When the identified linear part (K/J, K_fv/J) drifts past a threshold,
+:class:`BackgroundRecompute` builds a new table on a worker thread and swaps it in atomically
+between two periods (one reference assignment under a lock).
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+from dataclasses import dataclass, field
+from typing import Any, NamedTuple
+
+import numpy as np
+from scipy.optimize import linprog
+
+from ..model.params import ThrottleParams
+from .base import U_MAX
+from .compensation import PY
+from .mpc import (
+    NP,
+    P_C,
+    MPCError,
+    MPCSettings,
+    ObserverModel,
+    QPForm,
+    build_observer,
+    build_qp,
+    clip_reference,
+    observe,
+    qp_parameter,
+    rebase_disturbance,
+)
+
+__all__ = ["ExplicitLaw", "ExplicitSettings", "ExplicitMPC", "ExplicitState", "BackgroundRecompute",
+           "build_explicit", "parameter_box", "locate", "evaluate", "linear_drift"]
+
+_ACTIVE_TOL = 1e-10
+_SLACK_TOL = 1e-9  # region membership tolerance in ξ
+
+
+@dataclass(frozen=True)
+class ExplicitSettings:
+    """Settings of the explicit law.
+
+    Attributes:
+        mpc: the QP (the same settings as the online law; its OSQP fields are unused here).
+        omega_max: half-width of the box in ω₀ [rad/s] (the plate's top speed is ≈ 30 rad/s).
+        c_max: half-width of the box in c = u_c − d̂ [%] (spring + friction compensation).
+        w_max: half-width of the box in w₋₁ [%].
+        drift_threshold: relative change of K/J or K_fv/J (or of the travel) above which the
+            table is recomputed (:func:`linear_drift`).
+        n_check: samples of the dense gap check after the exploration.
+        seed: seed of the sampling (the law is deterministic for a given seed).
+        max_regions: stop (and raise) when the exploration exceeds this many regions.
+    """
+
+    mpc: MPCSettings = field(default_factory=MPCSettings)
+    omega_max: float = 40.0
+    c_max: float = 50.0
+    w_max: float = 150.0
+    drift_threshold: float = 0.05
+    n_check: int = 20000
+    seed: int = 0
+    max_regions: int = 5000
+
+    def __post_init__(self) -> None:
+        for name in ("omega_max", "c_max", "w_max", "drift_threshold"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v > 0):
+                raise MPCError(f"{name} must be a finite number > 0, got {v!r}")
+        if not isinstance(self.mpc, MPCSettings):
+            raise MPCError(f"mpc must be an MPCSettings, got {type(self.mpc).__name__}")
+
+
+def parameter_box(params: ThrottleParams, es: ExplicitSettings) -> tuple[np.ndarray, np.ndarray]:
+    """(centre p̄, half-width Δp) of the parameter box the law covers."""
+    lo = float(params.theta_min) + es.mpc.angle_margin
+    hi = float(params.theta_max) - es.mpc.angle_margin
+    travel = float(params.theta_max - params.theta_min)
+    centre = np.array([0.0, 0.0, 0.0, 0.0, 0.5 * (lo + hi)])
+    half = np.array([travel, es.omega_max, es.w_max, es.c_max, 0.5 * (hi - lo)])
+    return centre, half
+
+
+class ExplicitLaw(NamedTuple):
+    """The piecewise-affine first move over critical regions, in box coordinates ξ.
+
+    Region i is {ξ : A[i] ξ ≤ b[i]} (rows padded with 0 ≤ 1); there w₀ = g[i]·ξ + g0[i].
+    """
+
+    A: np.ndarray  # (R, m, NP)
+    b: np.ndarray  # (R, m)
+    g: np.ndarray  # (R, NP)
+    g0: np.ndarray  # (R,)
+    centre: np.ndarray
+    half: np.ndarray
+    ratios: np.ndarray  # (K/J, K_fv/J, travel) the table was built for
+    active_sets: tuple[tuple[int, ...], ...]
+
+    @property
+    def n_regions(self) -> int:
+        return int(self.A.shape[0])
+
+
+def _normalised_form(form: QPForm, centre: np.ndarray, half: np.ndarray):
+    D = np.diag(half)
+    F = form.F @ D
+    f = form.f + form.F @ centre
+    S = form.S @ D
+    W = form.W + form.S @ centre
+    return form.H, F, f, form.G, W, S
+
+
+def _region(Hi, F, f, G, W, S, act: tuple[int, ...]):
+    """(A, b, z-gain, z-offset) of the critical region of active set ``act`` (in ξ)."""
+    m = G.shape[0]
+    ina = [i for i in range(m) if i not in act]
+    if act:
+        Ga = G[list(act)]
+        M = Ga @ Hi @ Ga.T
+        Minv = np.linalg.inv(M)
+        Lp = -Minv @ (S[list(act)] + Ga @ Hi @ F)
+        lc = -Minv @ (W[list(act)] + Ga @ Hi @ f)
+        Zp = -Hi @ (F + Ga.T @ Lp)
+        zc = -Hi @ (f + Ga.T @ lc)
+        A_l, b_l = -Lp, lc
+    else:
+        Zp, zc = -Hi @ F, -Hi @ f
+        A_l, b_l = np.zeros((0, F.shape[1])), np.zeros(0)
+    Gi = G[ina]
+    A_i = Gi @ Zp - S[ina]
+    b_i = W[ina] - Gi @ zc
+    A = np.vstack([A_l, A_i, np.eye(F.shape[1]), -np.eye(F.shape[1])])
+    b = np.concatenate([b_l, b_i, np.ones(F.shape[1]), np.ones(F.shape[1])])
+    nrm = np.linalg.norm(A, axis=1)
+    keep = nrm > 1e-12
+    A, b = A[keep] / nrm[keep, None], b[keep] / nrm[keep]
+    return A, b, Zp, zc
+
+
+def _lp_max(c, A, b, bounds_lo=None, bounds_hi=None):
+    """max c'x s.t. A x ≤ b (and simple bounds) by DAQP (a zero Hessian, proximal LP); SciPy's HiGHS
+    is the fallback.  DAQP is ~100× cheaper per LP here, which is what makes the build fast."""
+    import daqp
+
+    n = A.shape[1]
+    lo = np.full(n, -1e30) if bounds_lo is None else bounds_lo
+    hi = np.full(n, 1e30) if bounds_hi is None else bounds_hi
+    A_all = np.vstack([np.eye(n), A])
+    bu = np.concatenate([hi, b])
+    bl = np.concatenate([lo, np.full(len(b), -1e30)])
+    x, _f, flag, _info = daqp.solve(np.zeros((n, n)), -np.asarray(c, dtype=float), A_all, bu, bl,
+                                    np.zeros(len(bu), dtype=np.intc))
+    if flag >= 1:
+        return np.asarray(x)
+    res = linprog(-np.asarray(c), A_ub=A, b_ub=b, bounds=list(zip(
+        [None if v <= -1e29 else v for v in lo], [None if v >= 1e29 else v for v in hi])), method="highs")
+    return res.x if res.status == 0 else None
+
+
+def _chebyshev(A, b, eq: int | None = None):
+    """Centre and radius of the largest ball in {A x ≤ b} (on facet ``eq`` if given); rows of A
+    have unit norm."""
+    n = A.shape[1]
+    rows = [i for i in range(A.shape[0]) if i != eq]
+    Ab = np.hstack([A[rows], np.ones((len(rows), 1))])
+    bb = b[rows]
+    if eq is not None:
+        Ab = np.vstack([Ab, np.hstack([A[eq], 0.0]), np.hstack([-A[eq], 0.0])])
+        bb = np.concatenate([bb, [b[eq], -b[eq] + 1e-12]])
+    c = np.zeros(n + 1)
+    c[-1] = 1.0
+    lo = np.concatenate([np.full(n, -2.0), [0.0]])
+    hi = np.concatenate([np.full(n, 2.0), [1.0]])
+    x = _lp_max(c, Ab, bb, lo, hi)
+    if x is None:
+        return None, -1.0
+    return x[:n], float(x[-1])
+
+
+def _irredundant(A, b):
+    """Rows of {A x ≤ b} that are facets (LP test: relax the row, see if it can be exceeded).
+
+    Rows with ‖a‖₁ ≤ b cannot cut the box [−1, 1]ⁿ and are dropped without an LP.
+    """
+    n = A.shape[1]
+    box = np.all(np.isclose(np.abs(A), 0.0) | np.isclose(np.abs(A), 1.0), axis=1) & (
+        np.count_nonzero(np.abs(A) > 1e-12, axis=1) == 1)
+    cand = [i for i in range(A.shape[0]) if box[i] or np.sum(np.abs(A[i])) > b[i] + 1e-12]
+    A, b = A[cand], b[cand]
+    keep = []
+    for i in range(A.shape[0]):
+        b_relax = b.copy()
+        b_relax[i] += 1.0
+        x = _lp_max(A[i], A, b_relax)
+        if x is not None and A[i] @ x > b[i] + 1e-9:
+            keep.append(i)
+    return A[keep], b[keep]
+
+
+def _solve_daqp(H, q, G, bu):
+    import daqp
+
+    x, _fval, flag, info = daqp.solve(H, q, G, bu, np.full(len(bu), -1e30), np.zeros(len(bu), dtype=np.intc))
+    if flag < 1:
+        raise MPCError(f"DAQP failed on the explicit-law QP (exit flag {flag}); the QP should be "
+                       "feasible for every parameter (soft angle limits): check the settings")
+    lam = np.asarray(info["lam"])
+    return x, tuple(int(i) for i in np.nonzero(np.abs(lam) > _ACTIVE_TOL)[0])
+
+
+def _inside(A, b, xi):
+    return bool(np.all(A @ xi <= b + _SLACK_TOL))
+
+
+def build_explicit(params: ThrottleParams, es: ExplicitSettings = ExplicitSettings()) -> ExplicitLaw:
+    """Explore the critical regions of the throttle QP over the parameter box (see module doc)."""
+    form = build_qp(params, es.mpc)
+    centre, half = parameter_box(params, es)
+    H, F, f, G, W, S = _normalised_form(form, centre, half)
+    Hi = np.linalg.inv(H)
+    rng = np.random.default_rng(es.seed)
+    regions: list[tuple[np.ndarray, np.ndarray, np.ndarray, float, tuple[int, ...]]] = []
+    seen: set[tuple[int, ...]] = set()
+
+    def covered(xi):
+        return any(_inside(A, b, xi) for A, b, _, _, _ in regions)
+
+    def add_at(xi) -> list[np.ndarray]:
+        _, act = _solve_daqp(H, F @ xi + f, G, W + S @ xi)
+        if act in seen:
+            return []
+        seen.add(act)
+        A, b, Zp, zc = _region(Hi, F, f, G, W, S, act)
+        _, radius = _chebyshev(A, b)
+        if radius < 1e-7:
+            return []  # lower-dimensional (degenerate) region: its neighbours cover it
+        A, b = _irredundant(A, b)
+        regions.append((A, b, Zp[0], float(zc[0]), act))
+        if len(regions) > es.max_regions:
+            raise MPCError(f"the explicit law exceeds {es.max_regions} regions; shorten the horizon, "
+                           "use fewer move blocks or angle_steps, or raise max_regions")
+        steps = []
+        for i in range(A.shape[0]):
+            if np.count_nonzero(np.abs(A[i]) > 1e-12) == 1 and abs(abs(b[i]) - np.max(np.abs(A[i]))) < 1e-9:
+                continue  # a face of the box
+            xc, r = _chebyshev(A, b, eq=i)
+            if xc is not None and r > 1e-8:
+                steps.append(xc + min(1e-5, 0.5 * r) * A[i])
+        return steps
+
+    queue = [np.zeros(NP)]
+    while True:
+        while queue:
+            xi = queue.pop()
+            if np.any(np.abs(xi) > 1.0) or covered(xi):
+                continue
+            queue.extend(add_at(xi))
+        # dense check for gaps; fill any uncovered sample
+        sample = rng.uniform(-1.0, 1.0, size=(es.n_check, NP))
+        gaps = [x for x in sample if not covered(x)]
+        if not gaps:
+            break
+        queue.extend(gaps[:50])
+        before = len(regions)
+        while queue:
+            xi = queue.pop()
+            if not covered(xi):
+                queue.extend(add_at(xi))
+        if len(regions) == before:
+            break  # only numerically thin slivers remain; point location takes the nearest
+    m_max = max(A.shape[0] for A, *_ in regions)
+    R = len(regions)
+    A_all = np.zeros((R, m_max, NP))
+    b_all = np.ones((R, m_max))
+    for k, (A, b, _, _, _) in enumerate(regions):
+        A_all[k, :A.shape[0]] = A
+        b_all[k, :A.shape[0]] = b
+    ratios = _ratios(params)
+    return ExplicitLaw(A_all, b_all, np.array([r[2] for r in regions]), np.array([r[3] for r in regions]),
+                       centre, half, ratios, tuple(r[4] for r in regions))
+
+
+def _ratios(params: ThrottleParams) -> np.ndarray:
+    return np.array([float(params.K / params.J), float(params.K_fv / params.J),
+                     float(params.theta_max - params.theta_min)])
+
+
+def linear_drift(law: ExplicitLaw, params: ThrottleParams) -> float:
+    """Largest relative change of K/J, K_fv/J and the travel since the table was built."""
+    return float(np.max(np.abs(_ratios(params) / law.ratios - 1.0)))
+
+
+# --------------------------------------------------------------------------- evaluation
+def locate(law: ExplicitLaw, xi: np.ndarray, hint: int = 0) -> int:
+    """Index of a region containing ξ: the hint first, then in order, else the least violated."""
+    if np.all(law.A[hint] @ xi <= law.b[hint] + _SLACK_TOL):
+        return hint
+    viol = np.max(np.einsum("rmn,n->rm", law.A, xi) - law.b, axis=1)
+    inside = np.nonzero(viol <= _SLACK_TOL)[0]
+    return int(inside[0]) if len(inside) else int(np.argmin(viol))
+
+
+def evaluate(law: ExplicitLaw, p: np.ndarray, hint: int = 0) -> tuple[float, int]:
+    """(w₀*, region) for the QP parameter p (clipped into the box)."""
+    xi = np.clip((np.asarray(p, dtype=float) - law.centre) / law.half, -1.0, 1.0)
+    k = locate(law, xi, hint)
+    return float(law.g[k] @ xi + law.g0[k]), k
+
+
+class ExplicitState(NamedTuple):
+    """State of the explicit law (all values; the table travels with the state)."""
+
+    params: ThrottleParams
+    table: ExplicitLaw
+    observer: ObserverModel
+    xhat: tuple[float, float, float]
+    v_prev: float
+    region: int
+
+
+@dataclass(frozen=True)
+class ExplicitMPC:
+    """The explicit law: the same QP as :class:`~mpc_throttle.control.mpc.MPC`, solved off-line.
+
+    ``step`` runs on NumPy (the Pi loop's Python path; the C form is in :mod:`mpc_throttle.codegen`,
+    the JAX form in :mod:`.qp_jax`).  ``set_params`` takes the compensation and observer at once and
+    rebuilds the table synchronously when the linear part drifted past the threshold; in a loop use
+    :class:`BackgroundRecompute` to rebuild it off the loop thread instead.
+    """
+
+    settings: ExplicitSettings = field(default_factory=ExplicitSettings)
+    name: str = "eMPC"
+
+    def init(self, params: ThrottleParams, y0: float, r0: float, table: ExplicitLaw | None = None) -> ExplicitState:
+        table = build_explicit(params, self.settings) if table is None else table
+        obs = build_observer(params, self.settings.mpc)
+        return ExplicitState(params, table, obs, (float(y0), 0.0, 0.0), 0.0, 0)
+
+    def step(self, state: ExplicitState, r: float, y: float) -> tuple[ExplicitState, float]:
+        s = self.settings.mpc
+        xhat = observe(state.observer, state.xhat, state.v_prev, float(y))
+        r_c = clip_reference(state.params, s, float(r))
+        p, u_c = qp_parameter(state.params, s, xhat, state.v_prev, r_c, PY)
+        w0, k = evaluate(state.table, np.array(p), state.region)
+        u = min(max(w0 + p[P_C], -U_MAX), U_MAX)
+        return state._replace(xhat=xhat, v_prev=u - u_c, region=k), u
+
+    def set_params(self, state: ExplicitState, params: ThrottleParams) -> ExplicitState:
+        table = state.table
+        if linear_drift(table, params) > self.settings.drift_threshold:
+            table = build_explicit(params, self.settings)
+        return self.swap(state, params, table)
+
+    def swap(self, state: ExplicitState, params: ThrottleParams, table: ExplicitLaw | None = None) -> ExplicitState:
+        """New parameters (and optionally a new table) without a bump (see ``MPC.set_params``)."""
+        obs = build_observer(params, self.settings.mpc)
+        return state._replace(params=params, observer=obs, table=state.table if table is None else table,
+                              xhat=rebase_disturbance(state.params, params, state.xhat), region=0)
+
+
+class BackgroundRecompute:
+    """Rebuild the explicit table off the loop thread and swap it in atomically.
+
+    In the loop: ``runner.state = bg.offer(runner.state, params)`` when an estimator delivers new
+    parameters (cheap: compensation and observer switch at once; a rebuild is started on a worker
+    thread only if the linear part drifted past the threshold), and ``runner.state =
+    bg.poll(runner.state)`` once per period (a lock-free check of one reference; the swap replaces
+    the table in one assignment between two periods, so a step never sees half a table).
+    """
+
+    def __init__(self, law: ExplicitMPC):
+        self.law = law
+        self._lock = threading.Lock()
+        self._ready: tuple[ThrottleParams, ExplicitLaw] | None = None
+        self._thread: threading.Thread | None = None
+        self.n_rebuilds = 0
+
+    @property
+    def busy(self) -> bool:
+        return self._thread is not None and self._thread.is_alive()
+
+    def offer(self, state: ExplicitState, params: ThrottleParams) -> ExplicitState:
+        state = self.law.swap(state, params)
+        if linear_drift(state.table, params) > self.law.settings.drift_threshold and not self.busy:
+            self._thread = threading.Thread(target=self._build, args=(params,), daemon=True,
+                                            name="empc-rebuild")
+            self._thread.start()
+        return state
+
+    def _build(self, params: ThrottleParams) -> None:
+        table = build_explicit(params, self.law.settings)
+        with self._lock:
+            self._ready = (params, table)
+
+    def poll(self, state: ExplicitState) -> ExplicitState:
+        if self._ready is None:
+            return state
+        with self._lock:
+            _params, table = self._ready
+            self._ready = None
+        self.n_rebuilds += 1
+        return state._replace(table=table, region=0)
+
+    def wait(self, timeout: float | None = None) -> None:
+        """Block until a running rebuild finishes (tests and off-line use, never in the loop)."""
+        if self._thread is not None:
+            self._thread.join(timeout)
