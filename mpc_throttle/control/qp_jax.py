@@ -1,0 +1,140 @@
+"""The throttle MPC in JAX: the explicit law (same QP as OSQP) as a jit/scan/vmap-able controller.
+
+The benchmark closed loop runs whole drive cycles under ``jax.lax.scan``, where OSQP cannot be
+called.  The explicit law of :mod:`.empc` *is* the solution of the same QP (exact inside every
+critical region, so it agrees with OSQP to the solvers' tolerances: tests/test_mpc_jax.py checks
+1e-5 in u on random states), and point location is a few array operations:
+
+    ξ = clip((p − p̄)/Δp, −1, 1)
+    k = hint            if  max(A[hint] ξ − b[hint]) ≤ tol      (the last region: almost always)
+        argmin_i max(A[i] ξ − b[i])   otherwise                   (all regions; first inside)
+    u = clip(g[k]·ξ + g0[k] + c, −100, 100)
+
+Under ``jit`` without ``vmap`` the search runs only when the plate leaves the last region
+(``lax.cond``); under ``vmap`` both branches run (still exact).  The table, the observer gain and
+the parameters live in the state, so :meth:`ExplicitMPCJax.set_params` can take new parameters
+(and, outside ``jit``, a rebuilt table when the linear part drifted).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, NamedTuple
+
+import numpy as np
+
+from .._jax import jax, jnp
+from ..model.params import ThrottleParams
+from .base import U_MAX
+from .empc import ExplicitLaw, ExplicitSettings, build_explicit, linear_drift
+from .mpc import P_C, build_observer, clip_reference, observe, qp_parameter, rebase_disturbance
+
+__all__ = ["ExplicitMPCJax", "JaxTable", "JaxMPCState", "evaluate_jax", "jax_table"]
+
+_TOL = 1e-9
+
+
+class JaxTable(NamedTuple):
+    """The explicit law as JAX arrays (a pytree)."""
+
+    A: jax.Array
+    b: jax.Array
+    g: jax.Array
+    g0: jax.Array
+    centre: jax.Array
+    half: jax.Array
+
+
+def jax_table(law: ExplicitLaw) -> JaxTable:
+    return JaxTable(*(jnp.asarray(a, dtype=float) for a in (law.A, law.b, law.g, law.g0, law.centre, law.half)))
+
+
+def evaluate_jax(table: JaxTable, p: jax.Array, hint: jax.Array, search_always: bool = False):
+    """(w₀*, region) for the QP parameter p; the JAX twin of :func:`.empc.evaluate`."""
+    xi = jnp.clip((p - table.centre) / table.half, -1.0, 1.0)
+
+    def full(_):
+        viol = jnp.max(jnp.einsum("rmn,n->rm", table.A, xi) - table.b, axis=1)
+        inside = viol <= _TOL
+        return jnp.where(jnp.any(inside), jnp.argmax(inside), jnp.argmin(viol)).astype(hint.dtype)
+
+    if search_always:
+        k = full(None)
+    else:
+        ok = jnp.max(table.A[hint] @ xi - table.b[hint]) <= _TOL
+        k = jax.lax.cond(ok, lambda _: hint, full, None)
+    return table.g[k] @ xi + table.g0[k], k
+
+
+class JaxMPCState(NamedTuple):
+    params: ThrottleParams
+    table: JaxTable
+    obs_phi: jax.Array
+    obs_gamma: jax.Array
+    obs_L: jax.Array
+    xhat: jax.Array  # (θ̂, ω̂, d̂)
+    v_prev: jax.Array
+    region: jax.Array
+
+
+class _Obs(NamedTuple):
+    phi: Any
+    gamma: Any
+    L: Any
+
+
+@dataclass(frozen=True, eq=False)
+class ExplicitMPCJax:
+    """The explicit MPC as a pure JAX law (base.py interface); build with :meth:`from_params`.
+
+    ``eq=False`` keeps the law hashable by identity, so it can be a static argument of ``jit``.
+    """
+
+    law: ExplicitLaw
+    settings: ExplicitSettings = field(default_factory=ExplicitSettings)
+    name: str = "eMPC-jax"
+
+    @classmethod
+    def from_params(cls, params: ThrottleParams, settings: ExplicitSettings = ExplicitSettings()):
+        return cls(build_explicit(params, settings), settings)
+
+    def init(self, params: ThrottleParams, y0: Any, r0: Any) -> JaxMPCState:
+        # The observer belongs to the linear part the table was built for (concrete numbers).
+        obs = self._observer()
+        return JaxMPCState(params, jax_table(self.law), obs.phi, obs.gamma, obs.L,
+                           jnp.stack([jnp.asarray(y0, dtype=float), jnp.asarray(0.0), jnp.asarray(0.0)]),
+                           jnp.asarray(0.0), jnp.asarray(0, dtype=jnp.int32))
+
+    def _observer(self, params: ThrottleParams | None = None) -> _Obs:
+        if params is None:
+            ratios = self.law.ratios  # K/J, K_fv/J, travel
+            params = ThrottleParams(J=1.0, K=float(ratios[0]), K_fv=float(ratios[1]), T_c=0.0,
+                                    theta_lh_minus=0.1, theta_lh_plus=0.2, m_lh_minus=0.0,
+                                    m_lh_plus=0.0, k_minus=0.0, k_plus=0.0, theta_min=0.0,
+                                    theta_max=float(ratios[2]))
+        o = build_observer(params, self.settings.mpc)
+        return _Obs(jnp.asarray(o.phi), jnp.asarray(o.gamma), jnp.asarray(o.L))
+
+    def step(self, state: JaxMPCState, r: Any, y: Any, search_always: bool = False):
+        s = self.settings.mpc
+        obs = _Obs(state.obs_phi, state.obs_gamma, state.obs_L)
+        xhat = observe(obs, (state.xhat[0], state.xhat[1], state.xhat[2]), state.v_prev, y)
+        r_c = clip_reference(state.params, s, r, jnp)
+        p, u_c = qp_parameter(state.params, s, xhat, state.v_prev, r_c, jnp)
+        pv = jnp.stack([jnp.asarray(v, dtype=float) for v in p])
+        w0, k = evaluate_jax(state.table, pv, state.region, search_always)
+        u = jnp.clip(w0 + p[P_C], -U_MAX, U_MAX)
+        return state._replace(xhat=jnp.stack(xhat), v_prev=u - u_c, region=k), u
+
+    def set_params(self, state: JaxMPCState, params: ThrottleParams) -> JaxMPCState:
+        """New parameters: compensation at once (traceable); outside ``jit``, a drift past the
+        threshold rebuilds the table and observer (use :class:`.empc.BackgroundRecompute` in a loop)."""
+        xhat = rebase_disturbance(state.params, params, (state.xhat[0], state.xhat[1], state.xhat[2]), jnp)
+        state = state._replace(params=params, xhat=jnp.stack(xhat))
+        concrete = all(isinstance(v, (float, int, np.ndarray, np.floating)) for v in jax.tree_util.tree_leaves(params))
+        if concrete and linear_drift(self.law, params) > self.settings.drift_threshold:
+            new = build_explicit(params, self.settings)
+            obs = self._observer(params)
+            state = state._replace(table=jax_table(new), obs_phi=obs.phi, obs_gamma=obs.gamma,
+                                   obs_L=obs.L, region=jnp.asarray(0, dtype=jnp.int32))
+        return state
