@@ -143,7 +143,7 @@ def encode(msg_type: int, seq: int, payload: bytes = b"") -> bytes:
 def _pack(msg_type: MsgType, seq: int, *values: float | int) -> bytes:
     try:
         payload = _STRUCTS[msg_type].pack(*values)
-    except struct.error as exc:
+    except (struct.error, OverflowError) as exc:
         raise ProtocolError(f"{msg_type.name} payload {values!r} does not fit "
                             f"{PAYLOAD_FORMATS[msg_type]!r}: {exc}") from exc
     return encode(msg_type, seq, payload)

@@ -1,0 +1,380 @@
+"""The 500 Hz Pi loop: absolute deadlines, the safety monitor, the link, logging off the loop path.
+
+Timing (why this form): each cycle k is released at t₀ + k·T (absolute deadlines, so errors do not
+accumulate as with ``sleep(T)``); the loop sleeps until ``spin`` before the release and then spins
+on ``perf_counter`` — Linux ``nanosleep`` overshoots by 50–100 µs (timer slack, wake-up latency),
+the spin removes that.  Where permitted the loop thread runs SCHED_FIFO, pinned to one CPU, with
+memory locked (``mlockall``); the cyclic garbage collector is frozen and disabled for the run (the
+loop allocates only short-lived floats, freed by reference counting).  A cycle that starts more
+than a whole period late skips the missed releases (counted) instead of running them back to back.
+
+One cycle:
+
+    read both sensors (ADS1115) → calibrated angles → safety: range, agreement
+    → poll the link (reference / PWM / commands / parameters)
+    → on-board: u = controller(r, θ)    remote I/O: u = host PWM
+    → safety: output, tracking, stuck, overrun, link → apply u, or coast when not armed / faulted
+    → telemetry frame; (t, u, θ) into the ring buffer (a writer thread makes the CSV)
+
+Statistics: release jitter (start − release), compute time (end − start) and deadline misses
+(a cycle ending after the next release, plus skipped releases).
+"""
+
+from __future__ import annotations
+
+import ctypes
+import gc
+import math
+import os
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+from mpc_throttle.model.params import FIELD_UNITS, ParameterError, ThrottleParams
+from mpc_throttle.model.sensors import Calibration
+
+from .link import STATUS_ARMED, STATUS_MISS, STATUS_ONBOARD, PiLink
+from .protocol import Command
+from .ring import LogRing, StatsRing
+from .safety import Fault, SafetyMonitor
+
+__all__ = ["LoopSettings", "ControlLoop", "LoopError", "LoopStats", "PiIO", "make_runner"]
+
+_PARAM_NAMES = tuple(FIELD_UNITS)
+
+
+class LoopError(ValueError):
+    """Loop settings or wiring that cannot work."""
+
+
+@dataclass(frozen=True)
+class LoopSettings:
+    """Settings of the real-time loop.
+
+    Attributes:
+        period_s: control period [s] (500 Hz: 0.002, spec §5.1).
+        spin_s: busy-wait before each release [s] (absorbs the sleep's wake-up latency).
+        realtime_priority: SCHED_FIFO priority 1…99, or None to stay SCHED_OTHER.
+        cpu: CPU to pin the loop thread to, or None (on a Pi 3 B+: 3, with ``isolcpus=3``).
+        lock_memory: ``mlockall`` when permitted (no page faults on the loop path).
+        freeze_gc: ``gc.freeze`` + ``gc.disable`` for the run.
+        telemetry_every: send a telemetry frame every this many cycles (1 = 500 Hz).
+        mode: ``"onboard"`` (the Pi runs the controller) or ``"remote"`` (host sends PWM).
+        armed: start driving at once (False: wait for ``Command.CLEAR_FAULTS``).
+    """
+
+    period_s: float = 0.002
+    spin_s: float = 250e-6
+    realtime_priority: int | None = None
+    cpu: int | None = None
+    lock_memory: bool = False
+    freeze_gc: bool = True
+    telemetry_every: int = 1
+    mode: str = "onboard"
+    armed: bool = True
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.period_s) and 1e-4 <= self.period_s <= 0.1):
+            raise LoopError(f"period_s must be 0.1 ms…100 ms, got {self.period_s!r} (500 Hz: 0.002)")
+        if not 0 <= self.spin_s < self.period_s:
+            raise LoopError(f"spin_s must be in [0, period_s), got {self.spin_s!r}")
+        if self.realtime_priority is not None and not 1 <= self.realtime_priority <= 99:
+            raise LoopError(f"realtime_priority must be 1…99 or None, got {self.realtime_priority!r}")
+        if self.mode not in ("onboard", "remote"):
+            raise LoopError(f"mode must be 'onboard' or 'remote', got {self.mode!r}")
+        if not (isinstance(self.telemetry_every, int) and self.telemetry_every >= 1):
+            raise LoopError(f"telemetry_every must be an int ≥ 1, got {self.telemetry_every!r}")
+
+
+class PiIO:
+    """The loop's hardware: two ADS1115 drivers (one per potentiometer) and the H-bridge."""
+
+    def __init__(self, adc1: Any, adc2: Any, bridge: Any):
+        self.adc1, self.adc2, self.bridge = adc1, adc2, bridge
+
+    def start(self) -> None:
+        self.adc1.configure()
+        if self.adc2 is not self.adc1:
+            self.adc2.configure()
+        self.bridge.start()
+
+    def read(self) -> tuple[float, float]:
+        return self.adc1.read_volts(), self.adc2.read_volts()
+
+    def apply(self, u: float) -> None:
+        self.bridge.apply(u)
+
+    def coast(self) -> None:
+        self.bridge.coast()
+
+    def close(self) -> None:
+        self.bridge.close()
+
+
+def make_runner(law: Any, params: ThrottleParams, y0: float, r0: float) -> Any:
+    """A :class:`~mpc_throttle.control.base.ControllerRunner` using the law's plain-Python form
+    (``init_py``/``step_py``/``set_params_py``) when it has one — no JAX on the loop path."""
+    from mpc_throttle.control.base import ControllerRunner
+
+    step = getattr(law, "step_py", None)
+    setp = getattr(law, "set_params_py", None)
+    init_py = getattr(law, "init_py", None)
+    runner = ControllerRunner.__new__(ControllerRunner)
+    runner.law = law
+    runner.state = init_py(params, y0, r0) if init_py is not None else law.init(params, y0, r0)
+    runner._step = step or law.step
+    runner._set_params = setp or law.set_params
+    return runner
+
+
+@dataclass
+class LoopStats:
+    """What a run measured (times in s)."""
+
+    cycles: int = 0
+    misses: int = 0  # cycles that ended after the next release, plus skipped releases
+    skipped: int = 0
+    jitter_s: list[float] = field(default_factory=list)  # release → start, per cycle (last ring)
+    compute_s: list[float] = field(default_factory=list)  # start → end of the work, per cycle
+    faults: int = 0
+    fault_reports: list[Any] = field(default_factory=list)
+    realtime: str = ""
+    log_dropped: int = 0
+    first_coast_cycle: int | None = None
+
+    def summary(self) -> dict[str, float]:
+        import numpy as np
+
+        j = np.asarray(self.jitter_s) * 1e6
+        c = np.asarray(self.compute_s) * 1e6
+        q = (lambda a, p: float(np.percentile(a, p)) if a.size else math.nan)
+        return {"cycles": self.cycles, "misses": self.misses, "jitter_median_us": q(j, 50),
+                "jitter_p99_us": q(j, 99), "jitter_max_us": float(j.max()) if j.size else math.nan,
+                "compute_median_us": q(c, 50), "compute_p99_us": q(c, 99),
+                "compute_max_us": float(c.max()) if c.size else math.nan}
+
+
+class ControlLoop:
+    """The loop.  Build it with the hardware, calibration and safety monitor; :meth:`run` it.
+
+    Args:
+        io: :class:`PiIO` (real or simulated hardware).
+        calibration: volts → both sensors' angles [rad].
+        params: the throttle (angle % = 100·(θ − θ_min)/(θ_max − θ_min)).
+        safety: the monitor.
+        law: a controller law (on-board mode), e.g. ``mpc_throttle.PID()``.
+        reference: r(t) [rad] when no host reference arrives (on-board mode), or None.
+        link: the serial link, or None.
+        log: ring buffer for (t, u, θ) (a :class:`~.ring.LogRing`), or None.
+        settings: timing and mode.
+        on_cycle: optional callback(loop, k) after each cycle (tests inject faults with it).
+        clock, sleep: the time source [s] and sleep function (default ``time.perf_counter`` and
+            ``time.sleep``; a test may run the loop on virtual time with both).
+    """
+
+    def __init__(self, io: PiIO, calibration: Calibration, params: ThrottleParams, safety: SafetyMonitor,
+                 settings: LoopSettings = LoopSettings(), law: Any = None,
+                 reference: Callable[[float], float] | None = None, link: PiLink | None = None,
+                 log: LogRing | None = None, on_cycle: Callable[[ControlLoop, int], None] | None = None,
+                 clock: Callable[[], float] = time.perf_counter, sleep: Callable[[float], None] = time.sleep):
+        if settings.mode == "onboard" and law is None:
+            raise LoopError("on-board mode needs a controller law (e.g. law=mpc_throttle.PID())")
+        if settings.mode == "remote" and link is None:
+            raise LoopError("remote-I/O mode needs a serial link (the host sends the PWM)")
+        self.io, self.cal, self.params, self.safety = io, calibration, params, safety
+        self.s, self.law, self.reference, self.link, self.log = settings, law, reference, link, log
+        self.on_cycle = on_cycle
+        self._clock, self._sleep = clock, sleep
+        self.mode = settings.mode
+        self.armed = settings.armed
+        self.runner: Any = None
+        self.stats = LoopStats()
+        self.timing = StatsRing(1 << 16)
+        self.theta = math.nan
+        self.u = 0.0
+        self.coasting = True
+        self._stop = threading.Event()
+        self._fault_sent = Fault.NONE
+        span = params.theta_max - params.theta_min
+        self._to_pct, self._th0 = 100.0 / span, params.theta_min
+
+    # ------------------------------------------------------------------ helpers
+    def stop(self) -> None:
+        """Ask the loop to end after the current cycle (thread-safe)."""
+        self._stop.set()
+
+    def _setup_realtime(self) -> str:
+        notes = []
+        if self.s.cpu is not None:
+            try:
+                os.sched_setaffinity(0, {self.s.cpu})
+                notes.append(f"cpu {self.s.cpu}")
+            except OSError as exc:
+                notes.append(f"affinity not permitted ({exc.strerror})")
+        if self.s.realtime_priority is not None:
+            try:
+                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(self.s.realtime_priority))
+                notes.append(f"SCHED_FIFO {self.s.realtime_priority}")
+            except OSError as exc:
+                notes.append(f"SCHED_FIFO not permitted ({exc.strerror})")
+        if self.s.lock_memory:
+            libc = ctypes.CDLL(None, use_errno=True)
+            if libc.mlockall(3) == 0:  # MCL_CURRENT | MCL_FUTURE
+                notes.append("memory locked")
+            else:
+                notes.append(f"mlockall not permitted (errno {ctypes.get_errno()})")
+        return ", ".join(notes) or "SCHED_OTHER"
+
+    def _handle_commands(self, y: float, r: float | None) -> None:
+        link = self.link
+        while link.commands:
+            c = link.commands.popleft()
+            if c == Command.CLEAR_FAULTS:
+                self.safety.clear()  # the next FAULT frame (bits 0) tells the host
+                self.armed = True
+                self.runner = None  # re-initialised at the current angle: a bumpless restart
+            elif c == Command.STOP:
+                self.armed = False
+            elif c == Command.MODE_REMOTE_IO:
+                self.mode, self.armed = "remote", False
+            elif c == Command.MODE_ONBOARD and self.law is not None:
+                self.mode, self.armed, self.runner = "onboard", False, None
+        while link.param_updates:
+            idx, value = link.param_updates.popleft()
+            if 0 <= idx < len(_PARAM_NAMES):
+                try:
+                    new = self.params.replace(**{_PARAM_NAMES[idx]: float(value)})
+                except ParameterError:
+                    continue  # an implausible parameter is refused, the old set stays
+                self.params = new
+                if self.runner is not None:
+                    self.runner.set_params(new)
+
+    # ------------------------------------------------------------------ the loop
+    def run(self, duration_s: float | None = None) -> LoopStats:
+        """Run until ``duration_s`` [s] elapsed (None: until :meth:`stop`)."""
+        s, io, cal, safety, link, log = self.s, self.io, self.cal, self.safety, self.link, self.log
+        P = s.period_s
+        n_max = None if duration_s is None else int(round(duration_s / P))
+        pc, sleep = self._clock, self._sleep
+        timing, stats = self.timing, self.stats
+        stats.realtime = self._setup_realtime()
+        gc_was = gc.isenabled()
+        if s.freeze_gc:
+            gc.collect()
+            gc.freeze()
+            gc.disable()
+        io.start()
+        io.coast()
+        t0 = pc() + 5 * P
+        k = 0
+        overran = 0.0
+        try:
+            while not self._stop.is_set() and (n_max is None or k < n_max):
+                release = t0 + k * P
+                wait = release - s.spin_s - pc()
+                if wait > 0:
+                    sleep(wait)
+                while pc() < release:
+                    pass
+                start = pc()
+                late = start - release
+                t = k * P
+                # --- sensors
+                try:
+                    v1, v2 = io.read()
+                except OSError as exc:
+                    safety.trip(Fault.ADC, k, t, f"I2C read failed: {exc}")
+                    v1 = v2 = math.nan
+                a1, a2 = _angles(cal, v1, v2)
+                y = 0.5 * (a1 + a2)
+                self.theta = y
+                ok = safety.check_sensors(k, t, v1, v2, a1, a2)
+                # --- link
+                r: float | None = None
+                if link is not None:
+                    link.poll(start)
+                    self._handle_commands(y, r)
+                # --- the law
+                u = 0.0
+                if self.mode == "onboard":
+                    if link is not None and link.reference_pct is not None:
+                        r = self._th0 + link.reference_pct / self._to_pct
+                    elif self.reference is not None:
+                        r = self.reference(t)
+                    else:
+                        r = y if math.isfinite(y) else self.params.theta_lh
+                    if ok and self.armed:
+                        if self.runner is None:
+                            self.runner = make_runner(self.law, self.params, y, r)
+                        u = self.runner.update(r, y)
+                    else:
+                        self.runner = None
+                elif link.pwm_pct is not None:
+                    u = float(link.pwm_pct)
+                age = link.link_age(start) if link is not None else None
+                lateness = max(late, overran)  # this start, or the previous cycle's end, past its deadline
+                ok = safety.check_output(k, t, r if self.armed else None, y, u, lateness, age) and ok
+                if ok and self.armed:
+                    io.apply(u)
+                    self.coasting = False
+                else:
+                    if not self.coasting or k == 0:
+                        io.coast()
+                        self.coasting = True
+                        if stats.first_coast_cycle is None and not ok:
+                            stats.first_coast_cycle = k
+                    u = 0.0
+                self.u = u
+                # --- report
+                if link is not None:
+                    if safety.latched != self._fault_sent:
+                        link.send_fault(int(safety.latched), k)
+                        self._fault_sent = safety.latched
+                    if k % s.telemetry_every == 0:
+                        status = int(safety.latched) | (STATUS_ARMED if (ok and self.armed) else 0)
+                        status |= STATUS_ONBOARD if self.mode == "onboard" else 0
+                        angle_pct = (y - self._th0) * self._to_pct if math.isfinite(y) else math.nan
+                        link.send_telemetry(angle_pct, u, status | (STATUS_MISS if timing.last_miss else 0))
+                if log is not None:
+                    log.push(t, u, y)
+                if self.on_cycle is not None:
+                    self.on_cycle(self, k)
+                end = pc()
+                miss = end > release + P
+                overran = end - release - P
+                timing.push(late, end - start, miss)
+                k += 1
+                if end > release + 2 * P:  # whole periods lost: skip them, count them
+                    skip = int((end - release) / P) - 1
+                    k += skip
+                    stats.skipped += skip
+                    timing.misses += skip
+        finally:
+            io.coast()
+            io.close()
+            if s.freeze_gc:
+                gc.unfreeze()
+                if gc_was:
+                    gc.enable()
+            if s.lock_memory:
+                ctypes.CDLL(None).munlockall()
+            if s.realtime_priority is not None:
+                try:
+                    os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+                except OSError:
+                    pass
+        stats.cycles = timing.count
+        stats.misses = timing.misses
+        stats.jitter_s, stats.compute_s = timing.jitter(), timing.compute()
+        stats.faults = int(safety.latched)
+        stats.fault_reports = list(safety.reports)
+        stats.log_dropped = log.dropped if log is not None else 0
+        return stats
+
+
+def _angles(cal: Calibration, v1: float, v2: float) -> tuple[float, float]:
+    """Both sensors' angles [rad] from their voltages (plain floats; the loop path)."""
+    return (v1 - cal.offset1_V) / cal.gain1_V_per_rad, (v2 - cal.offset2_V) / cal.gain2_V_per_rad
