@@ -359,7 +359,7 @@ class _OSQPSolver:
             P, form.f.copy(), A, np.full(form.m, -np.inf), form.W.copy(),
             eps_abs=settings.eps_abs, eps_rel=settings.eps_rel, polishing=settings.polish,
             warm_starting=True, max_iter=settings.max_iter, verbose=False,
-            eps_prim_inf=1e-6, eps_dual_inf=1e-6,
+            eps_prim_inf=1e-6, eps_dual_inf=1e-6, polish_refine_iter=10,
         )
         self._P, self._A = P, A
         self._solved = int(osqp.SolverStatus.OSQP_SOLVED)

@@ -1,0 +1,10 @@
+"""C code generation of the throttle MPC for the Raspberry Pi loop.
+
+* :mod:`.osqp_c` — OSQP 1.x ``codegen(..., parameters='matrices', compile=False)`` plus a small C
+  wrapper that maps the QP parameter p to (q, u) and pushes new matrices; built with gcc.
+* :mod:`.explicit_c` — the explicit (piecewise-affine) law emitted as plain C.
+* :mod:`.casadi_c` — CasADi-generated C of the compensation and observer (the rest of a period).
+* :mod:`.build` — gcc and ctypes: compile a shared library and load it.
+
+Nothing here is imported by ``mpc_throttle`` at import time.
+"""
