@@ -109,7 +109,7 @@ class LogDrain(threading.Thread):
             from identification.logs import LogWriter
 
             self._writer = LogWriter(path, comments=comments, flush_every=1000)
-        self._stop = threading.Event()
+        self._halt = threading.Event()
         self.rows = 0
 
     def _drain_once(self) -> None:
@@ -130,7 +130,7 @@ class LogDrain(threading.Thread):
 
     def run(self) -> None:
         ticks = 0
-        while not self._stop.wait(self.interval_s):
+        while not self._halt.wait(self.interval_s):
             self._drain_once()
             ticks += 1
             if ticks % max(int(round(1.0 / self.interval_s)), 1) == 0:
@@ -142,7 +142,7 @@ class LogDrain(threading.Thread):
 
     def close(self) -> None:
         """Stop, drain what is left and close the file."""
-        self._stop.set()
+        self._halt.set()
         if self.is_alive():
             self.join()
         else:

@@ -1,0 +1,57 @@
+"""The loop in real time on simulated hardware: 10 s at 500 Hz with the PID holding references.
+
+The machine running the suite is shared and noisy, so the assertions are about behaviour (the
+plate holds each reference, every cycle is accounted for, the log is complete); deadline misses
+are counted and printed, and the strict jitter figures are left to benchmarks/bench_loop.py.
+"""
+
+import math
+
+import numpy as np
+
+from deploy_pi.loop import ControlLoop, LoopSettings
+from deploy_pi.rig import sim_rig
+from deploy_pi.ring import LogDrain, LogRing
+from deploy_pi.safety import SafetyMonitor, SafetySettings
+from identification.logs import read_log
+from mpc_throttle import PID
+from mpc_throttle.model.presets import preset
+
+STEPS_DEG = [(0.0, 20.0), (2.0, 45.0), (4.0, 75.0), (6.0, 30.0), (8.0, 10.5)]
+
+
+def reference(t):
+    r = STEPS_DEG[0][1]
+    for t0, v in STEPS_DEG:
+        if t >= t0:
+            r = v
+    return math.radians(r)
+
+
+def test_ten_seconds_at_500_hz_holding_references(tmp_path):
+    p = preset("new")
+    rig = sim_rig(p, seed=11)
+    # overrun relaxed for a shared machine (a stall there must not stop the test's controller)
+    monitor = SafetyMonitor(SafetySettings(link_timeout_s=None, overrun_s=0.05), p.theta_min, p.theta_max)
+    ring = LogRing(1 << 14)
+    drain = LogDrain(ring, str(tmp_path / "run.csv"), comments=("controller PID", "preset new"))
+    drain.start()
+    loop = ControlLoop(rig.io, rig.calibration, p, monitor,
+                       LoopSettings(realtime_priority=40), law=PID(), reference=reference, log=ring)
+    stats = loop.run(10.0)
+    drain.close()
+    s = stats.summary()
+    print(f"\n[{stats.realtime}] cycles {stats.cycles} + skipped {stats.skipped}, misses {stats.misses}, "
+          f"jitter p99 {s['jitter_p99_us']:.0f} µs, compute median {s['compute_median_us']:.0f} µs")
+    assert stats.cycles + stats.skipped == 5000
+    assert monitor.ok, monitor.reports
+
+    log = read_log(tmp_path / "run.csv")
+    assert len(log) == stats.cycles and ring.dropped == 0
+    assert np.all(np.diff(log.time_s) > 0) and log.time_s[-1] < 10.0
+    assert np.all(np.abs(log.u_pct) <= 100.0)
+    for t0, r_deg in STEPS_DEG:  # the last 0.5 s of each step: on the reference
+        sel = (log.time_s > t0 + 1.5) & (log.time_s < t0 + 2.0)
+        err = np.degrees(log.theta_rad[sel]) - r_deg
+        assert sel.sum() > 100 and np.max(np.abs(err)) < 1.0, (r_deg, np.max(np.abs(err)))
+    assert abs(math.degrees(rig.sim.theta) - 10.5) < 1.0  # the plant itself, not only the sensors
