@@ -78,6 +78,10 @@ class PID:
         schedule: separate gains below/inside/above limp-home (False: the "above" set everywhere).
         derivative_n: N of the derivative filter T_f = T_d/N, T_d = K_D/K_P (dimensionless;
             Åström & Hägglund's usual range 8–20).
+        ptos: replace K_P·e by the proximate time-optimal term outside the linear band (large
+            steps approach the time-optimal move without overshoot; inside it, plain PID).
+        ptos_alpha: fraction of the braking deceleration the PTOS curve uses (dimensionless, < 1
+            leaves margin for sampling and parameter error).
         integrate_in_deadzone: keep integrating while |e| ≤ θ_d (default False).
         name: label.
     """
@@ -88,6 +92,8 @@ class PID:
     anti_windup: str = "backcalc"
     schedule: bool = True
     derivative_n: float = 10.0
+    ptos: bool = True
+    ptos_alpha: float = 0.9
     integrate_in_deadzone: bool = False
     name: str = "PID"
 
@@ -98,6 +104,8 @@ class PID:
             raise PIDError(f"anti_windup must be 'backcalc', 'clamp' or 'none', got {self.anti_windup!r}")
         if not (math.isfinite(self.derivative_n) and self.derivative_n > 0):
             raise PIDError(f"derivative_n must be > 0 (typically 8–20), got {self.derivative_n!r}")
+        if not (math.isfinite(self.ptos_alpha) and 0 < self.ptos_alpha <= 1):
+            raise PIDError(f"ptos_alpha must be in (0, 1], got {self.ptos_alpha!r}")
         if not isinstance(self.comp, Compensation):
             raise PIDError(f"comp must be a Compensation, got {type(self.comp).__name__}")
         if not isinstance(self.poles, PoleSpec):
@@ -114,6 +122,38 @@ class PID:
         above = y > p.theta_lh_plus
         return tuple(xp.where(above, gains[2][i], xp.where(below, gains[0][i], gains[1][i])) for i in range(3))
 
+    def braking_accel(self, p: ThrottleParams) -> Any:
+        """a [rad/s²] of the PTOS braking curve: the deceleration that the duty left over by the
+        compensation gives at standstill, K·(100 − max|u_s| − k_if·T_c/K)/J, times ``ptos_alpha``
+        (viscous damping and friction only add to it while the plate moves)."""
+        ts_max = p.m_lh_plus + p.k_plus * (p.theta_max - p.theta_lh_plus)
+        ts_min = p.m_lh_minus + p.k_minus * (p.theta_lh_minus - p.theta_min)
+        ts = ts_max + 0.5 * ((ts_min - ts_max) + ((ts_min - ts_max) ** 2) ** 0.5)  # max(ts_max, ts_min)
+        spare = U_MAX * p.K - ts * self.comp.spring - self.comp.friction.k_if * p.T_c
+        return self.ptos_alpha * spare / p.J
+
+    def _linear_band(self, kp: Any, kd: Any, acc: Any, xp: Any) -> Any:
+        """e_l [rad]: half-width of the linear (PID) band, a·(K_D/K_P)²/2 — also the band of
+        conditional integration (Åström & Hägglund §3.5), with or without ``ptos``."""
+        td = kd / xp.maximum(kp, 1e-12)
+        return 0.5 * acc * td * td
+
+    def _proportional(self, e: Any, kp: Any, kd: Any, acc: Any, xp: Any) -> Any:
+        """K_P·e, or with ``ptos`` Workman's proximate time-optimal term K_D·f(e) outside ±e_l:
+        f(e) = sgn(e)·(√(2a|e|) − v_l), e_l = a·(K_D/K_P)²/2, v_l = √(2a·e_l) − e_l·K_P/K_D, so
+        that f and f' are continuous at e_l (Workman 1987; Franklin, Powell & Workman,
+        *Digital Control of Dynamic Systems*, §14.3)."""
+        lin = kp * e
+        if not self.ptos:
+            return lin
+        kd_safe = xp.maximum(kd, 1e-9)
+        ratio = kp / kd_safe
+        e_l = self._linear_band(kp, kd, acc, xp)
+        v_l = xp.sqrt(2.0 * acc * e_l) - e_l * ratio
+        ae = xp.abs(e)
+        far = kd_safe * xp.sign(e) * (xp.sqrt(2.0 * acc * xp.maximum(ae, e_l)) - v_l)
+        return xp.where(xp.logical_and(ae > e_l, kd > 1e-9), far, lin)
+
     # ------------------------------------------------------------------ interface
     def init(self, params: ThrottleParams, y0: Any, r0: Any, xp: Any = None) -> PIDState:
         """State for a plate at rest at y0 [rad] with reference r0 [rad]: the output starts at
@@ -124,7 +164,7 @@ class PID:
         g = self.gains(params, xp)
         kp, ki, kd = self._select(params, g, y0, xp)
         zero = 0.0 * y0
-        u0 = xp.clip(kp * (r0 - y0) + compensation(params, r0, y0, self.comp, xp), -U_MAX, U_MAX)
+        u0 = xp.clip(self._proportional(r0 - y0, kp, kd, self.braking_accel(params), xp) + compensation(params, r0, y0, self.comp, xp), -U_MAX, U_MAX)
         return PIDState(params, g, kp, ki, kd, zero, y0, zero, r0, u0)
 
     def init_py(self, params: ThrottleParams, y0: float, r0: float) -> PIDState:
@@ -142,26 +182,31 @@ class PID:
         a = tf / (tf + h)
         yd = a * state.yd + (1.0 - a) * (y - state.y_prev) / h
         uc = compensation(p, r, y, self.comp, xp)
+        acc = self.braking_accel(p)
 
         # Bumpless transfer (eq. 12–13), only where the old output was not saturated.
-        v_old = state.kp * e + state.integ - state.kd * yd + uc
-        d_int = (state.kp - kp) * e - (state.kd - kd) * yd
+        p_old = self._proportional(e, state.kp, state.kd, acc, xp)
+        p_new = self._proportional(e, kp, kd, acc, xp)
+        v_old = p_old + state.integ - state.kd * yd + uc
+        d_int = (p_old - p_new) - (state.kd - kd) * yd
         integ = state.integ + xp.where(xp.abs(v_old) < U_MAX, d_int, 0.0)
 
-        v = kp * e + integ - kd * yd + uc
+        v = p_new + integ - kd * yd + uc
         u = xp.clip(v, -U_MAX, U_MAX)
 
         # Integrator update with anti-windup (spec §5.4).
-        gate = 1.0
+        ae = xp.abs(e)
+        band = xp.where(ae <= self._linear_band(kp, kd, acc, xp), 1.0, 0.0)
+        gate = band
         if not self.integrate_in_deadzone:
-            gate = xp.where(xp.abs(e) > self.comp.friction.theta_d, 1.0, 0.0)
+            gate = gate * xp.where(ae > self.comp.friction.theta_d, 1.0, 0.0)
         if self.anti_windup == "clamp":
             pushing = xp.logical_or(xp.logical_and(v > U_MAX, e > 0.0), xp.logical_and(v < -U_MAX, e < 0.0))
             gate = gate * xp.where(pushing, 0.0, 1.0)
         integ = integ + gate * ki * h * e
         if self.anti_windup == "backcalc":
             t_t = xp.sqrt(kd / xp.maximum(ki, 1e-12))
-            integ = integ + xp.minimum(h / xp.maximum(t_t, h), 1.0) * (u - v)
+            integ = integ + band * xp.minimum(h / xp.maximum(t_t, h), 1.0) * (u - v)
         integ = xp.clip(integ, -U_MAX, U_MAX)
         return PIDState(p, state.gains, kp, ki, kd, integ, y, yd, r, u), u
 
