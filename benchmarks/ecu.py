@@ -6,9 +6,10 @@ ECU's own model:
 1. **Torque demand**: T_dem = pedal·T_full(N) + ΔT_isc.  The idle speed controller (PI on
    N_idle − N, anti-windup by clamping) acts while the pedal is released, fading out by
    ``pedal_isc``.
-2. **Fuel cut on overrun**: pedal released and N > N_cut_on cuts fuel; it resumes below N_cut_off
-   or on the pedal (hysteresis against chatter).  During the cut the throttle goes to the
-   pressure ``p_cut`` (a dashpot position, keeps the manifold from deep vacuum).
+2. **Fuel cut on overrun**: pedal released for ``t_cut_delay`` with N > N_cut_on cuts fuel; it
+   resumes below N_cut_off or when the pedal passes ``pedal_resume`` (hysteresis in speed and
+   pedal against chatter).  During the cut the air path keeps the no-load pressure demand, so
+   α_ref does not jump when the fuel goes off or comes back.
 3. **Pressure demand**: the torque balance T_ig(p) = T_dem + T_pump(p) + T_fric(N) is linear in
    the manifold pressure (T_ig = c_ig·η_vol·p, T_pump = V_d·(p_exh − p)/4π), so
    p_req = (T_dem + T_fric + V_d·p_exh/4π) / (c_ig·η_vol + V_d/4π), clipped to [p_min, Π_max·p_amb].
@@ -50,9 +51,10 @@ class ECUParams:
         isc_min, isc_max: limits of the idle torque correction [N·m].
         pedal_isc: pedal position [0..1] above which the idle controller is off.
         pedal_cut: pedal position below which the overrun fuel cut may act.
+        pedal_resume: pedal position above which fuel comes back during a cut.
+        t_cut_delay: how long the pedal must stay released before the cut [s].
         N_cut_on, N_cut_off: fuel cut above N_cut_on, resume below N_cut_off [rad/s].
         p_min: lowest manifold pressure requested with fuel on [Pa].
-        p_cut: manifold pressure requested during the fuel cut [Pa].
         pi_max: highest requested p_man/p_amb; also the full-load pedal map (Π at full load) [-].
         kp_area: pressure PI proportional gain [m²/Pa].  ti_area: its integral time [s].
     """
@@ -64,10 +66,11 @@ class ECUParams:
     isc_max: float = 40.0
     pedal_isc: float = 0.05
     pedal_cut: float = 0.005
+    pedal_resume: float = 0.03
+    t_cut_delay: float = 0.5
     N_cut_on: float = 1400.0 * RPM
     N_cut_off: float = 1100.0 * RPM
     p_min: float = 15000.0
-    p_cut: float = 25000.0
     pi_max: float = 0.95
     kp_area: float = 3.0e-9
     ti_area: float = 0.1
@@ -83,15 +86,17 @@ class ECUParams:
 
 
 class ECUState(NamedTuple):
-    """Pressure-PI integral [m²], idle-controller integral [N·m], fuel cut active."""
+    """Pressure-PI integral [m²], idle-controller integral [N·m], fuel cut active, time the pedal
+    has been released [s]."""
 
     i_area: jax.Array
     i_isc: jax.Array
     fuel_cut: jax.Array
+    t_released: jax.Array
 
 
 def ecu_init() -> ECUState:
-    return ECUState(jnp.asarray(0.0), jnp.asarray(0.0), jnp.asarray(False))
+    return ECUState(jnp.asarray(0.0), jnp.asarray(0.0), jnp.asarray(False), jnp.asarray(0.0))
 
 
 def pressure_demand(e: EngineParams, c: ECUParams, T_dem, omega):
@@ -120,11 +125,16 @@ def ecu_step(e: EngineParams, c: ECUParams, st: ECUState, pedal, omega, p_man, h
                       jnp.clip(st.i_isc + h * c.isc_ki * err_n, c.isc_min, c.isc_max), st.i_isc)
     T_dem = pedal * max_brake_torque(e, omega, c.pi_max) + w_isc * dT_isc
 
-    # overrun fuel cut with hysteresis
+    # overrun fuel cut: pedal released for t_cut_delay above N_cut_on; resumes below N_cut_off or
+    # when the pedal passes pedal_resume (speed and pedal hysteresis against chatter)
     released = pedal < c.pedal_cut
-    fuel_cut = jnp.where(st.fuel_cut, released & (omega > c.N_cut_off), released & (omega > c.N_cut_on))
+    t_released = jnp.where(released, st.t_released + h, 0.0)
+    enter = (t_released >= c.t_cut_delay) & (omega > c.N_cut_on)
+    stay = (pedal < c.pedal_resume) & (omega > c.N_cut_off)
+    fuel_cut = jnp.where(st.fuel_cut, stay, enter)
 
-    p_req = jnp.where(fuel_cut, c.p_cut, pressure_demand(e, c, T_dem, omega))
+    # the air path does not jump when the fuel is cut: the no-load pressure is requested
+    p_req = pressure_demand(e, c, jnp.where(fuel_cut, 0.0, T_dem), omega)
     A_ff = feedforward_area(e, omega, p_req)
     A_lo = throttle_area(e, e.alpha_closed)
     A_hi = throttle_area(e, e.alpha_open)
@@ -136,4 +146,4 @@ def ecu_step(e: EngineParams, c: ECUParams, st: ECUState, pedal, omega, p_man, h
                        jnp.clip(st.i_area + h * c.kp_area / c.ti_area * err_p, -0.25 * A_hi, 0.25 * A_hi))
     alpha_ref = throttle_area_inverse(e, A_cmd)
     fuel_on = jnp.where(fuel_cut, 0.0, 1.0)
-    return ECUState(i_area, i_isc, fuel_cut), alpha_ref, p_req, T_dem, fuel_on
+    return ECUState(i_area, i_isc, fuel_cut, t_released), alpha_ref, p_req, T_dem, fuel_on

@@ -119,7 +119,7 @@ class ShiftParams:
     N_up_lo: float = 2000.0 * RPM
     N_up_hi: float = 4500.0 * RPM
     N_down_lo: float = 1100.0 * RPM
-    N_down_hi: float = 2600.0 * RPM
+    N_down_hi: float = 2200.0 * RPM
     N_declutch: float = 1000.0 * RPM
     N_over: float = 5000.0 * RPM
     t_shift: float = 0.5
@@ -221,19 +221,32 @@ def shift_logic(v: VehicleParams, sp: ShiftParams, st: ShiftState, speed, omega_
     time) engages at once.
     """
     g = st.target
-    N_g = total_ratio(v, g) * speed / v.r_wheel
-    N_up = sp.N_up_lo + (sp.N_up_hi - sp.N_up_lo) * pedal
-    N_down = sp.N_down_lo + (sp.N_down_hi - sp.N_down_lo) * pedal
-    N_lower = total_ratio(v, jnp.maximum(g - 1, 1)) * speed / v.r_wheel
+    ratios = jnp.asarray(v.gear_ratios) * v.final_drive
+    i_g = total_ratio(v, g)
+    i_up = total_ratio(v, jnp.minimum(g + 1, v.n_gears))
+    i_dn = total_ratio(v, jnp.maximum(g - 1, 1))
+    w = speed / v.r_wheel
+    N_g, N_hi, N_lo = i_g * w, i_up * w, i_dn * w
+
+    def n_up(ped):
+        return sp.N_up_lo + (sp.N_up_hi - sp.N_up_lo) * jnp.clip(ped, 0.0, 1.0)
+
+    def n_down(ped):
+        return sp.N_down_lo + (sp.N_down_hi - sp.N_down_lo) * jnp.clip(ped, 0.0, 1.0)
+
+    # The same wheel force needs pedal·i_g/i_new in the new gear: check the map there too, with
+    # 10 % margin, so that a shift never lands the box where the map would shift straight back.
+    ped_up = pedal * i_g / jnp.maximum(i_up, 1e-9)
+    ped_dn = pedal * i_g / jnp.maximum(i_dn, 1e-9)
     may_shift = st.t_in_gear >= sp.t_dwell
-    up = may_shift & (g >= 1) & (g < v.n_gears) & (N_g > N_up)
-    down = may_shift & (g > 1) & (N_g < N_down) & (N_lower < sp.N_over)
+    up = (may_shift & (g >= 1) & (g < v.n_gears) & (N_g > n_up(pedal))
+          & (N_hi > 1.1 * n_down(ped_up)))
+    down = may_shift & (g > 1) & (N_g < n_down(pedal)) & (N_lo < n_up(ped_dn) / 1.1) & (N_lo < sp.N_over)
     stopped = (v_ref < sp.v_stop) & (speed < sp.v_stop) & (a_ref <= 0.0)
     lagging = v_ref > speed + 0.3
     # coming to a stop (or lugging with nothing asked): the driver declutches in any gear
     declutch = (g >= 1) & (N_g < sp.N_declutch) & (a_ref <= 0.0) & ~lagging & (st.t_in_gear >= 0.5)
     # from neutral: the highest gear that keeps the engine well above the downshift speed
-    ratios = jnp.asarray(v.gear_ratios) * v.final_drive
     fit = jnp.sum(ratios * speed / v.r_wheel > 1.3 * sp.N_down_lo).astype(jnp.int32)
     from_neutral = (g == 0) & (v_ref >= sp.v_stop) & ((a_ref > 0.0) | (fit >= 1) | lagging)
     g_map = jnp.where(up, g + 1, jnp.where(down, g - 1, g))

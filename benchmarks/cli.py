@@ -1,0 +1,87 @@
+"""``throttle-bench``: drive-cycle benchmarks of the throttle controllers.
+
+Subcommands (one function each; add new ones with :func:`_add_<name>` + ``_cmd_<name>``):
+
+    throttle-bench list-cycles                 built-in cycles with duration, distance, top speed
+    throttle-bench plot-cycle wltc3b -o w.png  run one cycle (ideal throttle) and plot it
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Sequence
+
+__all__ = ["main", "build_parser"]
+
+
+def _add_list_cycles(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("list-cycles", help="list the built-in drive cycles")
+    p.set_defaults(func=_cmd_list_cycles)
+
+
+def _cmd_list_cycles(args: argparse.Namespace) -> int:
+    from .cycles import cycle, list_cycles
+
+    print(f"{'name':8s} {'duration_s':>10s} {'distance_km':>11s} {'max_kmh':>8s}  gears")
+    for name in list_cycles():
+        c = cycle(name)
+        gears = "prescribed" if c.gear is not None else "shift map"
+        print(f"{name:8s} {c.duration_s:10.0f} {c.distance_km:11.3f} {c.max_speed_kmh:8.1f}  {gears}")
+    return 0
+
+
+def _add_plot_cycle(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("plot-cycle", help="simulate one cycle with an ideal throttle and plot it")
+    p.add_argument("cycle", help="built-in cycle name (see list-cycles) or a CSV time_s,speed_kmh[,gear]")
+    p.add_argument("-o", "--out", default=None, help="PNG file to write (default: <cycle>.png)")
+    p.add_argument("--throttle", default="new",
+                   help="throttle preset whose travel the plate-angle reference spans (default: new)")
+    p.add_argument("--dpi", type=int, default=110, help="resolution of the PNG (default: 110)")
+    p.set_defaults(func=_cmd_plot_cycle)
+
+
+def _cmd_plot_cycle(args: argparse.Namespace) -> int:
+    from mpc_throttle.model.presets import preset
+
+    from .cycles import cycle
+    from .drive_sim import ChainSettings, simulate
+    from .cycle_plot import plot_run
+
+    c = cycle(args.cycle)
+    throttle = preset(args.throttle)
+    run = simulate(c, ChainSettings.for_throttle(throttle))
+    out = args.out or f"{c.name}.png"
+    plot_run(run, out, throttle=throttle, dpi=args.dpi)
+    print(f"{c.name}: {c.duration_s:.0f} s, {c.distance_km:.2f} km; in the ±2 km/h ±1 s band "
+          f"{100 * run.band_fraction():.2f} % of the time, speed RMS error {run.speed_rms_kmh():.2f} km/h")
+    print(f"wrote {out}")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="throttle-bench", description=__doc__.splitlines()[0],
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    _add_list_cycles(sub)
+    _add_plot_cycle(sub)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if getattr(args, "func", None) is None:
+        parser.print_help()
+        return 2
+    from .cycles import CycleFileError
+
+    try:
+        return int(args.func(args))
+    except (CycleFileError, KeyError, ValueError) as exc:
+        print(f"throttle-bench {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
