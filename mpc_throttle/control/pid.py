@@ -11,9 +11,12 @@ The law (one control period h = ``dt``; angles in rad, u in % duty):
 * **Integrator** I (kept in %, so a change of K_I alone never bumps u), forward Euler
   I_{k+1} = I_k + K_I·h·e_k, frozen inside the friction dead zone |e| ≤ θ_d (the plate sticks
   there; integrating would only make it hunt, spec §5.2), and capped to ±100 % (spec §5.4).
-* **Anti-windup** (spec §5.4): ``"backcalc"`` adds (h/T_t)·(u_k − v_k) with T_t = √(T_i·T_d) =
-  √(K_D/K_I) (Åström & Hägglund, *Advanced PID Control* §3.5); ``"clamp"`` stops integrating while
-  the output is saturated and the error would drive it further (conditional integration).
+* **Anti-windup** (spec §5.4): ``"backcalc"`` adds (h/T_t)·(u_k − v_k) with T_t = T_d = K_D/K_P,
+  the fast end of Åström & Hägglund's range T_d ≤ T_t ≤ T_i (*Advanced PID Control* §3.5): with the
+  plate blocked and a small error the integrator then rests close to where u saturates;
+  ``"clamp"`` stops integrating while the output is saturated and the error would drive it
+  further.  Both integrate only inside the linear band |e| ≤ e_l (conditional integration, same
+  section): outside it the loop is saturated or braking, and K_I·e would only charge I.
 * **Gain scheduling** below / inside / above the limp-home region [θ_lh-, θ_lh+], by the measured
   angle, with the three gain sets of :func:`.tuning.pid_schedule`.
 * **Bumpless transfer** (spec eq. 12–13): when the gains in use change (region change or new
@@ -205,7 +208,7 @@ class PID:
             gate = gate * xp.where(pushing, 0.0, 1.0)
         integ = integ + gate * ki * h * e
         if self.anti_windup == "backcalc":
-            t_t = xp.sqrt(kd / xp.maximum(ki, 1e-12))
+            t_t = kd / xp.maximum(kp, 1e-12)  # T_t = T_d
             integ = integ + band * xp.minimum(h / xp.maximum(t_t, h), 1.0) * (u - v)
         integ = xp.clip(integ, -U_MAX, U_MAX)
         return PIDState(p, state.gains, kp, ki, kd, integ, y, yd, r, u), u
