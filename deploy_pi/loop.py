@@ -238,9 +238,9 @@ class ControlLoop:
             elif c == Command.STOP:
                 self.armed = False
             elif c == Command.MODE_REMOTE_IO:
-                self.mode, self.armed = "remote", False
+                self.mode, self.armed, link.pwm_pct = "remote", False, None
             elif c == Command.MODE_ONBOARD and self.law is not None:
-                self.mode, self.armed, self.runner = "onboard", False, None
+                self.mode, self.armed, self.runner, link.reference_pct = "onboard", False, None, None
         while link.param_updates:
             idx, value = link.param_updates.popleft()
             if 0 <= idx < len(_PARAM_NAMES):
@@ -314,7 +314,7 @@ class ControlLoop:
                         self.runner = None
                 elif link.pwm_pct is not None:
                     u = float(link.pwm_pct)
-                age = link.link_age(start) if link is not None else None
+                age = link.link_age(start) if (link is not None and self.armed) else None
                 lateness = max(late, overran)  # this start, or the previous cycle's end, past its deadline
                 ok = safety.check_output(k, t, r if self.armed else None, y, u, lateness, age) and ok
                 if ok and self.armed:
