@@ -24,6 +24,7 @@ between two periods (one reference assignment under a lock).
 
 from __future__ import annotations
 
+import functools
 import math
 import threading
 from dataclasses import dataclass, field
@@ -51,7 +52,7 @@ from .mpc import (
 )
 
 __all__ = ["ExplicitLaw", "ExplicitSettings", "ExplicitMPC", "ExplicitState", "BackgroundRecompute",
-           "build_explicit", "parameter_box", "locate", "evaluate", "linear_drift"]
+           "build_explicit", "cached_explicit", "parameter_box", "locate", "evaluate", "linear_drift"]
 
 _ACTIVE_TOL = 1e-10
 _SLACK_TOL = 1e-9  # region membership tolerance in ξ
@@ -242,8 +243,30 @@ def build_explicit(params: ThrottleParams, es: ExplicitSettings = ExplicitSettin
     regions: list[tuple[np.ndarray, np.ndarray, np.ndarray, float, tuple[int, ...]]] = []
     seen: set[tuple[int, ...]] = set()
 
+    stack: list[Any] = [None, None, 0]  # padded (A, b) of the regions, rebuilt when regions grow
+
+    def stacked():
+        if stack[2] != len(regions):
+            m = max(A.shape[0] for A, *_ in regions)
+            A_s = np.zeros((len(regions), m, NP))
+            b_s = np.ones((len(regions), m))
+            for k, (A, b, *_r) in enumerate(regions):
+                A_s[k, :A.shape[0]], b_s[k, :A.shape[0]] = A, b
+            stack[:] = [A_s, b_s, len(regions)]
+        return stack[0], stack[1]
+
+    def covered_many(X):
+        if not regions:
+            return np.zeros(len(X), dtype=bool)
+        A_s, b_s = stacked()
+        out = np.zeros(len(X), dtype=bool)
+        for i in range(0, len(X), 512):
+            V = np.einsum("rmn,sn->srm", A_s, X[i:i + 512]) - b_s[None]
+            out[i:i + 512] = np.any(np.all(V <= _SLACK_TOL, axis=2), axis=1)
+        return out
+
     def covered(xi):
-        return any(_inside(A, b, xi) for A, b, _, _, _ in regions)
+        return bool(covered_many(xi[None])[0])
 
     def add_at(xi) -> list[np.ndarray]:
         _, act = _solve_daqp(H, F @ xi + f, G, W + S @ xi)
@@ -277,7 +300,7 @@ def build_explicit(params: ThrottleParams, es: ExplicitSettings = ExplicitSettin
             queue.extend(add_at(xi))
         # dense check for gaps; fill any uncovered sample
         sample = rng.uniform(-1.0, 1.0, size=(es.n_check, NP))
-        gaps = [x for x in sample if not covered(x)]
+        gaps = list(sample[~covered_many(sample)])
         if not gaps:
             break
         queue.extend(gaps[:50])
@@ -298,6 +321,12 @@ def build_explicit(params: ThrottleParams, es: ExplicitSettings = ExplicitSettin
     ratios = _ratios(params)
     return ExplicitLaw(A_all, b_all, np.array([r[2] for r in regions]), np.array([r[3] for r in regions]),
                        centre, half, ratios, tuple(r[4] for r in regions))
+
+
+@functools.lru_cache(maxsize=8)
+def cached_explicit(params: ThrottleParams, es: ExplicitSettings = ExplicitSettings()) -> ExplicitLaw:
+    """:func:`build_explicit`, memoised on (params, settings) (both are frozen values)."""
+    return build_explicit(params, es)
 
 
 def _ratios(params: ThrottleParams) -> np.ndarray:

@@ -386,7 +386,7 @@ class _OSQPSolver:
     def solve(self, p: np.ndarray) -> tuple[np.ndarray, bool]:
         form = self._form
         self.solver.update(q=form.F @ p + form.f, u=form.W + form.S @ p)
-        res = self.solver.solve()
+        res = self.solver.solve(raise_error=False)
         ok = res.info.status_val == self._solved and bool(np.all(np.isfinite(res.x)))
         return res.x, ok
 

@@ -1,0 +1,179 @@
+"""Online MPC (mpc_throttle.control.mpc): the QP against cvxpy, matrix updates, fallback, steps."""
+
+import math
+
+import cvxpy as cp
+import numpy as np
+import pytest
+
+from mpc_throttle.control.mpc import (
+    MPC,
+    NP,
+    P_C,
+    MPCError,
+    MPCSettings,
+    _OSQPSolver,
+    build_qp,
+    compensated_model,
+)
+from mpc_throttle.model.presets import preset
+
+TIGHT = MPCSettings(eps_abs=1e-9, eps_rel=1e-9)
+
+
+def random_parameters(params, n, seed):
+    """Random QP parameters p = (e, ω, w₋₁, c, r) over the range a running loop produces."""
+    rng = np.random.default_rng(seed)
+    lo = params.theta_min + TIGHT.angle_margin
+    hi = params.theta_max - TIGHT.angle_margin
+    r = rng.uniform(lo, hi, n)
+    theta = rng.uniform(params.theta_min, params.theta_max, n)
+    return np.column_stack([theta - r, rng.uniform(-30, 30, n), rng.uniform(-110, 110, n),
+                            rng.uniform(-30, 30, n), r])
+
+
+def cvxpy_reference(form):
+    z = cp.Variable(form.nz)
+    par = cp.Parameter(NP)
+    prob = cp.Problem(cp.Minimize(0.5 * cp.quad_form(z, cp.psd_wrap(form.H)) + (form.F @ par + form.f) @ z),
+                      [form.G @ z <= form.W + form.S @ par])
+
+    def solve(p):
+        par.value = p
+        prob.solve(solver="CLARABEL", tol_gap_abs=1e-12, tol_gap_rel=1e-12, tol_feas=1e-12)
+        assert prob.status == "optimal"
+        return z.value
+
+    return solve
+
+
+def test_compensated_model_is_the_zoh_of_the_spring_free_linearisation():
+    from mpc_throttle.model.smooth import linearise
+
+    p = preset("aged_350k")
+    free = p.replace(m_lh_minus=0.0, m_lh_plus=0.0, k_minus=0.0, k_plus=0.0)
+    _, _, Phi, Gamma = linearise(free, math.radians(40.0), dt=0.002)
+    phi, gamma = compensated_model(p, 0.002)
+    np.testing.assert_allclose(phi, np.asarray(Phi), rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(gamma, np.asarray(Gamma).ravel(), rtol=1e-9, atol=1e-14)
+
+
+@pytest.mark.parametrize("name", ["new", "aged_350k"])
+def test_osqp_gives_the_same_u_as_cvxpy_on_200_random_states(name):
+    p = preset(name)
+    form = build_qp(p, TIGHT)
+    solver = _OSQPSolver(form, TIGHT)
+    ref = cvxpy_reference(form)
+    errs = []
+    for pv in random_parameters(p, 200, seed=5):
+        z, ok = solver.solve(pv)
+        assert ok
+        errs.append(abs((z[0] + pv[P_C]) - (ref(pv)[0] + pv[P_C])))
+    assert max(errs) < 1e-5
+
+
+def test_input_and_soft_angle_limits_hold_at_the_solution():
+    p = preset("new")
+    form = build_qp(p, TIGHT)
+    solver = _OSQPSolver(form, TIGHT)
+    for pv in random_parameters(p, 50, seed=2):
+        z, _ = solver.solve(pv)
+        u = z[:-1] + pv[P_C]
+        assert np.all(np.abs(u) <= 100.0 + 1e-6)
+        assert z[-1] >= -1e-8
+        assert np.all(form.G @ z <= form.b(pv) + 1e-6)
+
+
+def test_matrix_update_after_a_parameter_change_equals_a_fresh_setup():
+    new, aged = preset("new"), preset("aged_350k")
+    solver = _OSQPSolver(build_qp(new, TIGHT), TIGHT)
+    P = random_parameters(new, 30, seed=3)
+    for pv in P[:10]:
+        solver.solve(pv)  # warm history on the old matrices
+    form = build_qp(aged, TIGHT)
+    solver.update_form(form)
+    fresh = _OSQPSolver(form, TIGHT)
+    for pv in P:
+        np.testing.assert_allclose(solver.solve(pv)[0][0], fresh.solve(pv)[0][0], atol=1e-7)
+    # and it is a different QP than before the update (the test would catch a no-op update)
+    old = _OSQPSolver(build_qp(new, TIGHT), TIGHT)
+    assert max(abs(old.solve(pv)[0][0] - fresh.solve(pv)[0][0]) for pv in P) > 1e-3
+
+
+def test_law_set_params_updates_in_place_without_a_new_setup():
+    law = MPC(TIGHT)
+    st = law.init(preset("new"), math.radians(30.0), math.radians(30.0))
+    handle = st.solver.solver
+    st = law.set_params(st, preset("aged_350k"))
+    assert st.solver.solver is handle
+    np.testing.assert_allclose(st.form.H, build_qp(preset("aged_350k"), TIGHT).H)
+
+
+def test_iteration_cap_falls_back_and_is_counted():
+    law = MPC(MPCSettings(max_iter=1, polish=False))
+    p = preset("new")
+    st = law.init(p, math.radians(20.0), math.radians(20.0))
+    st, u = law.step(st, math.radians(60.0), math.radians(20.0))
+    assert st.n_fallback == 1 and st.n_steps == 1
+    assert 0.0 < u <= 100.0  # the saturated LQR tail law pushes towards the target
+    st, _ = law.step(st, math.radians(60.0), math.radians(20.0))
+    assert st.n_fallback == 2
+
+
+def test_infeasible_hard_angle_limits_fall_back_and_are_counted():
+    p = preset("new")
+    law = MPC(MPCSettings(hard_angle_limits=True))
+    st = law.init(p, math.radians(80.0), math.radians(84.0))
+    # the observer believes the plate flies into the open stop at 60 rad/s: it cannot stop in time
+    st = st._replace(xhat=(math.radians(84.0), 60.0, 0.0))
+    st, u = law.step(st, math.radians(84.0), math.radians(84.2))
+    assert st.n_fallback == 1
+    assert u == pytest.approx(-100.0)  # the fallback brakes as hard as it can
+    soft = MPC(MPCSettings())
+    s2 = soft.init(p, math.radians(80.0), math.radians(84.0))._replace(xhat=(math.radians(84.0), 60.0, 0.0))
+    s2, _ = soft.step(s2, math.radians(84.0), math.radians(84.2))
+    assert s2.n_fallback == 0  # soft limits keep the same situation solvable
+
+
+def test_set_params_is_bumpless():
+    law = MPC()
+    new, aged = preset("new"), preset("aged_350k")
+    from mpc_throttle.model.plant_py import step_py
+
+    y, om = math.radians(30.0), 0.0
+    st = law.init(new, y, y)
+    us = []
+    for k in range(300):
+        if k == 150:
+            st = law.set_params(st, aged)
+        st, u = law.step(st, math.radians(30.0), y)
+        us.append(u)
+        y, om = step_py(aged, y, om, u)
+    jump = abs(us[150] - us[149])
+    assert jump < 1.0  # % duty
+
+
+@pytest.mark.parametrize("kw,match", [
+    (dict(blocks=()), "blocks"),
+    (dict(blocks=(1, 0)), "blocks"),
+    (dict(q_theta=-1.0), "q_theta"),
+    (dict(dt=2.0), "dt is in seconds"),
+    (dict(angle_steps=(99,)), "angle_steps"),
+    (dict(max_iter=0), "max_iter"),
+])
+def test_bad_settings_say_what_to_fix(kw, match):
+    with pytest.raises(MPCError, match=match):
+        MPCSettings(**kw)
+
+
+@pytest.mark.parametrize("name", ["new", "aged_350k"])
+def test_step_suite_meets_the_issue_targets(name):
+    from benchmarks.steps import run_step_suite
+
+    res = run_step_suite(MPC(), preset(name), backend="python", plant_name=name)
+    for m in res.metrics:
+        if m.case.large:
+            assert m.ratio <= 1.3, (m.case.name, m.ratio)
+        assert m.overshoot_deg <= 0.2, (m.case.name, m.overshoot_deg)
+        assert m.sse_deg <= 0.05, (m.case.name, m.sse_deg)
+        assert m.stable
