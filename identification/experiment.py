@@ -157,41 +157,55 @@ def simulate_closed_loop(p: ThrottleParams, reference: np.ndarray, dt: float = 0
         switch: (t_s [s], params) — the plant becomes ``params`` from time t_s on (aging test).
         seed: sensor-noise seed (None: no noise).
     """
+    from mpc_throttle._jax import jnp
+
+    q = p if prior is None else prior
+    n = int(np.asarray(reference).shape[0])
+    p2 = p if switch is None else switch[1]
+    k_switch = n if switch is None else int(round(switch[0] / dt))
+    xs = (jnp.arange(n), jnp.asarray(reference, dtype=float), jnp.asarray(_noise(n, seed)))
+    y, u, theta = _closed_loop_scan()(p, p2, q, k_switch, xs, controller, dt, substeps)
+    return _as_log(np.asarray(y), np.asarray(u), dt, ("closed-loop experiment, exact plant, ADS1115 860 SPS",),
+                   {"theta_true_deg": np.degrees(np.asarray(theta)), "r_deg": np.degrees(np.asarray(reference))})
+
+
+_SCAN = None
+
+
+def _closed_loop_scan():
+    """The jitted closed-loop scan (built once; parameters are traced, so no recompilation)."""
+    global _SCAN
+    if _SCAN is not None:
+        return _SCAN
     from mpc_throttle._jax import jax, jnp
     from mpc_throttle.model.plant import PlantState, step
     from mpc_throttle.model.sensors import measure_angle
     from mpc_throttle.model.spring import spring_torque
 
-    q = p if prior is None else prior
-    c = controller
-    r = jnp.asarray(reference, dtype=float)
-    n = int(r.shape[0])
-    noise = jnp.asarray(_noise(n, seed))
-    p2 = p if switch is None else switch[1]
-    k_switch = n if switch is None else int(round(switch[0] / dt))
-    a = dt / (c.omega_tau + dt)
-    th0 = float(p.theta_lh)
+    def run(p, p2, q, k_switch, xs, c, dt, substeps):
+        a = dt / (c.omega_tau + dt)
 
-    def body(carry, inp):
-        x, integ, y_prev, om_f = carry
-        k, rk, nk = inp
-        y = measure_angle(x.theta, nk, xp=jnp)
-        om_f = om_f + a * ((y - y_prev) / dt - om_f)
-        e = rk - y
-        ff = spring_torque(q, rk, jnp) / q.K + c.c_f * q.T_c / q.K * jnp.tanh(e / c.e_f)
-        u_raw = ff + c.k_p * e + c.k_i * integ - c.k_d * om_f
-        u = jnp.clip(u_raw, -100.0, 100.0)
-        integ = jnp.where(jnp.abs(u_raw) < 100.0, integ + e * dt, integ)
-        pk = jax.tree_util.tree_map(lambda a1, a2: jnp.where(k < k_switch, a1, a2), p, p2)
-        x1 = step(pk, x, u, dt, substeps)
-        return (x1, integ, y, om_f), (y, u, x.theta)
+        def body(carry, inp):
+            x, integ, y_prev, om_f = carry
+            k, rk, nk = inp
+            y = measure_angle(x.theta, nk, xp=jnp)
+            om_f = om_f + a * ((y - y_prev) / dt - om_f)
+            e = rk - y
+            ff = spring_torque(q, rk, jnp) / q.K + c.c_f * q.T_c / q.K * jnp.tanh(e / c.e_f)
+            u_raw = ff + c.k_p * e + c.k_i * integ - c.k_d * om_f
+            u = jnp.clip(u_raw, -100.0, 100.0)
+            integ = jnp.where(jnp.abs(u_raw) < 100.0, integ + e * dt, integ)
+            pk = jax.tree_util.tree_map(lambda a1, a2: jnp.where(k < k_switch, a1, a2), p, p2)
+            x1 = step(pk, x, u, dt, substeps)
+            return (x1, integ, y, om_f), (y, u, x.theta)
 
-    x0 = PlantState(jnp.asarray(th0), jnp.asarray(0.0))
-    init = (x0, jnp.asarray(0.0), jnp.asarray(th0), jnp.asarray(0.0))
-    run = jax.jit(lambda init, xs: jax.lax.scan(body, init, xs)[1])
-    y, u, theta = run(init, (jnp.arange(n), r, noise))
-    return _as_log(np.asarray(y), np.asarray(u), dt, ("closed-loop experiment, exact plant, ADS1115 860 SPS",),
-                   {"theta_true_deg": np.degrees(np.asarray(theta)), "r_deg": np.degrees(np.asarray(reference))})
+        th0 = p.theta_lh
+        x0 = PlantState(jnp.asarray(th0, dtype=float), jnp.asarray(0.0))
+        init = (x0, jnp.asarray(0.0), jnp.asarray(th0, dtype=float), jnp.asarray(0.0))
+        return jax.lax.scan(body, init, xs)[1]
+
+    _SCAN = jax.jit(run, static_argnames=("c", "dt", "substeps"))
+    return _SCAN
 
 
 def random_params(seed: int, base: ThrottleParams | None = None, spread: float = 0.25) -> ThrottleParams:

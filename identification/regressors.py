@@ -171,6 +171,7 @@ class Regression:
         index: sample index of each row (the window centre).
         direction: ±1 motion direction of each row.
         theta: filtered angle [rad] of each row; omega, accel: filtered θ', θ'' [rad/s, rad/s²].
+        theta_lo, theta_hi: smallest and largest measured angle in each row's window [rad].
         kernel: the kernel used.
         sigma_theta: estimated measurement noise [rad].
     """
@@ -182,6 +183,8 @@ class Regression:
     theta: np.ndarray
     omega: np.ndarray
     accel: np.ndarray
+    theta_lo: np.ndarray
+    theta_hi: np.ndarray
     kernel: Kernel
     sigma_theta: float
 
@@ -244,4 +247,4 @@ def build_regression(
     om = tw @ ker.w1
     Phi = np.column_stack([a, om, direc[centre], np.einsum("nwc,w->nc", cols, ker.w0)])
     y = uw @ ker.wu
-    return Regression(Phi, y, centre, direc[centre], tw @ ker.w0, om, a, ker, sig)
+    return Regression(Phi, y, centre, direc[centre], tw @ ker.w0, om, a, tw.min(axis=1), tw.max(axis=1), ker, sig)

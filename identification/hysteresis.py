@@ -1,0 +1,293 @@
+"""The hysteresis method of spec ch. 4 (Figure 11, eq. 8–10), robust to a sweep that is not slow.
+
+From a slow triangular sweep of u (open loop), each sample where the plate moves is put into one
+of six regions — ramp up / ramp down × below / during / over limp-home — and a straight line
+u = α + β·θ is fitted to each region.  Then (spec ch. 4):
+
+* k+ and k- are the slopes of the "over" and "below" lines (up and down averaged);
+* A3, B3 are the up and down "over" lines extrapolated to θ_lh+, A2, B2 the "below" lines at θ_lh-:
+  m_lh+/K = (A3 + B3)/2 (eq. 8) and m_lh-/K = −(A2 + B2)/2 (eq. 9, with our sign convention that
+  the spring torque at θ_lh- is −m_lh-);
+* T_c/K is half the gap between the up and down lines, (A3 − B3)/2 and (A2 − B2)/2 averaged;
+* θ_lh+ and θ_lh- are where the "during" lines meet the "over" and "below" lines (up and down
+  averaged), and θ_lh = (θ_lh+ + θ_lh-)/2 (eq. 10).
+
+**Why the velocity and acceleration terms are in the line fits.**  The quasi-static picture
+assumes that a moving sample sits on the static branch u = (T_s(θ) ± T_c)/K.  For real throttles
+it does not above and below limp-home: the spring there is soft (k+/K ≈ 2.8 %/rad for the ``new``
+preset), so the plate's time constant K_fv/k ≈ 1.2 s is longer than the time a ±40 %/20 s sweep
+needs to cross the whole upper region (≈ 0.45 s), and the samples lag the branch by K_fv·ω/K of
+several percent.  Each region's line is therefore fitted jointly with the dynamic terms of the
+equation of motion, common to all six regions:
+
+    u = α_r + β_r·θ + (K_fv/K)·θ' + (J/K)·θ''          (r = region of the sample)
+
+with θ' and θ'' moved onto a modulating kernel (:mod:`.regressors`: no numerical differentiation
+of noise).  This is still the spec's method — six lines, their intersections and A2/B2/A3/B3 —
+on dynamics-corrected samples; as by-products it gives K_fv/K and J/K.  ``dynamic=False`` gives
+the plain quasi-static variant (only samples slower than ``omega_static``), for slow sweeps.
+
+Robustness: stuck samples are never used (the plate must slide one way through the kernel
+window), samples within ``kink_margin`` of an edge are left out of the line fits (they belong to
+neither line), Huber IRLS downweights outliers, and the classification is iterated with the edges
+it produces, starting from a grid search of a continuous piecewise-linear spring.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from mpc_throttle.model.params import ThrottleParams
+from mpc_throttle.model.presets import preset
+
+from .logs import Log
+from .regressors import Regression, RegressionError, build_regression, spring_columns
+from .result import IdentResult, normalised_from
+
+__all__ = ["HysteresisSettings", "HysteresisFit", "fit_hysteresis", "REGIONS", "plot_hysteresis"]
+
+#: The six regions of spec Figure 11 (direction, place).
+REGIONS = ("up_below", "up_during", "up_over", "down_below", "down_during", "down_over")
+_DEG = math.pi / 180.0
+
+
+@dataclass(frozen=True)
+class HysteresisSettings:
+    """Settings of the hysteresis method.
+
+    Attributes:
+        M: kernel half-width [samples] (25 ↔ ±50 ms at 500 Hz: a sweep is slow, so a wide kernel).
+        dynamic: include K_fv/K·θ' and J/K·θ'' in the line fits (see the module docstring).
+        omega_static: with ``dynamic=False``, only samples slower than this are used [rad/s].
+        kink_margin: samples closer than this to θ_lh± are left out of the line fits [rad].
+        huber: Huber threshold in residual scales [-].
+        iterations: classification passes [-].
+        min_rows: rows a region needs for its line [-].
+    """
+
+    M: int = 25
+    dynamic: bool = True
+    omega_static: float = 0.05
+    kink_margin: float = 0.3 * _DEG
+    huber: float = 2.5
+    iterations: int = 8
+    min_rows: int = 15
+
+
+@dataclass(frozen=True)
+class HysteresisFit:
+    """The fitted lines u = α + β·θ [%, %/rad] per region, and the points of spec Figure 11."""
+
+    lines: dict[str, tuple[float, float]]
+    theta_lh_minus: float
+    theta_lh_plus: float
+    A2: float
+    B2: float
+    A3: float
+    B3: float
+    K_fv_K: float
+    J_K: float
+    rows: dict[str, int]
+
+
+def _initial_kinks(reg: Regression, lo: float) -> tuple[float, float]:
+    """Grid search of (θ_lh-, θ_lh+) for a continuous piecewise-linear spring + dynamics."""
+    th = reg.theta
+    base = np.column_stack([reg.accel, reg.omega, reg.direction])
+
+    def rss(a, b):
+        X = np.column_stack([base, spring_columns(th, a, b)])
+        _, res, rank, _ = np.linalg.lstsq(X, reg.y, rcond=None)
+        return float(res[0]) if res.size else math.inf
+
+    best = (math.inf, 0.0, 0.0)
+    for a in np.arange(max(lo, 0.0) + 1.0, 30.0, 1.0) * _DEG:
+        for wdt in np.arange(1.0, 12.0, 1.0) * _DEG:
+            v = rss(a, a + wdt)
+            if v < best[0]:
+                best = (v, a, a + wdt)
+    _, a0, b0 = best
+    for step in (0.25, 0.05):
+        grid = np.arange(-4, 5) * step * _DEG
+        cand = [(rss(a0 + da, b0 + db), a0 + da, b0 + db) for da in grid for db in grid if b0 + db > a0 + da]
+        _, a0, b0 = min(cand)
+    return a0, b0
+
+
+def _line_fit(reg: Regression, lh: tuple[float, float], s: HysteresisSettings, mask: np.ndarray):
+    th = reg.theta
+    m = s.kink_margin
+    lo, hi = reg.theta_lo, reg.theta_hi  # the whole kernel window must lie in one region
+    place = np.where(hi < lh[0] - m, 0, np.where((lo > lh[0] + m) & (hi < lh[1] - m), 1,
+                                                   np.where(lo > lh[1] + m, 2, -1)))
+    region = np.where(place < 0, -1, np.where(reg.direction > 0, place, place + 3))
+    region = np.where(mask, region, -1)
+    rows = {name: int(np.sum(region == i)) for i, name in enumerate(REGIONS)}
+    used = [i for i, name in enumerate(REGIONS) if rows[name] >= s.min_rows]
+    for need in ("up_during", "up_over", "down_during", "down_over"):
+        if REGIONS.index(need) not in used:
+            raise RegressionError(
+                f"the hysteresis method found only {rows[need]} moving samples in region {need!r} "
+                f"(limp-home edges at {math.degrees(lh[0]):.2f}° and {math.degrees(lh[1]):.2f}°); it needs a "
+                "triangular sweep that drives the plate through and above limp-home in both directions "
+                "(throttle-ident experiment sweep)"
+            )
+    sel = region >= 0
+    sel &= np.isin(region, used)
+    cols = []
+    for i in used:
+        ind = (region == i).astype(float)
+        cols += [ind, ind * th]
+    ndyn = 2 if s.dynamic else 0
+    if s.dynamic:
+        cols += [reg.omega, reg.accel]
+    X = np.column_stack(cols)[sel]
+    y = reg.y[sel]
+    w = np.ones(len(y))
+    for _ in range(6):
+        sw = np.sqrt(w)
+        coef = np.linalg.lstsq(X * sw[:, None], y * sw, rcond=None)[0]
+        r = y - X @ coef
+        sigma = max(1.4826 * float(np.median(np.abs(r))), 1e-12)
+        a = np.abs(r) / (s.huber * sigma)
+        w = np.where(a <= 1.0, 1.0, 1.0 / np.maximum(a, 1e-12))
+    dof = max(len(y) - X.shape[1], 1)
+    s2 = float(np.sum(w * r**2) / dof)
+    corr = 1.0 / float(np.sum(reg.kernel.w0**2))
+    cov = s2 * corr * np.linalg.inv(X.T @ (X * w[:, None]))
+    return used, coef, cov, rows, ndyn, math.sqrt(s2)
+
+
+def _derive(used, coef, ndyn, lh_old):
+    """Spec Figure 11 points and the figures from the line coefficients."""
+    lines = {REGIONS[i]: (coef[2 * j], coef[2 * j + 1]) for j, i in enumerate(used)}
+
+    def meet(l1, l2):
+        (a1, b1), (a2, b2) = lines[l1], lines[l2]
+        return (a2 - a1) / (b1 - b2)
+
+    th_p = 0.5 * (meet("up_during", "up_over") + meet("down_during", "down_over"))
+    have_below = "up_below" in lines and "down_below" in lines
+    th_m = 0.5 * (meet("up_during", "up_below") + meet("down_during", "down_below")) if have_below else lh_old[0]
+
+    def at(name, th):
+        a, b = lines[name]
+        return a + b * th
+
+    A3, B3 = at("up_over", th_p), at("down_over", th_p)
+    out = {
+        "theta_lh_plus": th_p,
+        "m_lh_plus_K": 0.5 * (A3 + B3),                     # eq. 8
+        "k_plus_K": 0.5 * (lines["up_over"][1] + lines["down_over"][1]),
+    }
+    gaps = [0.5 * (A3 - B3)]
+    A2 = B2 = math.nan
+    if have_below:
+        A2, B2 = at("up_below", th_m), at("down_below", th_m)
+        out["theta_lh_minus"] = th_m
+        out["m_lh_minus_K"] = -0.5 * (A2 + B2)              # eq. 9 (T_s(θ_lh-) = −m_lh-)
+        out["k_minus_K"] = 0.5 * (lines["up_below"][1] + lines["down_below"][1])
+        gaps.append(0.5 * (A2 - B2))
+    out["T_c_K"] = float(np.mean(gaps))
+    if ndyn:
+        out["K_fv_K"], out["J_K"] = coef[-2], coef[-1]
+    return out, lines, (A2, B2, A3, B3), th_m
+
+
+def fit_hysteresis(log: Log, prior: ThrottleParams | None = None, *, K: float | None = None,
+                   settings: HysteresisSettings = HysteresisSettings()) -> IdentResult:
+    """The spec's six-region hysteresis method on a (slow) open-loop triangular sweep log.
+
+    Returns an :class:`IdentResult` whose ``diagnostics["fit"]`` is the :class:`HysteresisFit`.
+    """
+    pr = preset("new") if prior is None else prior
+    s = settings
+    dt = log.require_uniform()
+    limits = (float(pr.theta_min), float(pr.theta_max))
+    reg = build_regression(log.theta_rad, log.u_pct, dt, float(pr.theta_lh_minus), float(pr.theta_lh_plus),
+                           M=s.M, theta_limits=limits)
+    if len(reg.y) < 6 * s.min_rows:
+        raise RegressionError(
+            f"only {len(reg.y)} moving samples in the log; the hysteresis method needs a sweep that moves "
+            "the plate through its travel (throttle-ident experiment sweep)"
+        )
+    mask = np.ones(len(reg.y), dtype=bool)
+    if not s.dynamic:
+        mask = np.abs(reg.omega) < s.omega_static
+    lh = _initial_kinks(reg, float(np.min(reg.theta)) / _DEG)
+    for _ in range(s.iterations):
+        used, coef, cov, rows, ndyn, sigma = _line_fit(reg, lh, s, mask)
+        fig, lines, pts, th_m = _derive(used, coef, ndyn, lh)
+        new = (th_m, fig["theta_lh_plus"])
+        done = max(abs(new[0] - lh[0]), abs(new[1] - lh[1])) < 1e-4 * _DEG
+        lh = new
+        if done:
+            break
+    # Delta-method standard deviations of the derived figures.
+    names = list(fig)
+    base = np.array([fig[n] for n in names])
+    J = np.empty((len(names), len(coef)))
+    for j in range(len(coef)):
+        h = 1e-6 * max(abs(coef[j]), 1e-3)
+        c = coef.copy()
+        c[j] += h
+        f2 = _derive(used, c, ndyn, lh)[0]
+        J[:, j] = (np.array([f2[n] for n in names]) - base) / h
+    std = np.sqrt(np.maximum(np.diag(J @ cov @ J.T), 0.0))
+    values = {n: float(v) for n, v in zip(names, base)}
+    stds = {k: float(v) for k, v in zip(names, std)}
+    # The dynamic terms are by-products: a sweep carries little acceleration, so J/K (and K_fv/K
+    # for very slow sweeps) may be poorly determined; report them only when their std is < 5 %.
+    for k in ("J_K", "K_fv_K"):
+        if k in values and not (values[k] > 0 and stds[k] < 0.05 * values[k]):
+            del values[k], stds[k]
+    names = list(values)
+    n = normalised_from(pr, **values)
+    A2, B2, A3, B3 = pts
+    hfit = HysteresisFit(lines, n.theta_lh_minus, n.theta_lh_plus, A2, B2, A3, B3,
+                         values.get("K_fv_K", math.nan), values.get("J_K", math.nan), rows)
+    diag = {"fit": hfit, "residual_rms_pct": sigma, "rows": int(sum(rows.values())), "kernel_M": s.M,
+            "dynamic": s.dynamic, "theta_lh_deg": math.degrees(0.5 * (n.theta_lh_minus + n.theta_lh_plus))}
+    return IdentResult("hysteresis", n, stds, tuple(names),
+                       float(pr.K if K is None else K), diag)
+
+
+def plot_hysteresis(log: Log, result: IdentResult, path: str) -> None:
+    """PNG of the sweep (u vs θ), the six fitted lines and the identified static band."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from mpc_throttle.model.static_map import static_map
+
+    p = result.params
+    fig, ax = plt.subplots(figsize=(8, 5.5), dpi=110)
+    ax.plot(log.u_pct, log.theta_deg, color="0.7", lw=0.6, label="log")
+    grid = np.linspace(float(p.theta_min), float(p.theta_max), 600)
+    up, down = static_map(p, grid)
+    ax.plot(up, np.degrees(grid), color="C3", lw=1.4, label="identified: ramp up (T_s+T_c)/K")
+    ax.plot(down, np.degrees(grid), color="C0", lw=1.4, label="identified: ramp down (T_s−T_c)/K")
+    hf = result.diagnostics.get("fit")
+    if isinstance(hf, HysteresisFit):
+        spans = {"below": (p.theta_min, hf.theta_lh_minus), "during": (hf.theta_lh_minus, hf.theta_lh_plus),
+                 "over": (hf.theta_lh_plus, p.theta_max)}
+        for name, (a, b) in hf.lines.items():
+            lo, hi = spans[name.split("_")[1]]
+            th = np.linspace(float(lo), float(hi), 50)
+            ax.plot(a + b * th, np.degrees(th), "k--", lw=0.8)
+        for th in (hf.theta_lh_minus, hf.theta_lh_plus):
+            ax.axhline(np.degrees(th), color="k", ls=":", lw=0.7)
+    ax.set_xlabel("duty u [%]")
+    ax.set_ylabel("plate angle θ [°]")
+    ax.set_title(f"{result.method}: T_c/K = {result.figure('T_c_K'):.2f} %, limp-home "
+                 f"{np.degrees(p.theta_lh_minus):.2f}–{np.degrees(p.theta_lh_plus):.2f}° (dashed: region lines)",
+                 fontsize=9)
+    ax.grid(alpha=0.3)
+    ax.legend(loc="upper left", fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)

@@ -1,0 +1,215 @@
+"""Joint state and parameter estimation with an EKF or a UKF (filterpy) on the smooth model.
+
+Augmented state z = (θ, ω, p_e) with p_e a chosen subset of the normalised figures (default
+J/K, K_fv/K, T_c/K; the spring figures come from the prior — in practice from the hysteresis
+method — unless added to ``estimate``).  Spec §6.1 (nonlinear Kalman filter for friction updating).
+
+    process:      (θ, ω)_{k+1} = F_smooth((θ, ω)_k, u_k; p),   p_{e,k+1} = p_{e,k} + w_p   (random walk)
+    measurement:  y_k = θ_k + v_k,   v ~ N(0, σ_θ²)   (σ_θ from the log's noise, see regressors.noise_sigma)
+
+F_smooth is one control period of the smooth model (:mod:`.smooth_np`): the softplus-smoothed
+spring with, by default, time-stepping Coulomb friction that sticks exactly (``friction="stick"``).
+The smooth model's tanh(ω/ε_ω) friction cannot stick: while the real plate sticks the model
+creeps, and on closed-loop data (long stuck phases between steps) the filters then raise T_c/K to
+slow the creep — measured +40…80 % — so it is kept only as an option (``friction="tanh"``).
+
+* **EKF** (filterpy ``ExtendedKalmanFilter``): ``predict_x`` is overridden with the nonlinear
+  step and F is the Jacobian of the *discrete* step by central differences (one vectorised call),
+  which stays accurate where the continuous Jacobian times dt would not (stiff friction).
+* **UKF** (filterpy ``UnscentedKalmanFilter`` with ``MerweScaledSigmaPoints``): the sigma points
+  are propagated in one vectorised call (``compute_process_sigmas`` overridden).
+
+Both run over a log sample by sample (row k: update with θ_k, then predict with u_k) and return an
+:class:`IdentResult` with the final estimate and its posterior std; the trajectory of the estimate
+is in ``diagnostics["trace"]``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from mpc_throttle.model.params import ThrottleParams
+from mpc_throttle.model.presets import preset
+
+from .logs import Log
+from .online import prior_vector
+from .regressors import NAMES, noise_sigma
+from .result import IdentResult, normalised_from
+from .smooth_np import step_batch, step_batch_stick
+
+__all__ = ["KalmanSettings", "fit_ekf", "fit_ukf"]
+
+
+class KalmanError(ValueError):
+    """Bad filter settings."""
+
+
+@dataclass(frozen=True)
+class KalmanSettings:
+    """Settings of the EKF/UKF.
+
+    Attributes:
+        estimate: names of the normalised figures in the state (subset of ``NAMES``).
+        friction: ``"stick"`` (time-stepping Coulomb friction, sticks exactly; default) or
+            ``"tanh"`` (the smooth model's tanh friction; needs ~8 substeps, biased by stuck phases).
+        eps_omega: friction smoothing ε_ω [rad/s].  eps_theta: spring-kink smoothing ε_θ [rad].
+        substeps: RK4 substeps per sample [-].
+        prior_rel_std: initial std of each estimated figure relative to its prior value [-].
+        q_omega: process-noise std of ω per sample [rad/s].
+        q_theta: process-noise std of θ per sample [rad].
+        q_param_rel: random-walk std of each figure per sample, relative to its prior value [-].
+        sigma_theta: measurement-noise std [rad]; None: estimated from the log (floor 2e-5 rad).
+        alpha, beta, kappa: Merwe sigma-point spread (UKF only).
+    """
+
+    estimate: tuple[str, ...] = ("J_K", "K_fv_K", "T_c_K")
+    friction: str = "stick"
+    eps_omega: float = 0.02
+    eps_theta: float = 2e-3
+    substeps: int = 4
+    prior_rel_std: float = 0.3
+    q_omega: float = 0.05
+    q_theta: float = 1e-5
+    q_param_rel: float = 2e-5
+    sigma_theta: float | None = None
+    alpha: float = 0.1
+    beta: float = 2.0
+    kappa: float = 0.0
+
+    def __post_init__(self) -> None:
+        bad = [e for e in self.estimate if e not in NAMES]
+        if bad or not self.estimate:
+            raise KalmanError(f"estimate must be a non-empty subset of {NAMES}, got {self.estimate!r}")
+        if not (self.eps_omega > 0 and self.eps_theta > 0 and int(self.substeps) >= 1):
+            raise KalmanError("eps_omega, eps_theta must be > 0 and substeps ≥ 1")
+        if self.friction not in ("stick", "tanh"):
+            raise KalmanError(f"friction must be 'stick' or 'tanh', got {self.friction!r}")
+
+
+class _Model:
+    """The augmented process model for a batch of augmented states."""
+
+    def __init__(self, prior: ThrottleParams, s: KalmanSettings, dt: float):
+        self.p_full = prior_vector(prior)
+        self.idx = np.array([NAMES.index(e) for e in s.estimate])
+        self.lh = (float(prior.theta_lh_minus), float(prior.theta_lh_plus))
+        self.s = s
+        self.dt = dt
+
+    def f(self, Z: np.ndarray, u: float) -> np.ndarray:
+        Z = np.atleast_2d(Z)
+        P = np.tile(self.p_full, (Z.shape[0], 1))
+        P[:, self.idx] = Z[:, 2:]
+        if self.s.friction == "stick":
+            X = step_batch_stick(Z[:, :2], P, u, self.dt, self.s.substeps, self.lh, self.s.eps_theta)
+        else:
+            X = step_batch(Z[:, :2], P, u, self.dt, self.s.substeps, self.lh, self.s.eps_omega, self.s.eps_theta)
+        return np.column_stack([X, Z[:, 2:]])
+
+    def jacobian(self, z: np.ndarray, u: float) -> np.ndarray:
+        d = z.size
+        h = np.maximum(np.abs(z), 1e-3) * 1e-6
+        h[0] = 1e-7
+        h[1] = 1e-5
+        Zp = z + np.diag(h)
+        Zm = z - np.diag(h)
+        F = (self.f(Zp, u) - self.f(Zm, u)).T / (2 * h)
+        F[2:, :] = 0.0
+        F[2:, 2:] = np.eye(d - 2)
+        return F
+
+
+def _setup(log: Log, prior: ThrottleParams, s: KalmanSettings):
+    dt = log.require_uniform()
+    model = _Model(prior, s, dt)
+    p0 = model.p_full[model.idx]
+    x0 = np.concatenate([[log.theta_rad[0], 0.0], p0])
+    P0 = np.diag(np.concatenate([[1e-6, 1e-2], (s.prior_rel_std * np.abs(p0)) ** 2]))
+    Q = np.diag(np.concatenate([[s.q_theta**2, s.q_omega**2], (s.q_param_rel * np.abs(p0)) ** 2]))
+    sig = s.sigma_theta if s.sigma_theta is not None else max(noise_sigma(log.theta_rad), 2e-5)
+    R = np.array([[sig**2]])
+    return dt, model, x0, P0, Q, R, p0
+
+
+def _result(method, prior, s, x, P, K, trace, n, dt):
+    k = len(s.estimate)
+    est = x[2:2 + k]
+    std = np.sqrt(np.diag(P)[2:2 + k])
+    values = {name: float(v) for name, v in zip(s.estimate, est)}
+    nrm = normalised_from(prior, **values)
+    diag = {"samples": n, "trace": trace, "trace_dt_s": dt}
+    return IdentResult(method, nrm, {nm: float(v) for nm, v in zip(s.estimate, std)}, tuple(s.estimate),
+                       float(prior.K if K is None else K), diag)
+
+
+def fit_ekf(log: Log, prior: ThrottleParams | None = None, *, K: float | None = None,
+            settings: KalmanSettings = KalmanSettings(), trace_every: int = 50) -> IdentResult:
+    """Joint state/parameter EKF over a log (see the module docstring)."""
+    from filterpy.kalman import ExtendedKalmanFilter
+
+    pr = preset("new") if prior is None else prior
+    s = settings
+    dt, model, x0, P0, Q, R, p0 = _setup(log, pr, s)
+    d = x0.size
+    lower = np.concatenate([[-np.inf, -np.inf], 1e-3 * np.abs(p0)])
+
+    class _EKF(ExtendedKalmanFilter):
+        u_now = 0.0
+
+        def predict_x(self, u=0):
+            self.x = model.f(self.x, self.u_now)[0]
+
+    ekf = _EKF(dim_x=d, dim_z=1)
+    ekf.x = x0.copy()
+    ekf.P = P0.copy()
+    ekf.Q = Q
+    ekf.R = R
+    H = np.zeros((1, d))
+    H[0, 0] = 1.0
+    trace = []
+    for k in range(len(log)):
+        ekf.update(np.array([log.theta_rad[k]]), lambda x: H, lambda x: x[:1])
+        ekf.x = np.maximum(ekf.x, lower)
+        if k % trace_every == 0:
+            trace.append(ekf.x[2:].copy())
+        ekf.u_now = float(log.u_pct[k])
+        ekf.F = model.jacobian(ekf.x, ekf.u_now)
+        ekf.predict()
+    return _result("ekf", pr, s, ekf.x, ekf.P, K, np.asarray(trace), len(log), dt * trace_every)
+
+
+def fit_ukf(log: Log, prior: ThrottleParams | None = None, *, K: float | None = None,
+            settings: KalmanSettings = KalmanSettings(), trace_every: int = 50) -> IdentResult:
+    """Joint state/parameter UKF over a log (see the module docstring)."""
+    from filterpy.kalman import MerweScaledSigmaPoints, UnscentedKalmanFilter
+
+    pr = preset("new") if prior is None else prior
+    s = settings
+    dt, model, x0, P0, Q, R, p0 = _setup(log, pr, s)
+    d = x0.size
+    lower = np.concatenate([[-np.inf, -np.inf], 1e-3 * np.abs(p0)])
+
+    class _UKF(UnscentedKalmanFilter):
+        def compute_process_sigmas(self, dt, fx=None, **fx_args):
+            sigmas = self.points_fn.sigma_points(self.x, self.P)
+            sigmas[:, 2:] = np.maximum(sigmas[:, 2:], lower[2:])
+            self.sigmas_f = model.f(sigmas, fx_args["u"])
+
+    points = MerweScaledSigmaPoints(d, alpha=s.alpha, beta=s.beta, kappa=s.kappa)
+    ukf = _UKF(dim_x=d, dim_z=1, dt=dt, hx=lambda x: x[:1], fx=lambda x, dt, u: model.f(x, u)[0], points=points)
+    ukf.x = x0.copy()
+    ukf.P = P0.copy()
+    ukf.Q = Q
+    ukf.R = R
+    trace = []
+    for k in range(len(log)):
+        ukf.update(np.array([log.theta_rad[k]]))
+        ukf.x = np.maximum(ukf.x, lower)
+        if k % trace_every == 0:
+            trace.append(ukf.x[2:].copy())
+        ukf.predict(u=float(log.u_pct[k]))
+    if not np.all(np.isfinite(ukf.x)):
+        raise KalmanError("the UKF diverged (non-finite state); lower q_param_rel or check the log")
+    return _result("ukf", pr, s, ukf.x, ukf.P, K, np.asarray(trace), len(log), dt * trace_every)
