@@ -1,0 +1,136 @@
+"""Explicit MPC (mpc_throttle.control.empc): same u as cvxpy, no gaps, closed loop = online MPC."""
+
+import math
+
+import cvxpy as cp
+import numpy as np
+import pytest
+
+from mpc_throttle.control.empc import (
+    BackgroundRecompute,
+    ExplicitMPC,
+    ExplicitSettings,
+    build_explicit,
+    cached_explicit,
+    evaluate,
+    linear_drift,
+    locate,
+)
+from mpc_throttle.control.mpc import MPC, NP, P_C, MPCError, MPCSettings, build_qp
+from mpc_throttle.model.plant_py import step_py
+from mpc_throttle.model.presets import preset
+
+# A small problem for the tests that must build tables of their own (rebuild, drift).
+SMALL = ExplicitSettings(mpc=MPCSettings(blocks=(2, 4, 8)), n_check=2000)
+
+
+@pytest.fixture(scope="module")
+def law_new():
+    return cached_explicit(preset("new"))
+
+
+def test_explicit_law_gives_the_same_u_as_cvxpy_on_200_random_states(law_new):
+    p = preset("new")
+    form = build_qp(p, MPCSettings())
+    z = cp.Variable(form.nz)
+    par = cp.Parameter(NP)
+    prob = cp.Problem(cp.Minimize(0.5 * cp.quad_form(z, cp.psd_wrap(form.H)) + (form.F @ par + form.f) @ z),
+                      [form.G @ z <= form.W + form.S @ par])
+    rng = np.random.default_rng(11)
+    errs = []
+    for _ in range(200):
+        pv = law_new.centre + law_new.half * rng.uniform(-1.0, 1.0, NP)
+        par.value = pv
+        prob.solve(solver="CLARABEL", tol_gap_abs=1e-12, tol_gap_rel=1e-12, tol_feas=1e-12)
+        w0, _ = evaluate(law_new, pv)
+        errs.append(abs((w0 + pv[P_C]) - (z.value[0] + pv[P_C])))
+    assert max(errs) < 1e-5
+
+
+def test_regions_cover_the_parameter_box_without_gaps(law_new):
+    rng = np.random.default_rng(12)  # a different sample from the one the build checked
+    X = rng.uniform(-1.0, 1.0, size=(30000, NP))
+    V = np.einsum("rmn,sn->srm", law_new.A, X) - law_new.b[None]
+    inside = np.all(V <= 1e-9, axis=2)
+    assert np.all(inside.any(axis=1)), f"{np.sum(~inside.any(axis=1))} samples in no region"
+    assert law_new.n_regions > 10
+
+
+def test_piecewise_affine_law_is_continuous_across_regions(law_new):
+    # the QP solution is continuous in p (strictly convex QP): neighbouring points agree
+    rng = np.random.default_rng(13)
+    for _ in range(300):
+        xi = rng.uniform(-0.99, 0.99, NP)
+        d = rng.normal(size=NP)
+        d *= 1e-7 / np.linalg.norm(d)
+        a = law_new.centre + law_new.half * xi
+        b = law_new.centre + law_new.half * (xi + d)
+        assert abs(evaluate(law_new, a)[0] - evaluate(law_new, b)[0]) < 1e-3
+
+
+def test_point_location_hint_gives_the_same_region_as_a_full_search(law_new):
+    rng = np.random.default_rng(14)
+    for _ in range(200):
+        xi = rng.uniform(-1, 1, NP)
+        k = locate(law_new, xi, hint=0)
+        assert np.all(law_new.A[k] @ xi <= law_new.b[k] + 1e-9)
+        assert locate(law_new, xi, hint=k) == k
+
+
+def test_explicit_law_runs_the_same_closed_loop_as_online_osqp(law_new):
+    p = preset("new")
+    online, explicit = MPC(MPCSettings(eps_abs=1e-9, eps_rel=1e-9)), ExplicitMPC()
+    r = math.radians(70.0)
+    y, om = math.radians(15.0), 0.0
+    s1 = online.init(p, y, y)
+    s2 = explicit.init(p, y, y, table=law_new)
+    worst = 0.0
+    for _ in range(150):
+        s1, u1 = online.step(s1, r, y)
+        s2, u2 = explicit.step(s2, r, y)
+        worst = max(worst, abs(u1 - u2))
+        y, om = step_py(p, y, om, u1)
+    assert worst < 1e-5
+
+
+def test_drift_below_threshold_keeps_the_table_and_above_rebuilds():
+    law = ExplicitMPC(SMALL)
+    p = preset("new")
+    st = law.init(p, 0.3, 0.3)
+    slightly = p.replace(J=p.J * 1.01)
+    assert linear_drift(st.table, slightly) == pytest.approx(1.0 - 1.0 / 1.01, rel=1e-9)
+    assert law.set_params(st, slightly).table is st.table
+    aged = preset("aged_350k")
+    assert linear_drift(st.table, aged) > SMALL.drift_threshold
+    st2 = law.set_params(st, aged)
+    assert st2.table is not st.table
+    np.testing.assert_allclose(st2.table.g, build_explicit(aged, SMALL).g)
+
+
+def test_background_recompute_swaps_the_table_atomically_between_steps():
+    law = ExplicitMPC(SMALL)
+    p, aged = preset("new"), preset("aged_350k")
+    st = law.init(p, 0.3, 0.3)
+    bg = BackgroundRecompute(law)
+    old = st.table
+    st = bg.offer(st, aged)
+    assert st.params is aged and st.table is old  # compensation switched, table not yet
+    y = 0.3
+    while bg.busy:  # the loop keeps running on the old table meanwhile
+        st, _u = law.step(st, 0.35, y)
+        st = bg.poll(st)
+        bg.wait(0.01)
+    st = bg.poll(st)
+    assert bg.n_rebuilds == 1
+    assert st.table is not old
+    np.testing.assert_allclose(st.table.ratios, [aged.K / aged.J, aged.K_fv / aged.J,
+                                                  aged.theta_max - aged.theta_min])
+    st, u = law.step(st, 0.35, y)
+    assert math.isfinite(u)
+
+
+def test_bad_explicit_settings_say_what_to_fix():
+    with pytest.raises(MPCError, match="omega_max"):
+        ExplicitSettings(omega_max=0.0)
+    with pytest.raises(MPCError, match="max_regions"):
+        build_explicit(preset("new"), ExplicitSettings(mpc=MPCSettings(blocks=(2, 4, 8)), max_regions=3))
