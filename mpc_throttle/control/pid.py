@@ -17,6 +17,10 @@ The law (one control period h = ``dt``; angles in rad, u in % duty):
   ``"clamp"`` stops integrating while the output is saturated and the error would drive it
   further.  Both integrate only inside the linear band |e| ≤ e_l (conditional integration, same
   section): outside it the loop is saturated or braking, and K_I·e would only charge I.
+* **Large errors** (``ptos``, default on): outside the linear band ±e_l the proportional term
+  K_P·e becomes Workman's proximate time-optimal term K_D·f(e) (:mod:`.tuning`), so that a 70°
+  step brakes on the braking parabola instead of the PD switching line; inside the band the law
+  is exactly the pole-placement PID.
 * **Gain scheduling** below / inside / above the limp-home region [θ_lh-, θ_lh+], by the measured
   angle, with the three gain sets of :func:`.tuning.pid_schedule`.
 * **Bumpless transfer** (spec eq. 12–13): when the gains in use change (region change or new
@@ -40,7 +44,7 @@ from typing import Any, NamedTuple
 from ..model.params import ThrottleParams
 from .base import U_MAX
 from .compensation import PY, Compensation, compensation
-from .tuning import PoleSpec, pid_schedule
+from .tuning import PoleSpec, braking_accel, linear_band, pid_schedule, ptos_proportional
 
 __all__ = ["PID", "PIDState", "PIDError"]
 
@@ -126,36 +130,14 @@ class PID:
         return tuple(xp.where(above, gains[2][i], xp.where(below, gains[0][i], gains[1][i])) for i in range(3))
 
     def braking_accel(self, p: ThrottleParams) -> Any:
-        """a [rad/s²] of the PTOS braking curve: the deceleration that the duty left over by the
-        compensation gives at standstill, K·(100 − max|u_s| − k_if·T_c/K)/J, times ``ptos_alpha``
-        (viscous damping and friction only add to it while the plate moves)."""
-        ts_max = p.m_lh_plus + p.k_plus * (p.theta_max - p.theta_lh_plus)
-        ts_min = p.m_lh_minus + p.k_minus * (p.theta_lh_minus - p.theta_min)
-        ts = ts_max + 0.5 * ((ts_min - ts_max) + ((ts_min - ts_max) ** 2) ** 0.5)  # max(ts_max, ts_min)
-        spare = U_MAX * p.K - ts * self.comp.spring - self.comp.friction.k_if * p.T_c
-        return self.ptos_alpha * spare / p.J
+        """a [rad/s²] of the PTOS braking curve (:func:`.tuning.braking_accel`)."""
+        return braking_accel(p, self.comp, self.ptos_alpha)
 
     def _linear_band(self, kp: Any, kd: Any, acc: Any, xp: Any) -> Any:
-        """e_l [rad]: half-width of the linear (PID) band, a·(K_D/K_P)²/2 — also the band of
-        conditional integration (Åström & Hägglund §3.5), with or without ``ptos``."""
-        td = kd / xp.maximum(kp, 1e-12)
-        return 0.5 * acc * td * td
+        return linear_band(kp, kd, acc, xp)
 
     def _proportional(self, e: Any, kp: Any, kd: Any, acc: Any, xp: Any) -> Any:
-        """K_P·e, or with ``ptos`` Workman's proximate time-optimal term K_D·f(e) outside ±e_l:
-        f(e) = sgn(e)·(√(2a|e|) − v_l), e_l = a·(K_D/K_P)²/2, v_l = √(2a·e_l) − e_l·K_P/K_D, so
-        that f and f' are continuous at e_l (Workman 1987; Franklin, Powell & Workman,
-        *Digital Control of Dynamic Systems*, §14.3)."""
-        lin = kp * e
-        if not self.ptos:
-            return lin
-        kd_safe = xp.maximum(kd, 1e-9)
-        ratio = kp / kd_safe
-        e_l = self._linear_band(kp, kd, acc, xp)
-        v_l = xp.sqrt(2.0 * acc * e_l) - e_l * ratio
-        ae = xp.abs(e)
-        far = kd_safe * xp.sign(e) * (xp.sqrt(2.0 * acc * xp.maximum(ae, e_l)) - v_l)
-        return xp.where(xp.logical_and(ae > e_l, kd > 1e-9), far, lin)
+        return ptos_proportional(e, kp, kd, acc, xp) if self.ptos else kp * e
 
     # ------------------------------------------------------------------ interface
     def init(self, params: ThrottleParams, y0: Any, r0: Any, xp: Any = None) -> PIDState:

@@ -18,6 +18,18 @@ so  K·K_D = J·(2ζ + α)·ω0 − K_fv,  K·K_P = J·(1 + 2ζα)·ω0² − k_
 with the throttle) but at most ω0·dt ≤ 0.3, the upper end of Åström & Wittenmark's rule of thumb
 ω0·h ≈ 0.1–0.6 (*Computer-Controlled Systems*, §8.3) at which the continuous design still holds
 at the sampling period — at 500 Hz that is 150 rad/s.
+
+**Large errors: proximate time-optimal servo** (Workman 1987; Franklin, Powell & Workman,
+*Digital Control of Dynamic Systems* 3rd ed., §14.3).  A linear law with |u| ≤ 100 % brakes too
+late on a 70° step (the switching line e = T_d·ω of a PD law is not the braking parabola).  Outside
+a band ±e_l the proportional term K_P·e is replaced by K_D·f(e) with
+
+    f(e) = sgn(e)·(√(2a|e|) − v_l),   e_l = a·(K_D/K_P)²/2,   v_l = √(2a·e_l) − e_l·K_P/K_D,
+
+the braking curve for a deceleration a, joined to the linear law with continuous value and slope
+at |e| = e_l.  a is the deceleration that the duty left over by the compensation gives at
+standstill (viscous damping and friction only add to it while the plate moves), times α < 1 for
+sampling and parameter error.  All laws of the package use it for their large-signal mode.
 """
 
 from __future__ import annotations
@@ -27,9 +39,20 @@ from dataclasses import dataclass
 from typing import Any
 
 from ..model.params import ThrottleParams
-from .compensation import PY
+from .compensation import PY, Compensation
 
-__all__ = ["TuningError", "PoleSpec", "bandwidth", "pid_pole_placement", "pid_schedule"]
+U_MAX = 100.0
+
+__all__ = [
+    "TuningError",
+    "PoleSpec",
+    "bandwidth",
+    "pid_pole_placement",
+    "pid_schedule",
+    "braking_accel",
+    "linear_band",
+    "ptos_proportional",
+]
 
 
 class TuningError(ValueError):
@@ -97,3 +120,30 @@ def pid_schedule(
     w0 = bandwidth(p, dt, spec, xp)
     rates = (0.0, 0.0, 0.0) if spring_cancelled else (p.k_minus, p.k_lh, p.k_plus)
     return tuple(pid_pole_placement(p, w0, spec, k, xp) for k in rates)
+
+
+def braking_accel(p: ThrottleParams, comp: Compensation, alpha: float) -> Any:
+    """a [rad/s²] = α·(100·K − max|T_s| − k_if·T_c)/J: the braking deceleration of the PTOS curve."""
+    ts_max = p.m_lh_plus + p.k_plus * (p.theta_max - p.theta_lh_plus)
+    ts_min = p.m_lh_minus + p.k_minus * (p.theta_lh_minus - p.theta_min)
+    ts = ts_max + 0.5 * ((ts_min - ts_max) + ((ts_min - ts_max) ** 2) ** 0.5)  # max(ts_max, ts_min)
+    spare = U_MAX * p.K - ts * comp.spring - comp.friction.k_if * p.T_c * comp.friction.enabled
+    return alpha * spare / p.J
+
+
+def linear_band(kp: Any, kd: Any, acc: Any, xp: Any = PY) -> Any:
+    """e_l [rad]: half-width of the linear band, a·(K_D/K_P)²/2 (also the band of conditional
+    integration, Åström & Hägglund, *Advanced PID Control* §3.5)."""
+    td = kd / xp.maximum(kp, 1e-12)
+    return 0.5 * acc * td * td
+
+
+def ptos_proportional(e: Any, kp: Any, kd: Any, acc: Any, xp: Any = PY) -> Any:
+    """K_P·e inside ±e_l, K_D·f(e) outside (see the module docstring) [%]."""
+    kd_safe = xp.maximum(kd, 1e-9)
+    ratio = kp / kd_safe
+    e_l = linear_band(kp, kd, acc, xp)
+    v_l = xp.sqrt(2.0 * acc * e_l) - e_l * ratio
+    ae = xp.abs(e)
+    far = kd_safe * xp.sign(e) * (xp.sqrt(2.0 * acc * xp.maximum(ae, e_l)) - v_l)
+    return xp.where(xp.logical_and(ae > e_l, kd > 1e-9), far, kp * e)
