@@ -50,9 +50,13 @@ def test_explicit_law_gives_the_same_u_as_cvxpy_on_200_random_states(law_new):
 def test_regions_cover_the_parameter_box_without_gaps(law_new):
     rng = np.random.default_rng(12)  # a different sample from the one the build checked
     X = rng.uniform(-1.0, 1.0, size=(30000, NP))
-    V = np.einsum("rmn,sn->srm", law_new.A, X) - law_new.b[None]
-    inside = np.all(V <= 1e-9, axis=2)
-    assert np.all(inside.any(axis=1)), f"{np.sum(~inside.any(axis=1))} samples in no region"
+    R, m, _ = law_new.A.shape
+    A2 = law_new.A.reshape(R * m, NP)
+    gaps = 0
+    for i in range(0, len(X), 2000):  # BLAS in chunks: (R·m) × 2000 at a time
+        V = (A2 @ X[i:i + 2000].T).reshape(R, m, -1) - law_new.b[:, :, None]
+        gaps += int(np.sum(~np.any(np.all(V <= 1e-9, axis=1), axis=0)))
+    assert gaps == 0, f"{gaps} of {len(X)} samples in no region"
     assert law_new.n_regions > 10
 
 

@@ -5,6 +5,7 @@
 * :mod:`.explicit_c` — the explicit (piecewise-affine) law emitted as plain C.
 * :mod:`.casadi_c` — CasADi-generated C of the compensation and observer (the rest of a period).
 * :mod:`.build` — gcc and ctypes: compile a shared library and load it.
+* :mod:`.loop` — run the generated C from the Python loop behind the laws' interfaces.
 
 Nothing here is imported by ``mpc_throttle`` at import time.
 """

@@ -259,10 +259,12 @@ def build_explicit(params: ThrottleParams, es: ExplicitSettings = ExplicitSettin
         if not regions:
             return np.zeros(len(X), dtype=bool)
         A_s, b_s = stacked()
+        R, m, _ = A_s.shape
+        A2 = A_s.reshape(R * m, NP)
         out = np.zeros(len(X), dtype=bool)
-        for i in range(0, len(X), 512):
-            V = np.einsum("rmn,sn->srm", A_s, X[i:i + 512]) - b_s[None]
-            out[i:i + 512] = np.any(np.all(V <= _SLACK_TOL, axis=2), axis=1)
+        for i in range(0, len(X), 2000):
+            V = (A2 @ X[i:i + 2000].T).reshape(R, m, -1) - b_s[:, :, None]
+            out[i:i + 2000] = np.any(np.all(V <= _SLACK_TOL, axis=1), axis=0)
         return out
 
     def covered(xi):

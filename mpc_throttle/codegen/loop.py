@@ -1,0 +1,68 @@
+"""Run the generated C from the Python loop: the online law on generated OSQP, the explicit law in C.
+
+The observer, compensation and saturation stay the laws' own (a few float operations); only the
+QP solve or the point location moves to C.  Typical use on the Pi::
+
+    lib = build_osqp(generate_osqp(build_qp(params), "gen/osqp"))
+    state = with_generated_osqp(MPC().init(params, y0, r0), lib)
+    runner = ControllerRunner(...)  # or call MPC().step(state, r, y) directly
+
+    step = explicit_c_step(ExplicitMPC(), ExplicitC(build_explicit_c(table, "gen/empc")))
+"""
+
+from __future__ import annotations
+
+import os
+from typing import Any, Callable
+
+import numpy as np
+
+from ..control.base import U_MAX
+from ..control.compensation import PY
+from ..control.empc import ExplicitMPC, ExplicitState
+from ..control.mpc import P_C, MPCState, QPForm, clip_reference, observe, qp_parameter
+from .explicit_c import ExplicitC
+from .osqp_c import OSQPC
+
+__all__ = ["GeneratedOSQPSolver", "with_generated_osqp", "explicit_c_step"]
+
+
+class GeneratedOSQPSolver:
+    """The generated OSQP behind the online law's solver interface (``solve``, ``update_form``)."""
+
+    def __init__(self, c: OSQPC):
+        self.c = c
+
+    def solve(self, p: np.ndarray) -> tuple[np.ndarray, bool]:
+        z, status = self.c.solve(p)
+        return z, status == 1 and bool(np.all(np.isfinite(z)))
+
+    def update_form(self, form: QPForm) -> None:
+        self.c.update_form(form)
+
+
+def with_generated_osqp(state: MPCState, library: str | os.PathLike[str] | OSQPC,
+                        prefix: str = "thr_") -> MPCState:
+    """The online MPC state with its Python OSQP replaced by the generated C solver.
+
+    ``MPC.step`` and ``MPC.set_params`` then run on the C (set_params pushes new matrices).
+    """
+    c = library if isinstance(library, OSQPC) else OSQPC(library, prefix)
+    c.update_form(state.form)  # the state's current parameters, whatever the C was generated from
+    return state._replace(solver=GeneratedOSQPSolver(c))
+
+
+def explicit_c_step(law: ExplicitMPC, c: ExplicitC) -> Callable[[ExplicitState, float, float], tuple[Any, float]]:
+    """A ``step_fn`` for :class:`~mpc_throttle.control.base.ControllerRunner`: ExplicitMPC.step with
+    the point location in C (the table in the state must be the one the C was emitted from)."""
+    s = law.settings.mpc
+
+    def step(state: ExplicitState, r: float, y: float) -> tuple[ExplicitState, float]:
+        xhat = observe(state.observer, state.xhat, state.v_prev, float(y))
+        r_c = clip_reference(state.params, s, float(r))
+        p, u_c = qp_parameter(state.params, s, xhat, state.v_prev, r_c, PY)
+        w0, k = c.evaluate(p, state.region)
+        u = min(max(w0 + p[P_C], -U_MAX), U_MAX)
+        return state._replace(xhat=xhat, v_prev=u - u_c, region=k), u
+
+    return step

@@ -1,0 +1,118 @@
+"""Generated C (mpc_throttle.codegen), compiled with gcc here, against the Python solutions."""
+
+import math
+
+import numpy as np
+import pytest
+
+from mpc_throttle.codegen.build import CodegenError, gcc_available
+from mpc_throttle.codegen.explicit_c import ExplicitC, build_explicit_c
+from mpc_throttle.codegen.loop import explicit_c_step, with_generated_osqp
+from mpc_throttle.codegen.osqp_c import OSQPC, build_osqp, generate_osqp
+from mpc_throttle.control.empc import ExplicitMPC, cached_explicit, evaluate
+from mpc_throttle.control.mpc import MPC, NP, MPCSettings, _OSQPSolver, build_qp
+from mpc_throttle.model.plant_py import step_py
+from mpc_throttle.model.presets import preset
+
+pytestmark = pytest.mark.skipif(not gcc_available(), reason="gcc is needed to build generated C")
+
+TIGHT = MPCSettings(eps_abs=1e-9, eps_rel=1e-9)
+
+
+def random_parameters(params, n, seed):
+    rng = np.random.default_rng(seed)
+    r = rng.uniform(params.theta_min + 0.01, params.theta_max - 0.01, n)
+    theta = rng.uniform(params.theta_min, params.theta_max, n)
+    return np.column_stack([theta - r, rng.uniform(-30, 30, n), rng.uniform(-110, 110, n),
+                            rng.uniform(-30, 30, n), r])
+
+
+@pytest.fixture(scope="module")
+def osqp_lib(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("osqp_c")
+    generate_osqp(build_qp(preset("new"), TIGHT), folder, settings=TIGHT)
+    return build_osqp(folder)
+
+
+def test_generated_osqp_agrees_with_python_osqp(osqp_lib):
+    p = preset("new")
+    c = OSQPC(osqp_lib)
+    py = _OSQPSolver(build_qp(p, TIGHT), TIGHT)
+    worst = 0.0
+    for pv in random_parameters(p, 200, seed=21):
+        z, status = c.solve(pv)
+        zp, ok = py.solve(pv)
+        assert status == 1 and ok
+        worst = max(worst, abs(z[0] - zp[0]))
+    assert worst < 1e-6
+
+
+def test_generated_osqp_matrix_update_equals_a_fresh_python_setup(osqp_lib):
+    aged = preset("aged_350k")
+    c = OSQPC(osqp_lib)
+    form = build_qp(aged, TIGHT)
+    c.update_form(form)
+    fresh = _OSQPSolver(form, TIGHT)
+    P = random_parameters(aged, 50, seed=22)
+    assert max(abs(c.solve(pv)[0][0] - fresh.solve(pv)[0][0]) for pv in P) < 1e-6
+    c.update_form(build_qp(preset("new"), TIGHT))  # back, for the other tests of this module
+
+
+def test_generated_osqp_rejects_a_qp_of_another_size(osqp_lib):
+    c = OSQPC(osqp_lib)
+    with pytest.raises(CodegenError, match="regenerate"):
+        c.update_form(build_qp(preset("new"), MPCSettings(blocks=(2, 4))))
+
+
+def test_online_law_on_generated_osqp_runs_the_same_loop_as_python(osqp_lib):
+    p = preset("new")
+    law = MPC(TIGHT)
+    y0 = math.radians(15.0)
+    s_py = law.init(p, y0, y0)
+    s_c = with_generated_osqp(law.init(p, y0, y0), osqp_lib)
+    y, om = y0, 0.0
+    worst = 0.0
+    for k in range(120):
+        r = math.radians(60.0 if k > 5 else 15.0)
+        s_py, u1 = law.step(s_py, r, y)
+        s_c, u2 = law.step(s_c, r, y)
+        worst = max(worst, abs(u1 - u2))
+        y, om = step_py(p, y, om, u1)
+    assert worst < 1e-6
+    assert s_c.n_fallback == 0
+
+
+def test_explicit_c_agrees_with_python(tmp_path):
+    law = cached_explicit(preset("new"))
+    c = ExplicitC(build_explicit_c(law, tmp_path))
+    assert c.n_regions == law.n_regions
+    rng = np.random.default_rng(23)
+    hint = 0
+    for _ in range(2000):
+        pv = law.centre + law.half * rng.uniform(-1.05, 1.05, NP)  # also a little outside the box
+        w_c, k_c = c.evaluate(pv, hint)
+        w_py, k_py = evaluate(law, pv, hint)
+        assert abs(w_c - w_py) < 1e-6
+        assert k_c == k_py
+        hint = k_c
+
+
+def test_explicit_c_step_runs_the_same_loop_as_python(tmp_path):
+    p = preset("aged_350k")
+    table = cached_explicit(preset("new"))
+    law = ExplicitMPC()
+    step_c = explicit_c_step(law, ExplicitC(build_explicit_c(table, tmp_path)))
+    y0 = math.radians(70.0)
+    s1 = law.init(p, y0, y0, table=table)
+    s2 = law.init(p, y0, y0, table=table)
+    y, om = y0, 0.0
+    for _ in range(150):
+        s1, u1 = law.step(s1, math.radians(12.0), y)
+        s2, u2 = step_c(s2, math.radians(12.0), y)
+        assert abs(u1 - u2) < 1e-6
+        y, om = step_py(p, y, om, u1)
+
+
+def test_bad_prefix_is_refused(tmp_path):
+    with pytest.raises(CodegenError, match="prefix"):
+        generate_osqp(build_qp(preset("new")), tmp_path, prefix="1bad")
