@@ -1,0 +1,91 @@
+"""The MPC in JAX (mpc_throttle.control.qp_jax): same u as OSQP, same loop as the NumPy law."""
+
+import math
+
+import numpy as np
+import pytest
+
+from mpc_throttle._jax import jax, jnp
+from mpc_throttle.control.empc import ExplicitMPC, ExplicitSettings, cached_explicit
+from mpc_throttle.control.mpc import NP, P_C, MPCSettings, _OSQPSolver, build_qp
+from mpc_throttle.control.qp_jax import ExplicitMPCJax, evaluate_jax, jax_table
+from mpc_throttle.model.plant_py import step_py
+from mpc_throttle.model.presets import preset
+
+
+@pytest.fixture(scope="module")
+def table():
+    return cached_explicit(preset("new"))
+
+
+def test_jax_law_gives_the_same_u_as_osqp_on_200_random_states(table):
+    p = preset("new")
+    s = MPCSettings(eps_abs=1e-9, eps_rel=1e-9)
+    osqp = _OSQPSolver(build_qp(p, s), s)
+    jt = jax_table(table)
+    ev = jax.jit(lambda pv, h: evaluate_jax(jt, pv, h))
+    rng = np.random.default_rng(31)
+    worst = 0.0
+    hint = jnp.asarray(0, dtype=jnp.int32)
+    for _ in range(200):
+        pv = table.centre + table.half * rng.uniform(-1.0, 1.0, NP)
+        w_j, hint = ev(jnp.asarray(pv), hint)
+        z, ok = osqp.solve(pv)
+        assert ok
+        worst = max(worst, abs((float(w_j) + pv[P_C]) - (z[0] + pv[P_C])))
+    assert worst < 1e-5
+
+
+def test_vmapped_full_search_equals_the_hinted_search(table):
+    jt = jax_table(table)
+    rng = np.random.default_rng(32)
+    P = jnp.asarray(table.centre + table.half * rng.uniform(-1.0, 1.0, (64, NP)))
+    hints = jnp.zeros(64, dtype=jnp.int32)
+    w_full, k_full = jax.vmap(lambda pv, h: evaluate_jax(jt, pv, h, search_always=True))(P, hints)
+    w_hint, _ = jax.vmap(lambda pv, h: evaluate_jax(jt, pv, h))(P, k_full)
+    np.testing.assert_allclose(np.asarray(w_full), np.asarray(w_hint), atol=1e-12)
+
+
+def test_jax_law_under_scan_matches_the_numpy_law_step_by_step(table):
+    p = preset("new")
+    np_law = ExplicitMPC()
+    jx = ExplicitMPCJax(table, ExplicitSettings())
+    y0 = math.radians(20.0)
+    r_seq = np.where(np.arange(250) < 10, math.radians(20.0), math.radians(75.0))
+    st = np_law.init(p, y0, y0, table=table)
+    y, om = y0, 0.0
+    ys, us = [], []
+    for r in r_seq:
+        ys.append(y)
+        st, u = np_law.step(st, float(r), y)
+        us.append(u)
+        y, om = step_py(p, y, om, u)
+
+    def run(params, ys, rs):
+        s0 = jx.init(params, ys[0], rs[0])
+
+        def body(s, ry):
+            s, u = jx.step(s, ry[0], ry[1])
+            return s, u
+
+        return jax.lax.scan(body, s0, jnp.stack([rs, ys], axis=1))[1]
+
+    u_j = jax.jit(run)(p, jnp.asarray(ys), jnp.asarray(r_seq))
+    np.testing.assert_allclose(np.asarray(u_j), np.asarray(us), atol=1e-8)
+
+
+def test_set_params_inside_jit_takes_the_new_compensation(table):
+    jx = ExplicitMPCJax(table, ExplicitSettings())
+    new, aged = preset("new"), preset("aged_350k")
+
+    @jax.jit
+    def two(params_a, params_b):
+        s = jx.init(params_a, 0.5, 0.5)
+        s, u1 = jx.step(s, 0.5, 0.5)
+        s = jx.set_params(s, params_b)
+        s, u2 = jx.step(s, 0.5, 0.5)
+        return u1, u2
+
+    u1, u2 = two(new, aged)
+    assert np.isfinite(float(u1)) and np.isfinite(float(u2))
+    assert abs(float(u2) - float(u1)) < 1.0  # bumpless: the disturbance estimate was rebased
