@@ -5,7 +5,7 @@ Light on import: the parameter and preset modules need only NumPy; the JAX modul
 """
 
 from .params import FIELD_UNITS, NormalisedParams, ParameterError, ThrottleParams
-from .presets import PRESETS, preset, preset_names
+from .presets import PRESETS, load_throttle, preset, preset_names
 from .spring import spring_torque, spring_torque_scalar
 
 __all__ = [
@@ -16,6 +16,7 @@ __all__ = [
     "PRESETS",
     "preset",
     "preset_names",
+    "load_throttle",
     "spring_torque",
     "spring_torque_scalar",
 ]

@@ -35,7 +35,6 @@ __all__ = ["PlantState", "U_MAX", "step", "simulate", "substep", "DEFAULT_DT", "
 U_MAX = 100.0  #: input saturation [% duty]
 DEFAULT_DT = 0.002  #: control period [s] (500 Hz)
 DEFAULT_SUBSTEPS = 10  #: plant substeps per control period (5 kHz at 500 Hz)
-_UNROLL_LIMIT = 16  # substep loops up to this length are unrolled into straight-line code
 
 
 class PlantState(NamedTuple):
@@ -45,38 +44,70 @@ class PlantState(NamedTuple):
     omega: jax.Array
 
 
-def substep(p: ThrottleParams, x: PlantState, u: jax.Array, h: float) -> PlantState:
-    """Advance the plant by one substep h [s] at duty u [%] (already saturated)."""
-    theta, omega = x
-    Tu = p.K * u
-    T_net0 = Tu - spring_torque(p, theta, jnp)
+class _Packed(NamedTuple):
+    """The parameters as seen inside the substep loop, with 1/J and the limp-home slope folded in.
+
+    Inside ``step`` they travel as *one* array through the loop: on XLA's CPU backend every
+    separate loop operand costs a buffer copy per iteration, and a division in the loop body
+    splits the fused kernel, so both are done once per control period instead (≈5× faster).
+    """
+
+    J: jax.Array
+    K: jax.Array
+    K_fv: jax.Array
+    T_c: jax.Array
+    theta_lh_minus: jax.Array
+    theta_lh_plus: jax.Array
+    m_lh_minus: jax.Array
+    m_lh_plus: jax.Array
+    k_minus: jax.Array
+    k_plus: jax.Array
+    theta_min: jax.Array
+    theta_max: jax.Array
+    inv_J: jax.Array
+    k_lh: jax.Array
+
+
+_PARAM_FIELDS = _Packed._fields[:12]
+
+
+def _pack(p: ThrottleParams) -> jax.Array:
+    vals = [jnp.asarray(getattr(p, n), dtype=float) for n in _PARAM_FIELDS]
+    return jnp.stack(vals + [1.0 / vals[0], jnp.asarray(p.k_lh, dtype=float)])
+
+
+def _substep(q: _Packed, theta, omega, u, h):
+    """One substep on the packed parameters; returns (θ, ω).  See the module docstring."""
+    Tu = q.K * u
+    T_net0 = Tu - spring_torque(q, theta, jnp)
     moving = omega != 0.0
-    stuck = jnp.logical_not(moving) & (jnp.abs(T_net0) <= p.T_c)
+    stuck = jnp.logical_not(moving) & (jnp.abs(T_net0) <= q.T_c)
     s = jnp.where(moving, jnp.sign(omega), jnp.sign(T_net0))
-    T_fric = p.T_c * s
+    T_fric = q.T_c * s
 
     def accel(th, om):
-        return (Tu - spring_torque(p, th, jnp) - p.K_fv * om - T_fric) / p.J
+        return (Tu - spring_torque(q, th, jnp) - q.K_fv * om - T_fric) * q.inv_J
 
+    # Classical RK4 on (θ, ω) with the friction direction held over the substep.
     a1 = accel(theta, omega)
-    a2 = accel(theta + 0.5 * h * omega, omega + 0.5 * h * a1)
     w2 = omega + 0.5 * h * a1
-    a3 = accel(theta + 0.5 * h * w2, omega + 0.5 * h * a2)
+    a2 = accel(theta + 0.5 * h * omega, w2)
     w3 = omega + 0.5 * h * a2
-    a4 = accel(theta + h * w3, omega + h * a3)
+    a3 = accel(theta + 0.5 * h * w2, w3)
     w4 = omega + h * a3
+    a4 = accel(theta + h * w3, w4)
     theta1 = theta + h / 6.0 * (omega + 2.0 * w2 + 2.0 * w3 + w4)
     omega1 = omega + h / 6.0 * (a1 + 2.0 * a2 + 2.0 * a3 + a4)
 
     # The plate stops inside the substep when friction acts and the velocity reverses.
-    reversed_ = moving & (omega1 * s < 0.0) & (p.T_c > 0.0)
+    reversed_ = moving & (omega1 * s < 0.0) & (q.T_c > 0.0)
     denom = jnp.where(reversed_, omega - omega1, 1.0)
     frac = jnp.clip(jnp.where(reversed_, omega / denom, 1.0), 0.0, 1.0)
     theta_stop = theta + 0.5 * omega * frac * h
-    T_net_stop = Tu - spring_torque(p, theta_stop, jnp)
+    T_net_stop = Tu - spring_torque(q, theta_stop, jnp)
     rest = (1.0 - frac) * h
-    breaks = jnp.abs(T_net_stop) > p.T_c
-    omega_after = jnp.where(breaks, rest * (T_net_stop - p.T_c * jnp.sign(T_net_stop)) / p.J, 0.0)
+    breaks = jnp.abs(T_net_stop) > q.T_c
+    omega_after = jnp.where(breaks, rest * (T_net_stop - q.T_c * jnp.sign(T_net_stop)) * q.inv_J, 0.0)
     theta_after = theta_stop + 0.5 * omega_after * rest
 
     theta1 = jnp.where(reversed_, theta_after, theta1)
@@ -85,12 +116,16 @@ def substep(p: ThrottleParams, x: PlantState, u: jax.Array, h: float) -> PlantSt
     omega1 = jnp.where(stuck, 0.0, omega1)
 
     # Inelastic end stops.
-    hit_max = theta1 >= p.theta_max
-    hit_min = theta1 <= p.theta_min
-    omega1 = jnp.where(hit_max & (omega1 > 0.0), 0.0, omega1)
-    omega1 = jnp.where(hit_min & (omega1 < 0.0), 0.0, omega1)
-    theta1 = jnp.clip(theta1, p.theta_min, p.theta_max)
-    return PlantState(theta1, omega1)
+    omega1 = jnp.where((theta1 >= q.theta_max) & (omega1 > 0.0), 0.0, omega1)
+    omega1 = jnp.where((theta1 <= q.theta_min) & (omega1 < 0.0), 0.0, omega1)
+    theta1 = jnp.clip(theta1, q.theta_min, q.theta_max)
+    return theta1, omega1
+
+
+def substep(p: ThrottleParams, x: PlantState, u: jax.Array, h: float) -> PlantState:
+    """Advance the plant by one substep h [s] at duty u [%] (already saturated)."""
+    q = _Packed(*_pack(p))
+    return PlantState(*_substep(q, jnp.asarray(x[0], float), jnp.asarray(x[1], float), u, h))
 
 
 def step(
@@ -105,12 +140,15 @@ def step(
         raise ValueError(f"substeps must be a positive integer, got {substeps!r}")
     u = jnp.clip(u, -U_MAX, U_MAX)
     h = dt / substeps
-    x = PlantState(jnp.asarray(x[0], dtype=float), jnp.asarray(x[1], dtype=float))
-    if substeps <= _UNROLL_LIMIT:
-        for _ in range(substeps):
-            x = substep(p, x, u, h)
-        return x
-    return jax.lax.fori_loop(0, substeps, lambda _, xx: substep(p, xx, u, h), x)
+    c = _pack(p)
+
+    def body(_, xx):
+        q = _Packed(*(c[i] for i in range(len(_Packed._fields))))
+        return jnp.stack(_substep(q, xx[0], xx[1], u, h))
+
+    x0 = jnp.stack([jnp.asarray(x[0], dtype=float), jnp.asarray(x[1], dtype=float)])
+    x1 = jax.lax.fori_loop(0, substeps, body, x0)
+    return PlantState(x1[0], x1[1])
 
 
 def simulate(

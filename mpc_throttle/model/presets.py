@@ -34,7 +34,7 @@ import math
 
 from .params import ParameterError, ThrottleParams
 
-__all__ = ["PRESETS", "preset", "preset_names", "from_motor"]
+__all__ = ["PRESETS", "preset", "preset_names", "from_motor", "load_throttle"]
 
 _DEG = math.pi / 180.0
 
@@ -141,3 +141,17 @@ def preset(name: str) -> ThrottleParams:
         raise ParameterError(
             f"unknown throttle preset {name!r}; choose one of {preset_names()} or give a JSON file"
         ) from None
+
+
+def load_throttle(spec: str) -> ThrottleParams:
+    """A throttle given by preset name or by the path of a parameter JSON file."""
+    import os
+
+    if spec in PRESETS:
+        return PRESETS[spec]
+    if spec.endswith(".json") or os.path.sep in spec or os.path.exists(spec):
+        return ThrottleParams.from_json(spec)
+    raise ParameterError(
+        f"unknown throttle {spec!r}: give a preset name ({', '.join(preset_names())}) "
+        "or the path of a parameter .json file"
+    )

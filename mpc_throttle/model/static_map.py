@@ -49,11 +49,8 @@ def simulate_sweep(p: ThrottleParams, u: np.ndarray, dt: float = 0.002, substeps
 
 
 def plot_static_map(p: ThrottleParams, path: str, *, title: str = "throttle",
-                    amplitude: float = 40.0, period: float = 20.0) -> dict[str, float]:
-    """Plot the analytic band over a simulated slow sweep to ``path`` (PNG).
-
-    Returns the largest distance [°] of the simulated moving samples from the analytic branch.
-    """
+                    amplitude: float = 40.0, period: float = 20.0) -> None:
+    """Plot the analytic band over a simulated triangular sweep of u to ``path`` (PNG)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -63,7 +60,6 @@ def plot_static_map(p: ThrottleParams, path: str, *, title: str = "throttle",
     theta = simulate_sweep(p, u)
     grid = np.linspace(p.theta_min, p.theta_max, 800)
     up, down = static_map(p, grid)
-    err = sweep_band_error(p, u, theta)
 
     fig, ax = plt.subplots(figsize=(8, 5.5), dpi=110)
     ax.plot(u, np.degrees(theta), color="0.6", lw=0.8, label="simulated sweep (exact plant)")
@@ -82,25 +78,3 @@ def plot_static_map(p: ThrottleParams, path: str, *, title: str = "throttle",
     fig.tight_layout()
     fig.savefig(path)
     plt.close(fig)
-    return err
-
-
-def sweep_band_error(p: ThrottleParams, u: np.ndarray, theta: np.ndarray) -> dict[str, float]:
-    """Angle error [°] of moving sweep samples against the analytic branch they lie on.
-
-    A sample moving up must sit where (T_s(θ)+T_c)/K = u, i.e. at θ = T_s⁻¹(K·u − T_c); likewise
-    down.  Returns max and RMS over the samples that moved (away from the end stops).
-    """
-    from .spring import inverse_spring
-
-    dtheta = np.diff(theta, prepend=theta[0])
-    inside = (theta > p.theta_min + 1e-4) & (theta < p.theta_max - 1e-4)
-    up = (dtheta > 1e-7) & inside
-    down = (dtheta < -1e-7) & inside
-    target = np.full_like(theta, np.nan)
-    target[up] = [inverse_spring(p, p.K * ui - p.T_c) for ui in u[up]]
-    target[down] = [inverse_spring(p, p.K * ui + p.T_c) for ui in u[down]]
-    moved = up | down
-    e = np.degrees(np.abs(theta[moved] - target[moved]))
-    return {"max_deg": float(e.max()), "rms_deg": float(np.sqrt(np.mean(e**2))),
-            "moving_samples": int(moved.sum())}
