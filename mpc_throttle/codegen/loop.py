@@ -13,7 +13,8 @@ QP solve or the point location moves to C.  Typical use on the Pi::
 from __future__ import annotations
 
 import os
-from typing import Any, Callable
+from collections.abc import Callable
+from typing import Any
 
 import numpy as np
 
@@ -52,7 +53,10 @@ def with_generated_osqp(state: MPCState, library: str | os.PathLike[str] | OSQPC
     return state._replace(solver=GeneratedOSQPSolver(c))
 
 
-def explicit_c_step(law: ExplicitMPC, c: ExplicitC) -> Callable[[ExplicitState, float, float], tuple[Any, float]]:
+StepFn = Callable[[ExplicitState, float, float], tuple[Any, float]]
+
+
+def explicit_c_step(law: ExplicitMPC, c: ExplicitC) -> StepFn:
     """A ``step_fn`` for :class:`~mpc_throttle.control.base.ControllerRunner`: ExplicitMPC.step with
     the point location in C (the table in the state must be the one the C was emitted from)."""
     s = law.settings.mpc

@@ -173,7 +173,7 @@ def _lp_max(c, A, b, bounds_lo=None, bounds_hi=None):
                                     np.zeros(len(bu), dtype=np.intc))
     if flag >= 1:
         return np.asarray(x)
-    res = linprog(-np.asarray(c), A_ub=A, b_ub=b, bounds=list(zip(
+    res = linprog(-np.asarray(c), A_ub=A, b_ub=b, bounds=list(zip(  # noqa: B905 (equal lengths by construction)
         [None if v <= -1e29 else v for v in lo], [None if v >= 1e29 else v for v in hi])), method="highs")
     return res.x if res.status == 0 else None
 
@@ -203,7 +203,6 @@ def _irredundant(A, b):
 
     Rows with ‖a‖₁ ≤ b cannot cut the box [−1, 1]ⁿ and are dropped without an LP.
     """
-    n = A.shape[1]
     box = np.all(np.isclose(np.abs(A), 0.0) | np.isclose(np.abs(A), 1.0), axis=1) & (
         np.count_nonzero(np.abs(A) > 1e-12, axis=1) == 1)
     cand = [i for i in range(A.shape[0]) if box[i] or np.sum(np.abs(A[i])) > b[i] + 1e-12]
@@ -227,10 +226,6 @@ def _solve_daqp(H, q, G, bu):
                        "feasible for every parameter (soft angle limits): check the settings")
     lam = np.asarray(info["lam"])
     return x, tuple(int(i) for i in np.nonzero(np.abs(lam) > _ACTIVE_TOL)[0])
-
-
-def _inside(A, b, xi):
-    return bool(np.all(A @ xi <= b + _SLACK_TOL))
 
 
 def build_explicit(params: ThrottleParams, es: ExplicitSettings = ExplicitSettings()) -> ExplicitLaw:
@@ -382,7 +377,9 @@ class ExplicitMPC:
     settings: ExplicitSettings = field(default_factory=ExplicitSettings)
     name: str = "eMPC"
 
-    def init(self, params: ThrottleParams, y0: float, r0: float, table: ExplicitLaw | None = None) -> ExplicitState:
+    def init(self, params: ThrottleParams, y0: float, r0: float,
+             table: ExplicitLaw | None = None) -> ExplicitState:
+        """The initial state; ``table`` reuses a built law (else it is built now, seconds)."""
         table = build_explicit(params, self.settings) if table is None else table
         obs = build_observer(params, self.settings.mpc)
         return ExplicitState(params, table, obs, (float(y0), 0.0, 0.0), 0.0, 0)
@@ -402,7 +399,8 @@ class ExplicitMPC:
             table = build_explicit(params, self.settings)
         return self.swap(state, params, table)
 
-    def swap(self, state: ExplicitState, params: ThrottleParams, table: ExplicitLaw | None = None) -> ExplicitState:
+    def swap(self, state: ExplicitState, params: ThrottleParams,
+             table: ExplicitLaw | None = None) -> ExplicitState:
         """New parameters (and optionally a new table) without a bump (see ``MPC.set_params``)."""
         obs = build_observer(params, self.settings.mpc)
         return state._replace(params=params, observer=obs, table=state.table if table is None else table,

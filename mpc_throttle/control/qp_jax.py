@@ -46,7 +46,8 @@ class JaxTable(NamedTuple):
 
 
 def jax_table(law: ExplicitLaw) -> JaxTable:
-    return JaxTable(*(jnp.asarray(a, dtype=float) for a in (law.A, law.b, law.g, law.g0, law.centre, law.half)))
+    arrays = (law.A, law.b, law.g, law.g0, law.centre, law.half)
+    return JaxTable(*(jnp.asarray(a, dtype=float) for a in arrays))
 
 
 def evaluate_jax(table: JaxTable, p: jax.Array, hint: jax.Array, search_always: bool = False):
@@ -95,7 +96,8 @@ class ExplicitMPCJax:
     name: str = "eMPC-jax"
 
     @classmethod
-    def from_params(cls, params: ThrottleParams, settings: ExplicitSettings = ExplicitSettings()):
+    def from_params(cls, params: ThrottleParams, settings: ExplicitSettings | None = None):
+        settings = ExplicitSettings() if settings is None else settings
         return cls(build_explicit(params, settings), settings)
 
     def init(self, params: ThrottleParams, y0: Any, r0: Any) -> JaxMPCState:
@@ -131,7 +133,8 @@ class ExplicitMPCJax:
         threshold rebuilds the table and observer (use :class:`.empc.BackgroundRecompute` in a loop)."""
         xhat = rebase_disturbance(state.params, params, (state.xhat[0], state.xhat[1], state.xhat[2]), jnp)
         state = state._replace(params=params, xhat=jnp.stack(xhat))
-        concrete = all(isinstance(v, (float, int, np.ndarray, np.floating)) for v in jax.tree_util.tree_leaves(params))
+        leaves = jax.tree_util.tree_leaves(params)
+        concrete = all(isinstance(v, (float, int, np.ndarray, np.floating)) for v in leaves)
         if concrete and linear_drift(self.law, params) > self.settings.drift_threshold:
             new = build_explicit(params, self.settings)
             obs = self._observer(params)

@@ -1,0 +1,154 @@
+"""MPC compute figures: per-step solve time of every MPC form, regions, JAX closed loop over WLTC.
+
+Run:  python -m benchmarks.bench_mpc [--seconds 20] [--cycle wltc3b] [--skip-jax]
+
+1. A closed loop (MPC on the exact plant, preset ``new``) follows the first ``--seconds`` of the
+   cycle's throttle reference α_ref at 500 Hz; the QP parameters p of every period are recorded.
+2. Each form solves that same sequence of QPs in order (so warm starts and region hints behave as
+   in the loop), timed per call with ``perf_counter_ns``: online OSQP from Python, the generated
+   OSQP C through ctypes, the explicit law in NumPy and in C through ctypes.  Median and p99 [µs].
+3. The explicit law in JAX closes the loop with the exact JAX plant over the whole cycle under
+   ``jit`` + ``lax.scan``: the wall time after compilation and the real-time factor.
+
+The figures are for this machine; rerun on the Pi for the target's (``-mcpu=cortex-a53`` for gcc).
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import tempfile
+import time
+
+import numpy as np
+
+from mpc_throttle.codegen.explicit_c import ExplicitC, build_explicit_c
+from mpc_throttle.codegen.osqp_c import OSQPC, build_osqp, generate_osqp
+from mpc_throttle.control.empc import ExplicitSettings, build_explicit, evaluate
+from mpc_throttle.control.mpc import MPC, MPCSettings, _OSQPSolver, clip_reference, observe, qp_parameter
+from mpc_throttle.model.plant_py import step_py
+from mpc_throttle.model.presets import preset
+
+from .reference import reference_trace
+
+
+def _stats(ns: list[int]) -> str:
+    a = np.asarray(ns, dtype=float) / 1e3
+    return f"median {np.median(a):8.2f} µs   p99 {np.percentile(a, 99):8.2f} µs   max {a.max():9.1f} µs"
+
+
+def _record(params, settings: MPCSettings, ref: np.ndarray) -> np.ndarray:
+    """QP parameters of every period of an online-MPC closed loop on the exact plant."""
+    law = MPC(settings)
+    y, om = float(ref[0]), 0.0
+    st = law.init(params, y, y)
+    P = np.empty((len(ref), 5))
+    for k, r in enumerate(ref):
+        xhat = observe(st.observer, st.xhat, st.v_prev, y)
+        p, _ = qp_parameter(params, settings, xhat, st.v_prev, clip_reference(params, settings, float(r)))
+        P[k] = p
+        st, u = law.step(st, float(r), y)
+        y, om = step_py(params, y, om, u)
+    return P
+
+
+def _time_calls(fn, P: np.ndarray) -> list[int]:
+    out = []
+    clock = time.perf_counter_ns
+    for p in P:
+        t0 = clock()
+        fn(p)
+        out.append(clock() - t0)
+    return out
+
+
+def _jax_cycle(params, table, es: ExplicitSettings, ref: np.ndarray) -> tuple[float, float, float]:
+    """(wall time [s], compile + first run [s], cycle length [s]) of the JAX closed loop."""
+    from mpc_throttle._jax import jax, jnp
+    from mpc_throttle.control.qp_jax import ExplicitMPCJax
+    from mpc_throttle.model.plant import PlantState
+    from mpc_throttle.model.plant import step as plant_step
+
+    law = ExplicitMPCJax(table, es)
+
+    @jax.jit
+    def run(p, rs):
+        x0 = PlantState(rs[0], jnp.asarray(0.0))
+        s0 = law.init(p, rs[0], rs[0])
+
+        def body(carry, r):
+            x, s = carry
+            s, u = law.step(s, r, x.theta)
+            x = plant_step(p, x, u)
+            return (x, s), jnp.abs(r - x.theta)
+
+        _, err = jax.lax.scan(body, (x0, s0), rs)
+        return jnp.max(err), jnp.mean(err), jnp.percentile(err, 99.0)
+
+    rs = jnp.asarray(ref)
+    t0 = time.perf_counter()
+    jax.block_until_ready(run(params, rs))  # compile (and a first run)
+    t_compile = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    e_max, e_mean, e_99 = jax.block_until_ready(run(params, rs))
+    wall = time.perf_counter() - t0
+    print(f"  |α_ref − θ|: mean {math.degrees(float(e_mean)):.3f}°, p99 {math.degrees(float(e_99)):.3f}°, "
+          f"max {math.degrees(float(e_max)):.1f}° (at the ECU's 10 ms reference steps)")
+    return wall, t_compile, len(ref) * 0.002
+
+
+def main(argv: list[str] | None = None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--cycle", default="wltc3b")
+    ap.add_argument("--seconds", type=float, default=20.0, help="loop length for the solve timings [s]")
+    ap.add_argument("--skip-jax", action="store_true", help="skip the whole-cycle JAX closed loop")
+    args = ap.parse_args(argv)
+
+    params = preset("new")
+    settings = MPCSettings()
+    es = ExplicitSettings(mpc=settings)
+    trace = reference_trace(args.cycle, rate_hz=500.0)
+    ref = np.asarray(trace.alpha_ref)
+    n = int(args.seconds / 0.002)
+    # start where the cycle moves the throttle (skip the idle start)
+    moving = np.nonzero(np.abs(np.diff(ref)) > 1e-6)[0]
+    k0 = max(int(moving[0]) - 500, 0) if len(moving) else 0
+    seg = ref[k0:k0 + n]
+
+    t0 = time.perf_counter()
+    table = build_explicit(params, es)
+    t_build = time.perf_counter() - t0
+    print(f"MPC: horizon N = {settings.horizon} periods ({1e3 * settings.horizon * settings.dt:.0f} ms), "
+          f"{len(settings.blocks)} moves {settings.blocks}, dt = {1e3 * settings.dt:.0f} ms")
+    print(f"explicit law: {table.n_regions} regions over the parameter box, built in {t_build:.1f} s")
+
+    P = _record(params, settings, seg)
+    print(f"\nper-step solve time over {len(P)} periods of {args.cycle} from t = {k0 * 0.002:.1f} s "
+          "(same QP sequence for every form)")
+    py = _OSQPSolver(MPC(settings).init(params, 0.0, 0.0).form, settings)
+    print(f"  online OSQP, Python      {_stats(_time_calls(py.solve, P))}")
+    with tempfile.TemporaryDirectory() as tmp:
+        generate_osqp(py._form, f"{tmp}/osqp", settings=settings)
+        c_osqp = OSQPC(build_osqp(f"{tmp}/osqp"))
+        c_emp = ExplicitC(build_explicit_c(table, f"{tmp}/empc"))
+        print(f"  generated OSQP C, ctypes {_stats(_time_calls(c_osqp.solve, P))}")
+        hint = [0]
+
+        def np_eval(p):
+            hint[0] = evaluate(table, p, hint[0])[1]
+
+        print(f"  explicit law, NumPy      {_stats(_time_calls(np_eval, P))}")
+        c_emp.evaluate(P[0], 0)
+        print(f"  explicit law C, ctypes   {_stats(_time_calls(c_emp.evaluate, P))}")
+        worst = max(abs(c_osqp.solve(p)[0][0] - evaluate(table, p)[0]) for p in P[:: max(len(P) // 500, 1)])
+        print(f"  generated OSQP vs explicit C: max |Δw₀| = {worst:.2e} % on 500 of the states")
+
+    if not args.skip_jax:
+        print(f"\nJAX closed loop (explicit law + exact plant, jit + lax.scan) over all of {args.cycle}:")
+        wall, t_c, t_real = _jax_cycle(params, table, es, ref)
+        print(f"  {t_real:.0f} s of cycle in {wall:.2f} s wall ({t_real / wall:.0f}× real time; "
+              f"compile {t_c:.1f} s)")
+
+
+if __name__ == "__main__":
+    main()
