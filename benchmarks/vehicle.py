@@ -241,14 +241,18 @@ def shift_logic(v: VehicleParams, sp: ShiftParams, st: ShiftState, speed, omega_
     may_shift = st.t_in_gear >= sp.t_dwell
     up = (may_shift & (g >= 1) & (g < v.n_gears) & (N_g > n_up(pedal))
           & (N_hi > 1.1 * n_down(ped_up)))
-    down = may_shift & (g > 1) & (N_g < n_down(pedal)) & (N_lo < n_up(ped_dn) / 1.1) & (N_lo < sp.N_over)
+    # braking towards a slower target: no downshifts, the driver declutches when the revs drop
+    braking = (a_ref < -0.2) & (pedal <= 0.0)
+    down = (may_shift & (g > 1) & (N_g < n_down(pedal)) & (N_lo < n_up(ped_dn) / 1.1) & (N_lo < sp.N_over)
+            & ~braking)
     stopped = (v_ref < sp.v_stop) & (speed < sp.v_stop) & (a_ref <= 0.0)
     lagging = v_ref > speed + 0.3
     # coming to a stop (or lugging with nothing asked): the driver declutches in any gear
     declutch = (g >= 1) & (N_g < sp.N_declutch) & (a_ref <= 0.0) & ~lagging & (st.t_in_gear >= 0.5)
     # from neutral: the highest gear that keeps the engine well above the downshift speed
     fit = jnp.sum(ratios * speed / v.r_wheel > 1.3 * sp.N_down_lo).astype(jnp.int32)
-    from_neutral = (g == 0) & (v_ref >= sp.v_stop) & ((a_ref > 0.0) | (fit >= 1) | lagging)
+    # (not while the target brakes hard: then the driver stays declutched down to the stop)
+    from_neutral = (g == 0) & (v_ref >= sp.v_stop) & ((a_ref > 0.0) | lagging | ((fit >= 1) & (a_ref > -0.2)))
     g_map = jnp.where(up, g + 1, jnp.where(down, g - 1, g))
     g_map = jnp.where(stopped | declutch, 0, g_map)
     g_map = jnp.where(from_neutral, jnp.maximum(fit, 1), g_map)
