@@ -26,6 +26,7 @@ import ctypes
 import gc
 import math
 import os
+import sys
 import threading
 import time
 from collections.abc import Callable
@@ -190,6 +191,7 @@ class ControlLoop:
         self.mode = settings.mode
         self.armed = settings.armed
         self.runner: Any = None
+        self._new_runner: Any = None
         self.stats = LoopStats()
         self.timing = StatsRing(1 << 16)
         self.theta = math.nan
@@ -233,14 +235,13 @@ class ControlLoop:
             c = link.commands.popleft()
             if c == Command.CLEAR_FAULTS:
                 self.safety.clear()  # the next FAULT frame (bits 0) tells the host
-                self.armed = True
-                self.runner = None  # re-initialised at the current angle: a bumpless restart
+                self._arm(y, r)
             elif c == Command.STOP:
                 self.armed = False
             elif c == Command.MODE_REMOTE_IO:
                 self.mode, self.armed, link.pwm_pct = "remote", False, None
             elif c == Command.MODE_ONBOARD and self.law is not None:
-                self.mode, self.armed, self.runner, link.reference_pct = "onboard", False, None, None
+                self.mode, self.armed, link.reference_pct = "onboard", False, None
         while link.param_updates:
             idx, value = link.param_updates.popleft()
             if 0 <= idx < len(_PARAM_NAMES):
@@ -251,6 +252,23 @@ class ControlLoop:
                 self.params = new
                 if self.runner is not None:
                     self.runner.set_params(new)
+
+    def _arm(self, y: float, r: float | None) -> None:
+        """Arm: in remote-I/O mode at once; on-board after a fresh controller state at the current
+        angle (a bumpless restart) has been built off the loop thread (an MPC's solver setup takes
+        tens of ms — longer than a period)."""
+        if self.mode == "remote":
+            self.armed = True
+            return
+        self.armed = False
+        y0 = y if math.isfinite(y) else float(self.params.theta_lh)
+        r0 = y0 if r is None else r
+        params = self.params
+
+        def build() -> None:
+            self._new_runner = make_runner(self.law, params, y0, r0)
+
+        threading.Thread(target=build, name="throttle-arm", daemon=True).start()
 
     # ------------------------------------------------------------------ the loop
     def run(self, duration_s: float | None = None) -> LoopStats:
@@ -268,6 +286,15 @@ class ControlLoop:
             gc.disable()
         io.start()
         io.coast()
+        if self.law is not None and self.runner is None:  # built before the first deadline
+            v1, v2 = io.read()
+            a1, a2 = _angles(cal, v1, v2)
+            y0 = 0.5 * (a1 + a2) if math.isfinite(a1 + a2) else float(self.params.theta_lh)
+            r0 = self.reference(0.0) if self.reference is not None else y0
+            self.runner = make_runner(self.law, self.params, y0, r0)
+        # Other threads (log writer, arming) must hand the GIL back quickly: 200 µs, not 5 ms.
+        switch_was = sys.getswitchinterval()
+        sys.setswitchinterval(200e-6)
         t0 = pc() + 5 * P
         k = 0
         overran = 0.0
@@ -306,12 +333,10 @@ class ControlLoop:
                         r = self.reference(t)
                     else:
                         r = y if math.isfinite(y) else self.params.theta_lh
+                    if self._new_runner is not None:
+                        self.runner, self._new_runner, self.armed = self._new_runner, None, True
                     if ok and self.armed:
-                        if self.runner is None:
-                            self.runner = make_runner(self.law, self.params, y, r)
                         u = self.runner.update(r, y)
-                    else:
-                        self.runner = None
                 elif link.pwm_pct is not None:
                     u = float(link.pwm_pct)
                 age = link.link_age(start) if (link is not None and self.armed) else None
@@ -353,6 +378,7 @@ class ControlLoop:
                     stats.skipped += skip
                     timing.misses += skip
         finally:
+            sys.setswitchinterval(switch_was)
             io.coast()
             io.close()
             if s.freeze_gc:

@@ -1,0 +1,189 @@
+"""Runs on the target (standard library only at import): install a pushed bundle, report status.
+
+    python3 remote.py install DIR [--no-systemd] [--start]
+    python3 remote.py status DIR
+    python3 remote.py compile DIR        (run by install with the venv's python)
+
+``install`` creates ``DIR/venv`` (``--system-site-packages``: NumPy/SciPy/OSQP come from the
+target's Python, on Raspberry Pi OS from apt or piwheels), puts ``DIR/app`` on its path with a
+``.pth`` file, compiles the bundle's C (generated OSQP or explicit MPC) with gcc into
+``DIR/lib``, and, when the machine runs systemd, installs ``throttle-loop.service`` with the
+real-time settings and starts it; without systemd it says how to start the loop (``--start``
+starts it detached, with a pid file).  Each prints one JSON object on stdout.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+
+UNIT_NAME = "throttle-loop.service"
+
+UNIT = """[Unit]
+Description=mpc-throttle 500 Hz throttle loop ({controller})
+After=network.target
+
+[Service]
+Type=simple
+WorkingDirectory={dir}
+ExecStart={python} -m deploy_pi.cli run --config {dir}/loop.json
+Restart=on-failure
+RestartSec=2
+# real time: SCHED_FIFO 50 on the isolated core (isolcpus=3 nohz_full=3 in cmdline.txt), locked memory
+CPUSchedulingPolicy=fifo
+CPUSchedulingPriority=50
+CPUAffinity=3
+LimitRTPRIO=99
+LimitMEMLOCK=infinity
+Nice=-10
+
+[Install]
+WantedBy=multi-user.target
+"""
+
+
+def _out(obj: dict) -> int:
+    print(json.dumps(obj, indent=1))
+    return 0 if obj.get("ok", True) else 1
+
+
+def _has_systemd() -> bool:
+    return os.path.isdir("/run/systemd/system") and shutil.which("systemctl") is not None
+
+
+def _venv_python(d: str) -> str:
+    return os.path.join(d, "venv", "bin", "python")
+
+
+def install(d: str, use_systemd: bool, start: bool) -> int:
+    d = os.path.abspath(d)
+    steps: list[str] = []
+    venv = os.path.join(d, "venv")
+    if not os.path.exists(_venv_python(d)):
+        r = subprocess.run([sys.executable, "-m", "venv", "--system-site-packages", venv],
+                           capture_output=True, text=True)
+        if r.returncode != 0:
+            return _out({"ok": False, "step": "venv", "error": r.stderr.strip() or r.stdout.strip(),
+                         "fix": "install the venv module (apt install python3-venv)"})
+        steps.append("venv created")
+    vpy = _venv_python(d)
+    purelib = subprocess.run([vpy, "-c", "import sysconfig; print(sysconfig.get_paths()['purelib'])"],
+                             capture_output=True, text=True, check=True).stdout.strip()
+    # An executable .pth line puts the bundle first on sys.path, ahead of any other install.
+    with open(os.path.join(purelib, "mpc_throttle_app.pth"), "w", encoding="utf-8") as fh:
+        fh.write(f"import sys; sys.path.insert(0, {os.path.join(d, 'app')!r})\n")
+    steps.append("app on the venv path")
+    r = subprocess.run([vpy, os.path.join(d, "app", "deploy_pi", "remote.py"), "compile", d],
+                       capture_output=True, text=True)
+    if r.returncode != 0:
+        return _out({"ok": False, "step": "compile", "error": (r.stderr or r.stdout).strip()[-2000:],
+                     "fix": "install gcc on the target (apt install build-essential)"})
+    steps.append(r.stdout.strip() or "no C to compile")
+    chk = subprocess.run([vpy, "-c", "import deploy_pi.loop, mpc_throttle.model.plant_py; print('import ok')"],
+                         capture_output=True, text=True)
+    if chk.returncode != 0:
+        return _out({"ok": False, "step": "import", "error": chk.stderr.strip()[-2000:],
+                     "fix": "the target's Python lacks a dependency (numpy, scipy, osqp): pip install it in "
+                            f"{venv} or apt install python3-numpy python3-scipy"})
+    steps.append("imports ok")
+    with open(os.path.join(d, "manifest.json"), encoding="utf-8") as fh:
+        manifest = json.load(fh)
+    systemd = use_systemd and _has_systemd()
+    if systemd:
+        unit = UNIT.format(dir=d, python=vpy, controller=manifest.get("controller", "?"))
+        unit_dir = "/etc/systemd/system" if os.geteuid() == 0 else os.path.expanduser("~/.config/systemd/user")
+        os.makedirs(unit_dir, exist_ok=True)
+        with open(os.path.join(unit_dir, UNIT_NAME), "w", encoding="utf-8") as fh:
+            fh.write(unit)
+        user = [] if os.geteuid() == 0 else ["--user"]
+        for cmd in (["daemon-reload"], ["enable", "--now", UNIT_NAME], ["restart", UNIT_NAME]):
+            r = subprocess.run(["systemctl", *user, *cmd], capture_output=True, text=True)
+            if r.returncode != 0:
+                return _out({"ok": False, "step": "systemctl " + " ".join(cmd), "error": r.stderr.strip()})
+        steps.append(f"systemd unit {UNIT_NAME} installed and started")
+    else:
+        steps.append("no systemd here: start the loop with " + f"{vpy} -m deploy_pi.cli run --config {d}/loop.json")
+        if start:
+            logf = open(os.path.join(d, "loop.out"), "ab")
+            p = subprocess.Popen([vpy, "-m", "deploy_pi.cli", "run", "--config", os.path.join(d, "loop.json")],
+                                 cwd=d, stdout=logf, stderr=subprocess.STDOUT, start_new_session=True)
+            with open(os.path.join(d, "loop.pid"), "w", encoding="utf-8") as fh:
+                fh.write(f"{p.pid}\n")
+            steps.append(f"started, pid {p.pid}")
+    return _out({"ok": True, "dir": d, "systemd": systemd, "steps": steps})
+
+
+def compile_c(d: str) -> int:
+    """Build the bundle's C with mpc_throttle.codegen (needs the venv's python and gcc)."""
+    csrc = os.path.join(d, "csrc")
+    lib = os.path.join(d, "lib")
+    os.makedirs(lib, exist_ok=True)
+    built = []
+    if os.path.isdir(os.path.join(csrc, "osqp")):
+        from mpc_throttle.codegen.osqp_c import build_osqp
+
+        built.append(build_osqp(os.path.join(csrc, "osqp"), output=os.path.join(lib, "libthr_mpc.so")))
+    if os.path.isdir(os.path.join(csrc, "empc")):
+        from mpc_throttle.codegen.build import compile_shared
+
+        src = [os.path.join(csrc, "empc", n) for n in sorted(os.listdir(os.path.join(csrc, "empc"))) if n.endswith(".c")]
+        built.append(compile_shared(src, os.path.join(lib, "libthr_empc.so")))
+    print("compiled " + ", ".join(os.path.basename(b) for b in built) if built else "no C to compile")
+    return 0
+
+
+def status(d: str) -> int:
+    d = os.path.abspath(d)
+    out: dict = {"ok": True, "dir": d, "installed": os.path.exists(_venv_python(d))}
+    try:
+        with open(os.path.join(d, "manifest.json"), encoding="utf-8") as fh:
+            m = json.load(fh)
+        out["bundle"] = {k: m.get(k) for k in ("controller", "created_utc", "version", "mode")}
+    except OSError:
+        out["ok"] = False
+        out["error"] = f"no bundle in {d}: run deploy-pi push first"
+        return _out(out)
+    if _has_systemd():
+        user = [] if os.geteuid() == 0 else ["--user"]
+        r = subprocess.run(["systemctl", *user, "is-active", UNIT_NAME], capture_output=True, text=True)
+        out["service"] = r.stdout.strip() or r.stderr.strip()
+    pidf = os.path.join(d, "loop.pid")
+    if os.path.exists(pidf):
+        with open(pidf, encoding="utf-8") as fh:
+            pid = int(fh.read().strip() or 0)
+        try:
+            os.kill(pid, 0)
+            out["process"] = f"running (pid {pid})"
+        except OSError:
+            out["process"] = f"not running (pid {pid} gone)"
+    hp = os.path.join(d, "health.json")
+    if os.path.exists(hp):
+        with open(hp, encoding="utf-8") as fh:
+            out["health"] = json.load(fh)
+        out["health_age_s"] = round(time.time() - os.path.getmtime(hp), 1)
+    else:
+        out["health"] = None
+    return _out(out)
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    if len(argv) < 2 or argv[0] not in ("install", "status", "compile"):
+        print("usage: remote.py install|status|compile DIR [--no-systemd] [--start]", file=sys.stderr)
+        return 2
+    cmd, d, flags = argv[0], argv[1], set(argv[2:])
+    if cmd == "install":
+        return install(d, use_systemd="--no-systemd" not in flags, start="--start" in flags)
+    if cmd == "compile":
+        return compile_c(d)
+    return status(d)
+
+
+if __name__ == "__main__":
+    signal.signal(signal.SIGPIPE, signal.SIG_DFL)
+    sys.exit(main())
