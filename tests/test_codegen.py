@@ -6,11 +6,22 @@ import numpy as np
 import pytest
 
 from mpc_throttle.codegen.build import CodegenError, gcc_available
+from mpc_throttle.codegen.casadi_c import CasadiPrep, build_prep
 from mpc_throttle.codegen.explicit_c import ExplicitC, build_explicit_c
-from mpc_throttle.codegen.loop import explicit_c_step, with_generated_osqp
+from mpc_throttle.codegen.loop import explicit_c_step, full_c_step, with_generated_osqp
 from mpc_throttle.codegen.osqp_c import OSQPC, build_osqp, generate_osqp
 from mpc_throttle.control.empc import ExplicitMPC, cached_explicit, evaluate
-from mpc_throttle.control.mpc import MPC, NP, MPCSettings, _OSQPSolver, build_qp
+from mpc_throttle.control.mpc import (
+    MPC,
+    NP,
+    MPCSettings,
+    _OSQPSolver,
+    build_observer,
+    build_qp,
+    clip_reference,
+    observe,
+    qp_parameter,
+)
 from mpc_throttle.model.plant_py import step_py
 from mpc_throttle.model.presets import preset
 
@@ -109,6 +120,45 @@ def test_explicit_c_step_runs_the_same_loop_as_python(tmp_path):
     for _ in range(150):
         s1, u1 = law.step(s1, math.radians(12.0), y)
         s2, u2 = step_c(s2, math.radians(12.0), y)
+        assert abs(u1 - u2) < 1e-6
+        y, om = step_py(p, y, om, u1)
+
+
+def test_casadi_prep_c_equals_the_python_observer_and_compensation(tmp_path):
+    s = MPCSettings()
+    p = preset("aged_350k")
+    obs = build_observer(p, s)
+    prep = CasadiPrep(build_prep(tmp_path, s))
+    prep.set_model(p, obs)
+    rng = np.random.default_rng(24)
+    for _ in range(500):  # angles across all three spring branches and the friction ramp
+        xh = (rng.uniform(-0.05, 1.55), rng.uniform(-30, 30), rng.uniform(-20, 20))
+        v, r, y = rng.uniform(-100, 100), rng.uniform(-0.1, 1.6), rng.uniform(0.0, 1.48)
+        x_py = observe(obs, xh, v, y)
+        p_py, uc_py = qp_parameter(p, s, x_py, v, clip_reference(p, s, r))
+        x_c, p_c, uc_c = prep(xh, v, r, y)
+        np.testing.assert_allclose(x_c, x_py, rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(p_c, p_py, rtol=1e-12, atol=1e-12)
+        assert uc_c == pytest.approx(uc_py, rel=1e-12, abs=1e-12)
+
+
+def test_whole_period_in_c_runs_the_same_loop_as_python(tmp_path):
+    p = preset("new")
+    table = cached_explicit(p)
+    law = ExplicitMPC()
+    step_c = full_c_step(law, CasadiPrep(build_prep(tmp_path / "prep")),
+                         ExplicitC(build_explicit_c(table, tmp_path / "empc")))
+    y0 = math.radians(10.0)
+    s1 = law.init(p, y0, y0, table=table)
+    s2 = law.init(p, y0, y0, table=table)
+    y, om = y0, 0.0
+    for k in range(200):
+        r = math.radians(10.0 if k < 5 else (80.0 if k < 100 else 30.0))
+        if k == 120:  # new parameters mid-run reach the C prep too
+            s1 = law.swap(s1, preset("aged_350k"))
+            s2 = law.swap(s2, preset("aged_350k"))
+        s1, u1 = law.step(s1, r, y)
+        s2, u2 = step_c(s2, r, y)
         assert abs(u1 - u2) < 1e-6
         y, om = step_py(p, y, om, u1)
 

@@ -22,10 +22,11 @@ from ..control.base import U_MAX
 from ..control.compensation import PY
 from ..control.empc import ExplicitMPC, ExplicitState
 from ..control.mpc import P_C, MPCState, QPForm, clip_reference, observe, qp_parameter
+from .casadi_c import CasadiPrep
 from .explicit_c import ExplicitC
 from .osqp_c import OSQPC
 
-__all__ = ["GeneratedOSQPSolver", "with_generated_osqp", "explicit_c_step"]
+__all__ = ["GeneratedOSQPSolver", "with_generated_osqp", "explicit_c_step", "full_c_step"]
 
 
 class GeneratedOSQPSolver:
@@ -65,6 +66,25 @@ def explicit_c_step(law: ExplicitMPC, c: ExplicitC) -> StepFn:
         xhat = observe(state.observer, state.xhat, state.v_prev, float(y))
         r_c = clip_reference(state.params, s, float(r))
         p, u_c = qp_parameter(state.params, s, xhat, state.v_prev, r_c, PY)
+        w0, k = c.evaluate(p, state.region)
+        u = min(max(w0 + p[P_C], -U_MAX), U_MAX)
+        return state._replace(xhat=xhat, v_prev=u - u_c, region=k), u
+
+    return step
+
+
+def full_c_step(law: ExplicitMPC, prep: CasadiPrep, c: ExplicitC) -> StepFn:
+    """A ``step_fn`` with the whole period in generated C: the CasADi prep (observer,
+    compensation, p), then the explicit law's point location; Python only moves numbers between
+    the two.  New parameters in the state (``law.swap``/``BackgroundRecompute``) are pushed into
+    the prep's inputs on the next call."""
+    last: list[Any] = [None]
+
+    def step(state: ExplicitState, r: float, y: float) -> tuple[ExplicitState, float]:
+        if state.params is not last[0]:
+            prep.set_model(state.params, state.observer)
+            last[0] = state.params
+        xhat, p, u_c = prep(state.xhat, state.v_prev, float(r), float(y))
         w0, k = c.evaluate(p, state.region)
         u = min(max(w0 + p[P_C], -U_MAX), U_MAX)
         return state._replace(xhat=xhat, v_prev=u - u_c, region=k), u
