@@ -1,0 +1,37 @@
+"""The deploy-pi command line: run --sim, build, and its error messages."""
+
+import json
+import tarfile
+
+import pytest
+
+from deploy_pi.cli import main, reference_profile
+from identification.logs import read_log
+
+
+def test_run_sim_holds_a_reference_and_writes_log_and_health(tmp_path, capsys):
+    log, health = tmp_path / "run.csv", tmp_path / "health.json"
+    rc = main(["run", "--sim", "--duration", "1.5", "--reference", "hold:35", "--log", str(log),
+               "--health", str(health), "--overrun-ms", "50"])
+    out = capsys.readouterr().out
+    assert rc == 0, out
+    assert "cycles" in out and "final angle" in out
+    lg = read_log(log)
+    assert len(lg) >= 700 and abs(lg.theta_deg[-1] - 35.0) < 1.0
+    h = json.loads(health.read_text())
+    assert h["faults"] == 0 and h["controller"] == "pid" and abs(h["theta_deg"] - 35.0) < 1.0
+
+
+def test_build_writes_a_bundle(tmp_path, capsys):
+    assert main(["build", "--controller", "pid", "--preset", "hot", "--out", str(tmp_path / "b")]) == 0
+    with tarfile.open(tmp_path / "b.tar.gz") as t:
+        names = t.getnames()
+    assert {"loop.json", "params.json", "manifest.json", "app/deploy_pi/loop.py"} <= set(names)
+    assert "app/mpc_throttle/control/pid.py" in names and not any("__pycache__" in n for n in names)
+
+
+def test_errors_say_what_to_do():
+    with pytest.raises(SystemExit, match="steps, sine or hold:DEG"):
+        reference_profile("zigzag")
+    with pytest.raises(SystemExit):
+        main(["run", "--sim", "--controller", "lqr"])
