@@ -74,7 +74,7 @@ class KalmanSettings:
     q_theta: float = 1e-5
     q_param_rel: float = 2e-5
     sigma_theta: float | None = None
-    alpha: float = 0.1
+    alpha: float = 0.01
     beta: float = 2.0
     kappa: float = 0.0
 
@@ -95,6 +95,7 @@ class _Model:
         self.p_full = prior_vector(prior)
         self.idx = np.array([NAMES.index(e) for e in s.estimate])
         self.lh = (float(prior.theta_lh_minus), float(prior.theta_lh_plus))
+        self.stops = (float(prior.theta_min), float(prior.theta_max))
         self.s = s
         self.dt = dt
 
@@ -103,7 +104,7 @@ class _Model:
         P = np.tile(self.p_full, (Z.shape[0], 1))
         P[:, self.idx] = Z[:, 2:]
         if self.s.friction == "stick":
-            X = step_batch_stick(Z[:, :2], P, u, self.dt, self.s.substeps, self.lh, self.s.eps_theta)
+            X = step_batch_stick(Z[:, :2], P, u, self.dt, self.s.substeps, self.lh, self.s.eps_theta, self.stops)
         else:
             X = step_batch(Z[:, :2], P, u, self.dt, self.s.substeps, self.lh, self.s.eps_omega, self.s.eps_theta)
         return np.column_stack([X, Z[:, 2:]])

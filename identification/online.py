@@ -84,7 +84,7 @@ class OnlineSettings:
 
     def __post_init__(self) -> None:
         checks = {
-            "dt": self.dt > 0, "M": int(self.M) >= 2, "forgetting": 0.0 < self.forgetting <= 1.0,
+            "dt": self.dt > 0, "M": int(self.M) >= 3, "forgetting": 0.0 < self.forgetting <= 1.0,
             "sigma_eq": self.sigma_eq > 0, "prior_rel_std": self.prior_rel_std > 0,
             "omega_min": self.omega_min > 0, "band_margin": self.band_margin >= 0,
             "publish_every_s": self.publish_every_s > 0, "blend": 0.0 < self.blend <= 1.0,

@@ -61,8 +61,9 @@ class Kernel:
 
     @classmethod
     def make(cls, M: int, dt: float) -> Kernel:
-        if int(M) < 2:
-            raise RegressionError(f"the kernel half-width M must be ≥ 2 samples, got {M!r}")
+        if int(M) < 3:
+            # 2M+1 weights must satisfy the six moment conditions below.
+            raise RegressionError(f"the kernel half-width M must be ≥ 3 samples, got {M!r}")
         if not dt > 0:
             raise RegressionError(f"the sample period must be > 0 s, got {dt!r}")
         M = int(M)

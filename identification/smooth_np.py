@@ -70,8 +70,13 @@ def step_batch(X: np.ndarray, P: np.ndarray, u: float, dt: float, substeps: int,
 
 
 def step_batch_stick(X: np.ndarray, P: np.ndarray, u: float, dt: float, substeps: int,
-                     th_lh: tuple[float, float], eps_theta: float) -> np.ndarray:
-    """One control period with time-stepping Coulomb friction (see the module docstring)."""
+                     th_lh: tuple[float, float], eps_theta: float,
+                     stops: tuple[float, float] | None = None) -> np.ndarray:
+    """One control period with time-stepping Coulomb friction (see the module docstring).
+
+    With ``stops`` = (θ_min, θ_max) the end stops are inelastic as in the plant (angle clamped,
+    outward velocity zeroed).
+    """
     h = dt / substeps
     u = min(max(float(u), -100.0), 100.0)
     th, om = X[:, 0], X[:, 1]
@@ -87,4 +92,7 @@ def step_batch_stick(X: np.ndarray, P: np.ndarray, u: float, dt: float, substeps
         om_new = np.sign(om_star) * np.maximum(np.abs(om_star) - fimp, 0.0)
         th = th + 0.5 * h * (om + om_new)
         om = om_new
+        if stops is not None:
+            om = np.where(((th >= stops[1]) & (om > 0)) | ((th <= stops[0]) & (om < 0)), 0.0, om)
+            th = np.clip(th, stops[0], stops[1])
     return np.column_stack([th, om])

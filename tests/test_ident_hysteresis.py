@@ -1,0 +1,89 @@
+"""The spec's hysteresis method (ch. 4, Figure 11, eq. 8–10) on simulated sweeps.
+
+Exact plant with sensor noise (ADS1115 quantisation and noise), ±40 % / 20 s / 2 periods at 500 Hz,
+for the ``new`` and ``aged_350k`` presets and a random parameter draw.  Tolerances of issue 6:
+θ_lh± within 0.3°, T_c/K, m_lh±/K and k±/K within 5 %.
+"""
+
+import math
+
+import numpy as np
+import pytest
+
+from identification.experiment import random_params, simulate_open_loop, triangle_sweep
+from identification.hysteresis import HysteresisFit, HysteresisSettings, fit_hysteresis, plot_hysteresis
+from identification.logs import Log
+from identification.regressors import RegressionError
+from identification.result import relative_errors
+from mpc_throttle.model import preset
+
+CASES = {"new": preset("new"), "aged_350k": preset("aged_350k"), "random": random_params(7)}
+RELATIVE = ("T_c_K", "m_lh_minus_K", "m_lh_plus_K", "k_minus_K", "k_plus_K")
+
+
+@pytest.fixture(scope="module")
+def sweeps():
+    u = triangle_sweep(40.0, 20.0, 2.0, 0.002)
+    return {name: simulate_open_loop(p, u, seed=11 + i) for i, (name, p) in enumerate(CASES.items())}
+
+
+def _check(res, truth):
+    err = relative_errors(res, truth)
+    for name in RELATIVE:
+        assert abs(err[name]) < 0.05, (name, err[name])
+    for name in ("theta_lh_minus", "theta_lh_plus"):
+        assert abs(math.degrees(err[name])) < 0.3, (name, math.degrees(err[name]))
+    return err
+
+
+@pytest.mark.parametrize("name", list(CASES))
+def test_hysteresis_recovers_the_static_figures(sweeps, name):
+    truth = CASES[name]
+    res = fit_hysteresis(sweeps[name])  # prior: the new preset, whatever the truth
+    err = _check(res, truth)
+    # eq. 10: the limp-home angle is the middle of the region
+    assert res.diagnostics["theta_lh_deg"] == pytest.approx(math.degrees(truth.theta_lh), abs=0.3)
+    # the uncertainty is honest: each error within 5 standard deviations (or tiny)
+    for k, e in err.items():
+        scale = 1.0 if k.startswith("theta") else abs(float(getattr(truth.normalised(), k)))
+        assert abs(e) * scale <= 5 * res.std[k] + 0.003 * scale, k
+    fit = res.diagnostics["fit"]
+    assert isinstance(fit, HysteresisFit)
+    # spec eq. 8 and 9 from the extrapolated points
+    assert res.figure("m_lh_plus_K") == pytest.approx(0.5 * (fit.A3 + fit.B3))
+    assert res.figure("m_lh_minus_K") == pytest.approx(-0.5 * (fit.A2 + fit.B2))
+
+
+def test_velocity_terms_matter_for_this_sweep(sweeps):
+    """Without the dynamic terms the fast upper region biases k+/K well beyond 5 % (DESIGN note)."""
+    truth = CASES["new"]
+    res = fit_hysteresis(sweeps["new"], settings=HysteresisSettings(dynamic=False, omega_static=1e9))
+    err = relative_errors(res, truth)
+    assert abs(err["k_plus_K"]) > 0.05 or abs(err["m_lh_plus_K"]) > 0.05
+
+
+def test_robust_to_outliers_and_a_plate_that_does_not_move():
+    truth = CASES["aged_350k"]
+    u = triangle_sweep(40.0, 20.0, 2.0, 0.002)
+    # a 2 s hold in the middle of a ramp: the plate settles and sticks (samples without information)
+    u = np.concatenate([u[:3000], np.full(1000, u[3000]), u[3000:]])
+    log = simulate_open_loop(truth, u, seed=4)
+    rng = np.random.default_rng(2)
+    th = log.theta_rad.copy()
+    bad = rng.choice(len(th), size=60, replace=False)
+    th[bad] += np.radians(rng.choice([-3.0, 3.0], size=60))  # spikes (a loose connector)
+    _check(fit_hysteresis(Log(log.time_s, log.u_pct, th)), truth)
+
+
+def test_a_sweep_that_never_leaves_limp_home_fails_clearly():
+    u = triangle_sweep(8.0, 20.0, 1.0, 0.002)
+    log = simulate_open_loop(preset("new"), u, seed=1)
+    with pytest.raises(RegressionError, match="sweep"):
+        fit_hysteresis(log)
+
+
+def test_plot_is_written(sweeps, tmp_path):
+    res = fit_hysteresis(sweeps["new"])
+    out = tmp_path / "fit.png"
+    plot_hysteresis(sweeps["new"], res, str(out))
+    assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
