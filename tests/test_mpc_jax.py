@@ -89,3 +89,17 @@ def test_set_params_inside_jit_takes_the_new_compensation(table):
     u1, u2 = two(new, aged)
     assert np.isfinite(float(u1)) and np.isfinite(float(u2))
     assert abs(float(u2) - float(u1)) < 1.0  # bumpless: the disturbance estimate was rebased
+
+
+def test_set_params_outside_jit_rebuilds_once_when_the_linear_part_drifts():
+    from mpc_throttle.control.mpc import MPCSettings as S
+
+    small = ExplicitSettings(mpc=S(blocks=(2, 4, 8)), n_check=2000)
+    new, aged = preset("new"), preset("aged_350k")
+    jx = ExplicitMPCJax.from_params(new, small)
+    s0 = jx.init(new, 0.5, 0.5)
+    s1 = jx.set_params(s0, aged)
+    assert s1.table.A.shape != s0.table.A.shape or not np.allclose(s1.table.g0[:5], s0.table.g0[:5])
+    np.testing.assert_allclose(np.asarray(s1.table.ratios)[0], aged.K / aged.J)
+    s2 = jx.set_params(s1, aged)  # same parameters again: no second rebuild
+    assert s2.table is s1.table

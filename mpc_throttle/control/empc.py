@@ -52,7 +52,7 @@ from .mpc import (
 )
 
 __all__ = ["ExplicitLaw", "ExplicitSettings", "ExplicitMPC", "ExplicitState", "BackgroundRecompute",
-           "build_explicit", "cached_explicit", "parameter_box", "locate", "evaluate", "linear_drift"]
+           "build_explicit", "cached_explicit", "parameter_box", "linear_signature", "locate", "evaluate", "linear_drift"]
 
 _ACTIVE_TOL = 1e-10
 _SLACK_TOL = 1e-9  # region membership tolerance in ξ
@@ -315,7 +315,7 @@ def build_explicit(params: ThrottleParams, es: ExplicitSettings = ExplicitSettin
     for k, (A, b, _, _, _) in enumerate(regions):
         A_all[k, :A.shape[0]] = A
         b_all[k, :A.shape[0]] = b
-    ratios = _ratios(params)
+    ratios = linear_signature(params)
     return ExplicitLaw(A_all, b_all, np.array([r[2] for r in regions]), np.array([r[3] for r in regions]),
                        centre, half, ratios, tuple(r[4] for r in regions))
 
@@ -326,14 +326,15 @@ def cached_explicit(params: ThrottleParams, es: ExplicitSettings = ExplicitSetti
     return build_explicit(params, es)
 
 
-def _ratios(params: ThrottleParams) -> np.ndarray:
+def linear_signature(params: ThrottleParams) -> np.ndarray:
+    """(K/J, K_fv/J, θ_max − θ_min): what the table depends on besides the settings."""
     return np.array([float(params.K / params.J), float(params.K_fv / params.J),
                      float(params.theta_max - params.theta_min)])
 
 
 def linear_drift(law: ExplicitLaw, params: ThrottleParams) -> float:
     """Largest relative change of K/J, K_fv/J and the travel since the table was built."""
-    return float(np.max(np.abs(_ratios(params) / law.ratios - 1.0)))
+    return float(np.max(np.abs(linear_signature(params) / law.ratios - 1.0)))
 
 
 # --------------------------------------------------------------------------- evaluation

@@ -26,7 +26,7 @@ import numpy as np
 from .._jax import jax, jnp
 from ..model.params import ThrottleParams
 from .base import U_MAX
-from .empc import ExplicitLaw, ExplicitSettings, build_explicit, linear_drift
+from .empc import ExplicitLaw, ExplicitSettings, linear_signature, build_explicit
 from .mpc import P_C, build_observer, clip_reference, observe, qp_parameter, rebase_disturbance
 
 __all__ = ["ExplicitMPCJax", "JaxTable", "JaxMPCState", "evaluate_jax", "jax_table"]
@@ -43,10 +43,11 @@ class JaxTable(NamedTuple):
     g0: jax.Array
     centre: jax.Array
     half: jax.Array
+    ratios: jax.Array  # (K/J, K_fv/J, travel) the table was built for
 
 
 def jax_table(law: ExplicitLaw) -> JaxTable:
-    arrays = (law.A, law.b, law.g, law.g0, law.centre, law.half)
+    arrays = (law.A, law.b, law.g, law.g0, law.centre, law.half, law.ratios)
     return JaxTable(*(jnp.asarray(a, dtype=float) for a in arrays))
 
 
@@ -135,7 +136,9 @@ class ExplicitMPCJax:
         state = state._replace(params=params, xhat=jnp.stack(xhat))
         leaves = jax.tree_util.tree_leaves(params)
         concrete = all(isinstance(v, (float, int, np.ndarray, np.floating)) for v in leaves)
-        if concrete and linear_drift(self.law, params) > self.settings.drift_threshold:
+        built_for = state.table.ratios
+        if concrete and not isinstance(built_for, jax.core.Tracer) and float(
+                np.max(np.abs(linear_signature(params) / np.asarray(built_for) - 1.0))) > self.settings.drift_threshold:
             new = build_explicit(params, self.settings)
             obs = self._observer(params)
             state = state._replace(table=jax_table(new), obs_phi=obs.phi, obs_gamma=obs.gamma,
