@@ -52,7 +52,8 @@ from .mpc import (
 )
 
 __all__ = ["ExplicitLaw", "ExplicitSettings", "ExplicitMPC", "ExplicitState", "BackgroundRecompute",
-           "build_explicit", "cached_explicit", "parameter_box", "linear_signature", "locate", "evaluate", "linear_drift"]
+           "build_explicit", "cached_explicit", "parameter_box", "linear_signature", "locate", "evaluate",
+           "linear_drift"]
 
 _ACTIVE_TOL = 1e-10
 _SLACK_TOL = 1e-9  # region membership tolerance in ξ

@@ -26,7 +26,7 @@ import numpy as np
 from .._jax import jax, jnp
 from ..model.params import ThrottleParams
 from .base import U_MAX
-from .empc import ExplicitLaw, ExplicitSettings, linear_signature, build_explicit
+from .empc import ExplicitLaw, ExplicitSettings, build_explicit, linear_signature
 from .mpc import P_C, build_observer, clip_reference, observe, qp_parameter, rebase_disturbance
 
 __all__ = ["ExplicitMPCJax", "JaxTable", "JaxMPCState", "evaluate_jax", "jax_table"]
