@@ -98,6 +98,8 @@ class _PyMath:
 
     sqrt = staticmethod(math.sqrt)
     exp = staticmethod(math.exp)
+    cos = staticmethod(math.cos)
+    cosh = staticmethod(math.cosh)
 
     @staticmethod
     def asarray(x: Any, dtype: Any = None) -> float:

@@ -1,0 +1,283 @@
+"""Self-tuning regulator: RLS on the compensated throttle + pole placement with integral action.
+
+Indirect STR (Åström & Wittenmark, *Adaptive Control* 2nd ed., ch. 3, Algorithm 3.3; spec §5.3,
+Figure 13).  After the static compensation (:mod:`.compensation`) the throttle is, at the
+sampling instants, the ZOH image of K/(s·(J·s + K_fv)):
+
+    A(q)·y = B(q)·u_fb,   A = q² + a1·q + a2,   B = b0·q + b1                           (1)
+
+nominally a1 = −(1 + a), a2 = a, b0 = g·(h − τ(1 − a)), b1 = g·(τ(1 − a) − a·h), a = e^(−h/τ),
+τ = J/K_fv, g = K/K_fv — the **safe start**: the estimate starts there, with a small covariance.
+
+* **Estimation**: RLS (:mod:`.rls`) on the velocity form of (1) with the plant's integrator
+  known from the physics (A = (q − 1)(q − a)) and a constant d for what the compensation leaves
+  (spring mismatch, k_if):  Δy_k = a·Δy_{k−1} + b0·u_{k−1} + b1·u_{k−2} + d,  θ = (a, b0/β, b1/β,
+  d).  Regressors are scaled to O(1) (angles by 1°, u by β = nominal b0).  **Dead zone on small excitation**: the update runs only
+  while the plate slides toward the reference over the last three periods (there the friction
+  compensation has the sign of the real friction, so (1) holds) and the regressor is large
+  enough; forgetting λ < 1 only acts on updates, and the covariance trace is bounded.
+* **Design**: A·R + B·S = A_c·A_o with R = (q − 1)·(q + r1) (integral action), S = s0·q² + s1·q
+  + s2, T = t0·A_o, t0 = A_c(1)/B(1).  The four coefficients of this Diophantine equation are
+  solved in closed form each period (elimination of the 4×4 Sylvester system below).  A_c has the
+  ZOH images of the pair (ω0, ζ) of :class:`.tuning.PoleSpec`; A_o a double pole at ``observer``·ω0.
+* **Adaptive friction**: d·sgn(Δy) is the friction the static compensation misses (aging:
+  T_c up 60 %); it is added back in the shape of eq. 11 (:meth:`STR.friction_correction`).
+* **Saturation** (A&W, *Computer-Controlled Systems* §9.4): the law runs in observer form
+  A_o·v = T·r − S·y + (A_o − R)·u with u the duty actually applied, so neither saturation nor the
+  large-signal mode winds it up.
+* **Large errors**: outside the linear band ±e_l the PTOS term of :mod:`.tuning` drives the plate
+  (as in :class:`.PID`), since no linear law brakes a 70° step on time at |u| ≤ 100 %.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any, NamedTuple
+
+from ..model.params import ThrottleParams
+from .base import U_MAX
+from .compensation import PY, Compensation, compensation, friction_compensation
+from .rls import RLSState, rls_init, rls_update
+from .tuning import PoleSpec, bandwidth, braking_accel, linear_band, pid_pole_placement, ptos_proportional
+
+__all__ = ["STR", "STRState", "STRError", "nominal_model", "diophantine"]
+
+_DEG = math.pi / 180.0
+_BIAS = 0.1  # regressor of the constant term d (its scale only sets how fast d adapts)
+
+
+class STRError(ValueError):
+    """STR settings that cannot work."""
+
+
+class STRState(NamedTuple):
+    """Explicit STR state (a pytree).
+
+    params; rls: estimate of (a, b0/β, b1/β, d) and its covariance; beta: input scale β =
+    nominal b0; y1..y3: past angles [rad]; u1..u3: past applied feedback duty [%]; v1, v2: past
+    observer-form outputs [%]; rp1, rp2: past references [rad]; yd: filtered velocity [rad/s].
+    """
+
+    params: ThrottleParams
+    rls: RLSState
+    beta: Any
+    y1: Any
+    y2: Any
+    y3: Any
+    u1: Any
+    u2: Any
+    u3: Any
+    v1: Any
+    v2: Any
+    rp1: Any
+    rp2: Any
+    yd: Any
+
+
+def nominal_model(p: ThrottleParams, h: float, xp: Any = PY) -> tuple[Any, Any, Any, Any]:
+    """(a1, a2, b0, b1) of (1): the exact ZOH image of K/(s(Js + K_fv)) at period h [s]."""
+    tau = p.J / p.K_fv
+    g = p.K / p.K_fv
+    a = xp.exp(-h / tau)
+    return -(1.0 + a), a, g * (h - tau * (1.0 - a)), g * (tau * (1.0 - a) - a * h)
+
+
+def _pair(w: Any, zeta: float, h: float, xp: Any) -> tuple[Any, Any]:
+    """(c1, c2) of q² + c1·q + c2 with the ZOH images of s² + 2ζω·s + ω²."""
+    r = xp.exp(-zeta * w * h)
+    if zeta < 1.0:
+        c = xp.cos(w * h * math.sqrt(1.0 - zeta * zeta))
+    else:
+        c = xp.cosh(w * h * math.sqrt(zeta * zeta - 1.0))
+    return -2.0 * r * c, r * r
+
+
+def diophantine(a1, a2, b0, b1, c, xp: Any = PY) -> tuple[Any, Any, Any, Any]:
+    """(r1, s0, s1, s2) solving A·(q − 1)·(q + r1) + B·S = q⁴ + c1·q³ + c2·q² + c3·q + c4.
+
+    With A·(q − 1) = q³ + α1·q² + α2·q + α3 the coefficient equations are
+        q³: α1 + r1 + b0·s0 = c1          q¹: α3 + α2·r1 + b0·s2 + b1·s1 = c3
+        q²: α2 + α1·r1 + b0·s1 + b1·s0 = c2   q⁰: α3·r1 + b1·s2 = c4
+    s0, s1, s2 are affine in r1 from the first, second and last; the third then gives r1.  The
+    system is singular only when A·(q − 1) and B share a root (B has its zero at −b1/b0).
+    """
+    c1, c2, c3, c4 = c
+    al1, al2, al3 = a1 - 1.0, a2 - a1, -a2
+    b0 = _away_from_zero(b0, xp)
+    b1 = _away_from_zero(b1, xp)
+    sg0, tg0 = (c1 - al1) / b0, -1.0 / b0
+    sg2, tg2 = c4 / b1, -al3 / b1
+    sg1, tg1 = (c2 - al2 - b1 * sg0) / b0, (-al1 - b1 * tg0) / b0
+    den = _away_from_zero(al2 + b0 * tg2 + b1 * tg1, xp)
+    r1 = (c3 - al3 - b0 * sg2 - b1 * sg1) / den
+    return r1, sg0 + tg0 * r1, sg1 + tg1 * r1, sg2 + tg2 * r1
+
+
+def _away_from_zero(x: Any, xp: Any, eps: float = 1e-12) -> Any:
+    return xp.where(xp.abs(x) < eps, xp.where(x < 0.0, -eps, eps), x)
+
+
+@dataclass(frozen=True)
+class STR:
+    """Self-tuning regulator (indirect, pole placement with integral action).
+
+    Attributes:
+        dt: control period [s].
+        poles: ω0 rule and damping of A_c (and the gains of the large-signal mode).
+        observer: observer poles at ``observer``·ω0 (dimensionless, > 0).
+        lam: forgetting factor λ (dimensionless, 0.9–1).
+        p0: initial covariance of the scaled estimate (dimensionless: the safe start is trusted).
+        trace_max: bound on the covariance trace (dimensionless).
+        dy_min: smallest motion per period for an update [rad] (excitation dead zone).
+        phi_min: smallest norm of the scaled regressor for an update (dimensionless).
+        adapt: False freezes the estimate at the safe start (a fixed pole-placement RST).
+        comp: static compensation; ptos_alpha: margin of the large-signal braking curve.
+        name: label.
+    """
+
+    dt: float = 0.002
+    poles: PoleSpec = PoleSpec()
+    observer: float = 4.0
+    lam: float = 0.995
+    p0: float = 0.1
+    trace_max: float = 10.0
+    dy_min: float = 0.002 * _DEG
+    phi_min: float = 0.05
+    adapt: bool = True
+    comp: Compensation = Compensation()
+    ptos_alpha: float = 0.9
+    far_band: float = 1.0
+    name: str = "STR"
+
+    def __post_init__(self) -> None:
+        if not (isinstance(self.dt, (int, float)) and 0 < self.dt < 0.1):
+            raise STRError(f"dt must be a control period in (0, 0.1) s, got {self.dt!r}")
+        if not (0.9 <= self.lam <= 1.0):
+            raise STRError(f"lam (forgetting factor) must lie in [0.9, 1], got {self.lam!r}")
+        for name in ("observer", "p0", "trace_max", "phi_min"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v > 0):
+                raise STRError(f"{name} must be > 0, got {v!r}")
+        if not (math.isfinite(self.dy_min) and 0 <= self.dy_min < 0.01):
+            raise STRError(f"dy_min must be a small angle in rad (≥ 0, < 0.01), got {self.dy_min!r}")
+        if not (0 < self.ptos_alpha <= 1):
+            raise STRError(f"ptos_alpha must be in (0, 1], got {self.ptos_alpha!r}")
+
+    # ------------------------------------------------------------------ design
+    def design_polynomial(self, p: ThrottleParams, xp: Any = PY) -> tuple[Any, tuple, tuple]:
+        """(ω0, (c1..c4) of A_c·A_o, (o1, o2) of A_o)."""
+        w0 = bandwidth(p, self.dt, self.poles, xp)
+        ac1, ac2 = _pair(w0, self.poles.zeta, self.dt, xp)
+        po = xp.exp(-self.observer * w0 * self.dt)
+        o1, o2 = -2.0 * po, po * po
+        c = (ac1 + o1, ac2 + ac1 * o1 + o2, ac1 * o2 + ac2 * o1, ac2 * o2)
+        return w0, c, (o1, o2)
+
+    def controller(self, state: STRState, xp: Any = PY) -> tuple[Any, ...]:
+        """(r1, s0, s1, s2, t0, o1, o2) from the current estimate."""
+        a, b0n, b1n, _ = state.rls.theta
+        a1, a2 = -(1.0 + a), a
+        b0, b1 = b0n * state.beta, b1n * state.beta
+        w0, c, (o1, o2) = self.design_polynomial(state.params, xp)
+        r1, s0, s1, s2 = diophantine(a1, a2, b0, b1, c, xp)
+        # t0 = A_c(1)/B(1) with A_c(1) = (A_c·A_o)(1)/A_o(1)
+        acao1 = 1.0 + c[0] + c[1] + c[2] + c[3]
+        t0 = acao1 / ((1.0 + o1 + o2) * _away_from_zero(b0 + b1, xp))
+        return r1, s0, s1, s2, t0, o1, o2
+
+    def friction_correction(self, state: STRState, e: Any, xp: Any = PY) -> Any:
+        """The estimated residual friction, added in the shape of eq. 11 [%].
+
+        d·sgn(Δy) is what the compensation leaves against the motion; as an input it is
+        u_d = d·0.1°/(b0 + b1) per period, projected onto ±T_c/K (at most doubling or cancelling
+        the nominal friction compensation)."""
+        p = state.params
+        _, b0n, b1n, d = state.rls.theta
+        ud = d * _BIAS * _DEG / (state.beta * (b0n + b1n))
+        lim = p.T_c / p.K
+        ud = xp.clip(ud, -lim, lim)
+        fc = self.comp.friction
+        full = fc.k_if * p.T_c / p.K
+        shape = friction_compensation(p, e, fc, xp) / full if fc.enabled else xp.sign(e)
+        return -ud * shape
+
+    # ------------------------------------------------------------------ interface
+    def init(self, params: ThrottleParams, y0: Any, r0: Any, xp: Any = None) -> STRState:
+        """Safe start: the nominal model of ``params`` with covariance p0, signals at rest."""
+        xp = _jnp() if xp is None else xp
+        y0 = xp.asarray(y0, dtype=float)
+        r0 = xp.asarray(r0, dtype=float)
+        a1, a2, b0, b1 = nominal_model(params, self.dt, xp)
+        zero = 0.0 * y0
+        rls = rls_init((a2 + zero, 1.0 + zero, b1 / b0 + zero, zero), (self.p0,) * 4)
+        return STRState(params, rls, b0 + zero, y0, y0, y0, zero, zero, zero, zero, zero, r0, r0, zero)
+
+    def init_py(self, params: ThrottleParams, y0: float, r0: float) -> STRState:
+        return self.init(params, y0, r0, xp=PY)
+
+    def step(self, state: STRState, r: Any, y: Any, xp: Any = None) -> tuple[STRState, Any]:
+        xp = _jnp() if xp is None else xp
+        s, p, h = state, state.params, self.dt
+        e = r - y
+
+        # --- estimation on the velocity form of (1), gated by the excitation dead zone
+        dy0, dy1, dy2 = y - s.y1, s.y1 - s.y2, s.y2 - s.y3
+        phi = (dy1 / _DEG, s.beta * s.u1 / _DEG, s.beta * s.u2 / _DEG, _BIAS * xp.sign(dy1))
+        moving = xp.logical_and(
+            xp.logical_and(xp.abs(dy0) > self.dy_min, xp.abs(dy2) > self.dy_min),
+            xp.logical_and(dy0 * dy1 > 0.0, dy1 * dy2 > 0.0),
+        )
+        toward = e * dy0 > 0.0
+        rich = sum(f * f for f in phi[:3]) > self.phi_min * self.phi_min
+        active = xp.logical_and(xp.logical_and(moving, toward), rich) if self.adapt else False
+        rls, _ = rls_update(s.rls, phi, dy0 / _DEG, self.lam, self.trace_max, active, xp)
+        a, b0n, b1n, d = rls.theta
+        # projection onto a physically possible model: 0 ≤ a < 1, both input coefficients > 0
+        a = xp.clip(a, 0.0, 0.9999)
+        b0n = xp.clip(b0n, 0.1, 10.0)
+        b1n = xp.clip(b1n, 0.05, 10.0)
+        rls = RLSState((a, b0n, b1n, d), rls.P)
+        s = s._replace(rls=rls)
+
+        # --- pole placement and the observer-form law
+        r1, s0, s1, s2, t0, o1, o2 = self.controller(s, xp)
+        v = (-o1 * s.v1 - o2 * s.v2 + t0 * (r + o1 * s.rp1 + o2 * s.rp2) - (s0 * y + s1 * s.y1 + s2 * s.y2)
+             + (o1 - r1 + 1.0) * s.u1 + (o2 + r1) * s.u2)
+
+        # --- large-signal mode (PTOS) outside the linear band
+        w0 = bandwidth(p, h, self.poles, xp)
+        kp, _, kd = pid_pole_placement(p, w0, self.poles, 0.0, xp)
+        acc = braking_accel(p, self.comp, self.ptos_alpha)
+        tf = kd / (xp.maximum(kp, 1e-12) * 10.0)
+        af = tf / (tf + h)
+        yd = af * s.yd + (1.0 - af) * dy0 / h
+        far = xp.abs(e) > self.far_band * linear_band(kp, kd, acc, xp)
+        u_fb = xp.where(far, ptos_proportional(e, kp, kd, acc, xp) - kd * yd, v)
+
+        uc = compensation(p, r, y, self.comp, xp) + self.friction_correction(s, e, xp)
+        u = xp.clip(u_fb + uc, -U_MAX, U_MAX)
+        ua = u - uc  # the feedback duty actually applied
+        new = STRState(p, rls, s.beta, y, s.y1, s.y2, ua, s.u1, s.u2, v, s.v1, r, s.rp1, yd)
+        return new, u
+
+    def step_py(self, state: STRState, r: float, y: float) -> tuple[STRState, float]:
+        return self.step(state, r, y, xp=PY)
+
+    def set_params(self, state: STRState, params: ThrottleParams, xp: Any = None) -> STRState:
+        """New parameters: compensation, ω0 and the large-signal gains follow; the estimate stays.
+        The change of the compensation at the last (r, y) is moved into the feedback memory
+        (u and v histories shifted by it), so the next u continues without a bump."""
+        xp = _jnp() if xp is None else xp
+        s = state
+        d = compensation(s.params, s.rp1, s.y1, self.comp, xp) - compensation(params, s.rp1, s.y1, self.comp, xp)
+        return s._replace(params=params, u1=s.u1 + d, u2=s.u2 + d, u3=s.u3 + d, v1=s.v1 + d, v2=s.v2 + d)
+
+    def set_params_py(self, state: STRState, params: ThrottleParams) -> STRState:
+        return self.set_params(state, params, xp=PY)
+
+
+def _jnp() -> Any:
+    from .._jax import jnp
+
+    return jnp
