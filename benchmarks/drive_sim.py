@@ -216,7 +216,8 @@ def _inputs(c: DriveCycle, s: ChainSettings) -> tuple[np.ndarray, tuple[np.ndarr
     t, v_now, _ = c.resample(s.rate_hz)
     tp = t + s.driver.preview
     v_ref = c.speed_at(tp)
-    a_ref = c.acceleration(tp)
+    w = s.driver.ff_window
+    a_ref = (c.speed_at(tp + 0.5 * w) - c.speed_at(np.maximum(tp - 0.5 * w, 0.0))) / w if w > 0 else c.acceleration(tp)
     g = c.gear_at(t)
     gear = np.full(t.shape, -1, dtype=np.int32) if g is None else g.astype(np.int32)
     return t, (v_ref, a_ref, v_now, gear)

@@ -10,7 +10,7 @@ integral term.  Anti-windup: the integrator stops while the pedal or brake is sa
 direction of the error and while no gear transmits torque (clutch open), and is bounded.
 
 v_ref and a_ref are taken ``preview`` seconds ahead (a driver looks at the trace ahead of the
-cursor); :mod:`.drive_sim` shifts the reference arrays.
+cursor), a_ref as the mean slope over ``ff_window``; :mod:`.drive_sim` builds these arrays.
 """
 
 from __future__ import annotations
@@ -32,15 +32,20 @@ class DriverParams:
         ki: integral gain [1/s²].
         i_max: bound of the integral term [m/s²].
         preview: how far ahead on the trace the driver reads v_ref and a_ref [s].
+        ff_window: the feed-forward acceleration is the mean slope of the trace over this window
+            around the preview point [s] (0: the slope of the current segment).  The 1 Hz tables
+            are piecewise linear with 0.1 mph steps, so their slope jumps every second; a driver
+            follows the trend, not the steps.
     """
 
     kp: float = 1.5
     ki: float = 0.4
     i_max: float = 1.5
     preview: float = 0.4
+    ff_window: float = 2.0
 
     def __post_init__(self) -> None:
-        for name in ("kp", "ki", "i_max", "preview"):
+        for name in ("kp", "ki", "i_max", "preview", "ff_window"):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"DriverParams.{name} must be ≥ 0, got {getattr(self, name)!r}")
 
