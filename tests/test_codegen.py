@@ -166,3 +166,12 @@ def test_whole_period_in_c_runs_the_same_loop_as_python(tmp_path):
 def test_bad_prefix_is_refused(tmp_path):
     with pytest.raises(CodegenError, match="prefix"):
         generate_osqp(build_qp(preset("new")), tmp_path, prefix="1bad")
+
+
+def test_codegen_command_writes_all_three_c_sources(tmp_path):
+    from mpc_throttle.codegen.__main__ import main
+
+    assert main(["--preset", "new", "--out", str(tmp_path), "--no-build"]) == 0
+    for rel in ("osqp/thr_mpc.c", "osqp/thr_workspace.c", "empc/thr_empc.c", "prep/thr_prep.c", "params.json"):
+        assert (tmp_path / rel).is_file(), rel
+    assert main(["--params", str(tmp_path / "missing.json"), "--out", str(tmp_path)]) == 2
