@@ -1,0 +1,131 @@
+"""MRAC: the MIT rule against Åström & Wittenmark's first-order example, the reference model against
+scipy, projection under zero excitation, and the JAX/Python forms against each other."""
+
+import math
+
+import numpy as np
+import pytest
+from scipy.signal import cont2discrete
+
+from mpc_throttle._jax import jax, jnp
+from mpc_throttle.control.mrac import MRAC, MRACError, mit_update, reference_model
+from mpc_throttle.model.plant_py import step_py
+from mpc_throttle.model.presets import preset
+
+NEW = preset("new")
+AGED = preset("aged_350k")
+DEG = math.pi / 180
+
+
+def _first_order_example(rule: str, t_end: float = 600.0, h: float = 0.01):
+    """A&W Adaptive Control 2nd ed., Example 5.2 (MIT) / 5.7 (Lyapunov): plant b/(s + a) with
+    a = 1, b = 0.5, model bm/(s + am) with am = bm = 2, u = θ1·uc − θ2·y, γ = 1, uc a square wave
+    of amplitude 1 and period 20 s.  Perfect following needs θ1 = bm/b = 4, θ2 = (am − a)/b = 2."""
+    a, b, am, bm, gamma = 1.0, 0.5, 2.0, 2.0, 1.0
+    y = ym = f1 = f2 = 0.0
+    theta = (0.0, 0.0)
+    history = []
+    for k in range(int(t_end / h)):
+        t = k * h
+        uc = 1.0 if (t % 20.0) < 10.0 else -1.0
+        u = theta[0] * uc - theta[1] * y
+        e = y - ym
+        grad = (f1, -f2) if rule == "mit" else (uc, -y)  # ∂e/∂θ (MIT: through am/(p + am))
+        theta = mit_update(theta, e, grad, (gamma, gamma), h, normalised=False)
+        f1 += h * am * (uc - f1)
+        f2 += h * am * (y - f2)
+        y += h * (-a * y + b * u)
+        ym += h * (-am * ym + bm * uc)
+        if k % int(100.0 / h) == 0:
+            history.append(theta)
+    return theta, history
+
+
+@pytest.mark.parametrize("rule", ["mit", "lyapunov"])
+def test_mit_rule_reproduces_the_first_order_textbook_example(rule):
+    theta, history = _first_order_example(rule)
+    assert theta[0] == pytest.approx(4.0, rel=0.02)
+    assert theta[1] == pytest.approx(2.0, rel=0.02)
+    # the gradient rule approaches the ideal values monotonically at this γ (A&W Figure 5.5)
+    err = [abs(t[0] - 4.0) + abs(t[1] - 2.0) for t in history]
+    assert all(e1 < e0 for e0, e1 in zip(err[1:], err[2:]))
+
+
+def test_normalised_mit_step_is_bounded_by_gamma_h():
+    th = mit_update((1.0, 1.0), 1e6, (1e6, -1e6), (0.5, 0.5), 0.01)
+    assert all(abs(t - 1.0) <= 0.5 * 0.01 * 1e6 * 1e6 / (1 + 2e12) + 1e-12 for t in th)
+
+
+def test_reference_model_is_the_exact_zoh_of_the_model():
+    w, h = 150.0, 0.002
+    Phi, Gam = reference_model(w, h)
+    A = np.array([[0.0, 1.0], [-w * w, -2 * w]])
+    B = np.array([[0.0], [w * w]])
+    Ad, Bd, *_ = cont2discrete((A, B, np.eye(2), np.zeros((2, 1))), h, method="zoh")
+    assert np.allclose(np.array(Phi), Ad, rtol=1e-12, atol=1e-12)
+    assert np.allclose(np.array(Gam), Bd[:, 0], rtol=1e-12, atol=1e-12)
+
+
+def test_nominal_gains_give_the_model_as_closed_loop():
+    law = MRAC()
+    tp, td, _ = law.nominal(NEW)
+    w = 0.3 / 0.002
+    # K·θp/(J s² + (K_fv + K θd) s + K θp) = ω²/(s + ω)²
+    assert NEW.K * tp / NEW.J == pytest.approx(w * w, rel=1e-12)
+    assert (NEW.K_fv + NEW.K * td) / NEW.J == pytest.approx(2 * w, rel=1e-12)
+
+
+def test_projection_keeps_gains_in_the_set_for_ten_minutes_without_excitation():
+    """Constant reference, measurement = reference + noise (no excitation, only noise, which drives
+    the unprotected gradient rule): 10 min at 500 Hz, every adapted value stays in the box."""
+    law = MRAC(gamma=200.0)
+    n = 10 * 60 * 500
+    key = jax.random.PRNGKey(7)
+    r = 30 * DEG
+    noise = 0.05 * DEG * jax.random.normal(key, (n,))
+
+    def body(s, w):
+        s, u = law.step(s, r, r + w)
+        return s, (jnp.stack(s.theta), u)
+
+    s0 = law.init(NEW, r, r)
+    _, (theta, u) = jax.jit(lambda s, w: jax.lax.scan(body, s, w))(s0, noise)
+    theta, u = np.asarray(theta), np.asarray(u)
+    lo, hi = law.box(NEW)
+    assert np.all(np.isfinite(theta)) and np.all(np.abs(u) <= 100.0)
+    for j in range(3):
+        assert np.all(theta[:, j] >= lo[j] - 1e-12) and np.all(theta[:, j] <= hi[j] + 1e-12)
+    # the noise does push the gains: without the box they would leave it
+    assert np.ptp(theta[:, 2]) > 0.1 * (hi[2] - lo[2])
+
+
+def test_jax_and_python_forms_agree_on_a_closed_loop_trace():
+    law = MRAC()
+    rng = np.random.default_rng(11)
+    refs = np.repeat(rng.uniform(3, 80, 30), 100) * DEG
+    s = law.init_py(NEW, 10 * DEG, 10 * DEG)
+    th, om, ys, us = 10 * DEG, 0.0, [], []
+    for k, r in enumerate(refs):
+        if k == 1500:
+            s = law.set_params_py(s, AGED)
+        ys.append(th)
+        s, u = law.step_py(s, float(r), th)
+        us.append(u)
+        th, om = step_py(AGED, th, om, u)
+    step = jax.jit(law.step)
+    sj = law.init(NEW, 10 * DEG, 10 * DEG)
+    uj = []
+    for k, r in enumerate(refs):
+        if k == 1500:
+            sj = jax.jit(law.set_params)(sj, AGED)
+        sj, u = step(sj, r, ys[k])
+        uj.append(float(u))
+    assert np.max(np.abs(np.array(uj) - np.array(us))) < 1e-7
+    assert abs(s.theta[2] - law.nominal(NEW)[2]) > 0.1  # the bias did adapt on the aged plant
+
+
+def test_mrac_rejects_bad_settings():
+    with pytest.raises(MRACError, match="bounds"):
+        MRAC(bounds=(2.0, 3.0))
+    with pytest.raises(MRACError, match="rule"):
+        MRAC(rule="gradient")
