@@ -26,10 +26,15 @@ __all__ = ["main", "make_law", "reference_profile"]
 _DEG = math.pi / 180.0
 
 
-def make_law(name: str) -> Any:
-    """The controller law by name (``pid``, ``mpc``, ``empc``, ``str``, ``mrac``)."""
+def make_law(name: str, c_library: str | None = None) -> Any:
+    """The controller law by name (``pid``, ``mpc``, ``empc``, ``str``, ``mrac``); ``mpc`` with
+    ``c_library`` (the bundle's compiled ``lib/libthr_mpc.so``) solves its QP in the generated C."""
     import mpc_throttle
 
+    if name == "mpc" and c_library:
+        from .compiled import GeneratedMPC
+
+        return GeneratedMPC(c_library)
     names = {"pid": "PID", "mpc": "MPC", "empc": "ExplicitMPC", "str": "STR", "mrac": "MRAC"}
     if name not in names:
         raise SystemExit(f"deploy-pi: unknown controller {name!r}; choose one of {sorted(names)}")
@@ -118,7 +123,13 @@ def _cmd_run(a: argparse.Namespace) -> int:
     safety = SafetyMonitor(SafetySettings(link_timeout_s=0.1 if link is not None else None,
                                           overrun_s=a.overrun_ms * 1e-3), params.theta_min, params.theta_max)
     ring = LogRing(1 << 15)
-    loop = ControlLoop(io, cal, params, safety, settings, law=make_law(controller) if mode == "onboard" else None,
+    c_lib = opt("c_library", None)
+    if c_lib and base is not None and not os.path.isabs(c_lib):
+        c_lib = str(base / c_lib)
+    if c_lib and not os.path.exists(c_lib):
+        c_lib = None  # not compiled (no gcc on the target): the Python OSQP
+    loop = ControlLoop(io, cal, params, safety, settings,
+                       law=make_law(controller, c_lib) if mode == "onboard" else None,
                        reference=None if link is not None else reference_profile(a.reference),
                        link=link, log=ring)
 
@@ -128,6 +139,7 @@ def _cmd_run(a: argparse.Namespace) -> int:
                 "faults": int(safety.latched), "fault_reports": [r.detail for r in safety.reports],
                 "armed": loop.armed, "mode": loop.mode, "theta_deg": round(loop.theta / _DEG, 3)
                 if math.isfinite(loop.theta) else None, "u_pct": round(loop.u, 3), "controller": controller,
+                "law": getattr(loop.law, "name", None),
                 "realtime": loop.stats.realtime}
 
     log_path = opt("log", None)
@@ -305,6 +317,7 @@ def parser() -> argparse.ArgumentParser:
     r.add_argument("--overrun-ms", type=float, default=4.0, help="overrun fault threshold [ms]")
     r.add_argument("--seed", type=int, default=0)
     r.add_argument("--calibration", help="calibration.json (hardware)")
+    r.add_argument("--c-library", dest="c_library", help="generated MPC library (lib/libthr_mpc.so of a bundle)")
     r.set_defaults(fn=_cmd_run)
 
     h = sub.add_parser("hil", help="host side: stream a drive cycle's α_ref to the Pi, record the angle")

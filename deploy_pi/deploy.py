@@ -151,6 +151,8 @@ def build_bundle(out_dir: str | os.PathLike[str], params: ThrottleParams, contro
     cfg = {"controller": controller, "params": "params.json", "mode": "onboard", "port": "/dev/serial0",
            "baudrate": 115200, "rt_priority": 50, "cpu": 3, "lock_memory": True, "pwm": "hardware",
            "rate_sps": 860, "log": "run.csv", "health": "health.json"}
+    if controller == "mpc":
+        cfg["c_library"] = "lib/libthr_mpc.so"  # compiled on the target by remote.py install
     cfg.update(loop_config or {})
     (out / "loop.json").write_text(json.dumps(cfg, indent=1) + "\n", encoding="utf-8")
     generated = _generate_c(controller, params, out / "csrc")

@@ -1,0 +1,51 @@
+"""Controllers whose heavy part runs in the C generated at ``deploy-pi build`` and compiled on the Pi.
+
+:class:`GeneratedMPC` is the online MPC (:class:`mpc_throttle.control.mpc.MPC`) with its QP solved
+by the embedded OSQP C (``lib/libthr_mpc.so``, loaded with ctypes through
+:func:`mpc_throttle.codegen.loop.with_generated_osqp`); observer, compensation and saturation stay
+the law's own.  On a Pi 3 B+ the Python OSQP call alone would use most of the 2 ms period
+(benchmarks/bench_loop.py), the generated solver a fraction of it.
+"""
+
+from __future__ import annotations
+
+import os
+from typing import Any
+
+from mpc_throttle.model.params import ThrottleParams
+
+__all__ = ["GeneratedMPC", "build_generated_mpc"]
+
+
+class GeneratedMPC:
+    """The online MPC law on the generated OSQP library (path to ``libthr_mpc.so``)."""
+
+    def __init__(self, library: str | os.PathLike[str], prefix: str = "thr_", law: Any = None):
+        from mpc_throttle.codegen.osqp_c import OSQPC
+        from mpc_throttle.control.mpc import MPC
+
+        if not os.path.exists(library):
+            raise FileNotFoundError(f"no generated MPC library at {library}: build it with deploy-pi build "
+                                    "--controller mpc and push (the target compiles it), or use --controller mpc")
+        self.law = MPC() if law is None else law
+        self.c = OSQPC(library, prefix)
+        self.name = f"{self.law.name} (generated OSQP C)"
+
+    def init(self, params: ThrottleParams, y0: float, r0: float) -> Any:
+        from mpc_throttle.codegen.loop import with_generated_osqp
+
+        return with_generated_osqp(self.law.init(params, y0, r0), self.c)
+
+    def step(self, state: Any, r: float, y: float) -> tuple[Any, float]:
+        return self.law.step(state, r, y)
+
+    def set_params(self, state: Any, params: ThrottleParams) -> Any:
+        return self.law.set_params(state, params)
+
+
+def build_generated_mpc(params: ThrottleParams, folder: str | os.PathLike[str]) -> str:
+    """Generate and gcc the MPC's OSQP C into ``folder`` (what build + push do); the library path."""
+    from mpc_throttle.codegen.osqp_c import build_osqp, generate_osqp
+    from mpc_throttle.control.mpc import MPCSettings, build_qp
+
+    return build_osqp(generate_osqp(build_qp(params, MPCSettings()), folder))
