@@ -177,3 +177,27 @@ def test_step_suite_meets_the_issue_targets(name):
         assert m.overshoot_deg <= 0.2, (m.case.name, m.overshoot_deg)
         assert m.sse_deg <= 0.05, (m.case.name, m.sse_deg)
         assert m.stable
+
+
+def test_non_finite_measurement_is_refused_with_a_clear_error():
+    law = MPC()
+    st = law.init(preset("new"), 0.3, 0.3)
+    with pytest.raises(MPCError, match="finite"):
+        law.step(st, 0.3, float("nan"))
+
+
+def test_runs_behind_the_controller_runner():
+    from mpc_throttle.control.base import ControllerLaw, ControllerRunner
+    from mpc_throttle.model.plant_py import PlantPy
+
+    p = preset("new")
+    law = MPC()
+    assert isinstance(law, ControllerLaw)
+    plant = PlantPy(p, theta0=math.radians(10.0))
+    runner = ControllerRunner(law, p, plant.theta)
+    for _ in range(150):
+        u = runner.update(math.radians(45.0), plant.theta)
+        plant.advance(0.002, u)
+    assert abs(math.degrees(plant.theta) - 45.0) < 0.1
+    runner.set_params(preset("aged_350k"))
+    assert runner.state.params == preset("aged_350k")

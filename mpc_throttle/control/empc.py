@@ -45,6 +45,7 @@ from .mpc import (
     QPForm,
     build_observer,
     build_qp,
+    check_inputs,
     clip_reference,
     observe,
     qp_parameter,
@@ -381,12 +382,18 @@ class ExplicitMPC:
 
     def init(self, params: ThrottleParams, y0: float, r0: float,
              table: ExplicitLaw | None = None) -> ExplicitState:
-        """The initial state; ``table`` reuses a built law (else it is built now, seconds)."""
-        table = build_explicit(params, self.settings) if table is None else table
+        """The initial state; ``table`` reuses a built law (else the memoised build for these
+        parameters, a few seconds the first time)."""
+        if table is None:
+            try:
+                table = cached_explicit(params, self.settings)
+            except TypeError:  # unhashable (array-valued) parameters: build without the memo
+                table = build_explicit(params, self.settings)
         obs = build_observer(params, self.settings.mpc)
         return ExplicitState(params, table, obs, (float(y0), 0.0, 0.0), 0.0, 0)
 
     def step(self, state: ExplicitState, r: float, y: float) -> tuple[ExplicitState, float]:
+        check_inputs(r, y)
         s = self.settings.mpc
         xhat = observe(state.observer, state.xhat, state.v_prev, float(y))
         r_c = clip_reference(state.params, s, float(r))

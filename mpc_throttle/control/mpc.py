@@ -54,6 +54,7 @@ __all__ = [
     "build_qp",
     "build_observer",
     "compensated_model",
+    "check_inputs",
     "NP",
     "P_E",
     "P_OMEGA",
@@ -409,6 +410,15 @@ class MPCState(NamedTuple):
     solver: Any
 
 
+def check_inputs(r: float, y: float) -> None:
+    """Refuse a non-finite reference or measurement (the observer would never recover from it)."""
+    if not (math.isfinite(r) and math.isfinite(y)):
+        raise MPCError(
+            f"the reference and the measured angle must be finite radians, got r={r!r}, y={y!r}; "
+            "a failed sensor read belongs to the safety monitor, not to the controller"
+        )
+
+
 def fallback_input(form: QPForm, p: tuple[float, ...], xp: Any = PY) -> Any:
     """The safe input when a solve fails: the saturated LQR tail law w = −K·x̃, u = w + c [%]."""
     w = -(form.K_lqr[0] * p[P_E] + form.K_lqr[1] * p[P_OMEGA])
@@ -433,6 +443,7 @@ class MPC:
         return MPCState(params, form, obs, xhat, 0.0, 0.0, 0, 0, _OSQPSolver(form, self.settings))
 
     def step(self, state: MPCState, r: float, y: float) -> tuple[MPCState, float]:
+        check_inputs(r, y)
         p_th = state.params
         s = self.settings
         xhat = observe(state.observer, state.xhat, state.v_prev, float(y))
