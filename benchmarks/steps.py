@@ -308,6 +308,8 @@ def run_step_suite(
     substeps: int = 10,
     law_name: str | None = None,
     plant_name: str = "",
+    warmup_s: float = 0.0,
+    warmup_seed: int = 0,
 ) -> StepSuiteResult:
     """Run every move of ``cases`` in closed loop and compute its metrics.
 
@@ -318,17 +320,27 @@ def run_step_suite(
         backend: ``"jax"`` (law.step jitted, moves vmapped) or ``"python"`` (plain loop).
         step_fn, init_fn: for ``"python"``, the law's Pi form (default ``law.step``/``law.init``).
         dt, substeps: control period [s] and plant substeps per period.
+        warmup_s: before each move, this long [s] of seeded random steps between 15° and 70°
+            (one every 0.25 s), then 0.3 s at rest on the start angle — time for an adaptive law
+            to learn the plant it runs on.  The metrics only see the move itself.
     """
     plant = params if plant_params is None else plant_params
     if backend not in ("jax", "python"):
         raise StepSuiteError(f"backend must be 'jax' or 'python', got {backend!r}")
     if not cases:
         raise StepSuiteError("give at least one StepCase")
-    n_pre = int(round(PRE_ROLL_S / dt))
+    if not (math.isfinite(warmup_s) and warmup_s >= 0):
+        raise StepSuiteError(f"warmup_s must be ≥ 0 s, got {warmup_s!r}")
+    n_warm = int(round(warmup_s / dt))
+    n_pre = int(round((PRE_ROLL_S if n_warm == 0 else 0.3) / dt)) + n_warm
     n_max = n_pre + max(int(round(c.duration_s / dt)) for c in cases)
     t = (np.arange(n_max) - n_pre + 1) * dt  # time at the end of each period (sample of y)
     t_ref = (np.arange(n_max) - n_pre) * dt  # time at which r is applied
     refs = np.stack([c.reference(t_ref) for c in cases])
+    if n_warm:
+        per = int(round(0.25 / dt))
+        levels = np.random.default_rng(warmup_seed).uniform(15.0, 70.0, n_warm // per + 1) * _DEG
+        refs[:, :n_warm] = np.repeat(levels, per)[:n_warm]
     theta0s = np.array([c.start_deg * _DEG for c in cases])
 
     if backend == "jax":
