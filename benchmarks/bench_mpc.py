@@ -22,9 +22,11 @@ import time
 
 import numpy as np
 
+from mpc_throttle.codegen.casadi_c import CasadiPrep, build_prep
 from mpc_throttle.codegen.explicit_c import ExplicitC, build_explicit_c
+from mpc_throttle.codegen.loop import explicit_c_step, full_c_step, with_generated_osqp
 from mpc_throttle.codegen.osqp_c import OSQPC, build_osqp, generate_osqp
-from mpc_throttle.control.empc import ExplicitSettings, build_explicit, evaluate
+from mpc_throttle.control.empc import ExplicitMPC, ExplicitSettings, build_explicit, evaluate
 from mpc_throttle.control.mpc import MPC, MPCSettings, _OSQPSolver, clip_reference, observe, qp_parameter
 from mpc_throttle.model.plant_py import step_py
 from mpc_throttle.model.presets import preset
@@ -37,19 +39,32 @@ def _stats(ns: list[int]) -> str:
     return f"median {np.median(a):8.2f} µs   p99 {np.percentile(a, 99):8.2f} µs   max {a.max():9.1f} µs"
 
 
-def _record(params, settings: MPCSettings, ref: np.ndarray) -> np.ndarray:
-    """QP parameters of every period of an online-MPC closed loop on the exact plant."""
+def _record(params, settings: MPCSettings, ref: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """QP parameters and measured angles of every period of an online-MPC loop on the exact plant."""
     law = MPC(settings)
     y, om = float(ref[0]), 0.0
     st = law.init(params, y, y)
     P = np.empty((len(ref), 5))
+    Y = np.empty(len(ref))
     for k, r in enumerate(ref):
+        Y[k] = y
         xhat = observe(st.observer, st.xhat, st.v_prev, y)
         p, _ = qp_parameter(params, settings, xhat, st.v_prev, clip_reference(params, settings, float(r)))
         P[k] = p
         st, u = law.step(st, float(r), y)
         y, om = step_py(params, y, om, u)
-    return P
+    return P, Y
+
+
+def _time_steps(step, state, ref: np.ndarray, Y: np.ndarray) -> list[int]:
+    """Whole periods (observer, compensation, solve) replayed on the recorded measurements."""
+    out = []
+    clock = time.perf_counter_ns
+    for r, y in zip(ref, Y, strict=True):
+        t0 = clock()
+        state, _u = step(state, float(r), float(y))
+        out.append(clock() - t0)
+    return out
 
 
 def _time_calls(fn, P: np.ndarray) -> list[int]:
@@ -122,7 +137,7 @@ def main(argv: list[str] | None = None) -> None:
           f"{len(settings.blocks)} moves {settings.blocks}, dt = {1e3 * settings.dt:.0f} ms")
     print(f"explicit law: {table.n_regions} regions over the parameter box, built in {t_build:.1f} s")
 
-    P = _record(params, settings, seg)
+    P, Y = _record(params, settings, seg)
     print(f"\nper-step solve time over {len(P)} periods of {args.cycle} from t = {k0 * 0.002:.1f} s "
           "(same QP sequence for every form)")
     py = _OSQPSolver(MPC(settings).init(params, 0.0, 0.0).form, settings)
@@ -142,6 +157,18 @@ def main(argv: list[str] | None = None) -> None:
         print(f"  explicit law C, ctypes   {_stats(_time_calls(c_emp.evaluate, P))}")
         worst = max(abs(c_osqp.solve(p)[0][0] - evaluate(table, p)[0]) for p in P[:: max(len(P) // 500, 1)])
         print(f"  generated OSQP vs explicit C: max |Δw₀| = {worst:.2e} % on 500 of the states")
+
+        print("\nwhole period (observer + compensation + QP), replayed on the recorded measurements")
+        mpc, emp = MPC(settings), ExplicitMPC(es)
+        y0 = float(Y[0])
+        print(f"  MPC.step, Python OSQP          {_stats(_time_steps(mpc.step, mpc.init(params, y0, y0), seg, Y))}")
+        st_c = with_generated_osqp(mpc.init(params, y0, y0), c_osqp)
+        print(f"  MPC.step, generated OSQP C     {_stats(_time_steps(mpc.step, st_c, seg, Y))}")
+        st_e = emp.init(params, y0, y0, table=table)
+        print(f"  ExplicitMPC.step, NumPy        {_stats(_time_steps(emp.step, st_e, seg, Y))}")
+        print(f"  ExplicitMPC, law in C          {_stats(_time_steps(explicit_c_step(emp, c_emp), st_e, seg, Y))}")
+        full = full_c_step(emp, CasadiPrep(build_prep(f"{tmp}/prep", settings)), c_emp)
+        print(f"  ExplicitMPC, whole period in C {_stats(_time_steps(full, st_e, seg, Y))}")
 
     if not args.skip_jax:
         print(f"\nJAX closed loop (explicit law + exact plant, jit + lax.scan) over all of {args.cycle}:")
