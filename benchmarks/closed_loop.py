@@ -1,0 +1,170 @@
+"""The benchmark closed loop in JAX: any controller law, the exact plant, the sensor chain.
+
+One control period k (500 Hz by default):
+
+    y_k = measure(θ(t_k − age))            both potentiometers → ADS1115 codes + noise → calibrated mean
+    (state, u_k) = law.step(state, r_k, y_k)
+    plant: u_k held over [t_k, t_k+1] (ZOH), ``substeps`` exact substeps, with the *true*
+           parameters p(t) = p_a + w_k·(p_b − p_a)   (drift scenarios: aging, a friction step, heat)
+
+The sensor sample is taken ``age_substeps`` substeps before the next control instant, so it is
+1.2 ms old by default: the mean conversion age of an ADS1115 in continuous mode at 860 SPS
+(:func:`mpc_throttle.model.sensors.conversion_age`).  Noise is standard normal per sensor, drawn
+once per reference and shared by every controller (common random numbers: differences between
+controllers are not noise).
+
+The scan runs in fixed-length chunks, so one compiled function serves every cycle length (padded)
+and the progress bar advances per chunk; batches (cycles × throttles) run under ``vmap``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any, NamedTuple
+
+import numpy as np
+
+from mpc_throttle._jax import jax, jnp
+from mpc_throttle.model.params import ThrottleParams
+from mpc_throttle.model.plant import PlantState, step
+from mpc_throttle.model.sensors import ADS1115, DEFAULT_SENSORS, SensorPair, measure_angle
+
+__all__ = ["LoopSettings", "LoopInputs", "LoopResult", "run_loops", "interpolate_params", "Adaptation"]
+
+
+@dataclass(frozen=True)
+class LoopSettings:
+    """Settings of the benchmark loop.
+
+    Attributes:
+        dt: control period [s].  substeps: exact-plant substeps per period (10 → 5 kHz).
+        age_substeps: substeps between the sensor sample and the next control instant (6 of 10
+            at 500 Hz = 1.2 ms, the ADS1115's mean conversion age at 860 SPS).
+        noise: add the ADC's noise (seeded) to both sensors.
+        adc, sensors: the sensor chain (mpc_throttle.model.sensors).
+        chunk: control periods per compiled scan chunk.
+    """
+
+    dt: float = 0.002
+    substeps: int = 10
+    age_substeps: int = 6
+    noise: bool = True
+    adc: ADS1115 = field(default_factory=ADS1115)
+    sensors: SensorPair = DEFAULT_SENSORS
+    chunk: int = 5000
+
+    def __post_init__(self) -> None:
+        if not (isinstance(self.substeps, int) and self.substeps >= 1):
+            raise ValueError(f"substeps must be a positive int, got {self.substeps!r}")
+        if not (isinstance(self.age_substeps, int) and 0 <= self.age_substeps < self.substeps):
+            raise ValueError(f"age_substeps must be an int in [0, substeps), got {self.age_substeps!r}")
+        if not (isinstance(self.chunk, int) and self.chunk >= 1):
+            raise ValueError(f"chunk must be a positive int, got {self.chunk!r}")
+
+
+class LoopInputs(NamedTuple):
+    """Per-lane inputs (arrays with a leading batch axis when batched)."""
+
+    r: Any  # (n,) reference [rad]
+    w: Any  # (n,) drift weight in [0, 1]: p(t) = p_a + w·(p_b − p_a)
+    noise: Any  # (n, 2) standard-normal sensor noise
+
+
+class Adaptation(NamedTuple):
+    """An online estimator inside the loop: ``step(est, u, y) -> (est, params or None-mask)``.
+
+    ``init`` is the estimator's state; ``step`` returns (new state, proposed ThrottleParams, a
+    boolean "publish now"); the loop passes published parameters to ``law.set_params``.
+    """
+
+    init: Any
+    step: Callable[[Any, Any, Any], tuple[Any, ThrottleParams, Any]]
+
+
+class LoopResult(NamedTuple):
+    theta: np.ndarray  # (batch, n) true plate angle at each control instant [rad]
+    y: np.ndarray  # (batch, n) measured angle [rad]
+    u: np.ndarray  # (batch, n) duty [%]
+
+
+def interpolate_params(a: ThrottleParams, b: ThrottleParams, w: Any) -> ThrottleParams:
+    """p = a + w·(b − a), field by field (w = 0: a, w = 1: b)."""
+    return jax.tree.map(lambda x, y: x + w * (y - x), a, b)
+
+
+def _loop_step(law, s: LoopSettings, adapt: Adaptation | None):
+    age = s.age_substeps
+    h = s.dt / s.substeps
+
+    def body(carry, xs):
+        x, cstate, est, y, p_a, p_b = carry
+        r, w, nz = xs
+        cstate, u = law.step(cstate, r, y)
+        if adapt is not None:
+            est, p_new, publish = adapt.step(est, u, y)
+            cstate = jax.lax.cond(publish, lambda c: law.set_params(c, p_new), lambda c: c, cstate)
+        p = interpolate_params(p_a, p_b, w)
+        x_mid = step(p, x, u, h * (s.substeps - age), s.substeps - age)
+        y_next = measure_angle(x_mid.theta, nz if s.noise else 0.0, s.sensors, s.adc, xp=jnp)
+        x1 = step(p, x_mid, u, h * age, age) if age > 0 else x_mid
+        return (x1, cstate, est, y_next, p_a, p_b), (x.theta, y, u)
+
+    return body
+
+
+def run_loops(
+    law: Any,
+    p_ctrl: ThrottleParams,
+    p_a: ThrottleParams,
+    p_b: ThrottleParams,
+    inputs: LoopInputs,
+    settings: LoopSettings = LoopSettings(),
+    adapt: Adaptation | None = None,
+    progress: Callable[[int], None] | None = None,
+) -> LoopResult:
+    """Run a batch of closed loops (leading axis of every input = lanes) for len(r) periods.
+
+    The controller starts at rest on the first reference sample with the parameters ``p_ctrl``
+    (batched or shared); the plant starts at rest at r[0].  ``progress(k)`` is called with the
+    number of periods done in each lane after every chunk.
+    """
+    r = np.asarray(inputs.r, dtype=float)
+    if r.ndim != 2:
+        raise ValueError(f"inputs.r must have shape (lanes, n), got {r.shape}")
+    lanes, n = r.shape
+    w = np.broadcast_to(np.asarray(inputs.w, dtype=float), (lanes, n))
+    noise = np.broadcast_to(np.asarray(inputs.noise, dtype=float), (lanes, n, 2))
+    chunk = min(settings.chunk, n)
+    n_pad = -(-n // chunk) * chunk
+    pad = n_pad - n
+    if pad:
+        r = np.concatenate([r, np.repeat(r[:, -1:], pad, axis=1)], axis=1)
+        w = np.concatenate([w, np.repeat(w[:, -1:], pad, axis=1)], axis=1)
+        noise = np.concatenate([noise, np.zeros((lanes, pad, 2))], axis=1)
+
+    def _lane_batch(p):
+        return p if np.shape(jax.tree.leaves(p)[0]) == (lanes,) else jax.tree.map(
+            lambda v: jnp.full((lanes,), v, dtype=float), p)
+
+    pc, pa, pb = _lane_batch(p_ctrl), _lane_batch(p_a), _lane_batch(p_b)
+    body = _loop_step(law, settings, adapt)
+    est0 = adapt.init if adapt is not None else jnp.asarray(0.0)
+
+    def init_lane(pc_, pa_, pb_, r0):
+        x0 = PlantState(jnp.asarray(r0, dtype=float), jnp.asarray(0.0))
+        return (x0, law.init(pc_, r0, r0), est0, jnp.asarray(r0, dtype=float), pa_, pb_)
+
+    carry = jax.jit(jax.vmap(init_lane))(pc, pa, pb, jnp.asarray(r[:, 0]))
+    run_chunk = jax.jit(jax.vmap(lambda c, xs: jax.lax.scan(body, c, xs)))
+    out_th, out_y, out_u = (np.empty((lanes, n_pad)) for _ in range(3))
+    for k0 in range(0, n_pad, chunk):
+        xs = (jnp.asarray(r[:, k0:k0 + chunk]), jnp.asarray(w[:, k0:k0 + chunk]),
+              jnp.asarray(noise[:, k0:k0 + chunk]))
+        carry, (th, yy, uu) = run_chunk(carry, xs)
+        out_th[:, k0:k0 + chunk] = np.asarray(th)
+        out_y[:, k0:k0 + chunk] = np.asarray(yy)
+        out_u[:, k0:k0 + chunk] = np.asarray(uu)
+        if progress is not None:
+            progress(min(k0 + chunk, n))
+    return LoopResult(out_th[:, :n], out_y[:, :n], out_u[:, :n])

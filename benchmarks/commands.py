@@ -1,0 +1,261 @@
+"""``throttle-bench run`` and ``throttle-bench list``: the benchmark matrix and what it can run."""
+
+from __future__ import annotations
+
+import argparse
+import math
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .registry import CONTROLLERS, SCENARIOS, BenchInputError, parse_controllers
+
+__all__ = ["add_run", "add_list", "cmd_run", "cmd_list", "findings", "deploy_compute_times", "driveability_matrix"]
+
+
+def add_run(sub: argparse._SubParsersAction) -> None:
+    from .runner import DEFAULT_CYCLES
+
+    p = sub.add_parser("run", help="every controller over drive cycles on new and aged throttles",
+                       description="Run the benchmark matrix (JAX closed loop, vmapped lanes) and write "
+                                   "results.json, results.csv, PNG plots and report.md to --out.")
+    p.add_argument("--cycle", action="append", dest="cycles", metavar="NAME|FILE.csv",
+                   help=f"drive cycle (repeatable; default: {', '.join(DEFAULT_CYCLES)})")
+    p.add_argument("--controllers", default=",".join(CONTROLLERS),
+                   help=f"comma-separated, from {', '.join(CONTROLLERS)} (default: all)")
+    p.add_argument("--throttle", action="append", dest="throttles", metavar="PRESET|FILE.json",
+                   help="throttle under test (repeatable; default: new and aged_350k)")
+    p.add_argument("--calibration", default="new", metavar="PRESET|FILE.json",
+                   help="parameters the controllers are built from (default: new, the ECU's calibration)")
+    p.add_argument("--scenario", default="none", choices=list(SCENARIOS), help="drift during the run")
+    p.add_argument("--adaptive", choices=("on", "off"), default="off",
+                   help="online identification feeding the controllers (default: off)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the sensor noise (default 0)")
+    p.add_argument("--seconds", type=float, default=None, help="cut every cycle to this many seconds")
+    p.add_argument("--no-driveability", action="store_true", help="skip the coupled vehicle runs")
+    p.add_argument("--no-steps", action="store_true", help="skip the step suite")
+    p.add_argument("--out", default="bench_out", help="output directory (default: bench_out)")
+    p.add_argument("--json", default=None, help="also write the results JSON to this file")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=cmd_run)
+
+
+def add_list(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("list", help="cycles, throttle presets, controllers and scenarios available")
+    p.set_defaults(func=cmd_list)
+
+
+def cmd_list(args: argparse.Namespace) -> int:
+    from mpc_throttle.model.presets import PRESETS
+
+    from .cycles import cycle, list_cycles
+
+    print("cycles (or any CSV time_s,speed_kmh[,gear]):")
+    for name in list_cycles():
+        c = cycle(name)
+        print(f"  {name:8s} {c.duration_s:6.0f} s {c.distance_km:7.2f} km  max {c.max_speed_kmh:5.1f} km/h")
+    print("throttle presets (or any parameter .json):")
+    for name, p in PRESETS.items():
+        n = p.normalised()
+        print(f"  {name:10s} T_c/K {n.T_c_K:5.2f} %  K_fv/K {n.K_fv_K:5.2f} %·s/rad  "
+              f"limp-home {math.degrees(p.theta_lh):5.2f}°")
+    print("controllers:")
+    for name, text in CONTROLLERS.items():
+        print(f"  {name:6s} {text}")
+    print("scenarios:")
+    for name, text in SCENARIOS.items():
+        print(f"  {name:14s} {text}")
+    return 0
+
+
+def _time_py(step, state, r: np.ndarray, y: np.ndarray, repeat: int = 3) -> float:
+    """Median-of-repeats µs per call of a Pi-form step over a recorded (r, y) trace."""
+    best = []
+    for _ in range(repeat):
+        s = state
+        t0 = time.perf_counter()
+        for rk, yk in zip(r, y):
+            s, _ = step(s, rk, yk)
+        best.append((time.perf_counter() - t0) / len(r))
+    return 1e6 * float(np.median(best))
+
+
+def deploy_compute_times(names: list[str], p_ctrl, trace: dict[str, np.ndarray], n: int = 1500) -> dict[str, float]:
+    """µs per step of each controller's deployable (Pi) form, on a stretch of a recorded trace."""
+    r = [float(v) for v in trace["r"][:n]]
+    y = [float(v) for v in trace["theta"][:n]]
+    out: dict[str, float] = {}
+    for name in names:
+        try:
+            if name == "pid":
+                from mpc_throttle.control.pid import PID
+
+                law = PID()
+                out[name] = _time_py(law.step_py, law.init_py(p_ctrl, y[0], r[0]), r, y)
+            elif name == "str":
+                from mpc_throttle.control.str_ import STR
+
+                law = STR()
+                out[name] = _time_py(law.step_py, law.init_py(p_ctrl, y[0], r[0]), r, y)
+            elif name == "mrac":
+                from mpc_throttle.control.mrac import MRAC
+
+                law = MRAC()
+                out[name] = _time_py(law.step_py, law.init_py(p_ctrl, y[0], r[0]), r, y)
+            elif name == "mpc":
+                from mpc_throttle.control.mpc import MPC
+
+                law = MPC()
+                out[name] = _time_py(law.step, law.init(p_ctrl, y[0], r[0]), r[:500], y[:500])
+            elif name == "empc":
+                from mpc_throttle.control.empc import ExplicitMPC
+
+                law = ExplicitMPC()
+                out[name] = _time_py(law.step, law.init(p_ctrl, y[0], r[0]), r, y)
+        except (ImportError, AttributeError, TypeError) as exc:  # a law without a Pi form here
+            out[name] = float("nan")
+            print(f"throttle-bench: no Pi-form timing for {name}: {exc}")
+    return out
+
+
+def driveability_matrix(cycles: list[str], controllers: list[str], throttles: dict[str, Any], p_ctrl,
+                        progress: bool) -> dict[tuple[str, str, str], dict[str, float]]:
+    """Coupled runs: the vehicle driven through each controller + exact plant, against the ideal."""
+    from tqdm.auto import tqdm
+
+    from .cycles import cycle
+    from .drive_sim import ChainSettings, controller_loop, driveability, simulate
+    from .registry import make_law
+
+    s = ChainSettings.for_throttle(p_ctrl)
+    out = {}
+    keys = [k for k in dict.fromkeys("mpc" if c in ("mpc", "empc") else c for c in controllers)]
+    bar = tqdm(total=len(cycles) * len(keys) * len(throttles), disable=not progress, desc="driveability",
+               unit="run", dynamic_ncols=True)
+    for cy in cycles:
+        c = cycle(cy)
+        ideal = simulate(c, s)
+        theta0 = float(np.asarray(ideal["theta"]).ravel()[0])
+        for key in keys:
+            law = make_law(key, p_ctrl)
+            for th_name, plant in throttles.items():
+                run = simulate(c, s, controller_loop(law, p_ctrl, theta0, plant_params=plant))
+                d = driveability(ideal, run)
+                for name in controllers:
+                    if ("mpc" if name in ("mpc", "empc") else name) == key:
+                        out[(cy, name, th_name)] = d
+                bar.update(1)
+    bar.close()
+    return out
+
+
+def findings(summary: dict[tuple[str, str], float], throttles: list[str], calib: str) -> list[str]:
+    """Plain statements from the averaged RMS figures: who wins where, and by how much."""
+    lines = []
+    ctrls = list(dict.fromkeys(c for c, _ in summary))
+    for th in throttles:
+        ranked = sorted((summary[(c, th)], c) for c in ctrls if (c, th) in summary)
+        if ranked:
+            lines.append(f"On `{th}` the lowest RMS error is {ranked[0][1]} ({ranked[0][0]:.3f}°), the highest "
+                         f"{ranked[-1][1]} ({ranked[-1][0]:.3f}°); order: "
+                         + ", ".join(f"{c} {v:.3f}°" for v, c in ranked) + ".")
+    others = [t for t in throttles if t != calib]
+    if calib in throttles:
+        for th in others:
+            for c in ctrls:
+                if (c, th) in summary and (c, calib) in summary and summary[(c, calib)] > 0:
+                    ratio = summary[(c, th)] / summary[(c, calib)]
+                    lines.append(f"{c}: RMS on `{th}` is {ratio:.2f}× its figure on `{calib}`"
+                                 f" ({'within' if ratio <= 1.15 else 'outside'} the 15 % band).")
+    if any(c in ctrls for c in ("mpc", "empc")):
+        for th in throttles:
+            best = min((summary[(c, th)], c) for c in ctrls if (c, th) in summary)
+            if best[1] not in ("mpc", "empc"):
+                lines.append(f"MPC does not win on `{th}`: {best[1]} is better by "
+                             f"{summary[('mpc' if ('mpc', th) in summary else 'empc', th)] - best[0]:.3f}° RMS.")
+    return lines
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    from mpc_throttle.model.presets import load_throttle
+
+    from .cycles import cycle
+    from .report import summary_table, write_csv, write_json, write_plots, write_report
+    from .runner import DEFAULT_CYCLES, BenchConfig, run_matrix
+
+    t_start = time.perf_counter()
+    controllers = parse_controllers(args.controllers)
+    cycles = [cycle(c).name if not str(c).lower().endswith(".csv") else str(c) for c in (args.cycles or DEFAULT_CYCLES)]
+    throttle_names = args.throttles or ["new", "aged_350k"]
+    throttles = {t: load_throttle(t) for t in throttle_names}
+    calib = load_throttle(args.calibration)
+    if args.seconds is not None and not args.seconds > 1.0:
+        raise BenchInputError(f"--seconds must be > 1 s, got {args.seconds!r}")
+    cfg = BenchConfig(cycles=tuple(cycles), controllers=tuple(controllers), throttles=tuple(throttle_names),
+                      calibration=args.calibration, scenario=args.scenario, adaptive=args.adaptive == "on",
+                      seed=args.seed, max_seconds=args.seconds)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    results, info = run_matrix(cfg, progress=not args.quiet)
+
+    summary = {}
+    for (c, th) in dict.fromkeys((r.controller, r.throttle) for r in results):
+        rs = [r for r in results if r.controller == c and r.throttle == th]
+        summary[(c, th)] = math.sqrt(float(np.mean([r.metrics["rms_deg"] ** 2 for r in rs])))
+
+    extra: dict[str, Any] = {}
+    extra_cols: dict[tuple[str, str], dict[str, str]] = {}
+    compute = deploy_compute_times(controllers, calib, results[0].trace)
+    extra["compute_us_per_step"] = compute
+    for (c, th) in summary:
+        extra_cols[(c, th)] = {"Pi µs": f"{compute.get(c, float('nan')):.0f}"}
+
+    if not args.no_driveability and args.seconds is None:
+        drive = driveability_matrix(cycles, controllers, throttles, calib, not args.quiet)
+        for r in results:
+            r.metrics.update({f"drive_{k}": v for k, v in drive[(r.cycle, r.controller, r.throttle)].items()})
+        for (c, th) in summary:
+            ds = [drive[(cy, c, th)] for cy in cycles]
+            extra_cols[(c, th)]["v RMS km/h"] = f"{np.mean([d['speed_rms_kmh'] for d in ds]):.3f}"
+            extra_cols[(c, th)]["band %"] = f"{100 * np.mean([d['band_coupled'] for d in ds]):.2f}"
+
+    sections: dict[str, str] = {}
+    if not args.no_steps:
+        sections["Step suite (ideal sensor, rest-to-rest moves)"] = _step_suite_text(controllers, calib, throttles)
+        extra["step_suite"] = sections["Step suite (ideal sensor, rest-to-rest moves)"]
+
+    info["total_wall_s"] = time.perf_counter() - t_start
+    table = summary_table(results, extra_cols)
+    write_json(out / "results.json", results, info, extra)
+    if args.json:
+        write_json(Path(args.json), results, info, extra)
+    write_csv(out / "results.csv", results)
+    plots = write_plots(out, results, 1.0 / cfg.rate_hz)
+    notes = findings(summary, throttle_names, args.calibration)
+    write_report(out / "report.md", results, info, plots, table, notes, sections)
+    sim = info["simulated_s_per_controller"]
+    print()
+    print(table)
+    print()
+    for line in notes:
+        print("- " + line)
+    print(f"\nwall time {info['total_wall_s']:.1f} s for {len(info['real_time_factor'])} closed-loop "
+          f"batches of {info['lanes']} lanes ({sim:.0f} s simulated each): "
+          + ", ".join(f"{k} {v:,.0f}x" for k, v in info["real_time_factor"].items()) + " real time")
+    print(f"wrote {out / 'results.json'}, {out / 'results.csv'}, {out / 'report.md'} and {len(plots)} plots")
+    return 0
+
+
+def _step_suite_text(controllers: list[str], calib, throttles: dict[str, Any]) -> str:
+    from .registry import make_law
+    from .steps import run_step_suite
+
+    parts = []
+    for key in dict.fromkeys("mpc" if c in ("mpc", "empc") else c for c in controllers):
+        law = make_law(key, calib)
+        for th_name, plant in throttles.items():
+            res = run_step_suite(law, calib, plant_params=plant, law_name=key, plant_name=th_name)
+            parts.append(res.table())
+    return "```\n" + "\n\n".join(parts) + "\n```"

@@ -1,0 +1,194 @@
+"""Outputs of a benchmark run: results.json, results.csv, the terminal table, PNG plots, report.md."""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import platform
+import sys
+from importlib import metadata
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .metrics import METRIC_UNITS
+from .runner import LaneResult
+
+__all__ = ["versions", "write_json", "write_csv", "summary_table", "write_plots", "write_report"]
+
+_TABLE_COLS = (("rms_deg", "RMS °", "{:.3f}"), ("p99_deg", "p99 °", "{:.3f}"),
+               ("outside_0p5_pct", ">0.5° %", "{:.2f}"), ("effort_rms_pct", "u RMS %", "{:.1f}"),
+               ("reversals_per_s", "rev/s", "{:.0f}"))
+
+
+def versions() -> dict[str, str]:
+    out = {"python": sys.version.split()[0], "platform": platform.platform()}
+    for pkg in ("mpc-throttle", "jax", "jaxlib", "numpy", "scipy", "osqp", "daqp", "cvxpy"):
+        try:
+            out[pkg] = metadata.version(pkg)
+        except metadata.PackageNotFoundError:
+            out[pkg] = "not installed"
+    return out
+
+
+def _rows(results: list[LaneResult]) -> list[dict[str, Any]]:
+    return [{"cycle": r.cycle, "throttle": r.throttle, "controller": r.controller, **r.metrics} for r in results]
+
+
+def write_json(path: Path, results: list[LaneResult], info: dict[str, Any], extra: dict[str, Any] | None = None) -> None:
+    doc = {"versions": versions(), "units": METRIC_UNITS, **info, "results": _rows(results)}
+    if extra:
+        doc.update(extra)
+    path.write_text(json.dumps(doc, indent=2, default=float) + "\n")
+
+
+def write_csv(path: Path, results: list[LaneResult]) -> None:
+    rows = _rows(results)
+    with open(path, "w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+
+
+def _by(results: list[LaneResult]) -> dict[tuple[str, str], list[LaneResult]]:
+    out: dict[tuple[str, str], list[LaneResult]] = {}
+    for r in results:
+        out.setdefault((r.controller, r.throttle), []).append(r)
+    return out
+
+
+def summary_table(results: list[LaneResult], extra_cols: dict[tuple[str, str], dict[str, str]] | None = None) -> str:
+    """Controller × throttle, figures averaged over the cycles (time-weighted for RMS)."""
+    head = ["controller", "throttle", *[c[1] for c in _TABLE_COLS]]
+    extra_names = sorted({k for d in (extra_cols or {}).values() for k in d})
+    head += extra_names
+    lines = []
+    for (ctrl, th), rs in _by(results).items():
+        rms = math.sqrt(np.mean([r.metrics["rms_deg"] ** 2 for r in rs]))
+        vals = {"rms_deg": rms}
+        for key, _, _ in _TABLE_COLS[1:]:
+            vals[key] = float(np.mean([r.metrics[key] for r in rs]))
+        row = [ctrl, th, *[fmt.format(vals[k]) for k, _, fmt in _TABLE_COLS]]
+        row += [(extra_cols or {}).get((ctrl, th), {}).get(n, "") for n in extra_names]
+        lines.append(row)
+    widths = [max(len(str(x)) for x in col) for col in zip(head, *lines)]
+    fmt_row = lambda row: "  ".join(str(x).rjust(w) if i > 1 else str(x).ljust(w)  # noqa: E731
+                                    for i, (x, w) in enumerate(zip(row, widths)))
+    sep = "  ".join("-" * w for w in widths)
+    return "\n".join([fmt_row(head), sep, *map(fmt_row, lines)])
+
+
+def per_cycle_table(results: list[LaneResult], metric: str = "rms_deg") -> str:
+    """metric per cycle (rows) × controller/throttle (columns), as markdown."""
+    cycles = list(dict.fromkeys(r.cycle for r in results))
+    cols = list(dict.fromkeys((r.controller, r.throttle) for r in results))
+    val = {(r.cycle, r.controller, r.throttle): r.metrics[metric] for r in results}
+    head = "| cycle | " + " | ".join(f"{c} / {t}" for c, t in cols) + " |"
+    sep = "|---|" + "---|" * len(cols)
+    body = [f"| {cy} | " + " | ".join(f"{val[(cy, c, t)]:.3f}" for c, t in cols) + " |" for cy in cycles]
+    return "\n".join([head, sep, *body])
+
+
+def write_plots(out: Path, results: list[LaneResult], dt: float) -> list[str]:
+    """PNG plots; returns their file names."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    files = []
+    traced = [r for r in results if r.trace is not None]
+    if traced:
+        first = traced[0]
+        r = first.trace["r"]
+        # The 20 s window with the most reference activity.
+        win = int(round(20.0 / dt))
+        act = np.abs(np.diff(r, prepend=r[0]))
+        k = int(np.argmax(np.convolve(act, np.ones(win), mode="valid"))) if len(r) > win else 0
+        sl = slice(k, k + win)
+        t = np.arange(len(r))[sl] * dt
+        for th in dict.fromkeys(x.throttle for x in traced):
+            fig, ax = plt.subplots(figsize=(10, 4.5), dpi=110)
+            ax.plot(t, np.degrees(r[sl]), "k--", lw=1.2, label="α_ref")
+            for x in traced:
+                if x.cycle == first.cycle and x.throttle == th:
+                    ax.plot(t, np.degrees(x.trace["theta"][sl]), lw=1.0, label=x.controller)
+            ax.set_xlabel("time [s]")
+            ax.set_ylabel("plate angle [°]")
+            ax.set_title(f"{first.cycle}, throttle {th}: reference and plate angle (busiest 20 s)", fontsize=10)
+            ax.legend(fontsize=8, ncol=3)
+            ax.grid(alpha=0.3)
+            fig.tight_layout()
+            name = f"window_{first.cycle}_{th}.png"
+            fig.savefig(out / name)
+            plt.close(fig)
+            files.append(name)
+        fig, ax = plt.subplots(figsize=(9, 4.5), dpi=110)
+        groups = _by(traced)
+        data = [np.degrees(np.abs(np.concatenate([x.trace["theta"] - x.trace["r"] for x in rs])))
+                for rs in groups.values()]
+        ax.boxplot([np.clip(d, 1e-4, None) for d in data], whis=(1, 99), showfliers=False)
+        ax.set_xticks(range(1, len(groups) + 1), [f"{c}\n{t}" for c, t in groups], fontsize=8)
+        ax.set_yscale("log")
+        ax.set_ylabel("|tracking error| [°] (box: quartiles, whiskers: p1–p99)")
+        ax.set_title("Tracking error distribution over all cycles", fontsize=10)
+        ax.grid(alpha=0.3, axis="y")
+        fig.tight_layout()
+        fig.savefig(out / "error_distribution.png")
+        plt.close(fig)
+        files.append("error_distribution.png")
+    groups = _by(results)
+    labels = [f"{c}\n{t}" for c, t in groups]
+    fig, axes = plt.subplots(1, 3, figsize=(13, 4.2), dpi=110)
+    for ax, (key, title) in zip(axes, (("rms_deg", "RMS error [°]"), ("outside_0p5_pct", "time |e| > 0.5° [%]"),
+                                        ("reversals_per_s", "u reversals [1/s]"))):
+        vals = [np.mean([x.metrics[key] for x in rs]) for rs in groups.values()]
+        colors = ["C0" if t == "new" else "C3" for _, t in groups]
+        ax.bar(range(len(vals)), vals, color=colors)
+        ax.set_xticks(range(len(vals)), labels, fontsize=7)
+        ax.set_title(title, fontsize=10)
+        ax.grid(alpha=0.3, axis="y")
+    fig.suptitle("Summary over all cycles (blue: new, red: other throttles)", fontsize=10)
+    fig.tight_layout()
+    fig.savefig(out / "summary.png")
+    plt.close(fig)
+    files.append("summary.png")
+    return files
+
+
+def write_report(path: Path, results: list[LaneResult], info: dict[str, Any], plots: list[str],
+                 table: str, findings: list[str], sections: dict[str, str] | None = None) -> None:
+    cfg = info["config"]
+    lines = [
+        "# mpc-throttle benchmark report",
+        "",
+        f"Cycles: {', '.join(cfg['cycles'])}; throttles: {', '.join(cfg['throttles'])}; controllers: "
+        f"{', '.join(cfg['controllers'])}; calibration (the parameters the controllers start from): "
+        f"`{cfg['calibration']}`; scenario: `{cfg['scenario']}`; adaptation: {'on' if cfg['adaptive'] else 'off'}; "
+        f"seed {cfg['seed']}; {cfg['rate_hz']:.0f} Hz control, {cfg['rate_hz'] * cfg['substeps'] / 1e3:.0f} kHz "
+        "exact plant, ADS1115 sensor chain (quantisation, noise, 1.2 ms conversion age).",
+        "",
+        "## Summary (averaged over cycles)",
+        "",
+        "```",
+        table,
+        "```",
+        "",
+        "## What the figures say",
+        "",
+        *[f"- {f}" for f in findings],
+        "",
+        "## RMS tracking error per cycle [°]",
+        "",
+        per_cycle_table(results),
+        "",
+    ]
+    for title, body in (sections or {}).items():
+        lines += [f"## {title}", "", body, ""]
+    lines += ["## Plots", ""] + [f"![{p}]({p})" for p in plots] + [""]
+    wall = info.get("wall_s", {})
+    lines += ["## Run", "", f"Wall time: {info.get('total_wall_s', sum(wall.values())):.1f} s; "
+              f"per controller: " + ", ".join(f"{k} {v:.1f} s" for k, v in wall.items()), ""]
+    path.write_text("\n".join(lines))

@@ -1,0 +1,141 @@
+"""The benchmark matrix: every controller over every cycle on every throttle, in the JAX loop.
+
+For each controller one compiled, chunked scan runs all (cycle × throttle) lanes under ``vmap``
+(cycles padded to the longest; figures use each lane's own length).  The controller is built from
+the *calibration* parameters (default ``new``: what the ECU was calibrated with), while the plant
+is the throttle under test — the situation of a car whose throttle has aged.  With ``adaptive``
+the online estimator (:mod:`identification.online_jax`) runs inside the loop and feeds its
+parameter updates to the controller's bumpless ``set_params``.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+import numpy as np
+
+from mpc_throttle.model.params import ThrottleParams
+from mpc_throttle.model.presets import load_throttle
+
+from .closed_loop import LoopInputs, LoopSettings, run_loops
+from .metrics import tracking_metrics
+from .registry import make_law, scenario_target, scenario_weights
+
+__all__ = ["BenchConfig", "LaneResult", "run_matrix", "DEFAULT_CYCLES"]
+
+DEFAULT_CYCLES = ("nedc", "wltc3b", "ftp75", "hwfet", "us06")
+
+
+@dataclass(frozen=True)
+class BenchConfig:
+    """One benchmark run's settings (all stored with the results)."""
+
+    cycles: tuple[str, ...] = DEFAULT_CYCLES
+    controllers: tuple[str, ...] = ("pid", "str", "mrac", "mpc", "empc")
+    throttles: tuple[str, ...] = ("new", "aged_350k")
+    calibration: str = "new"
+    scenario: str = "none"
+    adaptive: bool = False
+    seed: int = 0
+    rate_hz: float = 500.0
+    substeps: int = 10
+    max_seconds: float | None = None  # cut every cycle to this length (quick runs, tests)
+    keep_traces: bool = True
+
+
+@dataclass
+class LaneResult:
+    cycle: str
+    throttle: str
+    controller: str
+    metrics: dict[str, float]
+    trace: dict[str, np.ndarray] | None = field(default=None, repr=False)
+
+
+def _references(cfg: BenchConfig, progress) -> dict[str, np.ndarray]:
+    from .reference import reference_trace
+
+    refs = {}
+    for name in cfg.cycles:
+        tr = reference_trace(name, rate_hz=cfg.rate_hz)
+        r = np.asarray(tr.alpha_ref, dtype=float)
+        if cfg.max_seconds is not None:
+            r = r[: int(round(cfg.max_seconds * cfg.rate_hz))]
+        refs[name] = r
+        if progress is not None:
+            progress.set_postfix_str(f"reference {name}")
+    return refs
+
+
+def run_matrix(cfg: BenchConfig, progress: bool = True) -> tuple[list[LaneResult], dict[str, Any]]:
+    """Run the matrix; returns the lane results and run information (timings, sizes)."""
+    from tqdm.auto import tqdm
+
+    dt = 1.0 / cfg.rate_hz
+    calib = load_throttle(cfg.calibration)
+    throttles = {name: load_throttle(name) for name in cfg.throttles}
+    t0 = time.perf_counter()
+    refs = _references(cfg, None)
+    t_ref = time.perf_counter() - t0
+    lanes = [(c, th) for c in cfg.cycles for th in cfg.throttles]
+    lengths = np.array([len(refs[c]) for c, _ in lanes])
+    n = int(lengths.max())
+    rng = np.random.default_rng(cfg.seed)
+    noise_by_cycle = {c: rng.standard_normal((n, 2)) for c in cfg.cycles}
+    R = np.stack([np.r_[refs[c], np.full(n - len(refs[c]), refs[c][-1])] for c, _ in lanes])
+    W = np.stack([scenario_weights(cfg.scenario, n, dt) for _ in lanes])
+    N = np.stack([noise_by_cycle[c] for c, _ in lanes])
+    p_a = ThrottleParams.stack([throttles[th] for _, th in lanes])
+    p_b = ThrottleParams.stack([scenario_target(cfg.scenario, throttles[th]) for _, th in lanes])
+    p_c = ThrottleParams.stack([calib] * len(lanes))
+    settings = LoopSettings(dt=dt, substeps=cfg.substeps)
+
+    # mpc and empc are the same QP in the JAX loop (see registry): run it once for both.
+    runs = []
+    for name in cfg.controllers:
+        key = "mpc" if name in ("mpc", "empc") else name
+        if key not in runs:
+            runs.append(key)
+    results: list[LaneResult] = []
+    timing: dict[str, float] = {}
+    sim_seconds = float(lengths.sum()) * dt
+    bar = tqdm(total=len(runs) * n, unit="step", unit_scale=True, disable=not progress,
+               desc="closed loops", dynamic_ncols=True)
+    per_run: dict[str, Any] = {}
+    for key in runs:
+        law = make_law(key, calib, dt)
+        adapt = None
+        if cfg.adaptive:
+            from identification.online_jax import jax_adaptation
+
+            adapt = jax_adaptation(calib, dt=dt)
+        bar.set_postfix_str(key)
+        done = [0]
+
+        def tick(k, done=done):
+            bar.update(k - done[0])
+            done[0] = k
+
+        t1 = time.perf_counter()
+        per_run[key] = run_loops(law, p_c, p_a, p_b, LoopInputs(R, W, N), settings, adapt, tick)
+        timing[key] = time.perf_counter() - t1
+    bar.close()
+    for name in cfg.controllers:
+        key = "mpc" if name in ("mpc", "empc") else name
+        res = per_run[key]
+        for i, (c, th) in enumerate(lanes):
+            m = lengths[i]
+            r, theta, u = R[i, :m], res.theta[i, :m], res.u[i, :m]
+            metrics = tracking_metrics(r, theta, u, throttles[th], dt)
+            trace = {"r": r, "theta": theta, "u": u} if cfg.keep_traces else None
+            results.append(LaneResult(c, th, name, metrics, trace))
+    info = {
+        "config": asdict(cfg),
+        "wall_s": {"references": t_ref, **{f"loop_{k}": v for k, v in timing.items()}},
+        "simulated_s_per_controller": sim_seconds,
+        "real_time_factor": {k: sim_seconds / v for k, v in timing.items()},
+        "lanes": len(lanes),
+    }
+    return results, info
