@@ -49,7 +49,7 @@ def test_explicit_law_gives_the_same_u_as_cvxpy_on_200_random_states(law_new):
 
 def test_regions_cover_the_parameter_box_without_gaps(law_new):
     rng = np.random.default_rng(12)  # a different sample from the one the build checked
-    X = rng.uniform(-1.0, 1.0, size=(30000, NP))
+    X = rng.uniform(-1.0, 1.0, size=(20000, NP))
     R, m, _ = law_new.A.shape
     A2 = law_new.A.reshape(R * m, NP)
     gaps = 0

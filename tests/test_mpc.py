@@ -201,3 +201,34 @@ def test_runs_behind_the_controller_runner():
     assert abs(math.degrees(plant.theta) - 45.0) < 0.1
     runner.set_params(preset("aged_350k"))
     assert runner.state.params == preset("aged_350k")
+
+
+def test_setup_happens_once_and_steps_are_warm_started(monkeypatch):
+    import osqp
+
+    calls = {"setup": 0, "update": []}
+    real_setup, real_update = osqp.OSQP.setup, osqp.OSQP.update
+
+    def setup(self, *a, **kw):
+        calls["setup"] += 1
+        return real_setup(self, *a, **kw)
+
+    def update(self, **kw):
+        calls["update"].append(tuple(sorted(kw)))
+        return real_update(self, **kw)
+
+    monkeypatch.setattr(osqp.OSQP, "setup", setup)
+    monkeypatch.setattr(osqp.OSQP, "update", update)
+    law = MPC()
+    p = preset("new")
+    st = law.init(p, 0.3, 0.3)
+    iters = []
+    for k in range(40):
+        st, _ = law.step(st, 0.6, 0.3 + 0.005 * k)
+        iters.append(st.solver.solver.solve(raise_error=False).info.iter)  # re-solve from the warm start
+    st = law.set_params(st, preset("aged_350k"))
+    st, _ = law.step(st, 0.6, 0.5)
+    assert calls["setup"] == 1
+    assert ("Ax", "Px") in calls["update"]  # the parameter change, in place
+    assert all(u in (("q", "u"), ("Ax", "Px")) for u in calls["update"])
+    assert max(iters) <= 50  # solving again from the previous solution converges at once

@@ -323,9 +323,13 @@ def build_explicit(params: ThrottleParams, es: ExplicitSettings = ExplicitSettin
 
 
 @functools.lru_cache(maxsize=8)
-def cached_explicit(params: ThrottleParams, es: ExplicitSettings = ExplicitSettings()) -> ExplicitLaw:
-    """:func:`build_explicit`, memoised on (params, settings) (both are frozen values)."""
+def _cached(params: ThrottleParams, es: ExplicitSettings) -> ExplicitLaw:
     return build_explicit(params, es)
+
+
+def cached_explicit(params: ThrottleParams, es: ExplicitSettings | None = None) -> ExplicitLaw:
+    """:func:`build_explicit`, memoised on (params, settings) (both are frozen values)."""
+    return _cached(params, ExplicitSettings() if es is None else es)
 
 
 def linear_signature(params: ThrottleParams) -> np.ndarray:
