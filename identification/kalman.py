@@ -109,17 +109,17 @@ class _Model:
             X = step_batch(Z[:, :2], P, u, self.dt, self.s.substeps, self.lh, self.s.eps_omega, self.s.eps_theta)
         return np.column_stack([X, Z[:, 2:]])
 
-    def jacobian(self, z: np.ndarray, u: float) -> np.ndarray:
+    def f_and_jacobian(self, z: np.ndarray, u: float) -> tuple[np.ndarray, np.ndarray]:
+        """f(z) and its Jacobian by central differences, in one vectorised model call."""
         d = z.size
         h = np.maximum(np.abs(z), 1e-3) * 1e-6
         h[0] = 1e-7
         h[1] = 1e-5
-        Zp = z + np.diag(h)
-        Zm = z - np.diag(h)
-        F = (self.f(Zp, u) - self.f(Zm, u)).T / (2 * h)
+        out = self.f(np.vstack([z[None, :], z + np.diag(h), z - np.diag(h)]), u)
+        F = (out[1:d + 1] - out[d + 1:]).T / (2 * h)
         F[2:, :] = 0.0
         F[2:, 2:] = np.eye(d - 2)
-        return F
+        return out[0], F
 
 
 def _setup(log: Log, prior: ThrottleParams, s: KalmanSettings):
@@ -157,10 +157,10 @@ def fit_ekf(log: Log, prior: ThrottleParams | None = None, *, K: float | None = 
     lower = np.concatenate([[-np.inf, -np.inf], 1e-3 * np.abs(p0)])
 
     class _EKF(ExtendedKalmanFilter):
-        u_now = 0.0
+        x_next = None
 
         def predict_x(self, u=0):
-            self.x = model.f(self.x, self.u_now)[0]
+            self.x = self.x_next  # the nonlinear step, computed with F below
 
     ekf = _EKF(dim_x=d, dim_z=1)
     ekf.x = x0.copy()
@@ -175,8 +175,7 @@ def fit_ekf(log: Log, prior: ThrottleParams | None = None, *, K: float | None = 
         ekf.x = np.maximum(ekf.x, lower)
         if k % trace_every == 0:
             trace.append(ekf.x[2:].copy())
-        ekf.u_now = float(log.u_pct[k])
-        ekf.F = model.jacobian(ekf.x, ekf.u_now)
+        ekf.x_next, ekf.F = model.f_and_jacobian(ekf.x, float(log.u_pct[k]))
         ekf.predict()
     return _result("ekf", pr, s, ekf.x, ekf.P, K, np.asarray(trace), len(log), dt * trace_every)
 

@@ -70,7 +70,7 @@ class MHESettings:
     estimate: tuple[str, ...] = ("J_K", "K_fv_K", "T_c_K")
     substeps: int = 2
     iterations: int = 3
-    first_passes: int = 4
+    first_passes: int = 8
     lm_damping: float = 1e-3
     prior_rel_std: float = 0.3
     state_std: tuple[float, float] = (math.radians(0.05), 0.5)
@@ -232,7 +232,10 @@ class MovingHorizonEstimator:
         th_s, om_s = (np.asarray(xs[0]), np.asarray(xs[1]))
         k = self.stride - 1
         self.z = np.concatenate([[float(th_s[k]), float(om_s[k])], z[2:]])
-        info = self.settings.arrival_forgetting * A
+        # The information a window passes on is scaled by the residual variance it achieved
+        # (σ̂²/σ² = cost/N when above 1): a window the model cannot fit yet (not converged, or a
+        # disturbance) is not allowed to lock the estimate in through an overconfident arrival cost.
+        info = self.settings.arrival_forgetting * A * min(1.0, self.N / max(float(c), 1e-12))
         sd = self.settings.state_std
         info[:2, :] = 0.0
         info[:, :2] = 0.0

@@ -20,8 +20,9 @@ winds up the covariance.
     R_k = λ·R_{k−1} + (1−λ)·R₀ + φφᵀ/σ²,      p_k = p_{k−1} + R_k⁻¹·φ·(y − φᵀp_{k−1})/σ²
 
 R never falls below R₀ (P ≤ P₀: no wind-up in directions the data do not excite) and never grows
-beyond R₀ + max|φ|²/((1−λ)σ²) (the estimator stays alert).  Estimates are projected onto the
-physical box (all figures ≥ 0, J/K and K_fv/K > 0).
+beyond R₀ + max|φ|²/((1−λ)σ²) (the estimator stays alert).  The recursion itself is left
+unprojected (so it stays the exact regularised least-squares solution); what is read out and
+published is projected onto the physical box (all figures ≥ 0, J/K and K_fv/K > 0).
 
 **Gradual updates for controllers** (spec ch. 6: adapt gradually): every ``publish_every_s`` the
 estimator offers new :class:`ThrottleParams`: figures whose variance has fallen below
@@ -127,7 +128,7 @@ def rls_update(s: RLSState, phi: np.ndarray, y: float, lam: float, sigma: float)
     R = lam * s.R + (1.0 - lam) * s.R0 + np.outer(phi, phi) / sigma**2
     e = y - float(phi @ s.p)
     p = s.p + np.linalg.solve(R, phi) * (e / sigma**2)
-    return RLSState(np.maximum(p, _LOWER), R, s.R0, s.rows + 1)
+    return RLSState(p, R, s.R0, s.rows + 1)
 
 
 class OnlineEstimator:
@@ -222,7 +223,7 @@ class OnlineEstimator:
         ok = var < s.identified_ratio * self._P0diag
         if not ok.any():
             return None
-        target = np.where(ok, st.p, self._published)
+        target = np.where(ok, np.maximum(st.p, _LOWER), self._published)
         step = s.blend * (target - self._published)
         limit = s.max_step * np.maximum(np.abs(self._published), 1e-6)
         new = self._published + np.clip(step, -limit, limit)
@@ -241,7 +242,7 @@ class OnlineEstimator:
     @property
     def estimate(self) -> dict[str, float]:
         """The current (unblended) estimate of the normalised figures."""
-        return dict(zip(NAMES, (float(x) for x in self._state.p)))
+        return dict(zip(NAMES, (float(x) for x in np.maximum(self._state.p, _LOWER))))
 
     @property
     def std(self) -> dict[str, float]:

@@ -32,8 +32,7 @@ __all__ = ["spring_over_K", "rhs", "step_batch", "step_batch_stick"]
 
 
 def _softplus_w(x: np.ndarray, eps: float) -> np.ndarray:
-    z = x / eps
-    return eps * (np.maximum(z, 0.0) + np.log1p(np.exp(-np.abs(z))))
+    return eps * np.logaddexp(0.0, x / eps)
 
 
 def spring_over_K(theta: np.ndarray, m_minus: np.ndarray, m_plus: np.ndarray, k_minus: np.ndarray,
