@@ -26,7 +26,7 @@ import numpy as np
 from .._jax import jax, jnp
 from ..model.params import ThrottleParams
 from .base import U_MAX
-from .empc import ExplicitLaw, ExplicitSettings, build_explicit, linear_signature
+from .empc import ExplicitLaw, ExplicitSettings, build_explicit, cached_explicit, linear_signature
 from .mpc import P_C, build_observer, clip_reference, observe, qp_parameter, rebase_disturbance
 
 __all__ = ["ExplicitMPCJax", "JaxTable", "JaxMPCState", "evaluate_jax", "jax_table"]
@@ -98,8 +98,9 @@ class ExplicitMPCJax:
 
     @classmethod
     def from_params(cls, params: ThrottleParams, settings: ExplicitSettings | None = None):
+        """The law for ``params`` (the table is memoised: a second call with the same values is free)."""
         settings = ExplicitSettings() if settings is None else settings
-        return cls(build_explicit(params, settings), settings)
+        return cls(cached_explicit(params, settings), settings)
 
     def init(self, params: ThrottleParams, y0: Any, r0: Any) -> JaxMPCState:
         # The observer belongs to the linear part the table was built for (concrete numbers).
