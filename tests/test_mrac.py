@@ -68,7 +68,7 @@ def test_reference_model_is_the_exact_zoh_of_the_model():
 
 def test_nominal_gains_give_the_model_as_closed_loop():
     law = MRAC()
-    tp, td, _ = law.nominal(NEW)
+    tp, td, _, _ = law.nominal(NEW)
     w = 0.3 / 0.002
     # K·θp/(J s² + (K_fv + K θd) s + K θp) = ω²/(s + ω)²
     assert NEW.K * tp / NEW.J == pytest.approx(w * w, rel=1e-12)
@@ -93,7 +93,7 @@ def test_projection_keeps_gains_in_the_set_for_ten_minutes_without_excitation():
     theta, u = np.asarray(theta), np.asarray(u)
     lo, hi = law.box(NEW)
     assert np.all(np.isfinite(theta)) and np.all(np.abs(u) <= 100.0)
-    for j in range(3):
+    for j in range(4):
         assert np.all(theta[:, j] >= lo[j] - 1e-12) and np.all(theta[:, j] <= hi[j] + 1e-12)
     # the noise does push the gains: without the box they would leave it
     assert np.ptp(theta[:, 2]) > 0.1 * (hi[2] - lo[2])

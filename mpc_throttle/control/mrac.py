@@ -8,22 +8,23 @@ G_m(s) = ω_m²/(s + ω_m)², discretised exactly (ZOH) at the control period.
 
 **Controller** on the compensated throttle (:mod:`.compensation`), which is K/(s·(J·s + K_fv)):
 
-    u_fb = θ_p·(r − y) − θ_d·ẏ + θ_b
+    u_fb = θ_p·(r − y) − θ_d·ẏ + θ_b + θ_f·σ(e),    σ = the eq. 11 shape in [−1, 1]
 
 Perfect model following needs θ_p° = J·ω_m²/K and θ_d° = (2·J·ω_m − K_fv)/K (match the closed
-loop K·θ_p/(J·s² + (K_fv + K·θ_d)·s + K·θ_p) to G_m) and θ_b° = what the compensation misses
-(0 when the parameters are right).  The adaptation starts at these values from ``params``.
+loop K·θ_p/(J·s² + (K_fv + K·θ_d)·s + K·θ_p) to G_m); θ_b (a constant: spring mismatch) and θ_f
+(friction the eq. 11 compensator misses, acting with the sign of the error: aging raises T_c) are
+0 when the parameters are right.  The adaptation starts at these values from ``params``.
 
 **MIT rule** (gradient of ½e², e = y − y_m).  With the sensitivities approximated through the
 reference model (A&W eq. 5.8–5.10; the unknown gain K/J is absorbed into γ):
 
-    ∂y/∂θ_p ≈ G_m(r − y)/θ_p°,   ∂y/∂θ_d ≈ −G_m(ẏ)/θ_p°,   ∂y/∂θ_b ≈ G_m(1)/θ_p°
+    ∂y/∂θ_p ≈ G_m(r − y)/θ_p°,  ∂y/∂θ_d ≈ −G_m(ẏ)/θ_p°,  ∂y/∂θ_b ≈ G_m(1)/θ_p°,  ∂y/∂θ_f ≈ G_m(σ)/θ_p°
 
     dθ/dt = −γ·e·φ/(1 + φᵀφ)       (normalised MIT rule; φ in scaled units)
 
 and each θ is projected onto a stated box [lo, hi]·θ° (θ_b onto ±T_c/K) after every step, so no
 excitation pattern (or its absence) can drive the gains out of the set.  ``rule="lyapunov"``
-uses the Lyapunov variant of §5.4 instead: φ is the regressor itself (r − y, −ẏ, 1) rather than
+uses the Lyapunov variant of §5.4 instead: φ is the regressor itself (r − y, −ẏ, 1, σ) rather than
 its model-filtered version, which is what a Lyapunov function proves stable for a model with a
 strictly positive real error transfer function.
 
@@ -40,7 +41,7 @@ from typing import Any, NamedTuple
 
 from ..model.params import ThrottleParams
 from .base import U_MAX
-from .compensation import PY, Compensation, compensation
+from .compensation import PY, Compensation, compensation, friction_compensation
 from .tuning import PoleSpec, bandwidth, braking_accel, linear_band, pid_pole_placement, ptos_proportional
 
 __all__ = ["MRAC", "MRACState", "MRACError", "mit_update", "reference_model"]
@@ -53,8 +54,8 @@ class MRACError(ValueError):
 
 
 class MRACState(NamedTuple):
-    """params; theta: (θ_p [%/rad], θ_d [%·s/rad], θ_b [%]); xm: model state (y_m, ẏ_m);
-    fp, fd, fb: model-filter states of r − y, ẏ, 1; y_prev; yd: filtered ẏ; r_prev; u_prev."""
+    """params; theta: (θ_p [%/rad], θ_d [%·s/rad], θ_b [%], θ_f [%]); xm: model state (y_m, ẏ_m);
+    fp, fd, fb, ff: model-filter states of r − y, ẏ, 1, σ; y_prev; yd: filtered ẏ; r_prev; u_prev."""
 
     params: ThrottleParams
     theta: tuple
@@ -62,6 +63,7 @@ class MRACState(NamedTuple):
     fp: tuple
     fd: tuple
     fb: tuple
+    ff: tuple
     y_prev: Any
     yd: Any
     r_prev: Any
@@ -99,6 +101,7 @@ class MRAC:
         poles: the bandwidth rule (ω_m = ω0) and the gains of the large-signal mode.
         gamma: adaptation rate [1/s] (relative: θ_j moves by about γ·θ_j° per second at unit
             normalised error × regressor).
+        gamma_bias: adaptation rate of θ_b and θ_f [1/s] (relative to T_c/K).
         bounds: projection box for θ_p and θ_d as multiples (lo, hi) of their nominal values.
         rule: ``"mit"`` (gradient, model-filtered sensitivities) or ``"lyapunov"``.
         e_scale: angle scale of the normalisation [rad] (errors and regressors in these units).
@@ -110,19 +113,23 @@ class MRAC:
     dt: float = 0.002
     poles: PoleSpec = PoleSpec()
     gamma: float = 20.0
+    gamma_bias: float = 100.0
     bounds: tuple[float, float] = (0.25, 4.0)
     rule: str = "mit"
     e_scale: float = 0.1 * _DEG
     adapt: bool = True
     comp: Compensation = Compensation()
     ptos_alpha: float = 0.9
+    speed: float = 1.0
     name: str = "MRAC"
 
     def __post_init__(self) -> None:
         if not (isinstance(self.dt, (int, float)) and 0 < self.dt < 0.1):
             raise MRACError(f"dt must be a control period in (0, 0.1) s, got {self.dt!r}")
-        if not (math.isfinite(self.gamma) and self.gamma >= 0):
-            raise MRACError(f"gamma must be ≥ 0 per second, got {self.gamma!r}")
+        for name in ("gamma", "gamma_bias"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v >= 0):
+                raise MRACError(f"{name} must be ≥ 0 per second, got {v!r}")
         lo, hi = self.bounds
         if not (0 < lo <= 1 <= hi and math.isfinite(hi)):
             raise MRACError(f"bounds must be (lo, hi) with 0 < lo ≤ 1 ≤ hi, got {self.bounds!r}")
@@ -131,17 +138,17 @@ class MRAC:
         if not (math.isfinite(self.e_scale) and self.e_scale > 0):
             raise MRACError(f"e_scale must be > 0 rad, got {self.e_scale!r}")
 
-    def nominal(self, p: ThrottleParams, xp: Any = PY) -> tuple[Any, Any, Any]:
-        """(θ_p°, θ_d°, θ_b°) for perfect model following of the compensated plant."""
-        w = bandwidth(p, self.dt, self.poles, xp)
-        return p.J * w * w / p.K, xp.maximum((2.0 * p.J * w - p.K_fv) / p.K, 0.0), 0.0 * w
+    def nominal(self, p: ThrottleParams, xp: Any = PY) -> tuple[Any, Any, Any, Any]:
+        """(θ_p°, θ_d°, θ_b°, θ_f°) for perfect model following of the compensated plant."""
+        w = self.speed * bandwidth(p, self.dt, self.poles, xp)
+        return p.J * w * w / p.K, xp.maximum((2.0 * p.J * w - p.K_fv) / p.K, 0.0), 0.0 * w, 0.0 * w
 
     def box(self, p: ThrottleParams, xp: Any = PY) -> tuple[tuple, tuple]:
-        """The projection set: (lo, hi) tuples for (θ_p, θ_d, θ_b)."""
-        tp, td, _ = self.nominal(p, xp)
+        """The projection set: (lo, hi) tuples for (θ_p, θ_d, θ_b, θ_f); θ_b and θ_f within ±T_c/K."""
+        tp, td, _, _ = self.nominal(p, xp)
         lo, hi = self.bounds
         tb = p.T_c / p.K
-        return (lo * tp, lo * td, -tb), (hi * tp, hi * td, tb)
+        return (lo * tp, lo * td, -tb, -tb), (hi * tp, hi * td, tb, tb)
 
     # ------------------------------------------------------------------ interface
     def init(self, params: ThrottleParams, y0: Any, r0: Any, xp: Any = None) -> MRACState:
@@ -151,7 +158,8 @@ class MRAC:
         zero = 0.0 * y0
         th = tuple(t + zero for t in self.nominal(params, xp))
         u0 = compensation(params, r0, y0, self.comp, xp) + zero
-        return MRACState(params, th, (y0, zero), (zero, zero), (zero, zero), (zero, zero), y0, zero, r0, u0)
+        z2 = (zero, zero)
+        return MRACState(params, th, (y0, zero), z2, z2, z2, z2, y0, zero, r0, u0)
 
     def init_py(self, params: ThrottleParams, y0: float, r0: float) -> MRACState:
         return self.init(params, y0, r0, xp=PY)
@@ -160,11 +168,12 @@ class MRAC:
         xp = _jnp() if xp is None else xp
         s, p, h = state, state.params, self.dt
         e = r - y
-        w = bandwidth(p, h, self.poles, xp)
+        w0 = bandwidth(p, h, self.poles, xp)
+        w = self.speed * w0
         Phi, Gam = reference_model(w, h, xp)
 
         # velocity estimate and the large-signal test (as in PID)
-        kp, _, kd = pid_pole_placement(p, w, self.poles, 0.0, xp)
+        kp, _, kd = pid_pole_placement(p, w0, self.poles, 0.0, xp)
         tf = kd / (xp.maximum(kp, 1e-12) * 10.0)
         af = tf / (tf + h)
         yd = af * s.yd + (1.0 - af) * (y - s.y_prev) / h
@@ -174,14 +183,17 @@ class MRAC:
         # reference model (re-seeded on the plant while far) and the MIT/Lyapunov update
         xm = (xp.where(far, y, s.xm[0]), xp.where(far, yd, s.xm[1]))
         em = (y - xm[0]) / self.e_scale
-        fp, fd, fb = s.fp, s.fd, s.fb
+        fc = self.comp.friction
+        sigma = friction_compensation(p, e, fc, xp) / (fc.k_if * p.T_c / p.K) if fc.enabled else xp.sign(e)
+        fp, fd, fb, ff = s.fp, s.fd, s.fb, s.ff
         if self.rule == "mit":
-            grad = (fp[0] / self.e_scale, -fd[0] / self.e_scale / xp.maximum(w, 1e-9), fb[0])
+            grad = (fp[0] / self.e_scale, -fd[0] / self.e_scale / xp.maximum(w, 1e-9), fb[0], ff[0])
         else:
-            grad = (e / self.e_scale, -yd / self.e_scale / xp.maximum(w, 1e-9), 1.0 + 0.0 * e)
+            grad = (e / self.e_scale, -yd / self.e_scale / xp.maximum(w, 1e-9), 1.0 + 0.0 * e, sigma)
         nom = self.nominal(p, xp)
         tb_scale = p.T_c / p.K
-        gam = (self.gamma * nom[0], self.gamma * nom[1], self.gamma * tb_scale)
+        gb = self.gamma_bias * tb_scale
+        gam = (self.gamma * nom[0], self.gamma * nom[1], gb, gb)
         theta = s.theta
         if self.adapt:
             upd = mit_update(theta, em, grad, gam, h, True, xp)
@@ -190,8 +202,8 @@ class MRAC:
         theta = tuple(xp.clip(t, a, b) for t, a, b in zip(theta, lo, hi))
 
         # control
-        tp, td, tb = theta
-        v = tp * e - td * yd + tb
+        tp, td, tb, tf_ = theta
+        v = tp * e - td * yd + tb + tf_ * sigma
         u_fb = xp.where(far, ptos_proportional(e, kp, kd, acc, xp) - kd * yd, v)
         uc = compensation(p, r, y, self.comp, xp)
         u = xp.clip(u_fb + uc, -U_MAX, U_MAX)
@@ -201,7 +213,8 @@ class MRAC:
         fp = _filt(fp, e, Phi, Gam)
         fd = _filt(fd, yd, Phi, Gam)
         fb = _filt(fb, 1.0 + 0.0 * e, Phi, Gam)
-        return MRACState(p, theta, xm_next, fp, fd, fb, y, yd, r, u), u
+        ff = _filt(ff, sigma, Phi, Gam)
+        return MRACState(p, theta, xm_next, fp, fd, fb, ff, y, yd, r, u), u
 
     def step_py(self, state: MRACState, r: float, y: float) -> tuple[MRACState, float]:
         return self.step(state, r, y, xp=PY)
@@ -213,8 +226,8 @@ class MRAC:
         s = state
         d = compensation(s.params, s.r_prev, s.y_prev, self.comp, xp) - compensation(
             params, s.r_prev, s.y_prev, self.comp, xp)
-        tp, td, tb = s.theta
-        return s._replace(params=params, theta=(tp, td, tb + d))
+        tp, td, tb, tf_ = s.theta
+        return s._replace(params=params, theta=(tp, td, tb + d, tf_))
 
     def set_params_py(self, state: MRACState, params: ThrottleParams) -> MRACState:
         return self.set_params(state, params, xp=PY)

@@ -19,7 +19,8 @@ nominally a1 = −(1 + a), a2 = a, b0 = g·(h − τ(1 − a)), b1 = g·(τ(1 �
 * **Design**: A·R + B·S = A_c·A_o with R = (q − 1)·(q + r1) (integral action), S = s0·q² + s1·q
   + s2, T = t0·A_o, t0 = A_c(1)/B(1).  The four coefficients of this Diophantine equation are
   solved in closed form each period (elimination of the 4×4 Sylvester system below).  A_c has the
-  ZOH images of the pair (ω0, ζ) of :class:`.tuning.PoleSpec`; A_o a double pole at ``observer``·ω0.
+  ZOH images of the pair (ω_c, ζ), ω_c = ``speed``·ω0 of :class:`.tuning.PoleSpec`; A_o a double
+  pole at ``observer``·ω_c.
 * **Adaptive friction**: d·sgn(Δy) is the friction the static compensation misses (aging:
   T_c up 60 %); it is added back in the shape of eq. 11 (:meth:`STR.friction_correction`).
 * **Saturation** (A&W, *Computer-Controlled Systems* §9.4): the law runs in observer form
@@ -125,7 +126,10 @@ class STR:
     Attributes:
         dt: control period [s].
         poles: ω0 rule and damping of A_c (and the gains of the large-signal mode).
-        observer: observer poles at ``observer``·ω0 (dimensionless, > 0).
+        speed: A_c at ``speed``·ω0 (dimensionless).  The default 2 puts ω_c·h at 0.6, the upper end
+            of Åström & Wittenmark's ω·h ≈ 0.1–0.6, which holds for a design made in discrete time
+            (the PID's continuous design stops at 0.3).
+        observer: observer poles at ``observer``·ω_c (dimensionless, > 0).
         lam: forgetting factor λ (dimensionless, 0.9–1).
         p0: initial covariance of the scaled estimate (dimensionless: the safe start is trusted).
         trace_max: bound on the covariance trace (dimensionless).
@@ -133,12 +137,14 @@ class STR:
         phi_min: smallest norm of the scaled regressor for an update (dimensionless).
         adapt: False freezes the estimate at the safe start (a fixed pole-placement RST).
         comp: static compensation; ptos_alpha: margin of the large-signal braking curve.
+        far_band: the large-signal mode acts beyond ``far_band``·e_l (dimensionless, ≥ 1).
+        error_feedback: T = S (the law sees only r − y, like a PID) instead of T = t0·A_o.
         name: label.
     """
 
     dt: float = 0.002
     poles: PoleSpec = PoleSpec()
-    observer: float = 4.0
+    observer: float = 2.0
     lam: float = 0.995
     p0: float = 0.1
     trace_max: float = 10.0
@@ -148,6 +154,8 @@ class STR:
     comp: Compensation = Compensation()
     ptos_alpha: float = 0.9
     far_band: float = 1.0
+    speed: float = 2.0
+    error_feedback: bool = False
     name: str = "STR"
 
     def __post_init__(self) -> None:
@@ -161,13 +169,20 @@ class STR:
                 raise STRError(f"{name} must be > 0, got {v!r}")
         if not (math.isfinite(self.dy_min) and 0 <= self.dy_min < 0.01):
             raise STRError(f"dy_min must be a small angle in rad (≥ 0, < 0.01), got {self.dy_min!r}")
+        if not (math.isfinite(self.far_band) and self.far_band >= 1.0):
+            raise STRError(f"far_band must be ≥ 1 (a multiple of the linear band), got {self.far_band!r}")
+        if not (math.isfinite(self.speed) and 0 < self.speed * self.poles.max_omega_dt <= 1.0):
+            raise STRError(
+                f"speed·max_omega_dt = {self.speed * self.poles.max_omega_dt:.3g} must lie in (0, 1]: "
+                "closed-loop poles faster than ω·h = 1 ask for more than the sampling can give"
+            )
         if not (0 < self.ptos_alpha <= 1):
             raise STRError(f"ptos_alpha must be in (0, 1], got {self.ptos_alpha!r}")
 
     # ------------------------------------------------------------------ design
     def design_polynomial(self, p: ThrottleParams, xp: Any = PY) -> tuple[Any, tuple, tuple]:
         """(ω0, (c1..c4) of A_c·A_o, (o1, o2) of A_o)."""
-        w0 = bandwidth(p, self.dt, self.poles, xp)
+        w0 = self.speed * bandwidth(p, self.dt, self.poles, xp)
         ac1, ac2 = _pair(w0, self.poles.zeta, self.dt, xp)
         po = xp.exp(-self.observer * w0 * self.dt)
         o1, o2 = -2.0 * po, po * po
@@ -242,7 +257,11 @@ class STR:
 
         # --- pole placement and the observer-form law
         r1, s0, s1, s2, t0, o1, o2 = self.controller(s, xp)
-        v = (-o1 * s.v1 - o2 * s.v2 + t0 * (r + o1 * s.rp1 + o2 * s.rp2) - (s0 * y + s1 * s.y1 + s2 * s.y2)
+        if self.error_feedback:  # T = S: u acts on the error only, as a PID does
+            tr = s0 * r + s1 * s.rp1 + s2 * s.rp2
+        else:  # T = t0·A_o: the response to r is t0·B/A_c, without the zeros of S
+            tr = t0 * (r + o1 * s.rp1 + o2 * s.rp2)
+        v = (-o1 * s.v1 - o2 * s.v2 + tr - (s0 * y + s1 * s.y1 + s2 * s.y2)
              + (o1 - r1 + 1.0) * s.u1 + (o2 + r1) * s.u2)
 
         # --- large-signal mode (PTOS) outside the linear band
