@@ -14,10 +14,12 @@ Per sample (u_k, θ_k), exactly as :meth:`OnlineEstimator.update`:
    and keep it only if the plate slides one way through the whole window (every ±span central
    difference beyond ω_min), away from the end stops (0.3°) and clear of the prior limp-home band
    (± band_margin) — otherwise nothing changes, not even the forgetting;
-3. regularised-forgetting RLS in information form (Gunnarsson 1996):
-   R_k = λR_{k−1} + (1−λ)R₀ + φφᵀ/σ²,  p_k = max(p_{k−1} + R_k⁻¹φ·(y − φᵀp_{k−1})/σ², p_lower);
+3. regularised-forgetting RLS in information form (Gunnarsson 1996), left unprojected (the exact
+   regularised least-squares solution): R_k = λR_{k−1} + (1−λ)R₀ + φφᵀ/σ²,
+   p_k = p_{k−1} + R_k⁻¹φ·(y − φᵀp_{k−1})/σ²;
 4. every ``publish_every_s``, if at least ``min_rows`` rows came in since the last offer, figures
-   with variance diag(R⁻¹) < identified_ratio·P₀ move ``blend`` of the way to the estimate, at most
+   with variance diag(R⁻¹) < identified_ratio·P₀ move ``blend`` of the way to the estimate
+   projected onto the physical box (all ≥ 0, J/K and K_fv/K ≥ 1e-6), at most
    ``max_step`` (relative) per offer; an offer that changes nothing (``np.allclose`` with
    rtol = 1e-9) is not made.  Published parameters keep the prior's K, limp-home edges and stops
    (``ThrottleParams.from_normalised``).
@@ -41,7 +43,10 @@ from mpc_throttle.model.params import NormalisedParams, ThrottleParams
 from .online import OnlineSettings, prior_vector, rls_init
 from .regressors import Kernel
 
-__all__ = ["JaxEstimator", "EstimatorState", "jax_adaptation", "estimate_std"]
+__all__ = ["JaxEstimator", "EstimatorState", "jax_adaptation", "estimate", "estimate_std"]
+
+#: Lower bounds of the read-out estimate (as ``identification.online``): J/K, K_fv/K > 0, the rest ≥ 0.
+_LOWER = np.array([1e-6, 1e-6, 0.0, 0.0, 0.0, 0.0, 0.0])
 
 
 class OnlineJaxError(ValueError):
@@ -55,7 +60,8 @@ class EstimatorState(NamedTuple):
         theta: last W + 2·span measured angles [rad], oldest first.
         u: the duties [%] applied from those samples on, oldest first.
         count: samples taken so far (int64).
-        p: RLS estimate of the normalised figures (order :data:`~identification.regressors.NAMES`).
+        p: RLS estimate of the normalised figures (order :data:`~identification.regressors.NAMES`),
+            unprojected (read it out with :func:`estimate`).
         R: RLS information matrix R = P⁻¹ (7×7).
         rows: accepted regression rows so far.  rejected: full-buffer samples the gate refused.
         rows_at_publish: ``rows`` at the last offer that had enough data.
@@ -135,7 +141,6 @@ def jax_adaptation(prior: ThrottleParams, dt: float = 0.002, settings: OnlineSet
     st0 = rls_init(prior_vector(prior), s.prior_rel_std)
     R0 = jnp.asarray(st0.R0)
     P0_limit = jnp.asarray(s.identified_ratio * np.diag(np.linalg.inv(st0.R0)))
-    lower = jnp.array([1e-6, 1e-6, 0.0, 0.0, 0.0, 0.0, 0.0])
     publish_every = max(int(round(s.publish_every_s / s.dt)), 1)
     lh_m, lh_p = float(prior.theta_lh_minus), float(prior.theta_lh_plus)
     band_lo, band_hi = lh_m - s.band_margin, lh_p + s.band_margin
@@ -176,13 +181,13 @@ def jax_adaptation(prior: ThrottleParams, dt: float = 0.002, settings: OnlineSet
         R = lam * R + (1.0 - lam) * R0 + jnp.outer(phi, phi) / sig2
         e = y - phi @ p
         p = p + jnp.linalg.solve(R, phi) * (e / sig2)
-        return jnp.maximum(p, lower), R
+        return p, R
 
     def offer(args):
         R, p, pub, rows, rows_at = args
         enough = rows - rows_at >= s.min_rows
         ok = jnp.diag(jnp.linalg.inv(R)) < P0_limit
-        target = jnp.where(ok, p, pub)
+        target = jnp.where(ok, jnp.maximum(p, _LOWER), pub)
         limit = s.max_step * jnp.maximum(jnp.abs(pub), 1e-6)
         new = pub + jnp.clip(s.blend * (target - pub), -limit, limit)
         same = jnp.all(jnp.abs(new - pub) <= 1e-9 * jnp.abs(pub))  # np.allclose(new, pub, rtol=1e-9, atol=0)
@@ -215,6 +220,11 @@ def jax_adaptation(prior: ThrottleParams, dt: float = 0.002, settings: OnlineSet
         return new, params_of(new.published), publish & finite
 
     return JaxEstimator(init, step)
+
+
+def estimate(est: EstimatorState) -> Any:
+    """The current (unblended) estimate projected onto the physical box (as ``OnlineEstimator.estimate``)."""
+    return jnp.maximum(est.p, _LOWER)
 
 
 def estimate_std(est: EstimatorState) -> Any:
