@@ -16,7 +16,8 @@ The law (one control period h = ``dt``; angles in rad, u in % duty):
   plate blocked and a small error the integrator then rests close to where u saturates;
   ``"clamp"`` stops integrating while the output is saturated and the error would drive it
   further.  Both integrate only inside the linear band |e| ≤ e_l (conditional integration, same
-  section): outside it the loop is saturated or braking, and K_I·e would only charge I.
+  section): outside it the loop is saturated or braking, and K_I·e would only charge I (with
+  ``ptos=False``: only while the output is unsaturated).
 * **Large errors** (``ptos``, default on): outside the linear band ±e_l the proportional term
   K_P·e becomes Workman's proximate time-optimal term K_D·f(e) (:mod:`.tuning`), so that a 70°
   step brakes on the braking parabola instead of the PD switching line; inside the band the law
@@ -181,7 +182,10 @@ class PID:
 
         # Integrator update with anti-windup (spec §5.4).
         ae = xp.abs(e)
-        band = xp.where(ae <= self._linear_band(kp, kd, acc, xp), 1.0, 0.0)
+        if self.ptos:
+            band = xp.where(ae <= self._linear_band(kp, kd, acc, xp), 1.0, 0.0)
+        else:  # linear PID: conditional integration while the output is not saturated
+            band = xp.where(xp.abs(v) < U_MAX, 1.0, 0.0)
         gate = band
         if not self.integrate_in_deadzone:
             gate = gate * xp.where(ae > self.comp.friction.theta_d, 1.0, 0.0)

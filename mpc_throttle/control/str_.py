@@ -272,6 +272,9 @@ class STR:
         af = tf / (tf + h)
         yd = af * s.yd + (1.0 - af) * dy0 / h
         far = xp.abs(e) > self.far_band * linear_band(kp, kd, acc, xp)
+        # inside the friction dead zone the plate sticks: hold the feedback instead of integrating
+        # against it (the PID freezes its integrator there for the same reason, spec §5.2)
+        v = xp.where(xp.abs(e) <= self.comp.friction.theta_d, s.u1, v)
         u_fb = xp.where(far, ptos_proportional(e, kp, kd, acc, xp) - kd * yd, v)
 
         uc = compensation(p, r, y, self.comp, xp) + self.friction_correction(s, e, xp)
