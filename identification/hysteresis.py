@@ -98,10 +98,21 @@ def _initial_kinks(reg: Regression, lo: float) -> tuple[float, float]:
     th = reg.theta
     base = np.column_stack([reg.accel, reg.omega, reg.direction])
 
+    BtB = base.T @ base
+    Bty = base.T @ reg.y
+
     def rss(a, b):
-        X = np.column_stack([base, spring_columns(th, a, b)])
-        _, res, rank, _ = np.linalg.lstsq(X, reg.y, rcond=None)
-        return float(res[0]) if res.size else math.inf
+        # Normal equations with column scaling (cheap: the grid has ~500 candidates).
+        C = spring_columns(th, a, b)
+        G = np.block([[BtB, base.T @ C], [C.T @ base, C.T @ C]])
+        g = np.concatenate([Bty, C.T @ reg.y])
+        d = np.sqrt(np.maximum(np.diag(G), 1e-300))
+        try:
+            q = np.linalg.solve(G / np.outer(d, d) + 1e-12 * np.eye(7), g / d) / d
+        except np.linalg.LinAlgError:
+            return math.inf
+        r = reg.y - base @ q[:3] - C @ q[3:]
+        return float(r @ r)
 
     best = (math.inf, 0.0, 0.0)
     for a in np.arange(max(lo, 0.0) + 1.0, 30.0, 1.0) * _DEG:

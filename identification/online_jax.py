@@ -33,7 +33,8 @@ the state unchanged and publishes nothing (the sample is skipped, including the 
 from __future__ import annotations
 
 import math
-from typing import Any, Callable, NamedTuple
+from collections.abc import Callable
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -230,3 +231,45 @@ def estimate(est: EstimatorState) -> Any:
 def estimate_std(est: EstimatorState) -> Any:
     """Standard deviations of the estimate, sqrt(diag(R⁻¹)) (as ``OnlineEstimator.std``), shape (7,)."""
     return jnp.sqrt(jnp.diag(jnp.linalg.inv(est.R)))
+
+
+def _bench(duration_s: float = 20.0, lanes: int = 10, repeats: int = 5) -> None:
+    """Print the cost per sample of ``step`` under jit + scan, one lane and vmapped over ``lanes``.
+
+    Run ``python -m identification.online_jax``.  Traces: the identification experiment's closed
+    loop on WLTC-like references (new throttle, seeded noise), so the gate accepts a realistic share.
+    """
+    import time
+
+    from mpc_throttle.model.presets import preset
+
+    from .experiment import simulate_closed_loop, wltc_like_reference
+
+    p, dt = preset("new"), 0.002
+    logs = [simulate_closed_loop(p, wltc_like_reference(duration_s, dt, seed=s), dt, seed=100 + s) for s in range(lanes)]
+    U = jnp.asarray(np.stack([lg.u_pct for lg in logs]))
+    Y = jnp.asarray(np.stack([lg.theta_rad for lg in logs]))
+    est = jax_adaptation(p, dt)
+
+    def run(us, ys):
+        def body(e, x):
+            e, q, pub = est.step(e, x[0], x[1])
+            return e, (pub, q.T_c)
+
+        return jax.lax.scan(body, est.init, (us, ys))
+
+    one, many = jax.jit(run), jax.jit(jax.vmap(run))
+    n = U.shape[1]
+    for label, f, args, k in (("1 lane", one, (U[0], Y[0]), 1), (f"vmap {lanes} lanes", many, (U, Y), lanes)):
+        jax.block_until_ready(f(*args))  # compile
+        best = math.inf
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            jax.block_until_ready(f(*args))
+            best = min(best, time.perf_counter() - t0)
+        print(f"{label:>14}: {1e6 * best / n:7.2f} µs per step ({1e6 * best / (n * k):6.2f} µs per lane-step), "
+              f"{n} steps, best of {repeats}")
+
+
+if __name__ == "__main__":
+    _bench()
