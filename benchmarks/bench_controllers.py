@@ -8,7 +8,8 @@ Every law is built from the ``new`` parameters (as shipped) and runs on the plan
 table: the ``aged_350k`` rows are "tuned for new, running on aged".  The adaptive laws (STR,
 MRAC) are shown twice on the aged throttle: straight from their safe start, and after ``--warmup``
 seconds of random steps on that throttle (what they are for).  A summary then checks the issue's
-targets and says plainly where one is missed.
+targets and says plainly where one is missed ("no worse than the PID" allows one sample of settle
+time, 0.05° of overshoot and 0.02° of steady-state error).
 """
 
 from __future__ import annotations
@@ -24,6 +25,8 @@ from benchmarks.steps import STEP_SUITE, StepSuiteResult, run_step_suite
 from mpc_throttle.model.presets import preset
 
 __all__ = ["main", "laws", "pi_step_cost_us"]
+
+DT = 0.002  #: control period [s]; "no worse" allows one sample of settle time, 0.05° overshoot, 0.02° sse
 
 
 def laws() -> list[Any]:
@@ -79,12 +82,22 @@ def _summary(results: dict[tuple[str, str, float], StepSuiteResult]) -> list[str
         for (name, plant, warm), res in results.items():
             if plant != "aged_350k" or name.startswith("PID"):
                 continue
-            worse = [m.case.name for m, r in zip(res.metrics, ref.metrics)
-                     if (m.settle_s > r.settle_s * 1.001 or m.overshoot_deg > max(r.overshoot_deg, 0.1)
-                         or m.sse_deg > max(r.sse_deg, 0.02))]
+            worse = []
+            for m, r in zip(res.metrics, ref.metrics):
+                why = []
+                if m.settle_s > r.settle_s + 1.5 * DT:
+                    why.append(f"settle {1e3 * m.settle_s:.0f} vs {1e3 * r.settle_s:.0f} ms")
+                if m.overshoot_deg > r.overshoot_deg + 0.05:
+                    why.append(f"overshoot {m.overshoot_deg:.2f}°")
+                if m.sse_deg > r.sse_deg + 0.02:
+                    why.append(f"sse {m.sse_deg:.3f}°")
+                if m.case.is_ramp and m.ramp_err_deg > r.ramp_err_deg + 0.05:
+                    why.append(f"ramp error {m.ramp_err_deg:.2f}°")
+                if why:
+                    worse.append(f"{m.case.name} ({', '.join(why)})")
             tag = f"{name} ({'after %.0f s warm-up' % warm if warm else 'from its safe start'})"
             out.append(f"{tag:<34} vs PID(new) on aged_350k: "
-                       + ("no worse on any move" if not worse else "worse on " + ", ".join(worse)))
+                       + ("no worse on any move" if not worse else "worse on " + "; ".join(worse)))
     return out
 
 

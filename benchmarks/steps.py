@@ -255,12 +255,12 @@ class StepSuiteResult:
         raise KeyError(f"no move {name!r}; the moves are {[m.case.name for m in self.metrics]}")
 
     def table(self) -> str:
-        head = (f"{'law':<10}{'plant':<11}{'move':<12}{'settle ms':>10}{'opt ms':>8}{'ratio':>7}"
+        head = (f"{'law':<12}{'plant':<11}{'move':<12}{'settle ms':>10}{'opt ms':>8}{'ratio':>7}"
                 f"{'overshoot°':>11}{'sse°':>8}{'cycle°':>8}{'|u| %':>7}{'rev':>5}{'ramp err°':>10}")
         rows = [head]
         for m in self.metrics:
             rows.append(
-                f"{self.law_name:<10}{self.plant_name:<11}{m.case.name:<12}{1e3 * m.settle_s:>10.1f}"
+                f"{self.law_name:<12}{self.plant_name:<11}{m.case.name:<12}{1e3 * m.settle_s:>10.1f}"
                 f"{1e3 * m.t_opt_s:>8.1f}{m.ratio:>7.2f}{m.overshoot_deg:>11.3f}{m.sse_deg:>8.3f}"
                 f"{m.cycle_deg:>8.3f}{m.effort:>7.1f}{m.reversals:>5d}{m.ramp_err_deg:>10.3f}"
             )
