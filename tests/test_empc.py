@@ -138,3 +138,20 @@ def test_bad_explicit_settings_say_what_to_fix():
         ExplicitSettings(omega_max=0.0)
     with pytest.raises(MPCError, match="max_regions"):
         build_explicit(preset("new"), ExplicitSettings(mpc=MPCSettings(blocks=(2, 4, 8)), max_regions=3))
+
+
+def test_neighbours_are_adjacent_regions(law_new):
+    # every listed neighbour shares a facet: a point just across some facet of region i lies in it
+    nb = law_new.neighbours
+    assert np.all(nb[:, 0] == np.arange(law_new.n_regions))
+    assert np.mean([len(set(row)) for row in nb]) > 2.0
+    rng = np.random.default_rng(15)
+    for i in rng.choice(law_new.n_regions, 20, replace=False):
+        for j in set(nb[i][1:]) - {i}:
+            # the two polytopes touch: their intersection, slightly relaxed, is not empty
+            from mpc_throttle.control.empc import _chebyshev
+
+            A = np.vstack([law_new.A[i], law_new.A[j]])
+            b = np.concatenate([law_new.b[i], law_new.b[j]]) + 1e-6
+            _, radius = _chebyshev(A, b)
+            assert radius >= 0.0

@@ -36,14 +36,21 @@ def test_jax_law_gives_the_same_u_as_osqp_on_200_random_states(table):
     assert worst < 1e-5
 
 
-def test_vmapped_full_search_equals_the_hinted_search(table):
+def test_vmapped_searches_agree_with_the_full_search_and_numpy(table):
+    from mpc_throttle.control.empc import evaluate
+
     jt = jax_table(table)
     rng = np.random.default_rng(32)
-    P = jnp.asarray(table.centre + table.half * rng.uniform(-1.0, 1.0, (64, NP)))
-    hints = jnp.zeros(64, dtype=jnp.int32)
+    P_np = table.centre + table.half * rng.uniform(-1.0, 1.0, (64, NP))
+    P = jnp.asarray(P_np)
+    hints = jnp.asarray(rng.integers(0, table.n_regions, 64), dtype=jnp.int32)  # mostly wrong hints
     w_full, k_full = jax.vmap(lambda pv, h: evaluate_jax(jt, pv, h, search_always=True))(P, hints)
-    w_hint, _ = jax.vmap(lambda pv, h: evaluate_jax(jt, pv, h))(P, k_full)
-    np.testing.assert_allclose(np.asarray(w_full), np.asarray(w_hint), atol=1e-12)
+    w_walk, k_walk = jax.vmap(lambda pv, h: evaluate_jax(jt, pv, h))(P, hints)  # neighbours, then chunks
+    w_hint, _ = jax.vmap(lambda pv, h: evaluate_jax(jt, pv, h))(P, k_full)  # right hints
+    np.testing.assert_allclose(np.asarray(w_walk), np.asarray(w_full), atol=1e-12)
+    np.testing.assert_allclose(np.asarray(w_hint), np.asarray(w_full), atol=1e-12)
+    for i in range(64):  # the same region as the NumPy point location, for the same hint
+        assert int(k_walk[i]) == evaluate(table, P_np[i], int(hints[i]))[1]
 
 
 def test_jax_law_under_scan_matches_the_numpy_law_step_by_step(table):

@@ -108,6 +108,8 @@ class ExplicitLaw(NamedTuple):
     """The piecewise-affine first move over critical regions, in box coordinates ξ.
 
     Region i is {ξ : A[i] ξ ≤ b[i]} (rows padded with 0 ≤ 1); there w₀ = g[i]·ξ + g0[i].
+    Point location order (Python, JAX and C alike): the hint's ``neighbours`` row (the hint first),
+    then all regions in order, else the least violated region.
     """
 
     A: np.ndarray  # (R, m, NP)
@@ -118,6 +120,7 @@ class ExplicitLaw(NamedTuple):
     half: np.ndarray
     ratios: np.ndarray  # (K/J, K_fv/J, travel) the table was built for
     active_sets: tuple[tuple[int, ...], ...]
+    neighbours: np.ndarray  # (R, K) int: region i itself, then the regions across its facets (padded with i)
 
     @property
     def n_regions(self) -> int:
@@ -238,6 +241,7 @@ def build_explicit(params: ThrottleParams, es: ExplicitSettings = ExplicitSettin
     Hi = np.linalg.inv(H)
     rng = np.random.default_rng(es.seed)
     regions: list[tuple[np.ndarray, np.ndarray, np.ndarray, float, tuple[int, ...]]] = []
+    facet_points: list[list[np.ndarray]] = []  # per region: points just across each facet
     seen: set[tuple[int, ...]] = set()
 
     stack: list[Any] = [None, None, 0]  # padded (A, b) of the regions, rebuilt when regions grow
@@ -281,7 +285,8 @@ def build_explicit(params: ThrottleParams, es: ExplicitSettings = ExplicitSettin
         if len(regions) > es.max_regions:
             raise MPCError(f"the explicit law exceeds {es.max_regions} regions; shorten the horizon, "
                            "use fewer move blocks or angle_steps, or raise max_regions")
-        steps = []
+        steps: list[np.ndarray] = []
+        facet_points.append(steps)
         for i in range(A.shape[0]):
             if np.count_nonzero(np.abs(A[i]) > 1e-12) == 1 and abs(abs(b[i]) - np.max(np.abs(A[i]))) < 1e-9:
                 continue  # a face of the box
@@ -318,8 +323,22 @@ def build_explicit(params: ThrottleParams, es: ExplicitSettings = ExplicitSettin
         A_all[k, :A.shape[0]] = A
         b_all[k, :A.shape[0]] = b
     ratios = linear_signature(params)
+    nb_lists = []
+    for k, pts in enumerate(facet_points):
+        pts = [x for x in pts if np.all(np.abs(x) <= 1.0)]
+        found = [k]
+        if pts:
+            X = np.array(pts)
+            V = np.max(np.einsum("rmn,sn->srm", A_all, X) - b_all[None], axis=2)  # (points, R)
+            for row in V:
+                inside = np.nonzero(row <= _SLACK_TOL)[0]
+                if len(inside) and int(inside[0]) not in found:
+                    found.append(int(inside[0]))
+        nb_lists.append(found)
+    K = max(len(n) for n in nb_lists)
+    neighbours = np.array([n + [n[0]] * (K - len(n)) for n in nb_lists], dtype=np.int32)
     return ExplicitLaw(A_all, b_all, np.array([r[2] for r in regions]), np.array([r[3] for r in regions]),
-                       centre, half, ratios, tuple(r[4] for r in regions))
+                       centre, half, ratios, tuple(r[4] for r in regions), neighbours)
 
 
 @functools.lru_cache(maxsize=8)
@@ -345,9 +364,13 @@ def linear_drift(law: ExplicitLaw, params: ThrottleParams) -> float:
 
 # --------------------------------------------------------------------------- evaluation
 def locate(law: ExplicitLaw, xi: np.ndarray, hint: int = 0) -> int:
-    """Index of a region containing ξ: the hint first, then in order, else the least violated."""
-    if np.all(law.A[hint] @ xi <= law.b[hint] + _SLACK_TOL):
-        return hint
+    """Index of a region containing ξ: the hint and its neighbours first (in the order of
+    ``law.neighbours[hint]``), then all regions in order, else the least violated."""
+    cand = law.neighbours[hint]
+    v_c = np.max(np.einsum("rmn,n->rm", law.A[cand], xi) - law.b[cand], axis=1)
+    ok = np.nonzero(v_c <= _SLACK_TOL)[0]
+    if len(ok):
+        return int(cand[ok[0]])
     viol = np.max(np.einsum("rmn,n->rm", law.A, xi) - law.b, axis=1)
     inside = np.nonzero(viol <= _SLACK_TOL)[0]
     return int(inside[0]) if len(inside) else int(np.argmin(viol))

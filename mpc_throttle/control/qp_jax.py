@@ -44,28 +44,75 @@ class JaxTable(NamedTuple):
     centre: jax.Array
     half: jax.Array
     ratios: jax.Array  # (K/J, K_fv/J, travel) the table was built for
+    neighbours: jax.Array  # (R, K) int32: each region, then the regions across its facets
+    A_chunks: jax.Array  # (n_chunks, C, m, NP): the regions in order, padded with empty regions
+    b_chunks: jax.Array  # (n_chunks, C, m)
+
+
+_CHUNK = 32
 
 
 def jax_table(law: ExplicitLaw) -> JaxTable:
     arrays = (law.A, law.b, law.g, law.g0, law.centre, law.half, law.ratios)
-    return JaxTable(*(jnp.asarray(a, dtype=float) for a in arrays))
+    R, m, n = law.A.shape
+    n_chunks = -(-R // _CHUNK)
+    A_pad = np.zeros((n_chunks * _CHUNK, m, n))
+    b_pad = -np.ones((n_chunks * _CHUNK, m))  # padding regions are empty: 0 ≤ −1 never holds
+    A_pad[:R], b_pad[:R] = law.A, law.b
+    return JaxTable(*(jnp.asarray(a, dtype=float) for a in arrays),
+                    jnp.asarray(law.neighbours, dtype=jnp.int32),
+                    jnp.asarray(A_pad.reshape(n_chunks, _CHUNK, m, n)),
+                    jnp.asarray(b_pad.reshape(n_chunks, _CHUNK, m)))
+
+
+def _full_search(table: JaxTable, xi: jax.Array, dtype) -> jax.Array:
+    viol = jnp.max(jnp.einsum("rmn,n->rm", table.A, xi) - table.b, axis=1)
+    inside = viol <= _TOL
+    return jnp.where(jnp.any(inside), jnp.argmax(inside), jnp.argmin(viol)).astype(dtype)
 
 
 def evaluate_jax(table: JaxTable, p: jax.Array, hint: jax.Array, search_always: bool = False):
-    """(w₀*, region) for the QP parameter p; the JAX twin of :func:`.empc.evaluate`."""
+    """(w₀*, region) for the QP parameter p; the JAX twin of :func:`.empc.evaluate`.
+
+    The hint and its neighbours are checked at once (one gather, ~2000 multiply-adds); only if
+    none holds ξ does a ``while_loop`` scan the regions in chunks of 32 until one does.  Under
+    ``vmap`` the loop runs until every lane has found its region, so a batch pays for the search
+    only in the periods where some lane jumped (a reference step), not in every period.
+    ``search_always`` checks every region at once (a reference for tests).
+    """
     xi = jnp.clip((p - table.centre) / table.half, -1.0, 1.0)
-
-    def full(_):
-        viol = jnp.max(jnp.einsum("rmn,n->rm", table.A, xi) - table.b, axis=1)
-        inside = viol <= _TOL
-        return jnp.where(jnp.any(inside), jnp.argmax(inside), jnp.argmin(viol)).astype(hint.dtype)
-
     if search_always:
-        k = full(None)
-    else:
-        ok = jnp.max(table.A[hint] @ xi - table.b[hint]) <= _TOL
-        k = jax.lax.cond(ok, lambda _: hint, full, None)
+        k = _full_search(table, xi, hint.dtype)
+        return table.g[k] @ xi + table.g0[k], k
+    k = _search(table, xi, hint)
     return table.g[k] @ xi + table.g0[k], k
+
+
+def _search(table: JaxTable, xi: jax.Array, hint: jax.Array) -> jax.Array:
+    cand = table.neighbours[hint]
+    v_c = jnp.max(jnp.einsum("rmn,n->rm", table.A[cand], xi) - table.b[cand], axis=1)
+    ok_c = v_c <= _TOL
+    k0 = cand[jnp.argmax(ok_c)].astype(hint.dtype)
+    n_chunks = table.A_chunks.shape[0]
+    size = table.A_chunks.shape[1]
+
+    def cond(s):
+        i, found, _k, _bv, _bk = s
+        return jnp.logical_not(found) & (i < n_chunks)
+
+    def body(s):
+        i, _found, k, bv, bk = s
+        v = jnp.max(jnp.einsum("rmn,n->rm", table.A_chunks[i], xi) - table.b_chunks[i], axis=1)
+        inside = v <= _TOL
+        j = jnp.argmin(v)
+        better = v[j] < bv
+        idx = (i * size + jnp.argmax(inside)).astype(hint.dtype)
+        return (i + 1, jnp.any(inside), jnp.where(jnp.any(inside), idx, k),
+                jnp.where(better, v[j], bv), jnp.where(better, (i * size + j).astype(hint.dtype), bk))
+
+    init = (jnp.asarray(0), jnp.any(ok_c), k0, jnp.asarray(jnp.inf), hint)
+    _, found, k, _, best = jax.lax.while_loop(cond, body, init)
+    return jnp.where(found, k, best)
 
 
 class JaxMPCState(NamedTuple):
