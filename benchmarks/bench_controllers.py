@@ -95,7 +95,7 @@ def _summary(results: dict[tuple[str, str, float], StepSuiteResult]) -> list[str
                     why.append(f"ramp error {m.ramp_err_deg:.2f}°")
                 if why:
                     worse.append(f"{m.case.name} ({', '.join(why)})")
-            tag = f"{name} ({'after %.0f s warm-up' % warm if warm else 'from its safe start'})"
+            tag = f"{name} ({f'after {warm:.0f} s warm-up' if warm else 'from its safe start'})"
             out.append(f"{tag:<34} vs PID(new) on aged_350k: "
                        + ("no worse on any move" if not worse else "worse on " + "; ".join(worse)))
     return out

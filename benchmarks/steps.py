@@ -25,8 +25,9 @@ that are not JAX-traceable, such as an OSQP MPC, or for a law's Pi form via ``st
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 

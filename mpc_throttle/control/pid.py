@@ -150,7 +150,8 @@ class PID:
         g = self.gains(params, xp)
         kp, ki, kd = self._select(params, g, y0, xp)
         zero = 0.0 * y0
-        u0 = xp.clip(self._proportional(r0 - y0, kp, kd, self.braking_accel(params), xp) + compensation(params, r0, y0, self.comp, xp), -U_MAX, U_MAX)
+        p0 = self._proportional(r0 - y0, kp, kd, self.braking_accel(params), xp)
+        u0 = xp.clip(p0 + compensation(params, r0, y0, self.comp, xp), -U_MAX, U_MAX)
         return PIDState(params, g, kp, ki, kd, zero, y0, zero, r0, u0)
 
     def init_py(self, params: ThrottleParams, y0: float, r0: float) -> PIDState:

@@ -10,12 +10,13 @@ nominally a1 = −(1 + a), a2 = a, b0 = g·(h − τ(1 − a)), b1 = g·(τ(1 �
 τ = J/K_fv, g = K/K_fv — the **safe start**: the estimate starts there, with a small covariance.
 
 * **Estimation**: RLS (:mod:`.rls`) on the velocity form of (1) with the plant's integrator
-  known from the physics (A = (q − 1)(q − a)) and a constant d for what the compensation leaves
-  (spring mismatch, k_if):  Δy_k = a·Δy_{k−1} + b0·u_{k−1} + b1·u_{k−2} + d,  θ = (a, b0/β, b1/β,
-  d).  Regressors are scaled to O(1) (angles by 1°, u by β = nominal b0).  **Dead zone on small excitation**: the update runs only
-  while the plate slides toward the reference over the last three periods (there the friction
-  compensation has the sign of the real friction, so (1) holds) and the regressor is large
-  enough; forgetting λ < 1 only acts on updates, and the covariance trace is bounded.
+  known from the physics (A = (q − 1)(q − a)) and a term for the friction the compensation
+  misses (aging raises T_c):  Δy_k = a·Δy_{k−1} + b0·u_{k−1} + b1·u_{k−2} + d·sgn(Δy_{k−1}),
+  θ = (a, b0/β, b1/β, d).  Regressors are scaled to O(1) (angles by 1°, u by β = nominal b0).
+  **Dead zone on small excitation**: the update runs only while the plate slides toward the
+  reference over the last three periods (there the friction compensation has the sign of the
+  real friction, so (1) holds) and the regressor is large enough; forgetting λ < 1 only acts on
+  updates, and the covariance trace is bounded.
 * **Design**: A·R + B·S = A_c·A_o with R = (q − 1)·(q + r1) (integral action), S = s0·q² + s1·q
   + s2, T = t0·A_o, t0 = A_c(1)/B(1).  The four coefficients of this Diophantine equation are
   solved in closed form each period (elimination of the 4×4 Sylvester system below).  A_c has the
