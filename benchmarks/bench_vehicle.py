@@ -1,6 +1,6 @@
 """Benchmark of the vehicle chain (driver, shift/clutch, ECU, engine, vehicle) over every cycle.
 
-    python -m benchmarks.bench_vehicle [--repeat 3] [--cycles nedc wltc3b ...]
+    python -m benchmarks.bench_vehicle [--repeat 3] [--cycles nedc wltc3b ...] [--unroll 1]
 
 Prints, per cycle with the ideal throttle at the default rates (100 Hz chain, 500 Hz throttle and
 manifold substeps): the compile time of the first run, the best wall time of ``repeat`` runs after
@@ -23,6 +23,7 @@ def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--repeat", type=int, default=3, help="timed runs per cycle after compile (best is kept)")
     ap.add_argument("--cycles", nargs="*", default=list_cycles(), help="cycles to run (default: all)")
+    ap.add_argument("--unroll", type=int, default=1, help="scan unroll factor (2: ~2x faster, slower compile)")
     args = ap.parse_args(argv)
     s = ChainSettings.for_throttle(preset("new"))
 
@@ -32,12 +33,12 @@ def main(argv: list[str] | None = None) -> None:
     for name in args.cycles:
         c = cycle(name)
         t0 = time.perf_counter()
-        run = simulate(c, s)  # the first call compiles (once: all cycles share one chunked scan)
+        run = simulate(c, s, unroll=args.unroll)  # the first call compiles (once: all cycles share one chunked scan)
         first = time.perf_counter() - t0
         best = float("inf")
         for _ in range(max(args.repeat, 1)):
             t0 = time.perf_counter()
-            run = simulate(c, s)
+            run = simulate(c, s, unroll=args.unroll)
             best = min(best, time.perf_counter() - t0)
         total_wall += best
         total_len += c.duration_s

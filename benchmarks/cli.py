@@ -44,9 +44,9 @@ def _add_plot_cycle(sub: argparse._SubParsersAction) -> None:
 def _cmd_plot_cycle(args: argparse.Namespace) -> int:
     from mpc_throttle.model.presets import preset
 
+    from .cycle_plot import plot_run
     from .cycles import cycle
     from .drive_sim import ChainSettings, simulate
-    from .cycle_plot import plot_run
 
     c = cycle(args.cycle)
     throttle = preset(args.throttle)

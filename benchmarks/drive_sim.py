@@ -45,8 +45,8 @@ from .vehicle import (
     total_ratio,
 )
 
-__all__ = ["ChainSettings", "ThrottleLoop", "ideal_throttle", "p_spring_loop", "DriveResult", "simulate",
-           "idle_point", "driveability"]
+__all__ = ["ChainSettings", "ThrottleLoop", "ideal_throttle", "p_spring_loop", "controller_loop", "DriveResult",
+           "simulate", "idle_point", "driveability"]
 
 _CHUNK_S = 60.0  # length of one compiled scan [s of cycle time]
 
@@ -59,6 +59,8 @@ class ChainSettings:
         vehicle, shift, engine, driver, ecu: the component settings.
         rate_hz: ECU/vehicle model rate [Hz].  control_rate_hz: throttle-loop rate [Hz]; must be an
             integer multiple of rate_hz.
+        ecu_engine: the ECU's (and driver's) model of the engine; None: the engine itself.  A
+            different one (e.g. a worn engine with η_vol down 5 %) studies calibration mismatch.
     """
 
     vehicle: VehicleParams = field(default_factory=VehicleParams)
@@ -68,6 +70,7 @@ class ChainSettings:
     ecu: ECUParams = field(default_factory=ECUParams)
     rate_hz: float = 100.0
     control_rate_hz: float = 500.0
+    ecu_engine: EngineParams | None = None
 
     def __post_init__(self) -> None:
         n = self.control_rate_hz / self.rate_hz
@@ -119,6 +122,30 @@ def p_spring_loop(params, theta0: float, kp: float = 800.0, dt: float = 0.002) -
     return ThrottleLoop(PlantState(jnp.asarray(float(theta0)), jnp.asarray(0.0)), loop_step)
 
 
+def controller_loop(law, params, theta0: float, plant_params=None, dt: float = 0.002,
+                    substeps: int = 10) -> ThrottleLoop:
+    """A :class:`~mpc_throttle.control.base.ControllerLaw` closing the loop on the exact plant.
+
+    ``law.init(params, theta0, theta0)`` starts the controller at rest at theta0 [rad]; each
+    control period it reads the plate angle of the previous period (an ideal sensor; wrap
+    ``plant_params``/measurement noise in your own loop for more) and the plant
+    (:func:`mpc_throttle.model.plant.step`, ``plant_params`` or ``params``) advances dt with
+    ``substeps`` substeps.  The carry is (controller state, PlantState).
+    """
+    from mpc_throttle.model.plant import PlantState, step
+
+    plant = params if plant_params is None else plant_params
+    x0 = PlantState(jnp.asarray(float(theta0)), jnp.asarray(0.0))
+
+    def loop_step(carry, alpha_ref):
+        cs, x = carry
+        cs, u = law.step(cs, alpha_ref, x.theta)
+        x1 = step(plant, x, u, dt, substeps)
+        return (cs, x1), x1.theta
+
+    return ThrottleLoop((law.init(params, float(theta0), float(theta0)), x0), loop_step)
+
+
 class ChainState(NamedTuple):
     drive: DrivelineState
     p_man: jax.Array
@@ -140,19 +167,21 @@ def _chain_step(s: ChainSettings, loop_step, x: ChainState, inp):
     h = 1.0 / s.rate_hz
     n = s.substeps
     veh, e = s.vehicle, s.engine
+    e_model = s.ecu_engine if s.ecu_engine is not None else e
     d = x.drive
 
     # driver: pedal and brake for the gear in use (or the one being selected)
     g_use = jnp.where(x.shift.gear > 0, x.shift.gear, jnp.maximum(x.shift.target, 1))
     i_use = total_ratio(veh, g_use)
-    F_full = veh.eta_driveline * i_use * jnp.maximum(max_brake_torque(e, d.omega_e, s.ecu.pi_max), 20.0) / veh.r_wheel
+    T_full = jnp.maximum(max_brake_torque(e_model, d.omega_e, s.ecu.pi_max), 20.0)
+    F_full = veh.eta_driveline * i_use * T_full / veh.r_wheel
     traction = x.shift.gear > 0
     drv, pedal, brake = driver_step(s.driver, veh, x.driver, v_ref, a_ref, d.speed, F_full, traction, h)
 
     sh = shift_logic(veh, s.shift, x.shift, d.speed, d.omega_e, v_ref, a_ref, pedal, gear_cycle, h)
     pedal_eff = jnp.where(sh.gear > 0, pedal, 0.0)  # the driver lifts off while the clutch is open
 
-    ecu, alpha_ref, p_req, T_dem, fuel_on = ecu_step(e, s.ecu, x.ecu, pedal_eff, d.omega_e, x.p_man, h)
+    ecu, alpha_ref, p_req, T_dem, fuel_on = ecu_step(e_model, s.ecu, x.ecu, pedal_eff, d.omega_e, x.p_man, h)
 
     # throttle loop and manifold at the control rate (unrolled: n is small and static)
     carry, p_man = x.loop, x.p_man
@@ -172,9 +201,9 @@ def _chain_step(s: ChainSettings, loop_step, x: ChainState, inp):
 
 
 @functools.lru_cache(maxsize=32)
-def _runner(s: ChainSettings, loop_step, length: int):
+def _runner(s: ChainSettings, loop_step, length: int, unroll: int):
     def run(x, xs):
-        return jax.lax.scan(lambda c, i: _chain_step(s, loop_step, c, i), x, xs, length=length)
+        return jax.lax.scan(lambda c, i: _chain_step(s, loop_step, c, i), x, xs, length=length, unroll=unroll)
     return jax.jit(run)
 
 
@@ -229,9 +258,13 @@ def _initial_state(s: ChainSettings, loop: ThrottleLoop) -> ChainState:
     return ChainState(drive, jnp.asarray(p0), shift_init(), driver_init(), ecu_init(), loop.init_carry)
 
 
-def simulate(c: DriveCycle, settings: ChainSettings | None = None, loop: ThrottleLoop | None = None
-             ) -> DriveResult:
-    """Drive cycle c through the chain; θ from ``loop`` (default: the ideal throttle)."""
+def simulate(c: DriveCycle, settings: ChainSettings | None = None, loop: ThrottleLoop | None = None,
+             unroll: int = 1) -> DriveResult:
+    """Drive cycle c through the chain; θ from ``loop`` (default: the ideal throttle).
+
+    ``unroll`` > 1 unrolls the scan body that many times: about twice the speed at 2, for two to
+    three times the compile time (worth it for long batches of one setting, not for one run).
+    """
     s = settings if settings is not None else ChainSettings()
     loop = loop if loop is not None else ideal_throttle()
     if not isinstance(c, DriveCycle):
@@ -242,7 +275,9 @@ def simulate(c: DriveCycle, settings: ChainSettings | None = None, loop: Throttl
     n_chunks = math.ceil(n_total / L)
     pad = n_chunks * L - n_total
     padded = [np.concatenate([a, np.repeat(a[-1:], pad)]) for a in inputs]
-    run = _runner(s, loop.step, L)
+    if not (isinstance(unroll, int) and unroll >= 1):
+        raise ValueError(f"unroll must be a positive integer, got {unroll!r}")
+    run = _runner(s, loop.step, L, unroll)
     x = _initial_state(s, loop)
     outs = []
     for k in range(n_chunks):

@@ -16,6 +16,7 @@ from benchmarks.cycles import cycle, list_cycles
 from benchmarks.drive_sim import (
     ChainSettings,
     ThrottleLoop,
+    controller_loop,
     driveability,
     idle_point,
     p_spring_loop,
@@ -245,6 +246,21 @@ def test_overrun_cuts_fuel_and_low_load_sits_near_limp_home():
     assert np.mean((a > lh_lo - 2.0) & (a < lh_hi + 2.0)) > 0.3  # the trace lives around limp-home
 
 
+def test_ecu_with_a_mismatched_engine_model_still_drives_the_cycle():
+    p = preset("new")
+    worn = EngineParams.for_throttle(p, eta_vol_c=tuple(0.93 * c for c in E.eta_vol_c))
+    s = ChainSettings.for_throttle(p, ecu_engine=worn)  # the ECU believes η_vol 7 % low
+    r = simulate(cycle("ece15"), s)
+    nominal = _run("ece15")
+    assert r.band_fraction() >= 0.99
+    # believing in less air per cycle, the ECU asks for more pressure than the torque needs: the
+    # engine over-delivers (nominally it delivers what is demanded) and the driver absorbs it
+    pulling = (r["pedal"] > 0.1) & r["locked"]
+    assert np.median((r["T_e"] - r["T_dem"])[pulling]) > 3.0
+    pulling = (nominal["pedal"] > 0.1) & nominal["locked"]
+    assert abs(np.median((nominal["T_e"] - nominal["T_dem"])[pulling])) < 0.5
+
+
 # --- cache ---------------------------------------------------------------------------------------
 
 def test_reference_trace_is_cached_by_its_inputs(tmp_path, monkeypatch):
@@ -284,12 +300,20 @@ def test_cache_dir_follows_the_environment(monkeypatch, tmp_path):
 
 # --- coupled mode ------------------------------------------------------------------------------
 
+def _coupled_p_spring():
+    if "coupled" not in _RUNS:
+        p = preset("new")
+        s = ChainSettings.for_throttle(p)
+        _RUNS["coupled"] = simulate(cycle("ece15"), s, p_spring_loop(p, idle_point(s)[1], kp=800.0))
+    return _RUNS["coupled"]
+
+
 def test_coupled_mode_measures_driveability_of_the_throttle_loop():
     p = preset("new")
     s = ChainSettings.for_throttle(p)
     ideal = _run("ece15")
     _, a0 = idle_point(s)
-    good = simulate(cycle("ece15"), s, p_spring_loop(p, a0))
+    good = _coupled_p_spring()
     d = driveability(ideal, good)
     assert d["band_coupled"] >= 0.99
     assert 0.05 < d["theta_rms_deg"] < 3.0  # P control leaves a friction offset, but tracks
@@ -305,6 +329,40 @@ def test_coupled_mode_measures_driveability_of_the_throttle_loop():
     d_slow = driveability(ideal, slow)
     assert d_slow["torque_rms_nm"] > 2 * d["torque_rms_nm"]
     assert d_slow["theta_rms_deg"] > d["theta_rms_deg"]
+
+
+class _SpringP:
+    """A ControllerLaw: u = T_s(r)/K + kp·(r − y), the same law as p_spring_loop."""
+
+    name = "spring-p"
+
+    def __init__(self, kp):
+        self.kp = kp
+
+    def init(self, params, y0, r0):
+        return params
+
+    def step(self, state, r, y):
+        from mpc_throttle.model.spring import spring_torque
+
+        return state, spring_torque(state, r, jnp) / state.K + self.kp * (r - y)
+
+    def set_params(self, state, params):
+        return params
+
+
+def test_controller_loop_plugs_a_control_law_into_the_chain():
+    p = preset("new")
+    s = ChainSettings.for_throttle(p)
+    _, a0 = idle_point(s)
+    by_law = simulate(cycle("ece15"), s, controller_loop(_SpringP(800.0), p, a0))
+    by_hand = _coupled_p_spring()
+    # same law, same plant: equal up to round-off, which stick–slip later amplifies (XLA orders
+    # the two programs' arithmetic differently), so exact agreement holds over the first 20 s
+    np.testing.assert_allclose(by_law["theta"][:2000], by_hand["theta"][:2000], rtol=0, atol=1e-9)
+    dv = (by_law["speed"] - by_hand["speed"]) * 3.6
+    assert np.sqrt(np.mean(dv**2)) < 0.05 and np.max(np.abs(dv)) < 1.0
+    assert np.ptp(by_law["theta"]) > math.radians(5.0)  # the plate really moved
 
 
 # --- plot command ------------------------------------------------------------------------------
