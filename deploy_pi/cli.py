@@ -95,9 +95,10 @@ def _cmd_run(a: argparse.Namespace) -> int:
     link = None
     pty_host = None
     if a.pty:
-        pty_host, pi_end, name = open_pty_pair()
+        # The loop takes the master end; the host opens the slave by name (like a USB-UART).
+        master, pty_host, name = open_pty_pair()
         print(f"deploy-pi: serving the simulated UART on {name}", flush=True)
-        link = PiLink(pi_end)
+        link = PiLink(master)
     elif (a.port or (cfg.get("port") and not a.sim)) and not a.no_link:
         link = PiLink(open_serial(opt("port", "/dev/serial0"), int(opt("baudrate", 115200))))
     if a.sim:
@@ -179,8 +180,10 @@ def _cmd_hil(a: argparse.Namespace) -> int:
     from .link import open_serial
 
     params = _params(a.params, a.preset)
-    if a.cycle.endswith(".csv"):
-        data = np.loadtxt(a.cycle, delimiter=",", skiprows=1)
+    if a.reference_csv:
+        data = np.loadtxt(a.reference_csv, delimiter=",", skiprows=1, ndmin=2)
+        if data.shape[1] < 2:
+            raise SystemExit(f"deploy-pi hil: {a.reference_csv} needs columns time_s,alpha_ref_deg")
         t, ref = data[:, 0], np.radians(data[:, 1])
         ref = np.interp(np.arange(0.0, t[-1], 0.002), t, ref)
     else:
@@ -198,7 +201,7 @@ def _cmd_hil(a: argparse.Namespace) -> int:
     port = open_serial(a.port, a.baudrate)
     try:
         res = HILClient(port, params).run(ref, law=make_law(a.controller) if a.remote else None,
-                                          progress=progress)
+                                          progress=progress, realtime_priority=a.rt_priority)
     finally:
         port.close()
     fig = res.figures()
@@ -323,13 +326,16 @@ def parser() -> argparse.ArgumentParser:
     h = sub.add_parser("hil", help="host side: stream a drive cycle's α_ref to the Pi, record the angle")
     h.add_argument("--port", required=True)
     h.add_argument("--baudrate", type=int, default=115200)
-    h.add_argument("--cycle", default="WLTC", help="cycle name (WLTC, NEDC, FTP75, ...) or CSV time_s,alpha_ref_deg")
+    h.add_argument("--cycle", default="WLTC",
+                   help="drive cycle (WLTC, NEDC, UDDS, FTP75, HWFET, US06, ECE15, EUDC, or a CSV time_s,speed_kmh)")
+    h.add_argument("--reference-csv", help="instead of --cycle: a CSV time_s,alpha_ref_deg")
     h.add_argument("--duration", type=float, help="only the first seconds")
     h.add_argument("--params", help="params.json (its travel maps % ↔ angle)")
     h.add_argument("--preset", default=None)
     h.add_argument("--remote", action="store_true", help="remote-I/O mode: the host runs --controller, sends PWM")
     h.add_argument("--controller", default="pid", choices=["pid", "mpc", "empc", "str", "mrac"])
     h.add_argument("--out", help="CSV of the session")
+    h.add_argument("--rt-priority", type=int, default=None, help="run the host loop SCHED_FIFO (Linux)")
     h.add_argument("--plot", help="PNG of reference, angle and u")
     h.set_defaults(fn=_cmd_hil)
 

@@ -15,6 +15,7 @@ its status bits and the link counters; :meth:`HILResult.figures` gives the track
 from __future__ import annotations
 
 import math
+import os
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -43,6 +44,7 @@ class HILResult:
     theta: np.ndarray  # last angle reported by the Pi (NaN before the first telemetry)
     u: np.ndarray
     status: np.ndarray
+    u_cmd: np.ndarray | None = None  # remote-I/O: the PWM the host sent each period [%]
     telemetry_frames: int = 0
     fault_frames: list[tuple[int, int]] = field(default_factory=list)  # (fault bits, Pi cycle)
     decoder: P.DecoderStats = field(default_factory=P.DecoderStats)
@@ -88,8 +90,27 @@ class HILClient:
 
     def run(self, alpha_ref: np.ndarray, law: Any = None,
             progress: Callable[[float, dict[str, float]], None] | None = None,
-            progress_every_s: float = 1.0) -> HILResult:
-        """Stream ``alpha_ref`` [rad, one value per period]; with ``law`` run remote-I/O mode."""
+            progress_every_s: float = 1.0, realtime_priority: int | None = None) -> HILResult:
+        """Stream ``alpha_ref`` [rad, one value per period]; with ``law`` run remote-I/O mode.
+
+        ``realtime_priority`` runs the calling thread SCHED_FIFO for the session (Linux, when
+        permitted): in remote-I/O mode the host is part of the control loop.
+        """
+        rt = False
+        if realtime_priority is not None:
+            try:
+                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(realtime_priority))
+                rt = True
+            except (OSError, AttributeError):
+                rt = False
+        try:
+            return self._run(alpha_ref, law, progress, progress_every_s)
+        finally:
+            if rt:
+                os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+
+    def _run(self, alpha_ref: np.ndarray, law: Any,
+             progress: Callable[[float, dict[str, float]], None] | None, progress_every_s: float) -> HILResult:
         alpha_ref = np.asarray(alpha_ref, dtype=float)
         if alpha_ref.ndim != 1 or alpha_ref.size == 0 or not np.all(np.isfinite(alpha_ref)):
             raise HILError(f"alpha_ref must be a non-empty finite 1-D array [rad], got shape {alpha_ref.shape}")
@@ -98,6 +119,7 @@ class HILClient:
         theta = np.full(n, math.nan)
         u_rep = np.full(n, math.nan)
         status = np.zeros(n, dtype=np.int64)
+        u_cmd = np.full(n, math.nan)
         dec = P.FrameDecoder()
         faults: list[tuple[int, int]] = []
         remote = law is not None
@@ -128,8 +150,8 @@ class HILClient:
                     from .loop import make_runner
 
                     runner = make_runner(law, self.params, y_last, r)
-                u_cmd = runner.update(r, y_last) if runner is not None else 0.0
-                self._send(P.encode_pwm(self._next(), u_cmd))
+                u_cmd[k] = runner.update(r, y_last) if runner is not None else 0.0
+                self._send(P.encode_pwm(self._next(), u_cmd[k]))
             else:
                 self._send(P.encode_reference(self._next(), self.pct(r)))
             theta[k], u_rep[k], status[k] = y_last, u_last, st_last
@@ -143,4 +165,5 @@ class HILClient:
                                  else math.nan, "frames": n_tel, "crc_errors": dec.stats.crc_errors,
                                  "status": st_last})
         self._send(P.encode_command(self._next(), P.Command.STOP))
-        return HILResult(np.arange(n) * T, alpha_ref, theta, u_rep, status, n_tel, faults, dec.stats, late)
+        return HILResult(np.arange(n) * T, alpha_ref, theta, u_rep, status, u_cmd if remote else None, n_tel,
+                         faults, dec.stats, late)

@@ -54,6 +54,10 @@ class FdPort:
             n = os.write(self.fd, data)
         except BlockingIOError:
             n = 0
+        except OSError as exc:
+            if exc.errno != errno.EIO:  # EIO: no one has the other end of a pty open
+                raise
+            n = 0
         if n != len(data):
             self.tx_dropped += 1
             return False
