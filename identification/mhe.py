@@ -26,6 +26,7 @@ per window is printed by ``benchmarks/bench_ident.py`` (it must allow ≥ 20 Hz 
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
@@ -89,30 +90,29 @@ class MHESettings:
             raise MHEError("need 0 < arrival_forgetting ≤ 1 and bounds_rel = (low < 1 < high)")
 
 
-def _build(prior: ThrottleParams, s: MHESettings, dt: float, N: int):
-    """The jitted window solver for one prior/settings/window length."""
+@functools.lru_cache(maxsize=8)
+def _build(s: MHESettings, dt: float, N: int):
+    """The jitted window solver for one settings/window length (the prior is an argument, so
+    throttles with different priors share one compilation)."""
     from mpc_throttle._jax import jax, jnp
     from mpc_throttle.model.smooth import smooth_spring_torque
 
-    full = jnp.asarray(prior_vector(prior))
     idx = np.array([NAMES.index(e) for e in s.estimate])
-    lh = (float(prior.theta_lh_minus), float(prior.theta_lh_plus))
-    stops = (float(prior.theta_min), float(prior.theta_max))
     h = dt / s.substeps
-    scale = np.abs(np.asarray(prior_vector(prior))[idx])  # parameters are solved as p/p_prior
     lo = jnp.asarray(s.bounds_rel[0] * np.ones(len(idx)))
     hi = jnp.asarray(s.bounds_rel[1] * np.ones(len(idx)))
-    scale_j = jnp.asarray(scale)
 
-    def params_of(q):
+    def params_of(q, c):
+        full, scale_j, lh_m, lh_p, th_min, th_max = c
         v = full.at[idx].set(q * scale_j)
         # K = 1: torques are the normalised ones [%] (ThrottleParams skips validation on tracers).
-        return ThrottleParams(J=v[0], K=1.0, K_fv=v[1], T_c=v[2], theta_lh_minus=lh[0], theta_lh_plus=lh[1],
+        return ThrottleParams(J=v[0], K=1.0, K_fv=v[1], T_c=v[2], theta_lh_minus=lh_m, theta_lh_plus=lh_p,
                               m_lh_minus=v[3], m_lh_plus=v[4], k_minus=v[5], k_plus=v[6],
-                              theta_min=stops[0], theta_max=stops[1])
+                              theta_min=th_min, theta_max=th_max)
 
-    def simulate(z, u):
-        p = params_of(z[2:])
+    def simulate(z, u, c):
+        p = params_of(z[2:], c)
+        stops = (c[4], c[5])
         fimp = h * p.T_c / p.J
 
         def acc(th, om, uk):
@@ -138,21 +138,21 @@ def _build(prior: ThrottleParams, s: MHESettings, dt: float, N: int):
         _, (ths, xs) = jax.lax.scan(body, (z[0], z[1]), u)
         return ths, xs
 
-    def residuals(z, u, y, zbar, L, sig):
-        ths, _ = simulate(z, u)
+    def residuals(z, u, y, zbar, L, sig, c):
+        ths, _ = simulate(z, u, c)
         return jnp.concatenate([(y - ths) / sig, L @ (z - zbar)])
 
     jac = jax.jacfwd(residuals)
 
-    def solve(z0, u, y, zbar, L, sig, mu0):
+    def solve(z0, u, y, zbar, L, sig, mu0, consts):
         def cost(z):
-            r = residuals(z, u, y, zbar, L, sig)
+            r = residuals(z, u, y, zbar, L, sig, consts)
             return r @ r
 
         def it(_, carry):
             z, mu, c = carry
-            r = residuals(z, u, y, zbar, L, sig)
-            Jm = jac(z, u, y, zbar, L, sig)
+            r = residuals(z, u, y, zbar, L, sig, consts)
+            Jm = jac(z, u, y, zbar, L, sig, consts)
             A = Jm.T @ Jm
             g = Jm.T @ r
             dz = -jnp.linalg.solve(A + mu * jnp.diag(jnp.diag(A)) + 1e-12 * jnp.eye(A.shape[0]), g)
@@ -163,11 +163,11 @@ def _build(prior: ThrottleParams, s: MHESettings, dt: float, N: int):
             return (jnp.where(better, zn, z), jnp.where(better, mu * 0.3, mu * 10.0), jnp.where(better, cn, c))
 
         z, mu, c = jax.lax.fori_loop(0, s.iterations, it, (z0, mu0, cost(z0)))
-        Jm = jac(z, u, y, zbar, L, sig)
-        _, xs = simulate(z, u)
+        Jm = jac(z, u, y, zbar, L, sig, consts)
+        _, xs = simulate(z, u, consts)
         return z, Jm.T @ Jm, c, xs
 
-    return jax.jit(solve), scale
+    return jax.jit(solve)
 
 
 class MovingHorizonEstimator:
@@ -189,7 +189,14 @@ class MovingHorizonEstimator:
         self.stride = max(int(round(s.stride_s / dt)), 1)
         if self.N < 10:
             raise MHEError(f"the window ({s.window_s} s) holds only {self.N} samples at dt = {dt} s")
-        self._solve, self._scale = _build(prior, s, self.dt, self.N)
+        from mpc_throttle._jax import jnp
+
+        self._solve = _build(s, self.dt, self.N)
+        idx = np.array([NAMES.index(e) for e in s.estimate])
+        full = prior_vector(prior)
+        self._scale = np.abs(full[idx])  # the figures are solved as p/p_prior
+        self._consts = (jnp.asarray(full), jnp.asarray(self._scale), float(prior.theta_lh_minus),
+                        float(prior.theta_lh_plus), float(prior.theta_min), float(prior.theta_max))
         k = len(s.estimate)
         self.sig = float(sigma_theta)
         self.z = None
@@ -223,7 +230,7 @@ class MovingHorizonEstimator:
         z = jnp.asarray(zbar)
         for _ in range(max(int(passes), 1)):
             z, A, c, xs = self._solve(z, jnp.asarray(u), jnp.asarray(y), jnp.asarray(zbar),
-                                      jnp.asarray(L), self.sig, self.settings.lm_damping)
+                                      jnp.asarray(L), self.sig, self.settings.lm_damping, self._consts)
         z = np.asarray(z)
         A = np.asarray(A)
         self.last_cost = float(c)

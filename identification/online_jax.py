@@ -153,6 +153,7 @@ def jax_adaptation(prior: ThrottleParams, dt: float = 0.002, settings: OnlineSet
     d_scale = 2 * sp * s.dt
     lam, sig2 = s.forgetting, s.sigma_eq**2
     i64 = jnp.int64
+    eye = jnp.eye(7)
 
     init = EstimatorState(
         theta=jnp.zeros(nbuf), u=jnp.zeros(nbuf), count=jnp.asarray(0, i64),
@@ -177,17 +178,26 @@ def jax_adaptation(prior: ThrottleParams, dt: float = 0.002, settings: OnlineSet
         phi = jnp.concatenate([jnp.stack([w2 @ w, w1 @ w, sign]), w0 @ _spring_columns(w, lh_m, lh_p)])
         return phi, wu @ uu[sp: sp + W], (pos | neg) & clear
 
-    def rls(args):
-        p, R, phi, y = args
-        R = lam * R + (1.0 - lam) * R0 + jnp.outer(phi, phi) / sig2
+    def factor(args):
+        # One LU of the new R serves the RLS gain and, at an offer, the variances diag(R⁻¹):
+        # lu_solve(lu_factor(R), b) is what jnp.linalg.solve(R, b) computes (and inv(R) is
+        # solve(R, I)), bit for bit, so this is the NumPy estimator's update with one
+        # factorisation instead of two (under vmap both branches of a cond run every sample).
+        p, R, phi, y, accept = args
+        R1 = jnp.where(accept, lam * R + (1.0 - lam) * R0 + jnp.outer(phi, phi) / sig2, R)
+        lu = jax.scipy.linalg.lu_factor(R1)
         e = y - phi @ p
-        p = p + jnp.linalg.solve(R, phi) * (e / sig2)
-        return p, R
+        p1 = jnp.where(accept, p + jax.scipy.linalg.lu_solve(lu, phi) * (e / sig2), p)
+        return p1, R1, lu
+
+    def no_factor(args):
+        p, R = args[0], args[1]
+        return p, R, (R, jnp.zeros(7, dtype=jnp.int32))
 
     def offer(args):
-        R, p, pub, rows, rows_at = args
+        lu, p, pub, rows, rows_at = args
         enough = rows - rows_at >= s.min_rows
-        ok = jnp.diag(jnp.linalg.inv(R)) < P0_limit
+        ok = jnp.diag(jax.scipy.linalg.lu_solve(lu, eye)) < P0_limit  # diag(R⁻¹) < ratio·P₀
         target = jnp.where(ok, jnp.maximum(p, _LOWER), pub)
         limit = s.max_step * jnp.maximum(jnp.abs(pub), 1e-6)
         new = pub + jnp.clip(s.blend * (target - pub), -limit, limit)
@@ -208,13 +218,13 @@ def jax_adaptation(prior: ThrottleParams, dt: float = 0.002, settings: OnlineSet
         full = count >= nbuf
         phi, y, good = row(th, uu)
         accept = full & good
-        p, R = jax.lax.cond(accept, rls, lambda a: (a[0], a[1]), (est.p, est.R, phi, y))
         rows = est.rows + accept.astype(i64)
         rejected = est.rejected + (full & ~good).astype(i64)
         since = est.since_publish + 1
         due = since >= publish_every
         since = jnp.where(due, 0, since)
-        pub, rows_at, publish = jax.lax.cond(due, offer, no_offer, (R, p, est.published, rows, est.rows_at_publish))
+        p, R, lu = jax.lax.cond(accept | due, factor, no_factor, (est.p, est.R, phi, y, accept))
+        pub, rows_at, publish = jax.lax.cond(due, offer, no_offer, (lu, p, est.published, rows, est.rows_at_publish))
         new = EstimatorState(th, uu, count, p, R, rows, rejected, rows_at, since, pub)
         finite = jnp.isfinite(u) & jnp.isfinite(theta)
         new = jax.tree.map(lambda a, b: jnp.where(finite, a, b), new, est)

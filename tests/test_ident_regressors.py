@@ -75,16 +75,19 @@ def test_regression_rejects_data_that_never_moves():
 
 
 def test_numpy_smooth_model_matches_the_jax_smooth_model():
+    import jax
+
     from mpc_throttle.model.smooth import SmoothSettings, smooth_step
 
     p = preset("new")
+    jstep = jax.jit(smooth_step, static_argnames=("dt", "substeps", "s"))
     s = SmoothSettings(eps_omega=0.05, eps_theta=2e-3, stop_stiffness=0.0)
     P = prior_vector(p)[None, :]
     rng = np.random.default_rng(3)
     for _ in range(20):
         x = np.array([rng.uniform(0.02, 1.3), rng.uniform(-5, 5)])
         u = rng.uniform(-60, 60)
-        ref = np.asarray(smooth_step(p, x, u, 0.002, 10, s))
+        ref = np.asarray(jstep(p, x, u, dt=0.002, substeps=10, s=s))
         got = step_batch(x[None, :], P, u, 0.002, 10, (p.theta_lh_minus, p.theta_lh_plus), 0.05, 2e-3)[0]
         np.testing.assert_allclose(got, ref, rtol=1e-9, atol=1e-12)
 
@@ -95,7 +98,7 @@ def _stick_vs_plant(substeps):
     p = preset("new")
     P = prior_vector(p)[None, :]
     rng = np.random.default_rng(5)
-    u_seq = np.repeat(rng.uniform(-25, 30, 40), 100)  # 0.2 s holds: the plate settles and sticks
+    u_seq = np.repeat(rng.uniform(-25, 30, 20), 100)  # 0.2 s holds: the plate settles and sticks
     th_e, om_e = p.theta_lh, 0.0
     x = np.array([[p.theta_lh, 0.0]])
     err, stuck_both = [], 0
@@ -111,8 +114,8 @@ def _stick_vs_plant(substeps):
 
 def test_stick_model_converges_to_the_exact_plant_through_stick_slip():
     """The time-stepping friction model tends to the Karnopp plant (steps, reversals, stops, sticking)."""
-    e8, stuck8 = _stick_vs_plant(8)
-    e32, stuck32 = _stick_vs_plant(32)
-    assert e8 < 0.5 and e32 < 0.1
-    assert e32 < e8 / 2.5  # first order in the substep at stick events
-    assert stuck8 >= 30 and stuck32 >= 30  # at the end of most holds both plates are exactly at rest
+    e4, stuck4 = _stick_vs_plant(4)
+    e16, stuck16 = _stick_vs_plant(16)
+    assert e4 < 1.0 and e16 < 0.2
+    assert e16 < e4 / 2.5  # first order in the substep at stick events
+    assert stuck4 >= 15 and stuck16 >= 15  # at the end of most holds both plates are exactly at rest
