@@ -62,6 +62,26 @@ class DriveCycle:
     speed_mps: np.ndarray
     gear: np.ndarray | None = None
 
+    def __post_init__(self) -> None:
+        t = np.asarray(self.time_s, dtype=float)
+        v = np.asarray(self.speed_mps, dtype=float)
+        if t.ndim != 1 or v.shape != t.shape or t.size < 2:
+            raise CycleFileError(
+                f"cycle {self.name!r}: time_s and speed_mps must be 1-D arrays of one length ≥ 2, "
+                f"got shapes {t.shape} and {v.shape}")
+        if not (np.all(np.isfinite(t)) and np.all(np.diff(t) > 0)):
+            raise CycleFileError(f"cycle {self.name!r}: time_s must be finite and strictly increasing")
+        if not (np.all(np.isfinite(v)) and np.all(v >= 0)):
+            raise CycleFileError(f"cycle {self.name!r}: speeds must be finite and ≥ 0 m/s")
+        object.__setattr__(self, "time_s", t)
+        object.__setattr__(self, "speed_mps", v)
+        if self.gear is not None:
+            g = np.asarray(self.gear)
+            if g.shape != t.shape or not np.issubdtype(g.dtype, np.integer) or np.any(g < 0):
+                raise CycleFileError(f"cycle {self.name!r}: gear must be integers ≥ 0, one per sample "
+                                     "(0 = clutch disengaged), or None for the shift map")
+            object.__setattr__(self, "gear", g.astype(np.int64))
+
     @property
     def duration_s(self) -> float:
         """Length of the cycle [s]."""
@@ -70,7 +90,8 @@ class DriveCycle:
     @property
     def distance_km(self) -> float:
         """Distance driven at the target speed [km] (trapezoidal rule = exact for linear speed)."""
-        return float(np.trapezoid(self.speed_mps, self.time_s)) / 1000.0
+        v, t = self.speed_mps, self.time_s
+        return float(np.sum(0.5 * (v[1:] + v[:-1]) * np.diff(t))) / 1000.0
 
     @property
     def max_speed_kmh(self) -> float:

@@ -178,7 +178,7 @@ def _chain_step(s: ChainSettings, loop_step, x: ChainState, inp):
     traction = x.shift.gear > 0
     drv, pedal, brake = driver_step(s.driver, veh, x.driver, v_ref, a_ref, d.speed, F_full, traction, h)
 
-    sh = shift_logic(veh, s.shift, x.shift, d.speed, d.omega_e, v_ref, a_ref, pedal, gear_cycle, h)
+    sh = shift_logic(veh, s.shift, x.shift, d.speed, v_ref, a_ref, pedal, gear_cycle, h)
     pedal_eff = jnp.where(sh.gear > 0, pedal, 0.0)  # the driver lifts off while the clutch is open
 
     ecu, alpha_ref, p_req, T_dem, fuel_on = ecu_step(e_model, s.ecu, x.ecu, pedal_eff, d.omega_e, x.p_man, h)

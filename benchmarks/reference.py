@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import hashlib
 import os
+import re
 import tempfile
 from pathlib import Path
 from typing import NamedTuple
@@ -103,7 +104,8 @@ def reference_trace(c: DriveCycle | str, rate_hz: float = 500.0, settings=None, 
     _check_rate(rate_hz, method)
     c = cycle(c) if not isinstance(c, DriveCycle) else c
     s = settings if settings is not None else ChainSettings()
-    path = cache_dir() / "alpha_ref" / f"{c.name}-{cache_key(c, s, rate_hz, method)[:24]}.npz"
+    stem = re.sub(r"[^A-Za-z0-9_.-]", "_", c.name)[:40]
+    path = cache_dir() / "alpha_ref" / f"{stem}-{cache_key(c, s, rate_hz, method)[:24]}.npz"
     if use_cache and path.exists():
         try:
             with np.load(path) as data:

@@ -211,8 +211,8 @@ def shift_init() -> ShiftState:
     return ShiftState(jnp.asarray(0, dtype=jnp.int32), jnp.asarray(0, dtype=jnp.int32), z, z, z)
 
 
-def shift_logic(v: VehicleParams, sp: ShiftParams, st: ShiftState, speed, omega_e, v_ref, a_ref,
-                pedal, cycle_gear, h: float) -> ShiftState:
+def shift_logic(v: VehicleParams, sp: ShiftParams, st: ShiftState, speed, v_ref, a_ref, pedal,
+                cycle_gear, h: float) -> ShiftState:
     """Choose and execute gear changes for one step of h [s].
 
     cycle_gear ≥ 0 is the cycle's prescription (0 = clutch disengaged), −1 means "use the shift

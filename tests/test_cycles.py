@@ -107,6 +107,15 @@ def test_malformed_file_names_file_line_and_fix(tmp_path, text, line, words):
     assert isinstance(info.value, ValueError)
 
 
+def test_cycle_value_is_validated():
+    with pytest.raises(CycleFileError, match="strictly increasing"):
+        DriveCycle("x", np.array([0.0, 2.0, 1.0]), np.zeros(3))
+    with pytest.raises(CycleFileError, match="≥ 0"):
+        DriveCycle("x", np.array([0.0, 1.0]), np.array([0.0, -1.0]))
+    with pytest.raises(CycleFileError, match="gear"):
+        DriveCycle("x", np.array([0.0, 1.0]), np.zeros(2), np.array([0.5, 1.0]))
+
+
 def test_unknown_cycle_lists_the_choices():
     with pytest.raises(CycleFileError, match="nedc"):
         cycle("artemis")
@@ -119,7 +128,7 @@ def test_resample_keeps_samples_and_distance():
     t, v, g = c.resample(50.0)
     assert g is None and t[0] == 0 and t[-1] == pytest.approx(600.0) and len(t) == 600 * 50 + 1
     np.testing.assert_allclose(v[::50], c.speed_mps, atol=1e-12)
-    assert np.trapezoid(v, t) / 1000 == pytest.approx(c.distance_km, rel=1e-12)
+    assert np.sum(0.5 * (v[1:] + v[:-1]) * np.diff(t)) / 1000 == pytest.approx(c.distance_km, rel=1e-12)
     t, v, g = cycle("ece15").resample(10.0)
     assert g[np.searchsorted(t, 12.95)] == 1 and g[np.searchsorted(t, 28.0)] == 0
     with pytest.raises(ValueError, match="rate_hz"):
