@@ -12,7 +12,8 @@ import numpy as np
 
 from .registry import CONTROLLERS, SCENARIOS, BenchInputError, parse_controllers
 
-__all__ = ["add_run", "add_list", "cmd_run", "cmd_list", "findings", "deploy_compute_times", "driveability_matrix"]
+__all__ = ["add_run", "add_list", "add_sensitivity", "cmd_run", "cmd_list", "cmd_sensitivity", "findings",
+           "deploy_compute_times", "driveability_matrix", "busiest_window"]
 
 
 def add_run(sub: argparse._SubParsersAction) -> None:
@@ -151,30 +152,29 @@ def driveability_matrix(cycles: list[str], controllers: list[str], throttles: di
     return out
 
 
-def findings(summary: dict[tuple[str, str], float], throttles: list[str], calib: str) -> list[str]:
-    """Plain statements from the averaged RMS figures: who wins where, and by how much."""
+def findings(summary: dict[str, dict[tuple[str, str], float]], throttles: list[str], calib: str) -> list[str]:
+    """Plain statements from the cycle-averaged figures: who wins where, and by how much."""
     lines = []
-    ctrls = list(dict.fromkeys(c for c, _ in summary))
-    for th in throttles:
-        ranked = sorted((summary[(c, th)], c) for c in ctrls if (c, th) in summary)
-        if ranked:
-            lines.append(f"On `{th}` the lowest RMS error is {ranked[0][1]} ({ranked[0][0]:.3f}°), the highest "
-                         f"{ranked[-1][1]} ({ranked[-1][0]:.3f}°); order: "
-                         + ", ".join(f"{c} {v:.3f}°" for v, c in ranked) + ".")
-    others = [t for t in throttles if t != calib]
-    if calib in throttles:
-        for th in others:
-            for c in ctrls:
-                if (c, th) in summary and (c, calib) in summary and summary[(c, calib)] > 0:
-                    ratio = summary[(c, th)] / summary[(c, calib)]
-                    lines.append(f"{c}: RMS on `{th}` is {ratio:.2f}× its figure on `{calib}`"
-                                 f" ({'within' if ratio <= 1.15 else 'outside'} the 15 % band).")
-    if any(c in ctrls for c in ("mpc", "empc")):
+    labels = {"rms_deg": "RMS error", "rms_settled_deg": "settled RMS error"}
+    for metric, table in summary.items():
+        ctrls = list(dict.fromkeys(c for c, _ in table))
         for th in throttles:
-            best = min((summary[(c, th)], c) for c in ctrls if (c, th) in summary)
-            if best[1] not in ("mpc", "empc"):
-                lines.append(f"MPC does not win on `{th}`: {best[1]} is better by "
-                             f"{summary[('mpc' if ('mpc', th) in summary else 'empc', th)] - best[0]:.3f}° RMS.")
+            ranked = sorted((table[(c, th)], c) for c in ctrls if (c, th) in table)
+            if ranked:
+                lines.append(f"On `{th}`, {labels[metric]}: best {ranked[0][1]} ({ranked[0][0]:.4f}°), worst "
+                             f"{ranked[-1][1]} ({ranked[-1][0]:.4f}°); order: "
+                             + ", ".join(f"{c} {v:.4f}°" for v, c in ranked) + ".")
+                mpcs = [(v, c) for v, c in ranked if c in ("mpc", "empc")]
+                if mpcs and ranked[0][1] not in ("mpc", "empc"):
+                    lines.append(f"MPC does not win the {labels[metric]} on `{th}`: {ranked[0][1]} is better by "
+                                 f"{mpcs[0][0] - ranked[0][0]:.4f}°.")
+        if calib in throttles:
+            for th in (t for t in throttles if t != calib):
+                for c in ctrls:
+                    if (c, th) in table and (c, calib) in table and table[(c, calib)] > 0:
+                        ratio = table[(c, th)] / table[(c, calib)]
+                        lines.append(f"{c}: {labels[metric]} on `{th}` is {ratio:.2f}× its figure on `{calib}` "
+                                     f"({'within' if ratio <= 1.15 else 'outside'} 15 %).")
     return lines
 
 
@@ -200,23 +200,24 @@ def cmd_run(args: argparse.Namespace) -> int:
     out.mkdir(parents=True, exist_ok=True)
     results, info = run_matrix(cfg, progress=not args.quiet)
 
-    summary = {}
+    summary: dict[str, dict[tuple[str, str], float]] = {"rms_deg": {}, "rms_settled_deg": {}}
     for (c, th) in dict.fromkeys((r.controller, r.throttle) for r in results):
         rs = [r for r in results if r.controller == c and r.throttle == th]
-        summary[(c, th)] = math.sqrt(float(np.mean([r.metrics["rms_deg"] ** 2 for r in rs])))
+        for key, table in summary.items():
+            table[(c, th)] = math.sqrt(float(np.mean([r.metrics[key] ** 2 for r in rs])))
 
     extra: dict[str, Any] = {}
     extra_cols: dict[tuple[str, str], dict[str, str]] = {}
     compute = deploy_compute_times(controllers, calib, results[0].trace)
     extra["compute_us_per_step"] = compute
-    for (c, th) in summary:
+    for (c, th) in summary["rms_deg"]:
         extra_cols[(c, th)] = {"Pi µs": f"{compute.get(c, float('nan')):.0f}"}
 
     if not args.no_driveability and args.seconds is None:
         drive = driveability_matrix(cycles, controllers, throttles, calib, not args.quiet)
         for r in results:
             r.metrics.update({f"drive_{k}": v for k, v in drive[(r.cycle, r.controller, r.throttle)].items()})
-        for (c, th) in summary:
+        for (c, th) in summary["rms_deg"]:
             ds = [drive[(cy, c, th)] for cy in cycles]
             extra_cols[(c, th)]["v RMS km/h"] = f"{np.mean([d['speed_rms_kmh'] for d in ds]):.3f}"
             extra_cols[(c, th)]["band %"] = f"{100 * np.mean([d['band_coupled'] for d in ds]):.2f}"
@@ -259,3 +260,53 @@ def _step_suite_text(controllers: list[str], calib, throttles: dict[str, Any]) -
             res = run_step_suite(law, calib, plant_params=plant, law_name=key, plant_name=th_name)
             parts.append(res.table())
     return "```\n" + "\n\n".join(parts) + "\n```"
+
+
+def add_sensitivity(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("sensitivity", help="sweep each parameter over its aging/temperature range",
+                       description="Sweep each physical parameter alone over the range spanned by the presets "
+                                   "(widened 25 %) while the controllers keep their calibration; tabulate and "
+                                   "plot how tracking degrades.")
+    p.add_argument("--controllers", default="pid,str,mrac,mpc", help="comma-separated controllers")
+    p.add_argument("--calibration", default="new", metavar="PRESET|FILE.json", help="controller calibration")
+    p.add_argument("--cycle", default="wltc3b", metavar="NAME|FILE.csv", help="cycle whose α_ref is used")
+    p.add_argument("--seconds", type=float, default=60.0, help="length of the busiest window used [s]")
+    p.add_argument("--points", type=int, default=7, help="sweep points per parameter (default 7)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", default="bench_out", help="output directory")
+    p.set_defaults(func=cmd_sensitivity)
+
+
+def busiest_window(r: np.ndarray, seconds: float, dt: float) -> np.ndarray:
+    """The stretch of ``seconds`` with the most reference movement."""
+    win = min(int(round(seconds / dt)), len(r))
+    act = np.abs(np.diff(r, prepend=r[0]))
+    k = int(np.argmax(np.convolve(act, np.ones(win), mode="valid"))) if len(r) > win else 0
+    return np.asarray(r[k:k + win])
+
+
+def cmd_sensitivity(args: argparse.Namespace) -> int:
+    import json
+
+    from mpc_throttle.model.presets import load_throttle
+
+    from .reference import reference_trace
+    from .sensitivity import plot_sensitivity, run_sensitivity
+
+    controllers = parse_controllers(args.controllers)
+    if not (args.points >= 2 and args.seconds > 1.0):
+        raise BenchInputError(f"--points must be ≥ 2 and --seconds > 1 s, got {args.points!r}, {args.seconds!r}")
+    calib = load_throttle(args.calibration)
+    r = busiest_window(np.asarray(reference_trace(args.cycle).alpha_ref), args.seconds, 0.002)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    res = run_sensitivity(controllers, r, calib, points=args.points, seed=args.seed,
+                          progress=lambda c: print(f"  {c} done ({time.perf_counter() - t0:.0f} s)"))
+    print(res.table())
+    plot_sensitivity(res, str(out / "sensitivity.png"), calib)
+    doc = {"calibration": args.calibration, "cycle": args.cycle, "seconds": args.seconds,
+           "values": {k: v.tolist() for k, v in res.values.items()}, "metrics": res.metrics}
+    (out / "sensitivity.json").write_text(json.dumps(doc, indent=2) + "\n")
+    print(f"wrote {out / 'sensitivity.png'} and {out / 'sensitivity.json'} ({time.perf_counter() - t0:.0f} s)")
+    return 0

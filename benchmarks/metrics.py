@@ -6,6 +6,11 @@ All angle figures in degrees, duty in percent.  Definitions:
 * ``outside_0p5_s``: time with |e| > 0.5° [s]; ``outside_0p5_pct`` the same as a share of the run.
 * ``effort_rms_pct``: RMS of u; ``reversals_per_s``: sign changes of Δu larger than 1 % of duty
   per second (actuator and gear wear: a chattering law reverses hundreds of times a second).
+* ``rms_settled_deg``, ``p99_settled_deg``: the same over the *settled* samples only — those
+  where the reference moved less than 1° over the preceding 150 ms.  Drive-cycle references jump
+  (tip-ins, gear shifts: tens of degrees within one 10 ms ECU period) and no throttle follows a
+  70° step faster than ≈ 80 ms, so the plain RMS is dominated by physics; the settled figures show
+  the precision that friction and limp-home compensation, and adaptation, are about.
 * ``lh_crossings``: reference crossings of the limp-home region, and ``lh_crossings_ok``: those
   after which the plate was within 0.5° of the reference within ``lh_window_s`` (a crossing means
   working against the steep limp-home step of spec eq. 6).
@@ -19,12 +24,15 @@ import numpy as np
 
 from mpc_throttle.model.params import ThrottleParams
 
-__all__ = ["tracking_metrics", "METRIC_UNITS"]
+__all__ = ["tracking_metrics", "settled_mask", "METRIC_UNITS"]
 
 METRIC_UNITS = {
     "rms_deg": "°",
     "max_deg": "°",
     "p99_deg": "°",
+    "rms_settled_deg": "°",
+    "p99_settled_deg": "°",
+    "settled_pct": "%",
     "outside_0p5_s": "s",
     "outside_0p5_pct": "%",
     "effort_rms_pct": "%",
@@ -38,6 +46,16 @@ def _reversals(u: np.ndarray, threshold: float = 1.0) -> int:
     du = np.diff(u)
     du = du[np.abs(du) > threshold]
     return int(np.count_nonzero(np.diff(np.sign(du)) != 0))
+
+
+def settled_mask(r: np.ndarray, dt: float, window_s: float = 0.15, tol: float = math.radians(1.0)) -> np.ndarray:
+    """True where the reference spanned less than ``tol`` over the preceding ``window_s``."""
+    from numpy.lib.stride_tricks import sliding_window_view
+
+    w = max(int(round(window_s / dt)), 1)
+    padded = np.concatenate([np.full(w - 1, r[0]), r])
+    win = sliding_window_view(padded, w)
+    return (win.max(axis=1) - win.min(axis=1)) < tol
 
 
 def _limp_home_crossings(p: ThrottleParams, r: np.ndarray, theta: np.ndarray, dt: float,
@@ -68,8 +86,13 @@ def tracking_metrics(r: np.ndarray, theta: np.ndarray, u: np.ndarray, p: Throttl
     T = len(e) * dt
     outside = float(np.count_nonzero(ae > 0.5) * dt)
     crossings, ok = _limp_home_crossings(p, r, theta, dt, lh_window_s)
+    settled = settled_mask(r, dt)
+    es = e[settled] if settled.any() else np.zeros(1)
     return {
         "rms_deg": float(np.sqrt(np.mean(e**2))),
+        "rms_settled_deg": float(np.sqrt(np.mean(es**2))),
+        "p99_settled_deg": float(np.percentile(np.abs(es), 99)),
+        "settled_pct": 100.0 * float(np.mean(settled)),
         "max_deg": float(ae.max()),
         "p99_deg": float(np.percentile(ae, 99)),
         "outside_0p5_s": outside,

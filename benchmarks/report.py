@@ -18,7 +18,8 @@ from .runner import LaneResult
 
 __all__ = ["versions", "write_json", "write_csv", "summary_table", "write_plots", "write_report"]
 
-_TABLE_COLS = (("rms_deg", "RMS °", "{:.3f}"), ("p99_deg", "p99 °", "{:.3f}"),
+_TABLE_COLS = (("rms_deg", "RMS °", "{:.3f}"), ("rms_settled_deg", "settled RMS °", "{:.4f}"),
+               ("p99_deg", "p99 °", "{:.3f}"),
                ("outside_0p5_pct", ">0.5° %", "{:.2f}"), ("effort_rms_pct", "u RMS %", "{:.1f}"),
                ("reversals_per_s", "rev/s", "{:.0f}"))
 
@@ -66,9 +67,8 @@ def summary_table(results: list[LaneResult], extra_cols: dict[tuple[str, str], d
     head += extra_names
     lines = []
     for (ctrl, th), rs in _by(results).items():
-        rms = math.sqrt(np.mean([r.metrics["rms_deg"] ** 2 for r in rs]))
-        vals = {"rms_deg": rms}
-        for key, _, _ in _TABLE_COLS[1:]:
+        vals = {k: math.sqrt(np.mean([r.metrics[k] ** 2 for r in rs])) for k in ("rms_deg", "rms_settled_deg")}
+        for key, _, _ in _TABLE_COLS[2:]:
             vals[key] = float(np.mean([r.metrics[key] for r in rs]))
         row = [ctrl, th, *[fmt.format(vals[k]) for k, _, fmt in _TABLE_COLS]]
         row += [(extra_cols or {}).get((ctrl, th), {}).get(n, "") for n in extra_names]

@@ -1,0 +1,141 @@
+"""Driveability: the vehicle chain driven through a real throttle loop, many lanes under ``vmap``.
+
+:func:`benchmarks.drive_sim.simulate` runs one cycle with one throttle loop; the benchmark needs
+every (cycle × throttle) for every controller.  Here the chain step of :mod:`.drive_sim` runs
+vmapped over lanes, with the plant's parameters in the loop's carry (not closed over), so one
+compiled chunk serves all lanes and all cycles of a controller.  The throttle loop is the same as
+the benchmark's (:mod:`.closed_loop`): controller law, exact plant, ADS1115 chain with its
+1.2 ms conversion age and seeded noise.
+
+Driveability (spec §1.1: "like driving a normal car") compares each coupled run with the
+ideal-throttle run (θ = α_ref) of the same cycle: RMS of the vehicle-speed and engine-torque
+differences, and the share of time inside the cycle's ±2 km/h, ±1 s tolerance band.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+
+from mpc_throttle._jax import jax, jnp
+from mpc_throttle.model.params import ThrottleParams
+from mpc_throttle.model.plant import PlantState, step
+from mpc_throttle.model.sensors import measure_angle
+
+from .closed_loop import LoopSettings
+from .cycles import DriveCycle, tolerance_band
+from .drive_sim import ChainSettings, ThrottleLoop, _chain_step, _initial_state, _inputs, ideal_throttle, idle_point
+
+__all__ = ["coupled_runs", "drive_figures"]
+
+_CHUNK_S = 60.0
+
+
+def _loop_step(law, ls: LoopSettings):
+    age, h = ls.age_substeps, ls.dt / ls.substeps
+
+    def loop_step(carry, alpha_ref):
+        cs, x, y, p, key, k = carry
+        cs, u = law.step(cs, alpha_ref, y)
+        x_mid = step(p, x, u, h * (ls.substeps - age), ls.substeps - age)
+        nz = jax.random.normal(jax.random.fold_in(key, k), (2,)) if ls.noise else 0.0
+        y1 = measure_angle(x_mid.theta, nz, ls.sensors, ls.adc, xp=jnp)
+        x1 = step(p, x_mid, u, h * age, age) if age > 0 else x_mid
+        return (cs, x1, y1, p, key, k + 1), x1.theta
+
+    return loop_step
+
+
+def _run_lanes(s: ChainSettings, loop_step, init_carries, inputs: tuple[np.ndarray, ...], progress: Callable | None):
+    """Vmapped chunked scan of the chain; inputs have shape (lanes, n)."""
+    lanes, n = inputs[0].shape
+    L = int(round(_CHUNK_S * s.rate_hz))
+    n_chunks = math.ceil(n / L)
+    pad = n_chunks * L - n
+    padded = [np.concatenate([a, np.repeat(a[:, -1:], pad, axis=1)], axis=1) for a in inputs]
+    loop = ThrottleLoop(None, loop_step)
+    x0 = jax.vmap(lambda c: _initial_state(s, ThrottleLoop(c, loop_step)))(init_carries)
+    run = jax.jit(jax.vmap(lambda x, xs: jax.lax.scan(lambda c, i: _chain_step(s, loop.step, c, i), x, xs)))
+    keep = ("speed", "T_e", "v_ref")
+    outs = {k: [] for k in keep}
+    x = x0
+    for j in range(n_chunks):
+        xs = tuple(jnp.asarray(a[:, j * L:(j + 1) * L]) for a in padded)
+        x, out = run(x, xs)
+        for k in keep:
+            outs[k].append(np.asarray(out[k]))
+        if progress is not None:
+            progress()
+    return {k: np.concatenate(v, axis=1)[:, :n] for k, v in outs.items()}
+
+
+def _lane_inputs(cycles: list[DriveCycle], s: ChainSettings) -> tuple[list[np.ndarray], tuple[np.ndarray, ...]]:
+    per = [_inputs(c, s) for c in cycles]
+    n = max(len(t) for t, _ in per)
+
+    def pad(a):
+        return np.concatenate([a, np.repeat(a[-1:], n - len(a))])
+
+    ts = [t for t, _ in per]
+    cols = tuple(np.stack([pad(inp[i]) for _, inp in per]) for i in range(4))
+    return ts, cols
+
+
+def drive_figures(c: DriveCycle, t: np.ndarray, ideal: dict[str, np.ndarray], run: dict[str, np.ndarray]) -> dict:
+    """Driveability of one coupled run against the ideal-throttle run of the same cycle."""
+    dv = (run["speed"] - ideal["speed"]) * 3.6
+    dT = run["T_e"] - ideal["T_e"]
+    lo, hi = tolerance_band(c, t)
+    inside = lambda v: float(np.mean((v >= lo - 1e-9) & (v <= hi + 1e-9)))  # noqa: E731
+    return {
+        "speed_rms_kmh": float(np.sqrt(np.mean(dv**2))),
+        "speed_max_kmh": float(np.max(np.abs(dv))),
+        "torque_rms_nm": float(np.sqrt(np.mean(dT**2))),
+        "band_ideal": inside(ideal["speed"]),
+        "band_coupled": inside(run["speed"]),
+    }
+
+
+def coupled_runs(
+    law: Any,
+    p_ctrl: ThrottleParams,
+    cycles: list[DriveCycle],
+    plants: dict[str, ThrottleParams],
+    settings: ChainSettings,
+    loop_settings: LoopSettings = LoopSettings(),
+    seed: int = 0,
+    ideal_cache: dict | None = None,
+    progress: Callable | None = None,
+) -> dict[tuple[str, str], dict[str, float]]:
+    """Driveability figures per (cycle name, throttle name) for one controller law."""
+    ts, cols = _lane_inputs(cycles, settings)
+    if ideal_cache is None or "ideal" not in ideal_cache:
+        ideal = _run_lanes(settings, ideal_throttle().step, jnp.zeros(len(cycles)), cols, None)
+        if ideal_cache is not None:
+            ideal_cache["ideal"] = ideal
+    else:
+        ideal = ideal_cache["ideal"]
+    names = list(plants)
+    lanes = [(i, th) for i in range(len(cycles)) for th in names]
+    lane_cols = tuple(np.stack([col[i] for i, _ in lanes]) for col in cols)
+    theta0 = idle_point(settings)[1]
+    P = ThrottleParams.stack([plants[th] for _, th in lanes])
+    key = jax.random.PRNGKey(seed)
+
+    def init(p):
+        cs = law.init(p_ctrl, theta0, theta0)
+        return (cs, PlantState(jnp.asarray(theta0), jnp.asarray(0.0)), jnp.asarray(theta0), p, key,
+                jnp.asarray(0, dtype=jnp.uint32))
+
+    carries = jax.vmap(init)(P)
+    res = _run_lanes(settings, _loop_step(law, loop_settings), carries, lane_cols, progress)
+    out = {}
+    for j, (i, th) in enumerate(lanes):
+        m = len(ts[i])
+        run = {k: v[j, :m] for k, v in res.items()}
+        ide = {k: v[i, :m] for k, v in ideal.items()}
+        out[(cycles[i].name, th)] = drive_figures(cycles[i], ts[i], ide, run)
+    return out
