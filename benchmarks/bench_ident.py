@@ -146,8 +146,10 @@ def main(argv: list[str] | None = None) -> int:
     log = simulate_closed_loop(truth, r_steps[:4000], seed=21)
     tanh = fit_ekf(log, truth, settings=KalmanSettings(friction="tanh", substeps=8))
     stick = fit_ekf(log, truth)
-    print(f"EKF on 8 s of closed-loop steps, T_c/K error: tanh friction {100 * relative_errors(tanh, truth)['T_c_K']:+.1f} %, "
-          f"stick friction {100 * relative_errors(stick, truth)['T_c_K']:+.1f} %")
+    e_tanh = 100 * relative_errors(tanh, truth)["T_c_K"]
+    e_stick = 100 * relative_errors(stick, truth)["T_c_K"]
+    print(f"EKF on 8 s of closed-loop steps, T_c/K error: tanh friction {e_tanh:+.1f} %, "
+          f"stick friction {e_stick:+.1f} %")
     print("\nall within tolerance" if all_ok else "\nsome figures are OUTSIDE the tolerance (marked '!')")
     return 0
 

@@ -111,8 +111,13 @@ def _fit(args) -> int:
 
 
 def _experiment(args) -> int:
-    from .experiment import random_steps_reference, simulate_closed_loop, simulate_open_loop, triangle_sweep
-    from .experiment import wltc_like_reference
+    from .experiment import (
+        random_steps_reference,
+        simulate_closed_loop,
+        simulate_open_loop,
+        triangle_sweep,
+        wltc_like_reference,
+    )
     from .logs import write_log
 
     dt = args.dt

@@ -44,6 +44,8 @@ from mpc_throttle.model.params import NormalisedParams, ThrottleParams
 from .online import OnlineSettings, prior_vector, rls_init
 from .regressors import Kernel
 
+lu_factor, lu_solve = jax.scipy.linalg.lu_factor, jax.scipy.linalg.lu_solve
+
 __all__ = ["JaxEstimator", "EstimatorState", "jax_adaptation", "estimate", "estimate_std"]
 
 #: Lower bounds of the read-out estimate (as ``identification.online``): J/K, K_fv/K > 0, the rest ≥ 0.
@@ -185,9 +187,9 @@ def jax_adaptation(prior: ThrottleParams, dt: float = 0.002, settings: OnlineSet
         # factorisation instead of two (under vmap both branches of a cond run every sample).
         p, R, phi, y, accept = args
         R1 = jnp.where(accept, lam * R + (1.0 - lam) * R0 + jnp.outer(phi, phi) / sig2, R)
-        lu = jax.scipy.linalg.lu_factor(R1)
+        lu = lu_factor(R1)
         e = y - phi @ p
-        p1 = jnp.where(accept, p + jax.scipy.linalg.lu_solve(lu, phi) * (e / sig2), p)
+        p1 = jnp.where(accept, p + lu_solve(lu, phi) * (e / sig2), p)
         return p1, R1, lu
 
     def no_factor(args):
@@ -197,7 +199,7 @@ def jax_adaptation(prior: ThrottleParams, dt: float = 0.002, settings: OnlineSet
     def offer(args):
         lu, p, pub, rows, rows_at = args
         enough = rows - rows_at >= s.min_rows
-        ok = jnp.diag(jax.scipy.linalg.lu_solve(lu, eye)) < P0_limit  # diag(R⁻¹) < ratio·P₀
+        ok = jnp.diag(lu_solve(lu, eye)) < P0_limit  # diag(R⁻¹) < ratio·P₀
         target = jnp.where(ok, jnp.maximum(p, _LOWER), pub)
         limit = s.max_step * jnp.maximum(jnp.abs(pub), 1e-6)
         new = pub + jnp.clip(s.blend * (target - pub), -limit, limit)
@@ -256,7 +258,8 @@ def _bench(duration_s: float = 20.0, lanes: int = 10, repeats: int = 5) -> None:
     from .experiment import simulate_closed_loop, wltc_like_reference
 
     p, dt = preset("new"), 0.002
-    logs = [simulate_closed_loop(p, wltc_like_reference(duration_s, dt, seed=s), dt, seed=100 + s) for s in range(lanes)]
+    refs = [wltc_like_reference(duration_s, dt, seed=s) for s in range(lanes)]
+    logs = [simulate_closed_loop(p, r, dt, seed=100 + s) for s, r in enumerate(refs)]
     U = jnp.asarray(np.stack([lg.u_pct for lg in logs]))
     Y = jnp.asarray(np.stack([lg.theta_rad for lg in logs]))
     est = jax_adaptation(p, dt)

@@ -47,7 +47,8 @@ def test_fit_hysteresis_with_plot(tmp_path, capsys):
     path = tmp_path / "sweep.csv"
     _numpy_csv(path, log)
     png = tmp_path / "h.png"
-    assert main(["fit", str(path), "--method", "hysteresis", "--plot", str(png), "--out", str(tmp_path / "o.json")]) == 0
+    args = ["fit", str(path), "--method", "hysteresis", "--plot", str(png), "--out", str(tmp_path / "o.json")]
+    assert main(args) == 0
     assert png.read_bytes()[:4] == b"\x89PNG"
     p = ThrottleParams.from_json(tmp_path / "o.json")
     assert np.degrees(p.theta_lh_plus) == pytest.approx(np.degrees(truth.theta_lh_plus), abs=0.3)
