@@ -77,14 +77,15 @@ def _time_calls(fn, P: np.ndarray) -> list[int]:
     return out
 
 
-def _jax_cycle(params, table, es: ExplicitSettings, ref: np.ndarray) -> tuple[float, float, float]:
+def _jax_cycle(params, table, es: ExplicitSettings, ref: np.ndarray, lanes: int = 0) -> tuple[float, float, float]:
     """(wall time [s], compile + first run [s], cycle length [s]) of the JAX closed loop."""
     from mpc_throttle._jax import jax, jnp
     from mpc_throttle.control.qp_jax import ExplicitMPCJax
     from mpc_throttle.model.plant import PlantState
     from mpc_throttle.model.plant import step as plant_step
 
-    law = ExplicitMPCJax(table, es)
+    law = ExplicitMPCJax(table, es, batched=False)  # one lane: the cond form
+    law_b = ExplicitMPCJax(table, es)  # vmapped lanes: the loop form
 
     @jax.jit
     def run(p, rs):
@@ -104,6 +105,35 @@ def _jax_cycle(params, table, es: ExplicitSettings, ref: np.ndarray) -> tuple[fl
     t0 = time.perf_counter()
     jax.block_until_ready(run(params, rs))  # compile (and a first run)
     t_compile = time.perf_counter() - t0
+    if lanes:
+        from mpc_throttle.model.presets import preset as _preset
+
+        names = ["new", "aged_350k", "hot", "cold"][:lanes]
+        plants = jax.tree_util.tree_map(lambda *v: jnp.asarray(v), *[_preset(n) for n in names])
+
+        @jax.jit
+        def many(plants, rs):
+            def lane(pp):
+                x0 = PlantState(rs[0], jnp.asarray(0.0))
+                s0 = law_b.init(params, rs[0], rs[0])
+
+                def body(carry, r):
+                    x, s = carry
+                    s, u = law_b.step(s, r, x.theta)
+                    return (plant_step(pp, x, u), s), jnp.abs(r - x.theta)
+
+                return jnp.mean(jax.lax.scan(body, (x0, s0), rs)[1])
+
+            return jax.vmap(lane)(plants)
+
+        jax.block_until_ready(many(plants, rs))
+        t1 = time.perf_counter()
+        e = jax.block_until_ready(many(plants, rs))
+        w = time.perf_counter() - t1
+        t_all = len(names) * len(ref) * 0.002
+        print(f"  vmap over {len(names)} plants {names} (controller built for new): {t_all:.0f} s of cycle in "
+              f"{w:.2f} s ({t_all / w:.0f}× real time aggregate); mean |α_ref − θ| "
+              + ", ".join(f"{math.degrees(float(v)):.3f}°" for v in e))
     t0 = time.perf_counter()
     e_max, e_mean, e_99 = jax.block_until_ready(run(params, rs))
     wall = time.perf_counter() - t0
@@ -117,6 +147,8 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--cycle", default="wltc3b")
     ap.add_argument("--seconds", type=float, default=20.0, help="loop length for the solve timings [s]")
     ap.add_argument("--skip-jax", action="store_true", help="skip the whole-cycle JAX closed loop")
+    ap.add_argument("--lanes", type=int, default=4, choices=range(0, 5),
+                    help="also run this many plants (new, aged_350k, hot, cold) under vmap (0: none)")
     args = ap.parse_args(argv)
 
     params = preset("new")
@@ -172,7 +204,7 @@ def main(argv: list[str] | None = None) -> None:
 
     if not args.skip_jax:
         print(f"\nJAX closed loop (explicit law + exact plant, jit + lax.scan) over all of {args.cycle}:")
-        wall, t_c, t_real = _jax_cycle(params, table, es, ref)
+        wall, t_c, t_real = _jax_cycle(params, table, es, ref, args.lanes)
         print(f"  {t_real:.0f} s of cycle in {wall:.2f} s wall ({t_real / wall:.0f}× real time; "
               f"compile {t_c:.1f} s)")
 

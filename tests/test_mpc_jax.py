@@ -47,6 +47,9 @@ def test_vmapped_searches_agree_with_the_full_search_and_numpy(table):
     w_full, k_full = jax.vmap(lambda pv, h: evaluate_jax(jt, pv, h, search_always=True))(P, hints)
     w_walk, k_walk = jax.vmap(lambda pv, h: evaluate_jax(jt, pv, h))(P, hints)  # neighbours, then chunks
     w_hint, _ = jax.vmap(lambda pv, h: evaluate_jax(jt, pv, h))(P, k_full)  # right hints
+    one = jax.jit(lambda pv, h: evaluate_jax(jt, pv, h, batched=False))  # the single-lane (cond) form
+    w_cond = np.array([float(one(P[i], hints[i])[0]) for i in range(64)])
+    np.testing.assert_allclose(w_cond, np.asarray(w_full), atol=1e-12)
     np.testing.assert_allclose(np.asarray(w_walk), np.asarray(w_full), atol=1e-12)
     np.testing.assert_allclose(np.asarray(w_hint), np.asarray(w_full), atol=1e-12)
     for i in range(64):  # the same region as the NumPy point location, for the same hint

@@ -44,25 +44,22 @@ class JaxTable(NamedTuple):
     centre: jax.Array
     half: jax.Array
     ratios: jax.Array  # (K/J, K_fv/J, travel) the table was built for
-    neighbours: jax.Array  # (R, K) int32: each region, then the regions across its facets
-    A_chunks: jax.Array  # (n_chunks, C, m, NP): the regions in order, padded with empty regions
-    b_chunks: jax.Array  # (n_chunks, C, m)
-
-
-_CHUNK = 32
+    neighbours: jax.Array  # (R, C) int32: each region, the regions across its facets, padded
+    A_pad: jax.Array  # (n_chunks·C, m, NP): the regions in order, padded with empty regions
+    b_pad: jax.Array  # (n_chunks·C, m)
 
 
 def jax_table(law: ExplicitLaw) -> JaxTable:
     arrays = (law.A, law.b, law.g, law.g0, law.centre, law.half, law.ratios)
     R, m, n = law.A.shape
-    n_chunks = -(-R // _CHUNK)
-    A_pad = np.zeros((n_chunks * _CHUNK, m, n))
-    b_pad = -np.ones((n_chunks * _CHUNK, m))  # padding regions are empty: 0 ≤ −1 never holds
+    size = max(32, law.neighbours.shape[1])  # one chunk of the search: neighbours or 32 regions
+    n_chunks = -(-R // size)
+    A_pad = np.zeros((n_chunks * size, m, n))
+    b_pad = -np.ones((n_chunks * size, m))  # padding regions are empty: 0 ≤ −1 never holds
     A_pad[:R], b_pad[:R] = law.A, law.b
-    return JaxTable(*(jnp.asarray(a, dtype=float) for a in arrays),
-                    jnp.asarray(law.neighbours, dtype=jnp.int32),
-                    jnp.asarray(A_pad.reshape(n_chunks, _CHUNK, m, n)),
-                    jnp.asarray(b_pad.reshape(n_chunks, _CHUNK, m)))
+    nb = np.concatenate([law.neighbours, np.repeat(law.neighbours[:, :1], size - law.neighbours.shape[1], 1)], 1)
+    return JaxTable(*(jnp.asarray(a, dtype=float) for a in arrays), jnp.asarray(nb, dtype=jnp.int32),
+                    jnp.asarray(A_pad), jnp.asarray(b_pad))
 
 
 def _full_search(table: JaxTable, xi: jax.Array, dtype) -> jax.Array:
@@ -71,30 +68,27 @@ def _full_search(table: JaxTable, xi: jax.Array, dtype) -> jax.Array:
     return jnp.where(jnp.any(inside), jnp.argmax(inside), jnp.argmin(viol)).astype(dtype)
 
 
-def evaluate_jax(table: JaxTable, p: jax.Array, hint: jax.Array, search_always: bool = False):
+def evaluate_jax(table: JaxTable, p: jax.Array, hint: jax.Array, search_always: bool = False,
+                 batched: bool = True):
     """(w₀*, region) for the QP parameter p; the JAX twin of :func:`.empc.evaluate`.
 
-    The hint and its neighbours are checked at once (one gather, ~2000 multiply-adds); only if
-    none holds ξ does a ``while_loop`` scan the regions in chunks of 32 until one does.  Under
-    ``vmap`` the loop runs until every lane has found its region, so a batch pays for the search
-    only in the periods where some lane jumped (a reference step), not in every period.
-    ``search_always`` checks every region at once (a reference for tests).
+    The hint is checked first (20 rows).  Only if it does not hold ξ does a ``while_loop`` run:
+    its first pass checks the hint's neighbours, the next ones the regions in order, a chunk at a
+    time, until one holds ξ.  Under ``vmap`` the loop runs until every lane has its region, so a
+    batch pays for a search only in the periods where some lane left its region, never in the
+    others.  With ``batched=False`` the loop also sits behind a ``lax.cond`` on the hint, which
+    skips it outright in an unbatched loop (fastest for one lane; under ``vmap`` the cond becomes a
+    select and that form is several times slower).  ``search_always`` checks every region at once
+    (a reference for the tests).
     """
     xi = jnp.clip((p - table.centre) / table.half, -1.0, 1.0)
     if search_always:
         k = _full_search(table, xi, hint.dtype)
         return table.g[k] @ xi + table.g0[k], k
-    k = _search(table, xi, hint)
-    return table.g[k] @ xi + table.g0[k], k
-
-
-def _search(table: JaxTable, xi: jax.Array, hint: jax.Array) -> jax.Array:
-    cand = table.neighbours[hint]
-    v_c = jnp.max(jnp.einsum("rmn,n->rm", table.A[cand], xi) - table.b[cand], axis=1)
-    ok_c = v_c <= _TOL
-    k0 = cand[jnp.argmax(ok_c)].astype(hint.dtype)
-    n_chunks = table.A_chunks.shape[0]
-    size = table.A_chunks.shape[1]
+    in_hint = jnp.max(table.A[hint] @ xi - table.b[hint]) <= _TOL
+    size = table.neighbours.shape[1]
+    n_chunks = table.A_pad.shape[0] // size
+    offsets = jnp.arange(size, dtype=hint.dtype)
 
     def cond(s):
         i, found, _k, _bv, _bk = s
@@ -102,17 +96,22 @@ def _search(table: JaxTable, xi: jax.Array, hint: jax.Array) -> jax.Array:
 
     def body(s):
         i, _found, k, bv, bk = s
-        v = jnp.max(jnp.einsum("rmn,n->rm", table.A_chunks[i], xi) - table.b_chunks[i], axis=1)
+        idx = jnp.where(i < 0, table.neighbours[hint], (i * size).astype(hint.dtype) + offsets)
+        v = jnp.max(jnp.einsum("rmn,n->rm", table.A_pad[idx], xi) - table.b_pad[idx], axis=1)
         inside = v <= _TOL
         j = jnp.argmin(v)
         better = v[j] < bv
-        idx = (i * size + jnp.argmax(inside)).astype(hint.dtype)
-        return (i + 1, jnp.any(inside), jnp.where(jnp.any(inside), idx, k),
-                jnp.where(better, v[j], bv), jnp.where(better, (i * size + j).astype(hint.dtype), bk))
+        hit = jnp.any(inside)
+        return (i + 1, hit, jnp.where(hit, idx[jnp.argmax(inside)], k),
+                jnp.where(better, v[j], bv), jnp.where(better, idx[j], bk))
 
-    init = (jnp.asarray(0), jnp.any(ok_c), k0, jnp.asarray(jnp.inf), hint)
-    _, found, k, _, best = jax.lax.while_loop(cond, body, init)
-    return jnp.where(found, k, best)
+    def search(_):
+        init = (jnp.asarray(-1), in_hint, hint, jnp.asarray(jnp.inf), hint)
+        _, found, k, _, best = jax.lax.while_loop(cond, body, init)
+        return jnp.where(found, k, best)
+
+    k = search(None) if batched else jax.lax.cond(in_hint, lambda _: hint, search, None)
+    return table.g[k] @ xi + table.g0[k], k
 
 
 class JaxMPCState(NamedTuple):
@@ -142,12 +141,17 @@ class ExplicitMPCJax:
     law: ExplicitLaw
     settings: ExplicitSettings = field(default_factory=ExplicitSettings)
     name: str = "eMPC-jax"
+    batched: bool = True  #: point location form: True for vmapped lanes, False for one lane (evaluate_jax)
 
     @classmethod
-    def from_params(cls, params: ThrottleParams, settings: ExplicitSettings | None = None):
-        """The law for ``params`` (the table is memoised: a second call with the same values is free)."""
+    def from_params(cls, params: ThrottleParams, settings: ExplicitSettings | None = None,
+                    batched: bool = True):
+        """The law for ``params`` (the table is memoised: a second call with the same values is free).
+
+        ``batched=False`` for a single, unvmapped closed loop (see :func:`evaluate_jax`).
+        """
         settings = ExplicitSettings() if settings is None else settings
-        return cls(cached_explicit(params, settings), settings)
+        return cls(cached_explicit(params, settings), settings, batched=batched)
 
     def init(self, params: ThrottleParams, y0: Any, r0: Any) -> JaxMPCState:
         # The observer belongs to the linear part the table was built for (concrete numbers).
@@ -173,7 +177,7 @@ class ExplicitMPCJax:
         r_c = clip_reference(state.params, s, r, jnp)
         p, u_c = qp_parameter(state.params, s, xhat, state.v_prev, r_c, jnp)
         pv = jnp.stack([jnp.asarray(v, dtype=float) for v in p])
-        w0, k = evaluate_jax(state.table, pv, state.region, search_always)
+        w0, k = evaluate_jax(state.table, pv, state.region, search_always, self.batched)
         u = jnp.clip(w0 + p[P_C], -U_MAX, U_MAX)
         return state._replace(xhat=jnp.stack(xhat), v_prev=u - u_c, region=k), u
 
