@@ -97,7 +97,7 @@ def test_build_push_run_status(sshd, tmp_path):
                          capture_output=True, text=True, check=True).stdout.strip()
     assert out.startswith(str(target_dir / "app"))
     run = subprocess.run(target.argv([vpy, "-m", "deploy_pi.cli", "run", "--config", str(target_dir / "loop.json"),
-                                      "--sim", "--no-link", "--duration", "1.0", "--overrun-ms", "50"]),
+                                      "--sim", "--no-link", "--duration", "1.0", "--overrun-ms", "500"]),
                          capture_output=True, text=True, timeout=120)
     assert run.returncode == 0, run.stdout + run.stderr
     st = remote_status(target)

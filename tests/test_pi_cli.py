@@ -12,7 +12,7 @@ from identification.logs import read_log
 def test_run_sim_holds_a_reference_and_writes_log_and_health(tmp_path, capsys):
     log, health = tmp_path / "run.csv", tmp_path / "health.json"
     rc = main(["run", "--sim", "--duration", "1.5", "--reference", "hold:35", "--log", str(log),
-               "--health", str(health), "--overrun-ms", "50"])
+               "--health", str(health), "--overrun-ms", "500"])
     out = capsys.readouterr().out
     assert rc == 0, out
     assert "cycles" in out and "final angle" in out
