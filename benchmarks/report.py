@@ -38,7 +38,8 @@ def _rows(results: list[LaneResult]) -> list[dict[str, Any]]:
     return [{"cycle": r.cycle, "throttle": r.throttle, "controller": r.controller, **r.metrics} for r in results]
 
 
-def write_json(path: Path, results: list[LaneResult], info: dict[str, Any], extra: dict[str, Any] | None = None) -> None:
+def write_json(path: Path, results: list[LaneResult], info: dict[str, Any],
+               extra: dict[str, Any] | None = None) -> None:
     doc = {"versions": versions(), "units": METRIC_UNITS, **info, "results": _rows(results)}
     if extra:
         doc.update(extra)
