@@ -18,7 +18,8 @@ ECU's own model:
 5. **PI on pressure**: A = A_ff + k_p·(p_req − p_man) + I, with conditional integration
    (anti-windup) while A sits at the area limits of the plate's travel.
 6. **α_ref**: A_eff(α) of eq. 3 inverted over the plate's travel, so α_ref is a plate angle [rad]
-   in θ_min..θ_max; idle and light load land near the limp-home angle, as in a real car.
+   in θ_min..θ_max (kept ``alpha_margin`` off the stops); idle and light load land near the
+   limp-home angle, as in a real car.
 """
 
 from __future__ import annotations
@@ -57,6 +58,8 @@ class ECUParams:
         p_min: lowest manifold pressure requested with fuel on [Pa].
         pi_max: highest requested p_man/p_amb; also the full-load pedal map (Π at full load) [-].
         kp_area: pressure PI proportional gain [m²/Pa].  ti_area: its integral time [s].
+        alpha_margin: α_ref stays this far inside the plate's travel [rad] (production ECUs keep
+            the reference off the mechanical stops; the plant, not the reference, hits them).
     """
 
     N_idle: float = 800.0 * RPM
@@ -74,6 +77,7 @@ class ECUParams:
     pi_max: float = 0.95
     kp_area: float = 3.0e-9
     ti_area: float = 0.1
+    alpha_margin: float = math.radians(1.0)
 
     def __post_init__(self) -> None:
         if not self.N_cut_on > self.N_cut_off > self.N_idle > 0:
@@ -83,6 +87,8 @@ class ECUParams:
             raise ValueError(f"ECUParams.pi_max is a pressure ratio in (0, 1), got {self.pi_max!r}")
         if not (self.kp_area >= 0 and self.ti_area > 0 and self.isc_max > self.isc_min):
             raise ValueError("ECUParams: need kp_area ≥ 0, ti_area > 0 and isc_max > isc_min")
+        if not 0 <= self.alpha_margin < math.radians(10.0):
+            raise ValueError(f"ECUParams.alpha_margin is a small angle in [0, 10°) [rad], got {self.alpha_margin!r}")
 
 
 class ECUState(NamedTuple):
@@ -136,8 +142,8 @@ def ecu_step(e: EngineParams, c: ECUParams, st: ECUState, pedal, omega, p_man, h
     # the air path does not jump when the fuel is cut: the no-load pressure is requested
     p_req = pressure_demand(e, c, jnp.where(fuel_cut, 0.0, T_dem), omega)
     A_ff = feedforward_area(e, omega, p_req)
-    A_lo = throttle_area(e, e.alpha_closed)
-    A_hi = throttle_area(e, e.alpha_open)
+    A_lo = throttle_area(e, e.alpha_closed + c.alpha_margin)
+    A_hi = throttle_area(e, e.alpha_open - c.alpha_margin)
     err_p = p_req - p_man
     A_raw = A_ff + c.kp_area * err_p + st.i_area
     A_cmd = jnp.clip(A_raw, A_lo, A_hi)

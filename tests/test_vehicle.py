@@ -205,7 +205,8 @@ def test_ideal_throttle_car_follows_every_cycle_in_physical_ranges(name):
     T_wot = float(np.max(max_brake_torque(E, jnp.linspace(500, 6500, 61) * RPM, 1.0)))  # at p_amb
     assert r["T_e"].min() > -80.0 and r["T_e"].max() <= T_wot
     a = r["alpha_ref"]
-    assert np.all((a >= p.theta_min) & (a <= p.theta_max))
+    m = ECUParams().alpha_margin
+    assert np.all((a >= p.theta_min + m - 1e-12) & (a <= p.theta_max - m + 1e-12))
     stopped = (r["v_ref"] == 0) & (r["speed"] < 0.01)
     assert abs(np.median(N[stopped]) - 800.0) < 30.0  # idle speed control
     if r.cycle.gear is not None:  # the cycle's gears are used
