@@ -366,6 +366,8 @@ def linear_drift(law: ExplicitLaw, params: ThrottleParams) -> float:
 def locate(law: ExplicitLaw, xi: np.ndarray, hint: int = 0) -> int:
     """Index of a region containing ξ: the hint and its neighbours first (in the order of
     ``law.neighbours[hint]``), then all regions in order, else the least violated."""
+    if np.all(law.A[hint] @ xi <= law.b[hint] + _SLACK_TOL):
+        return hint  # the first entry of the neighbour row, checked alone: the common case
     cand = law.neighbours[hint]
     v_c = np.max(np.einsum("rmn,n->rm", law.A[cand], xi) - law.b[cand], axis=1)
     ok = np.nonzero(v_c <= _SLACK_TOL)[0]
