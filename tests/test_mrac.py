@@ -8,7 +8,7 @@ import pytest
 from scipy.signal import cont2discrete
 
 from mpc_throttle._jax import jax, jnp
-from mpc_throttle.control.mrac import MRAC, MRACError, mit_update, reference_model
+from mpc_throttle.control.mrac import MRAC, MRACError, mit_update, model_step
 from mpc_throttle.model.plant_py import step_py
 from mpc_throttle.model.presets import preset
 
@@ -56,29 +56,39 @@ def test_normalised_mit_step_is_bounded_by_gamma_h():
     assert all(abs(t - 1.0) <= 0.5 * 0.01 * 1e6 * 1e6 / (1 + 2e12) + 1e-12 for t in th)
 
 
-def test_reference_model_is_the_exact_zoh_of_the_model():
-    w, h = 150.0, 0.002
-    Phi, Gam = reference_model(w, h)
-    A = np.array([[0.0, 1.0], [-w * w, -2 * w]])
-    B = np.array([[0.0], [w * w]])
-    Ad, Bd, *_ = cont2discrete((A, B, np.eye(2), np.zeros((2, 1))), h, method="zoh")
-    assert np.allclose(np.array(Phi), Ad, rtol=1e-12, atol=1e-12)
-    assert np.allclose(np.array(Gam), Bd[:, 0], rtol=1e-12, atol=1e-12)
+def _model_matrices(p, gains):
+    kp, ki, kd = gains
+    A = np.array([[0.0, -1.0, 0.0], [0.0, 0.0, 1.0], [p.K * ki / p.J, -p.K * kp / p.J, -(p.K_fv + p.K * kd) / p.J]])
+    B = np.array([1.0, 0.0, p.K * kp / p.J])
+    return A, B
 
 
-def test_nominal_gains_give_the_model_as_closed_loop():
+def test_reference_model_matches_the_matrix_exponential():
+    """One period of the RK4-propagated model against the exact ZOH solution (scipy)."""
     law = MRAC()
-    tp, td, _, _ = law.nominal(NEW)
-    w = 0.3 / 0.002
-    # K·θp/(J s² + (K_fv + K θd) s + K θp) = ω²/(s + ω)²
-    assert NEW.K * tp / NEW.J == pytest.approx(w * w, rel=1e-12)
-    assert (NEW.K_fv + NEW.K * td) / NEW.J == pytest.approx(2 * w, rel=1e-12)
+    gains = law.nominal(NEW)
+    A, B = _model_matrices(NEW, gains)
+    Ad, Bd, *_ = cont2discrete((A, B[:, None], np.eye(3), np.zeros((3, 1))), 0.002, method="zoh")
+    x = (1e-4, 0.3, -2.0)
+    r = 0.32
+    got = model_step(NEW, gains, x, r, 0.002)
+    want = Ad @ np.array(x) + Bd[:, 0] * r
+    assert np.allclose(got, want, rtol=1e-4, atol=1e-9)
+
+
+def test_reference_model_is_the_nominal_pid_loop():
+    """Its poles are the pole-placement target: a triple pole at −ω0."""
+    law = MRAC()
+    A, _ = _model_matrices(NEW, law.nominal(NEW))
+    w0 = 0.3 / 0.002
+    assert np.allclose(np.sort(np.linalg.eigvals(A).real), [-w0] * 3, rtol=2e-3)
+    assert np.allclose(np.linalg.eigvals(A).imag, 0.0, atol=w0 * 5e-3)
 
 
 def test_projection_keeps_gains_in_the_set_for_ten_minutes_without_excitation():
     """Constant reference, measurement = reference + noise (no excitation, only noise, which drives
     the unprotected gradient rule): 10 min at 500 Hz, every adapted value stays in the box."""
-    law = MRAC(gamma=200.0)
+    law = MRAC(gamma=500.0)
     n = 10 * 60 * 500
     key = jax.random.PRNGKey(7)
     r = 30 * DEG
@@ -86,17 +96,16 @@ def test_projection_keeps_gains_in_the_set_for_ten_minutes_without_excitation():
 
     def body(s, w):
         s, u = law.step(s, r, r + w)
-        return s, (jnp.stack(s.theta), u)
+        return s, (jnp.stack(s.rho), u)
 
     s0 = law.init(NEW, r, r)
     _, (theta, u) = jax.jit(lambda s, w: jax.lax.scan(body, s, w))(s0, noise)
     theta, u = np.asarray(theta), np.asarray(u)
-    lo, hi = law.box(NEW)
+    lo, hi = law.bounds
     assert np.all(np.isfinite(theta)) and np.all(np.abs(u) <= 100.0)
-    for j in range(4):
-        assert np.all(theta[:, j] >= lo[j] - 1e-12) and np.all(theta[:, j] <= hi[j] + 1e-12)
-    # the noise does push the gains: without the box they would leave it
-    assert np.ptp(theta[:, 2]) > 0.1 * (hi[2] - lo[2])
+    assert np.all(theta >= lo - 1e-12) and np.all(theta <= hi + 1e-12)
+    # the noise does push the gains, some of them onto the edge of the set
+    assert np.max(np.ptp(theta, axis=0)) > 0.25 * (hi - lo)
 
 
 def test_jax_and_python_forms_agree_on_a_closed_loop_trace():
@@ -121,7 +130,7 @@ def test_jax_and_python_forms_agree_on_a_closed_loop_trace():
         sj, u = step(sj, r, ys[k])
         uj.append(float(u))
     assert np.max(np.abs(np.array(uj) - np.array(us))) < 1e-7
-    assert abs(s.theta[2] - law.nominal(NEW)[2]) > 0.1  # the bias did adapt on the aged plant
+    assert max(abs(v - 1.0) for v in s.rho) > 0.05  # the gains did adapt on the aged plant
 
 
 def test_mrac_rejects_bad_settings():

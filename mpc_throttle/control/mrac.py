@@ -1,52 +1,49 @@
-"""Model-reference adaptive control: MIT rule, normalised, with parameter projection.
+"""Model-reference adaptive control: the MIT rule adapts PID gains toward a reference model.
 
 Spec §5.3 (Figure 14); Åström & Wittenmark, *Adaptive Control* 2nd ed., §5.2 (MIT rule),
 §5.3 (normalisation), §5.4 (Lyapunov rule), §6.9 (projection).
 
-**Reference model.** Critically damped at the bandwidth ω_m = ω0 of :mod:`.tuning`:
-G_m(s) = ω_m²/(s + ω_m)², discretised exactly (ZOH) at the control period.
+**Reference model** = the loop the throttle *should* have: the nominal pole-placement PID of
+:mod:`.tuning` around the compensated nominal plant K/(s·(J·s + K_fv)) (spec eq. 5),
 
-**Controller** on the compensated throttle (:mod:`.compensation`), which is K/(s·(J·s + K_fv)):
+    ż_m = r − y_m,   ÿ_m = (−K_fv·ẏ_m + K·(K_P°·(r − y_m) + K_I°·z_m − K_D°·ẏ_m))/J,
 
-    u_fb = θ_p·(r − y) − θ_d·ẏ + θ_b + θ_f·σ(e),    σ = the eq. 11 shape in [−1, 1]
+with its poles at −ω0 (triple) — integrated by RK4, three substeps per period (a test compares it
+with the exact matrix exponential).  When the real throttle differs (aging: K −5 %, friction +60 %,
+viscous ×2 …) the same gains give another loop; the MIT rule moves them until the plant follows
+the model.
 
-Perfect model following needs θ_p° = J·ω_m²/K and θ_d° = (2·J·ω_m − K_fv)/K (match the closed
-loop K·θ_p/(J·s² + (K_fv + K·θ_d)·s + K·θ_p) to G_m); θ_b (a constant: spring mismatch) and θ_f
-(friction the eq. 11 compensator misses, acting with the sign of the error: aging raises T_c) are
-0 when the parameters are right.  The adaptation starts at these values from ``params``.
+**Controller**: the :class:`.PID` of this package (compensation, PTOS for large errors,
+anti-windup, bumpless gain changes) with gains (K_P, K_I, K_D) = (ρ_P·K_P°, ρ_I·K_I°, ρ_D·K_D°).
 
-**MIT rule** (gradient of ½e², e = y − y_m).  With the sensitivities approximated through the
-reference model (A&W eq. 5.8–5.10; the unknown gain K/J is absorbed into γ):
+**MIT rule** (gradient of ½e², e = y − y_m).  For a PID on this plant the output sensitivities
+are the signals e = r − y, z = ∫e and ẏ filtered by H(s) = K·s/(J·s³ + (K_fv + K·K_D)·s² +
+K·K_P·s + K·K_I) (evaluated at the nominal gains, A&W eq. 5.8–5.10):
 
-    ∂y/∂θ_p ≈ G_m(r − y)/θ_p°,  ∂y/∂θ_d ≈ −G_m(ẏ)/θ_p°,  ∂y/∂θ_b ≈ G_m(1)/θ_p°,  ∂y/∂θ_f ≈ G_m(σ)/θ_p°
+    ∂y/∂K_P = H·e,   ∂y/∂K_I = H·z,   ∂y/∂K_D = −H·ẏ
+    dρ_j/dt = −γ·ε·φ_j/(1 + φᵀφ),    ε = e/e_s,   φ_j = K_j°·(∂y/∂K_j)/e_s
 
-    dθ/dt = −γ·e·φ/(1 + φᵀφ)       (normalised MIT rule; φ in scaled units)
-
-and each θ is projected onto a stated box [lo, hi]·θ° (θ_b onto ±T_c/K) after every step, so no
-excitation pattern (or its absence) can drive the gains out of the set.  ``rule="lyapunov"``
-uses the Lyapunov variant of §5.4 instead: φ is the regressor itself (r − y, −ẏ, 1, σ) rather than
-its model-filtered version, which is what a Lyapunov function proves stable for a model with a
-strictly positive real error transfer function.
-
-**Large errors**: as the other laws, outside the linear band the PTOS term of :mod:`.tuning`
-drives the plate; meanwhile the reference model is re-seeded with the measured state and the
-adaptation waits (its gradient is not valid under saturation).
+(normalised; e_s is an angle scale).  ``rule="lyapunov"`` replaces the filtered sensitivities by
+the signals themselves (A&W §5.4), which needs no filters.  After every step each ρ_j is
+**projected** onto [lo, hi] (default [0.25, 4]): no excitation pattern, or its absence, can drive
+the gains out of that set.  The adaptation waits while the PID is in its large-signal (PTOS) or
+saturated mode (the gradient is not valid there) and inside the friction dead zone; meanwhile the
+reference model is re-seeded with the measured state.
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any, NamedTuple
 
 from ..model.params import ThrottleParams
 from .base import U_MAX
-from .compensation import PY, Compensation, compensation, friction_compensation
-from .tuning import PoleSpec, bandwidth, braking_accel, linear_band, pid_pole_placement, ptos_proportional
+from .compensation import PY, Compensation
+from .pid import PID, PIDState
+from .tuning import PoleSpec, bandwidth, linear_band
 
-__all__ = ["MRAC", "MRACState", "MRACError", "mit_update", "reference_model"]
-
-_DEG = math.pi / 180.0
+__all__ = ["MRAC", "MRACState", "MRACError", "mit_update", "model_derivative", "model_step"]
 
 
 class MRACError(ValueError):
@@ -54,35 +51,19 @@ class MRACError(ValueError):
 
 
 class MRACState(NamedTuple):
-    """params; theta: (θ_p [%/rad], θ_d [%·s/rad], θ_b [%], θ_f [%]); xm: model state (y_m, ẏ_m);
-    fp, fd, fb, ff: model-filter states of r − y, ẏ, 1, σ; y_prev; yd: filtered ẏ; r_prev; u_prev."""
+    """pid: the inner PID state; rho: gain ratios (ρ_P, ρ_I, ρ_D); xm: model (z_m, y_m, ẏ_m);
+    sp, si, sd: sensitivity-filter states (3 each) for e, z, ẏ."""
 
-    params: ThrottleParams
-    theta: tuple
+    pid: PIDState
+    rho: tuple
     xm: tuple
-    fp: tuple
-    fd: tuple
-    fb: tuple
-    ff: tuple
-    y_prev: Any
-    yd: Any
-    r_prev: Any
-    u_prev: Any
+    sp: tuple
+    si: tuple
+    sd: tuple
 
-
-def reference_model(w: Any, h: float, xp: Any = PY) -> tuple[tuple, tuple]:
-    """(Φ, Γ) of ω²/(s + ω)² with state (y, ẏ), exact ZOH over h [s].
-
-    Φ = e^(−ωh)·[[1 + ωh, h], [−ω²h, 1 − ωh]],  Γ = [1 − e^(−ωh)(1 + ωh), ω²·h·e^(−ωh)].
-    """
-    e = xp.exp(-w * h)
-    phi = ((e * (1.0 + w * h), e * h), (-w * w * h * e, e * (1.0 - w * h)))
-    gam = (1.0 - e * (1.0 + w * h), w * w * h * e)
-    return phi, gam
-
-
-def _filt(x: tuple, u: Any, phi: tuple, gam: tuple) -> tuple:
-    return (phi[0][0] * x[0] + phi[0][1] * x[1] + gam[0] * u, phi[1][0] * x[0] + phi[1][1] * x[1] + gam[1] * u)
+    @property
+    def params(self) -> ThrottleParams:
+        return self.pid.params
 
 
 def mit_update(theta: tuple, e: Any, grad: tuple, gamma: tuple, h: float, normalised: bool = True,
@@ -92,44 +73,72 @@ def mit_update(theta: tuple, e: Any, grad: tuple, gamma: tuple, h: float, normal
     return tuple(t - h * gm * e * g / n for t, gm, g in zip(theta, gamma, grad))
 
 
+def model_derivative(p: ThrottleParams, gains: tuple, x: tuple, r: Any) -> tuple:
+    """d/dt of the reference model state (z_m, y_m, ẏ_m) for reference r (module docstring)."""
+    kp, ki, kd = gains
+    z, y, v = x
+    acc = (-p.K_fv * v + p.K * (kp * (r - y) + ki * z - kd * v)) / p.J
+    return (r - y, v, acc)
+
+
+def model_step(p: ThrottleParams, gains: tuple, x: tuple, r: Any, h: float, substeps: int = 3) -> tuple:
+    """The reference model over one period h [s] with r held (RK4, ``substeps`` per period: at
+    ω0·h = 0.3 three keep it within 1e-4 of the exact ZOH solution)."""
+    for _ in range(substeps):
+        x = _rk4(lambda xx: model_derivative(p, gains, xx, r), x, h / substeps)
+    return x
+
+
+def _filter_derivative(p: ThrottleParams, gains: tuple, q: tuple, w: Any) -> tuple:
+    """States (q, q', q'') of 1/(J s³ + (K_fv + K K_D) s² + K K_P s + K K_I), scaled by J."""
+    kp, ki, kd = gains
+    a2 = (p.K_fv + p.K * kd) / p.J
+    a1 = p.K * kp / p.J
+    a0 = p.K * ki / p.J
+    return (q[1], q[2], w - a2 * q[2] - a1 * q[1] - a0 * q[0])
+
+
+def _rk4(f: Any, x: tuple, h: float) -> tuple:
+    k1 = f(x)
+    k2 = f(tuple(a + 0.5 * h * b for a, b in zip(x, k1)))
+    k3 = f(tuple(a + 0.5 * h * b for a, b in zip(x, k2)))
+    k4 = f(tuple(a + h * b for a, b in zip(x, k3)))
+    return tuple(a + h / 6.0 * (b1 + 2.0 * b2 + 2.0 * b3 + b4) for a, b1, b2, b3, b4 in zip(x, k1, k2, k3, k4))
+
+
 @dataclass(frozen=True)
 class MRAC:
-    """MIT-rule MRAC on the compensated throttle.
+    """MIT-rule MRAC of the PID gains toward the nominal closed loop.
 
     Attributes:
         dt: control period [s].
-        poles: the bandwidth rule (ω_m = ω0) and the gains of the large-signal mode.
-        gamma: adaptation rate [1/s] (relative: θ_j moves by about γ·θ_j° per second at unit
-            normalised error × regressor).
-        gamma_bias: adaptation rate of θ_b and θ_f [1/s] (relative to T_c/K).
-        bounds: projection box for θ_p and θ_d as multiples (lo, hi) of their nominal values.
-        rule: ``"mit"`` (gradient, model-filtered sensitivities) or ``"lyapunov"``.
-        e_scale: angle scale of the normalisation [rad] (errors and regressors in these units).
-        adapt: False freezes θ at the nominal values (a fixed model-following PD + bias).
-        comp, ptos_alpha: static compensation; margin of the large-signal braking curve.
+        poles: the pole specification of the nominal PID (and so of the reference model).
+        gamma: adaptation rate [1/s] of the gain ratios ρ.
+        bounds: projection set (lo, hi) of every ratio ρ_j (dimensionless, lo ≤ 1 ≤ hi).
+        rule: ``"mit"`` (model-filtered sensitivities) or ``"lyapunov"`` (the signals).
+        e_scale: angle scale of the normalisation [rad].
+        adapt: False freezes ρ = 1 (the nominal PID).
+        comp, ptos_alpha: as in :class:`.PID`.
         name: label.
     """
 
     dt: float = 0.002
     poles: PoleSpec = PoleSpec()
-    gamma: float = 20.0
-    gamma_bias: float = 100.0
+    gamma: float = 5.0
     bounds: tuple[float, float] = (0.25, 4.0)
     rule: str = "mit"
-    e_scale: float = 0.1 * _DEG
+    e_scale: float = math.radians(0.1)
     adapt: bool = True
     comp: Compensation = Compensation()
     ptos_alpha: float = 0.9
-    speed: float = 1.0
     name: str = "MRAC"
+    _pid: PID = field(init=False, repr=False, compare=False, hash=False, default=None)  # type: ignore[assignment]
 
     def __post_init__(self) -> None:
         if not (isinstance(self.dt, (int, float)) and 0 < self.dt < 0.1):
             raise MRACError(f"dt must be a control period in (0, 0.1) s, got {self.dt!r}")
-        for name in ("gamma", "gamma_bias"):
-            v = getattr(self, name)
-            if not (math.isfinite(v) and v >= 0):
-                raise MRACError(f"{name} must be ≥ 0 per second, got {v!r}")
+        if not (math.isfinite(self.gamma) and self.gamma >= 0):
+            raise MRACError(f"gamma must be ≥ 0 per second, got {self.gamma!r}")
         lo, hi = self.bounds
         if not (0 < lo <= 1 <= hi and math.isfinite(hi)):
             raise MRACError(f"bounds must be (lo, hi) with 0 < lo ≤ 1 ≤ hi, got {self.bounds!r}")
@@ -137,97 +146,77 @@ class MRAC:
             raise MRACError(f"rule must be 'mit' or 'lyapunov', got {self.rule!r}")
         if not (math.isfinite(self.e_scale) and self.e_scale > 0):
             raise MRACError(f"e_scale must be > 0 rad, got {self.e_scale!r}")
+        pid = PID(dt=self.dt, poles=self.poles, comp=self.comp, ptos_alpha=self.ptos_alpha, schedule=False,
+                  name=self.name)
+        object.__setattr__(self, "_pid", pid)
 
-    def nominal(self, p: ThrottleParams, xp: Any = PY) -> tuple[Any, Any, Any, Any]:
-        """(θ_p°, θ_d°, θ_b°, θ_f°) for perfect model following of the compensated plant."""
-        w = self.speed * bandwidth(p, self.dt, self.poles, xp)
-        return p.J * w * w / p.K, xp.maximum((2.0 * p.J * w - p.K_fv) / p.K, 0.0), 0.0 * w, 0.0 * w
-
-    def box(self, p: ThrottleParams, xp: Any = PY) -> tuple[tuple, tuple]:
-        """The projection set: (lo, hi) tuples for (θ_p, θ_d, θ_b, θ_f); θ_b and θ_f within ±T_c/K."""
-        tp, td, _, _ = self.nominal(p, xp)
-        lo, hi = self.bounds
-        tb = p.T_c / p.K
-        return (lo * tp, lo * td, -tb, -tb), (hi * tp, hi * td, tb, tb)
+    def nominal(self, p: ThrottleParams, xp: Any = PY) -> tuple[Any, Any, Any]:
+        """(K_P°, K_I°, K_D°): the nominal PID gains, which make the loop equal the model."""
+        return self._pid.gains(p, xp)[2]
 
     # ------------------------------------------------------------------ interface
     def init(self, params: ThrottleParams, y0: Any, r0: Any, xp: Any = None) -> MRACState:
         xp = _jnp() if xp is None else xp
-        y0 = xp.asarray(y0, dtype=float)
-        r0 = xp.asarray(r0, dtype=float)
-        zero = 0.0 * y0
-        th = tuple(t + zero for t in self.nominal(params, xp))
-        u0 = compensation(params, r0, y0, self.comp, xp) + zero
-        z2 = (zero, zero)
-        return MRACState(params, th, (y0, zero), z2, z2, z2, z2, y0, zero, r0, u0)
+        pid = self._pid.init(params, y0, r0, xp=xp)
+        zero = pid.integ
+        one = 1.0 + zero
+        z3 = (zero, zero, zero)
+        return MRACState(pid, (one, one, one), (zero, pid.y_prev, zero), z3, z3, z3)
 
     def init_py(self, params: ThrottleParams, y0: float, r0: float) -> MRACState:
         return self.init(params, y0, r0, xp=PY)
 
     def step(self, state: MRACState, r: Any, y: Any, xp: Any = None) -> tuple[MRACState, Any]:
         xp = _jnp() if xp is None else xp
-        s, p, h = state, state.params, self.dt
-        e = r - y
-        w0 = bandwidth(p, h, self.poles, xp)
-        w = self.speed * w0
-        Phi, Gam = reference_model(w, h, xp)
-
-        # velocity estimate and the large-signal test (as in PID)
-        kp, _, kd = pid_pole_placement(p, w0, self.poles, 0.0, xp)
-        tf = kd / (xp.maximum(kp, 1e-12) * 10.0)
-        af = tf / (tf + h)
-        yd = af * s.yd + (1.0 - af) * (y - s.y_prev) / h
-        acc = braking_accel(p, self.comp, self.ptos_alpha)
-        far = xp.abs(e) > linear_band(kp, kd, acc, xp)
-
-        # reference model (re-seeded on the plant while far) and the MIT/Lyapunov update
-        xm = (xp.where(far, y, s.xm[0]), xp.where(far, yd, s.xm[1]))
-        em = (y - xm[0]) / self.e_scale
-        fc = self.comp.friction
-        sigma = friction_compensation(p, e, fc, xp) / (fc.k_if * p.T_c / p.K) if fc.enabled else xp.sign(e)
-        fp, fd, fb, ff = s.fp, s.fd, s.fb, s.ff
-        if self.rule == "mit":
-            grad = (fp[0] / self.e_scale, -fd[0] / self.e_scale / xp.maximum(w, 1e-9), fb[0], ff[0])
-        else:
-            grad = (e / self.e_scale, -yd / self.e_scale / xp.maximum(w, 1e-9), 1.0 + 0.0 * e, sigma)
+        s, h = state, self.dt
+        p = s.pid.params
         nom = self.nominal(p, xp)
-        tb_scale = p.T_c / p.K
-        gb = self.gamma_bias * tb_scale
-        gam = (self.gamma * nom[0], self.gamma * nom[1], gb, gb)
-        theta = s.theta
+        kp0, ki0, kd0 = nom
+        e = r - y
+
+        # --- adaptation (uses the sensitivities and model propagated up to this sample)
+        linear = xp.logical_and(xp.abs(e) <= linear_band(kp0, kd0, self._pid.braking_accel(p), xp),
+                                xp.abs(s.pid.u_prev) < U_MAX)
+        live = xp.logical_and(linear, xp.abs(e) > self.comp.friction.theta_d)
+        eps = (y - s.xm[1]) / self.e_scale
+        if self.rule == "mit":
+            sens = (s.sp[1], s.si[1], -s.sd[1])  # H·e, H·z, −H·ẏ  (H = K·s/den: the q' state)
+            grad = tuple(g * nj * p.K / p.J / self.e_scale for g, nj in zip(sens, nom))
+        else:  # the signals themselves, scaled like H at ω0: (K/J)/ω0²
+            z = s.pid.integ / xp.maximum(ki0 * s.rho[1], 1e-12)
+            w0 = bandwidth(p, h, self.poles, xp)
+            c = p.K / p.J / (w0 * w0 * self.e_scale)
+            grad = (c * kp0 * e, c * ki0 * z, -c * kd0 * s.pid.yd)
+        rho = s.rho
         if self.adapt:
-            upd = mit_update(theta, em, grad, gam, h, True, xp)
-            theta = tuple(xp.where(far, t, tn) for t, tn in zip(theta, upd))
-        lo, hi = self.box(p, xp)
-        theta = tuple(xp.clip(t, a, b) for t, a, b in zip(theta, lo, hi))
+            upd = mit_update(rho, eps, grad, (self.gamma,) * 3, h, True, xp)
+            rho = tuple(xp.where(live, un, ro) for un, ro in zip(upd, rho))
+        lo, hi = self.bounds
+        rho = tuple(xp.clip(v, lo, hi) for v in rho)
 
-        # control
-        tp, td, tb, tf_ = theta
-        v = tp * e - td * yd + tb + tf_ * sigma
-        u_fb = xp.where(far, ptos_proportional(e, kp, kd, acc, xp) - kd * yd, v)
-        uc = compensation(p, r, y, self.comp, xp)
-        u = xp.clip(u_fb + uc, -U_MAX, U_MAX)
+        # --- the PID with the adapted gains (its bumpless transfer absorbs the gain change)
+        g = (rho[0] * kp0, rho[1] * ki0, rho[2] * kd0)
+        pid, u = self._pid.step(s.pid._replace(gains=(g, g, g)), r, y, xp=xp)
 
-        # advance the model and the sensitivity filters to the next sample
-        xm_next = _filt(xm, r, Phi, Gam)
-        fp = _filt(fp, e, Phi, Gam)
-        fd = _filt(fd, yd, Phi, Gam)
-        fb = _filt(fb, 1.0 + 0.0 * e, Phi, Gam)
-        ff = _filt(ff, sigma, Phi, Gam)
-        return MRACState(p, theta, xm_next, fp, fd, fb, ff, y, yd, r, u), u
+        # --- advance the model (re-seeded on the plant outside the linear mode) and the filters
+        z_now = pid.integ / xp.maximum(g[1], 1e-12)
+        xm = tuple(xp.where(linear, a, b) for a, b in zip(s.xm, (z_now, y, pid.yd)))
+        xm = model_step(p, nom, xm, r, h)
+        sp = _rk4(lambda q: _filter_derivative(p, nom, q, e), s.sp, h)
+        si = _rk4(lambda q: _filter_derivative(p, nom, q, z_now), s.si, h)
+        sd = _rk4(lambda q: _filter_derivative(p, nom, q, pid.yd), s.sd, h)
+        # outside the linear mode the sensitivities restart from rest with the model
+        sp, si, sd = (tuple(xp.where(linear, v, 0.0 * v) for v in f) for f in (sp, si, sd))
+        return MRACState(pid, rho, xm, sp, si, sd), u
 
     def step_py(self, state: MRACState, r: float, y: float) -> tuple[MRACState, float]:
         return self.step(state, r, y, xp=PY)
 
     def set_params(self, state: MRACState, params: ThrottleParams, xp: Any = None) -> MRACState:
-        """New parameters: compensation and bounds follow; the change of the compensation at the
-        last (r, y) goes into θ_b (projected), so u does not bump."""
+        """New parameters: compensation and nominal gains follow (bumpless, as in PID); the learnt
+        ratios ρ are kept."""
         xp = _jnp() if xp is None else xp
-        s = state
-        d = compensation(s.params, s.r_prev, s.y_prev, self.comp, xp) - compensation(
-            params, s.r_prev, s.y_prev, self.comp, xp)
-        tp, td, tb, tf_ = s.theta
-        return s._replace(params=params, theta=(tp, td, tb + d, tf_))
+        return state._replace(pid=self._pid.set_params(state.pid, params, xp=xp))
 
     def set_params_py(self, state: MRACState, params: ThrottleParams) -> MRACState:
         return self.set_params(state, params, xp=PY)
