@@ -81,7 +81,7 @@ class IdentResult:
             src = "" if name in self.identified else "   (prior, not identified)"
             s = self.std.get(name)
             if unit == "rad":
-                sd = f" ± {math.degrees(s):.3f}" if s is not None else ""
+                sd = f" ± {math.degrees(s):.4f}" if s is not None else ""
                 lines.append(f"{name:>15} = {math.degrees(v):10.3f}{sd} °{src}")
             else:
                 sd = f" ± {s:.3g} ({100 * s / abs(v):.1f} %)" if s is not None and v != 0 else ""
