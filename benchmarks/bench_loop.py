@@ -144,7 +144,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"   {'release jitter':28s} {fmt(r['release_jitter_us'])}")
         print(f"   {'period jitter':28s} {fmt(r['period_jitter_us'])}")
         print(f"   {'controller step':28s} {fmt(r['controller_us'])}")
-        print(f"   {'rest of cycle (no plant)':28s} {fmt(r['rest_us'])}   (plant sim {r['plant_sim_mean_us']:.0f} µs/cycle excluded)")
+        print(f"   {'rest of cycle (no plant)':28s} {fmt(r['rest_us'])}   "
+              f"(plant sim {r['plant_sim_mean_us']:.0f} µs/cycle excluded)")
         print(f"   estimated Pi 3 B+ cycle p99: {r['pi_budget_us']:.0f} µs of 2000 µs "
               f"({100 * r['pi_budget_us'] / 2000:.0f} %; ×{PI_FACTOR:.0f} Python work + {I2C_PI_US:.0f} µs I2C)")
     return 0

@@ -129,10 +129,15 @@ def _cmd_run(a: argparse.Namespace) -> int:
         c_lib = str(base / c_lib)
     if c_lib and not os.path.exists(c_lib):
         c_lib = None  # not compiled (no gcc on the target): the Python OSQP
+    estimator = None
+    if opt("estimator", False):
+        from identification.online import OnlineEstimator
+
+        estimator = OnlineEstimator(params)
     loop = ControlLoop(io, cal, params, safety, settings,
                        law=make_law(controller, c_lib) if mode == "onboard" else None,
                        reference=None if link is not None else reference_profile(a.reference),
-                       link=link, log=ring)
+                       link=link, log=ring, estimator=estimator)
 
     def health() -> dict[str, Any]:
         t = loop.timing
@@ -320,6 +325,8 @@ def parser() -> argparse.ArgumentParser:
     r.add_argument("--overrun-ms", type=float, default=4.0, help="overrun fault threshold [ms]")
     r.add_argument("--seed", type=int, default=0)
     r.add_argument("--calibration", help="calibration.json (hardware)")
+    r.add_argument("--estimator", action="store_true", default=None,
+                   help="run the online estimator on the loop and feed the controller (PID)")
     r.add_argument("--c-library", dest="c_library", help="generated MPC library (lib/libthr_mpc.so of a bundle)")
     r.set_defaults(fn=_cmd_run)
 

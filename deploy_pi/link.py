@@ -11,13 +11,15 @@ sends telemetry, heartbeats and fault reports.
 from __future__ import annotations
 
 import errno
+import math
 import os
 from collections import deque
 from typing import Any
 
 from . import protocol as P
 
-__all__ = ["FdPort", "PiLink", "open_serial", "open_pty_pair", "LinkError", "STATUS_ARMED", "STATUS_ONBOARD", "STATUS_MISS"]
+__all__ = ["FdPort", "PiLink", "open_serial", "open_pty_pair", "LinkError", "STATUS_ARMED", "STATUS_ONBOARD",
+           "STATUS_MISS"]
 
 STATUS_ARMED = 1 << 15  # telemetry status bit: the loop is driving the motor
 STATUS_ONBOARD = 1 << 14  # on-board control mode (clear: remote I/O)
@@ -111,6 +113,7 @@ class PiLink:
         self.decoder = P.FrameDecoder()
         self.reference_pct: float | None = None
         self.pwm_pct: float | None = None
+        self.pwm_time = -math.inf  # when the latest PWM frame arrived
         self.commands: deque[int] = deque()
         self.param_updates: deque[tuple[int, float]] = deque()
         self.last_rx: float | None = None
@@ -127,6 +130,7 @@ class PiLink:
                 self.reference_pct = P.decode_payload(f)[0]
             elif t == P.MsgType.PWM:
                 self.pwm_pct = P.decode_payload(f)[0]
+                self.pwm_time = now
             elif t == P.MsgType.COMMAND:
                 self.commands.append(P.decode_payload(f)[0])
             elif t == P.MsgType.PARAM:

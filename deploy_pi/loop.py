@@ -64,6 +64,9 @@ class LoopSettings:
         telemetry_every: send a telemetry frame every this many cycles (1 = 500 Hz).
         mode: ``"onboard"`` (the Pi runs the controller) or ``"remote"`` (host sends PWM).
         armed: start driving at once (False: wait for ``Command.CLEAR_FAULTS``).
+        command_timeout_s: remote I/O — a PWM older than this is not applied (duty 0 instead) until
+            the next one arrives, so a host stall never holds a large duty (the link fault, which
+            latches, comes later: SafetySettings.link_timeout_s).
     """
 
     period_s: float = 0.002
@@ -75,6 +78,7 @@ class LoopSettings:
     telemetry_every: int = 1
     mode: str = "onboard"
     armed: bool = True
+    command_timeout_s: float = 0.01
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.period_s) and 1e-4 <= self.period_s <= 0.1):
@@ -173,13 +177,17 @@ class ControlLoop:
         on_cycle: optional callback(loop, k) after each cycle (tests inject faults with it).
         clock, sleep: the time source [s] and sleep function (default ``time.perf_counter`` and
             ``time.sleep``; a test may run the loop on virtual time with both).
+        estimator: an online estimator (``identification.online.OnlineEstimator``) fed (u, θ) every
+            cycle on the loop thread; the parameters it offers go to the controller's
+            ``set_params`` at once, so the law needs a cheap one (``set_params_py``, e.g. the PID).
     """
 
     def __init__(self, io: PiIO, calibration: Calibration, params: ThrottleParams, safety: SafetyMonitor,
                  settings: LoopSettings = LoopSettings(), law: Any = None,
                  reference: Callable[[float], float] | None = None, link: PiLink | None = None,
                  log: LogRing | None = None, on_cycle: Callable[[ControlLoop, int], None] | None = None,
-                 clock: Callable[[], float] = time.perf_counter, sleep: Callable[[float], None] = time.sleep):
+                 clock: Callable[[], float] = time.perf_counter, sleep: Callable[[float], None] = time.sleep,
+                 estimator: Any = None):
         if settings.mode == "onboard" and law is None:
             raise LoopError("on-board mode needs a controller law (e.g. law=mpc_throttle.PID())")
         if settings.mode == "remote" and link is None:
@@ -187,6 +195,14 @@ class ControlLoop:
         self.io, self.cal, self.params, self.safety = io, calibration, params, safety
         self.s, self.law, self.reference, self.link, self.log = settings, law, reference, link, log
         self.on_cycle = on_cycle
+        if estimator is not None and (law is None or not hasattr(law, "set_params_py")):
+            raise LoopError(
+                f"the online estimator updates the controller on the loop thread, which needs a cheap "
+                f"set_params_py (the PID has one); {getattr(law, 'name', law)!r} does not — run it without "
+                "the estimator, or recompute its parameters off the loop"
+            )
+        self.estimator = estimator
+        self.param_updates = 0
         self._clock, self._sleep = clock, sleep
         self.mode = settings.mode
         self.armed = settings.armed
@@ -337,7 +353,7 @@ class ControlLoop:
                         self.runner, self._new_runner, self.armed = self._new_runner, None, True
                     if ok and self.armed:
                         u = self.runner.update(r, y)
-                elif link.pwm_pct is not None:
+                elif link.pwm_pct is not None and start - link.pwm_time <= s.command_timeout_s:
                     u = float(link.pwm_pct)
                 age = link.link_age(start) if (link is not None and self.armed) else None
                 lateness = max(late, overran)  # this start, or the previous cycle's end, past its deadline
@@ -353,6 +369,12 @@ class ControlLoop:
                             stats.first_coast_cycle = k
                     u = 0.0
                 self.u = u
+                if self.estimator is not None and self.armed and ok and math.isfinite(y):
+                    new = self.estimator.update(u, y)
+                    if new is not None and self.runner is not None:
+                        self.params = new
+                        self.runner.set_params(new)
+                        self.param_updates += 1
                 # --- report
                 if link is not None:
                     if safety.latched != self._fault_sent:

@@ -131,7 +131,8 @@ def compile_c(d: str) -> int:
     if os.path.isdir(os.path.join(csrc, "empc")):
         from mpc_throttle.codegen.build import compile_shared
 
-        src = [os.path.join(csrc, "empc", n) for n in sorted(os.listdir(os.path.join(csrc, "empc"))) if n.endswith(".c")]
+        empc = os.path.join(csrc, "empc")
+        src = [os.path.join(empc, n) for n in sorted(os.listdir(empc)) if n.endswith(".c")]
         built.append(compile_shared(src, os.path.join(lib, "libthr_empc.so")))
     print("compiled " + ", ".join(os.path.basename(b) for b in built) if built else "no C to compile")
     return 0

@@ -5,8 +5,15 @@ import os
 
 import pytest
 
-from deploy_pi.ads1115 import (REG_CONFIG, REG_CONVERSION, ADCConfigError, ADS1115Config, ADS1115Driver,
-                               HardwareUnavailable, _signed16)
+from deploy_pi.ads1115 import (
+    REG_CONFIG,
+    REG_CONVERSION,
+    ADCConfigError,
+    ADS1115Config,
+    ADS1115Driver,
+    HardwareUnavailable,
+    _signed16,
+)
 from deploy_pi.hbridge import BridgeError, HBridge, SoftwarePWM, SysfsPWM, load_rpi_gpio
 from deploy_pi.sim import FakeGPIO, FakeI2C, SimThrottle
 from mpc_throttle.model.presets import preset
@@ -152,7 +159,7 @@ def test_direction_changes_break_before_make_and_stop_coasts():
     br.close()
     hist = gpio.history
     assert all(not (a and b) for _, a, b, _ in hist)  # never both direction inputs high
-    for (_, a0, b0, _), (_, a1, b1, d1) in zip(hist, hist[1:]):
+    for (_, a0, b0, _), (_, a1, b1, _d1) in zip(hist, hist[1:]):
         if (a0, b0) != (a1, b1) and (a1 or b1):
             assert not (a0 or b0)  # a direction is set only from coast...
     for (_, a0, b0, d0), (_, a1, b1, _) in zip(hist, hist[1:]):

@@ -27,8 +27,8 @@ def _reference(seconds):
 def _session(remote):
     host_port, pi_port, name = open_pty_pair()
     rig = sim_rig(P_NEW, seed=2)
-    # Link timeout 1 s and overrun 0.5 s (not 0.1 s and 4 ms): here the host is an ordinary thread sharing the
-    # loop's process (GIL) on a loaded machine; the link fault itself is tested in test_pi_safety.
+    # Link timeout 1 s and overrun 0.5 s (not 0.1 s and 4 ms): here the host is an ordinary thread
+    # sharing the loop's process (GIL) on a loaded machine; the link fault is tested in test_pi_safety.
     monitor = SafetyMonitor(SafetySettings(link_timeout_s=1.0, overrun_s=0.5), P_NEW.theta_min, P_NEW.theta_max)
     loop = ControlLoop(rig.io, rig.calibration, P_NEW, monitor,
                        LoopSettings(realtime_priority=40, armed=False), law=PID(), link=PiLink(pi_port))

@@ -55,3 +55,51 @@ def test_ten_seconds_at_500_hz_holding_references(tmp_path):
         err = np.abs(np.degrees(log.theta_rad[sel]) - r_deg)  # robust to a stall of the machine
         assert sel.sum() > 100 and np.median(err) < 0.5 and np.mean(err < 1.0) > 0.95, (r_deg, np.max(err))
     assert abs(math.degrees(rig.sim.theta) - 10.5) < 1.0  # the plant itself, not only the sensors
+
+
+class VClock:
+    def __init__(self):
+        self.t = 1000.0
+
+    def __call__(self):
+        self.t += 1e-7
+        return self.t
+
+    def sleep(self, d):
+        self.t += max(d, 0.0)
+
+
+def test_online_estimator_in_the_loop_moves_the_pid_towards_the_aged_throttle():
+    """On-board control with the online estimator (virtual time): the Pi starts with the new
+    throttle's parameters on an aged one and the published friction moves to the aged value."""
+    from identification.experiment import wltc_like_reference
+    from identification.online import OnlineEstimator
+
+    true, prior = preset("aged_350k"), preset("new")
+    clock = VClock()
+    rig = sim_rig(true, seed=3, clock=clock)
+    ref = wltc_like_reference(30.0, seed=1)
+    monitor = SafetyMonitor(SafetySettings(link_timeout_s=None), prior.theta_min, prior.theta_max)
+    est = OnlineEstimator(prior)
+    loop = ControlLoop(rig.io, rig.calibration, prior, monitor, LoopSettings(spin_s=0.0, freeze_gc=False),
+                       law=PID(), reference=lambda t: float(ref[min(int(round(t / 0.002)), ref.size - 1)]),
+                       clock=clock, sleep=clock.sleep, estimator=est)
+    loop.run(30.0)
+    assert monitor.ok and loop.param_updates > 5
+    tc = lambda p: float(p.T_c / p.K)
+    # the prior was 35 % low on T_c/K; the published value closes most of that gap
+    assert abs(tc(loop.params) - tc(true)) < 0.4 * abs(tc(prior) - tc(true)), (tc(prior), tc(loop.params), tc(true))
+
+
+def test_estimator_needs_a_cheap_set_params():
+    import pytest
+
+    from deploy_pi.loop import LoopError
+    from identification.online import OnlineEstimator
+    from mpc_throttle import MPC
+
+    p = preset("new")
+    rig = sim_rig(p)
+    with pytest.raises(LoopError, match="set_params_py"):
+        ControlLoop(rig.io, rig.calibration, p, SafetyMonitor(SafetySettings(), p.theta_min, p.theta_max),
+                    law=MPC(), estimator=OnlineEstimator(p))

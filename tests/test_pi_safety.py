@@ -65,7 +65,7 @@ class Harness:
         return self.loop.run(seconds)
 
     def first_coast_after(self, k0):
-        for k, coasting, latched, u, in1, _, in2 in self.trace:
+        for k, coasting, _latched, u, in1, _, in2 in self.trace:
             if k >= k0 and coasting:
                 assert u == 0.0 and in1 == 0 and in2 == 0  # the bridge really lets go
                 return k
@@ -206,3 +206,22 @@ def test_settings_errors():
     with pytest.raises(LoopError, match="needs a serial link"):
         h = Harness()
         ControlLoop(h.rig.io, h.rig.calibration, P_NEW, h.monitor, LoopSettings(mode="remote"))
+
+
+def test_remote_io_stale_pwm_is_not_held():
+    """Remote I/O: a host stall longer than command_timeout_s drops the duty to 0 (not held at
+    its last value), before the link fault latches."""
+    def inject(h, k):
+        if k == 1:
+            h.host.write(P.encode_command(0, P.Command.MODE_REMOTE_IO) + P.encode_command(1, P.Command.CLEAR_FAULTS))
+        if 2 <= k < K0:
+            h.host.write(P.encode_pwm(k, 45.0))
+    h = Harness(link=True, inject=inject, safety=SafetySettings(link_timeout_s=0.1), mode="onboard")
+    h.run(0.8)
+    u_at = {k: u for k, _, _, u, *_ in h.trace}
+    assert u_at[K0 - 1] == pytest.approx(45.0)
+    assert u_at[K0 + 3] == pytest.approx(45.0) or u_at[K0 + 3] == 0.0
+    assert all(u_at[k] == 0.0 for k in range(K0 + 7, K0 + 45))  # 10 ms later: no duty, still armed
+    assert not any(c for k, c, *_ in h.trace if K0 + 7 <= k < K0 + 45)
+    rep = [r for r in h.monitor.reports if r.fault & Fault.LINK][0]
+    assert K0 + 45 <= rep.cycle <= K0 + 55 and h.trace[-1][1]  # then the link fault latches
