@@ -165,7 +165,8 @@ def driveline_step(v: VehicleParams, J_e: float, x: DrivelineState, gear, engage
     s = x.omega_e - i * x.speed / r
     box_speed = i * x.speed / r
     launch = jnp.clip((x.omega_e - v.N_launch_lo) / (v.N_launch_hi - v.N_launch_lo), 0.0, 1.0)
-    cap = v.clutch_capacity * engage * jnp.where(x.locked | (box_speed >= v.N_launch_lo), 1.0, launch)
+    can_lock = box_speed >= v.N_lock_min
+    cap = v.clutch_capacity * engage * jnp.where((x.locked & can_lock) | (box_speed >= v.N_launch_lo), 1.0, launch)
     cap = jnp.where(gear > 0, cap, 0.0)
     F_load = road_load(v, x.speed)
     F_brake = v.F_brake_max * brake
@@ -178,7 +179,8 @@ def driveline_step(v: VehicleParams, J_e: float, x: DrivelineState, gear, engage
     T_req = T_e - J_e * i * a_lock / r
 
     # slipping candidate
-    sgn = jnp.where(s != 0.0, jnp.sign(s), jnp.sign(T_e))
+    # at (numerically) zero slip the clutch torque takes the direction lock would need
+    sgn = jnp.where(jnp.abs(s) > 1e-9 * (1.0 + jnp.abs(x.omega_e)), jnp.sign(s), jnp.sign(T_req))
     T_cl = cap * sgn
     drive_s = eta * i * T_cl / r - F_load
     F_b_slip = jnp.where(x.speed > 1e-6, F_brake, jnp.clip(drive_s, 0.0, F_brake))
@@ -188,7 +190,7 @@ def driveline_step(v: VehicleParams, J_e: float, x: DrivelineState, gear, engage
     crossed = (s * s_next <= 0.0) & (cap > 0.0)
 
     # below N_lock_min on the gearbox side the driver slips the clutch rather than stall
-    lock = (gear > 0) & (jnp.abs(T_req) <= cap) & (x.locked | crossed) & (box_speed >= v.N_lock_min)
+    lock = (gear > 0) & (jnp.abs(T_req) <= cap) & (x.locked | crossed) & can_lock
     v_lock = jnp.maximum(x.speed + h * a_lock, 0.0)
     speed = jnp.where(lock, v_lock, v_slip)
     omega_e = jnp.maximum(jnp.where(lock, i * v_lock / r, w_slip), 0.0)

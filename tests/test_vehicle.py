@@ -199,7 +199,7 @@ def test_ideal_throttle_car_follows_every_cycle_in_physical_ranges(name):
     assert r.band_fraction() >= 0.99
     assert r.speed_rms_kmh() < 2.0
     N = r["omega_e"] / RPM
-    assert N.min() > 550.0, "engine stalled"  # idle 800 rpm; a petrol engine dies near 400–500
+    assert N.min() > 700.0, "engine stalled or lugged"  # idle 800 rpm; a petrol engine dies near 400–500
     assert N.max() <= 6600.0
     assert np.all((r["p_man"] > 10e3) & (r["p_man"] < E.p_amb))
     T_wot = float(np.max(max_brake_torque(E, jnp.linspace(500, 6500, 61) * RPM, 1.0)))  # at p_amb
