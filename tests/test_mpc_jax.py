@@ -113,3 +113,12 @@ def test_set_params_outside_jit_rebuilds_once_when_the_linear_part_drifts():
     np.testing.assert_allclose(np.asarray(s1.table.ratios)[0], aged.K / aged.J)
     s2 = jx.set_params(s1, aged)  # same parameters again: no second rebuild
     assert s2.table is s1.table
+
+
+def test_jax_law_meets_the_step_targets_inside_the_jax_step_suite(table):
+    from benchmarks.steps import STEP_SUITE, run_step_suite
+
+    large = tuple(c for c in STEP_SUITE if c.large)
+    res = run_step_suite(ExplicitMPCJax(table), preset("new"), cases=large, backend="jax", plant_name="new")
+    for m in res.metrics:
+        assert m.ratio <= 1.3 and m.overshoot_deg <= 0.2 and m.sse_deg <= 0.05, m
