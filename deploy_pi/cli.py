@@ -121,7 +121,7 @@ def _cmd_run(a: argparse.Namespace) -> int:
     settings = LoopSettings(realtime_priority=opt("rt_priority", None), cpu=opt("cpu", None),
                             lock_memory=bool(opt("lock_memory", False)), mode=mode,
                             telemetry_every=int(opt("telemetry_every", 1)), armed=link is None)
-    safety = SafetyMonitor(SafetySettings(link_timeout_s=0.1 if link is not None else None,
+    safety = SafetyMonitor(SafetySettings(link_timeout_s=a.link_timeout_ms * 1e-3 if link is not None else None,
                                           overrun_s=a.overrun_ms * 1e-3), params.theta_min, params.theta_max)
     ring = LogRing(1 << 15)
     c_lib = opt("c_library", None)
@@ -195,8 +195,11 @@ def _cmd_hil(a: argparse.Namespace) -> int:
         from benchmarks.reference import reference_trace
 
         ref = np.asarray(reference_trace(a.cycle, rate_hz=500.0).alpha_ref)
+    ref = ref[int(round(a.start / 0.002)):]
     if a.duration is not None:
         ref = ref[: int(a.duration / 0.002)]
+    if ref.size == 0:
+        raise SystemExit("deploy-pi hil: --start/--duration leave no reference samples")
 
     def progress(t: float, f: dict[str, float]) -> None:
         print(f"t {t:7.1f} s  ref {f['ref_deg']:6.2f}°  θ {f['theta_deg']:6.2f}°  u {f['u_pct']:7.2f} %  "
@@ -323,6 +326,8 @@ def parser() -> argparse.ArgumentParser:
     r.add_argument("--rate-sps", dest="rate_sps", type=int, choices=[475, 860])
     r.add_argument("--telemetry-every", dest="telemetry_every", type=int)
     r.add_argument("--overrun-ms", type=float, default=4.0, help="overrun fault threshold [ms]")
+    r.add_argument("--link-timeout-ms", type=float, default=100.0,
+                   help="host silence that latches a LINK fault while armed [ms]")
     r.add_argument("--seed", type=int, default=0)
     r.add_argument("--calibration", help="calibration.json (hardware)")
     r.add_argument("--estimator", action="store_true", default=None,
@@ -336,7 +341,8 @@ def parser() -> argparse.ArgumentParser:
     h.add_argument("--cycle", default="WLTC",
                    help="drive cycle (WLTC, NEDC, UDDS, FTP75, HWFET, US06, ECE15, EUDC, or a CSV time_s,speed_kmh)")
     h.add_argument("--reference-csv", help="instead of --cycle: a CSV time_s,alpha_ref_deg")
-    h.add_argument("--duration", type=float, help="only the first seconds")
+    h.add_argument("--start", type=float, default=0.0, help="start this far into the cycle [s]")
+    h.add_argument("--duration", type=float, help="only this many seconds")
     h.add_argument("--params", help="params.json (its travel maps % ↔ angle)")
     h.add_argument("--preset", default=None)
     h.add_argument("--remote", action="store_true", help="remote-I/O mode: the host runs --controller, sends PWM")
