@@ -43,7 +43,7 @@ from .compensation import PY, Compensation
 from .pid import PID, PIDState
 from .tuning import PoleSpec, bandwidth, linear_band
 
-__all__ = ["MRAC", "MRACState", "MRACError", "mit_update", "model_derivative", "model_step"]
+__all__ = ["MRAC", "MRACState", "MRACError", "mit_update", "model_derivative", "model_step", "discretise"]
 
 
 class MRACError(ValueError):
@@ -52,7 +52,9 @@ class MRACError(ValueError):
 
 class MRACState(NamedTuple):
     """pid: the inner PID state; rho: gain ratios (ρ_P, ρ_I, ρ_D); xm: model (z_m, y_m, ẏ_m);
-    sp, si, sd: sensitivity-filter states (3 each) for e, z, ẏ."""
+    sp, si, sd: sensitivity-filter states (3 each) for e, z, ẏ; mats: the one-period maps
+    (M_m, N_m, M_f, N_f) of model and filters, x⁺ = M·x + N·w (from :func:`discretise`);
+    nom: the nominal gains (K_P°, K_I°, K_D°) of the parameters in use."""
 
     pid: PIDState
     rho: tuple
@@ -60,6 +62,8 @@ class MRACState(NamedTuple):
     sp: tuple
     si: tuple
     sd: tuple
+    mats: tuple
+    nom: tuple
 
     @property
     def params(self) -> ThrottleParams:
@@ -96,6 +100,32 @@ def _filter_derivative(p: ThrottleParams, gains: tuple, q: tuple, w: Any) -> tup
     a1 = p.K * kp / p.J
     a0 = p.K * ki / p.J
     return (q[1], q[2], w - a2 * q[2] - a1 * q[1] - a0 * q[0])
+
+
+def discretise(p: ThrottleParams, gains: tuple, h: float, substeps: int = 3) -> tuple:
+    """One-period linear maps (M_m, N_m, M_f, N_f) of the reference model and of the sensitivity
+    filter: the RK4 map (``substeps`` per period) applied to the unit vectors, computed once per
+    parameter set so that each control period costs two 3×3 products per system."""
+    zero = 0.0 * p.K
+
+    def cols(f: Any) -> tuple:
+        def run(x: tuple, w: Any) -> tuple:
+            for _ in range(substeps):
+                x = _rk4(lambda xx: f(xx, w), x, h / substeps)
+            return x
+
+        basis = [tuple(1.0 + zero if i == j else zero for i in range(3)) for j in range(3)]
+        M = [run(b, zero) for b in basis]  # columns
+        N = run((zero, zero, zero), 1.0 + zero)
+        return tuple(tuple(M[j][i] for j in range(3)) for i in range(3)), N
+
+    Mm, Nm = cols(lambda x, w: model_derivative(p, gains, x, w))
+    Mf, Nf = cols(lambda q, w: _filter_derivative(p, gains, q, w))
+    return Mm, Nm, Mf, Nf
+
+
+def _apply(M: tuple, N: tuple, x: tuple, w: Any) -> tuple:
+    return tuple(M[i][0] * x[0] + M[i][1] * x[1] + M[i][2] * x[2] + N[i] * w for i in range(3))
 
 
 def _rk4(f: Any, x: tuple, h: float) -> tuple:
@@ -161,7 +191,9 @@ class MRAC:
         zero = pid.integ
         one = 1.0 + zero
         z3 = (zero, zero, zero)
-        return MRACState(pid, (one, one, one), (zero, pid.y_prev, zero), z3, z3, z3)
+        nom = self.nominal(params, xp)
+        mats = discretise(params, nom, self.dt)
+        return MRACState(pid, (one, one, one), (zero, pid.y_prev, zero), z3, z3, z3, mats, nom)
 
     def init_py(self, params: ThrottleParams, y0: float, r0: float) -> MRACState:
         return self.init(params, y0, r0, xp=PY)
@@ -170,7 +202,7 @@ class MRAC:
         xp = _jnp() if xp is None else xp
         s, h = state, self.dt
         p = s.pid.params
-        nom = self.nominal(p, xp)
+        nom = s.nom
         kp0, ki0, kd0 = nom
         e = r - y
 
@@ -201,13 +233,14 @@ class MRAC:
         # --- advance the model (re-seeded on the plant outside the linear mode) and the filters
         z_now = pid.integ / xp.maximum(g[1], 1e-12)
         xm = tuple(xp.where(linear, a, b) for a, b in zip(s.xm, (z_now, y, pid.yd)))
-        xm = model_step(p, nom, xm, r, h)
-        sp = _rk4(lambda q: _filter_derivative(p, nom, q, e), s.sp, h)
-        si = _rk4(lambda q: _filter_derivative(p, nom, q, z_now), s.si, h)
-        sd = _rk4(lambda q: _filter_derivative(p, nom, q, pid.yd), s.sd, h)
+        Mm, Nm, Mf, Nf = s.mats
+        xm = _apply(Mm, Nm, xm, r)
+        sp = _apply(Mf, Nf, s.sp, e)
+        si = _apply(Mf, Nf, s.si, z_now)
+        sd = _apply(Mf, Nf, s.sd, pid.yd)
         # outside the linear mode the sensitivities restart from rest with the model
         sp, si, sd = (tuple(xp.where(linear, v, 0.0 * v) for v in f) for f in (sp, si, sd))
-        return MRACState(pid, rho, xm, sp, si, sd), u
+        return MRACState(pid, rho, xm, sp, si, sd, s.mats, nom), u
 
     def step_py(self, state: MRACState, r: float, y: float) -> tuple[MRACState, float]:
         return self.step(state, r, y, xp=PY)
@@ -216,7 +249,9 @@ class MRAC:
         """New parameters: compensation and nominal gains follow (bumpless, as in PID); the learnt
         ratios ρ are kept."""
         xp = _jnp() if xp is None else xp
-        return state._replace(pid=self._pid.set_params(state.pid, params, xp=xp))
+        nom = self.nominal(params, xp)
+        mats = discretise(params, nom, self.dt)
+        return state._replace(pid=self._pid.set_params(state.pid, params, xp=xp), mats=mats, nom=nom)
 
     def set_params_py(self, state: MRACState, params: ThrottleParams) -> MRACState:
         return self.set_params(state, params, xp=PY)
