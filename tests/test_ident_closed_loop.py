@@ -101,3 +101,15 @@ def test_mhe(logs, name):
     res = fit_mhe(logs[name], _spring_prior(truth), settings=MHESettings(stride_s=0.2))
     _check(res, truth)
     assert res.diagnostics["windows"] == (10000 - 500) // 100 + 1
+
+
+def test_recommended_workflow_hysteresis_then_mhe(logs):
+    """The spring from the hysteresis method on a sweep, then MHE on closed-loop steps (random draw)."""
+    from identification.experiment import simulate_open_loop, triangle_sweep
+    from identification.hysteresis import fit_hysteresis
+
+    truth = CASES["random"]
+    spring = fit_hysteresis(simulate_open_loop(truth, triangle_sweep(40.0, 20.0, 2.0), seed=31))
+    n = preset("new").normalised()
+    prior = spring.params.replace(J=n.J_K * spring.K, K_fv=n.K_fv_K * spring.K, T_c=n.T_c_K * spring.K)
+    _check(fit_mhe(logs["random"], prior, settings=MHESettings(stride_s=0.2)), truth)
