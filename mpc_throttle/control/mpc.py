@@ -349,7 +349,6 @@ class _OSQPSolver:
         import osqp
 
         self.settings = settings
-        self._triu = np.triu_indices(form.nz)
         self._form = form
         P = sp.csc_matrix(np.triu(np.ones((form.nz, form.nz))))
         P.data = self._px(form)
@@ -362,7 +361,6 @@ class _OSQPSolver:
             warm_starting=True, max_iter=settings.max_iter, verbose=False,
             eps_prim_inf=1e-6, eps_dual_inf=1e-6, polish_refine_iter=10,
         )
-        self._P, self._A = P, A
         self._solved = int(osqp.SolverStatus.OSQP_SOLVED)
 
     @staticmethod
@@ -389,6 +387,8 @@ class _OSQPSolver:
         self.solver.update(q=form.F @ p + form.f, u=form.W + form.S @ p)
         res = self.solver.solve(raise_error=False)
         ok = res.info.status_val == self._solved and bool(np.all(np.isfinite(res.x)))
+        if not ok:
+            self.solver.cold_start()  # do not warm-start the next period from a failed iterate
         return res.x, ok
 
 
@@ -462,8 +462,8 @@ class MPC:
     def set_params(self, state: MPCState, params: ThrottleParams) -> MPCState:
         """New parameters: compensation at once, QP matrices updated in place (no re-setup).
 
-        Bumpless: the applied input is kept by re-expressing the previous input beyond the new
-        compensation (v_prev) and the disturbance estimate absorbs the difference.
+        Bumpless: the disturbance estimate d̂ is rebased by the change of the spring feed-forward
+        at θ̂ (:func:`rebase_disturbance`), so the net torque, and with it u, does not jump.
         """
         form = build_qp(params, self.settings)
         obs = build_observer(params, self.settings)
