@@ -388,7 +388,8 @@ class _OSQPSolver:
         res = self.solver.solve(raise_error=False)
         ok = res.info.status_val == self._solved and bool(np.all(np.isfinite(res.x)))
         if not ok:
-            self.solver.cold_start()  # do not warm-start the next period from a failed iterate
+            # do not warm-start the next period from a failed iterate
+            self.solver.warm_start(x=np.zeros(self._form.nz), y=np.zeros(self._form.m))
         return res.x, ok
 
 
