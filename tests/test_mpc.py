@@ -232,3 +232,29 @@ def test_setup_happens_once_and_steps_are_warm_started(monkeypatch):
     assert ("Ax", "Px") in calls["update"]  # the parameter change, in place
     assert all(u in (("q", "u"), ("Ax", "Px")) for u in calls["update"])
     assert max(iters) <= 50  # solving again from the previous solution converges at once
+
+
+@pytest.mark.parametrize("name", ["new", "aged_350k"])
+def test_holds_the_target_through_the_ads1115_chain(name):
+    """Quantised, noisy measurements (two potentiometers, ADS1115): no limit cycle, no offset."""
+    from mpc_throttle.model.plant_py import step_py
+    from mpc_throttle.model.sensors import measure_angle
+
+    p = preset(name)
+    law = MPC()
+    rng = np.random.default_rng(7)
+    y = math.radians(10.0)
+    om = 0.0
+    st = law.init(p, y, y)
+    ys = []
+    for k in range(500):
+        r = math.radians(10.0 if k < 25 else 47.3)
+        meas = float(measure_angle(y, rng.standard_normal(2)))
+        st, u = law.step(st, r, meas)
+        y, om = step_py(p, y, om, u)
+        ys.append(math.degrees(y))
+    tail = np.array(ys[-150:])
+    assert abs(np.mean(tail) - 47.3) < 0.05  # steady-state error
+    assert 0.5 * (tail.max() - tail.min()) < 0.05  # no hunting on quantised, noisy feedback
+    assert max(ys) - 47.3 < 0.2  # overshoot
+    assert st.n_fallback == 0
