@@ -2,6 +2,9 @@
 
 Subcommands (one function each; add new ones with :func:`_add_<name>` + ``_cmd_<name>``):
 
+    throttle-bench run                         every controller × cycle × throttle; table, JSON, CSV, plots, report
+    throttle-bench list                        cycles, throttle presets, controllers and scenarios
+    throttle-bench sensitivity                 sweep each parameter over its aging/temperature range
     throttle-bench list-cycles                 built-in cycles with duration, distance, top speed
     throttle-bench plot-cycle wltc3b -o w.png  run one cycle (ideal throttle) and plot it
 """
@@ -63,6 +66,11 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="throttle-bench", description=__doc__.splitlines()[0],
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    from .commands import add_list, add_run, add_sensitivity
+
+    add_run(sub)
+    add_list(sub)
+    add_sensitivity(sub)
     _add_list_cycles(sub)
     _add_plot_cycle(sub)
     return parser

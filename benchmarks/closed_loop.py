@@ -86,6 +86,8 @@ class LoopResult(NamedTuple):
     theta: np.ndarray  # (batch, n) true plate angle at each control instant [rad]
     y: np.ndarray  # (batch, n) measured angle [rad]
     u: np.ndarray  # (batch, n) duty [%]
+    published: np.ndarray | None = None  # (batch, chunks, 7) estimator's published figures after each chunk
+    published_k: np.ndarray | None = None  # (chunks,) control periods done at those instants
 
 
 def interpolate_params(a: ThrottleParams, b: ThrottleParams, w: Any) -> ThrottleParams:
@@ -158,6 +160,7 @@ def run_loops(
     carry = jax.jit(jax.vmap(init_lane))(pc, pa, pb, jnp.asarray(r[:, 0]))
     run_chunk = jax.jit(jax.vmap(lambda c, xs: jax.lax.scan(body, c, xs)))
     out_th, out_y, out_u = (np.empty((lanes, n_pad)) for _ in range(3))
+    published, published_k = [], []
     for k0 in range(0, n_pad, chunk):
         xs = (jnp.asarray(r[:, k0:k0 + chunk]), jnp.asarray(w[:, k0:k0 + chunk]),
               jnp.asarray(noise[:, k0:k0 + chunk]))
@@ -165,6 +168,11 @@ def run_loops(
         out_th[:, k0:k0 + chunk] = np.asarray(th)
         out_y[:, k0:k0 + chunk] = np.asarray(yy)
         out_u[:, k0:k0 + chunk] = np.asarray(uu)
+        if adapt is not None and hasattr(carry[2], "published"):
+            published.append(np.asarray(carry[2].published))
+            published_k.append(min(k0 + chunk, n))
         if progress is not None:
             progress(min(k0 + chunk, n))
-    return LoopResult(out_th[:, :n], out_y[:, :n], out_u[:, :n])
+    pub = np.stack(published, axis=1) if published else None
+    return LoopResult(out_th[:, :n], out_y[:, :n], out_u[:, :n], pub,
+                      np.asarray(published_k) if published else None)

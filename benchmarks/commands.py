@@ -122,32 +122,31 @@ def deploy_compute_times(names: list[str], p_ctrl, trace: dict[str, np.ndarray],
 
 
 def driveability_matrix(cycles: list[str], controllers: list[str], throttles: dict[str, Any], p_ctrl,
-                        progress: bool) -> dict[tuple[str, str, str], dict[str, float]]:
-    """Coupled runs: the vehicle driven through each controller + exact plant, against the ideal."""
+                        seed: int, progress: bool) -> dict[tuple[str, str, str], dict[str, float]]:
+    """Coupled runs (vehicle driven through controller + exact plant + sensors) against the ideal."""
     from tqdm.auto import tqdm
 
+    from .coupled import coupled_runs
     from .cycles import cycle
-    from .drive_sim import ChainSettings, controller_loop, driveability, simulate
+    from .drive_sim import ChainSettings
     from .registry import make_law
 
     s = ChainSettings.for_throttle(p_ctrl)
+    cyc = [cycle(c) for c in cycles]
+    keys = list(dict.fromkeys("mpc" if c in ("mpc", "empc") else c for c in controllers))
+    n_chunks = -(-max(int(c.duration_s) for c in cyc) // 60) + 1
+    bar = tqdm(total=len(keys) * n_chunks, disable=not progress, desc="driveability", unit="chunk",
+               dynamic_ncols=True)
+    cache: dict = {}
     out = {}
-    keys = [k for k in dict.fromkeys("mpc" if c in ("mpc", "empc") else c for c in controllers)]
-    bar = tqdm(total=len(cycles) * len(keys) * len(throttles), disable=not progress, desc="driveability",
-               unit="run", dynamic_ncols=True)
-    for cy in cycles:
-        c = cycle(cy)
-        ideal = simulate(c, s)
-        theta0 = float(np.asarray(ideal["theta"]).ravel()[0])
-        for key in keys:
-            law = make_law(key, p_ctrl)
-            for th_name, plant in throttles.items():
-                run = simulate(c, s, controller_loop(law, p_ctrl, theta0, plant_params=plant))
-                d = driveability(ideal, run)
-                for name in controllers:
-                    if ("mpc" if name in ("mpc", "empc") else name) == key:
-                        out[(cy, name, th_name)] = d
-                bar.update(1)
+    for key in keys:
+        bar.set_postfix_str(key)
+        res = coupled_runs(make_law(key, p_ctrl), p_ctrl, cyc, throttles, s, seed=seed, ideal_cache=cache,
+                           progress=lambda: bar.update(1))
+        for name in controllers:
+            if ("mpc" if name in ("mpc", "empc") else name) == key:
+                for (cy, th), d in res.items():
+                    out[(cy, name, th)] = d
     bar.close()
     return out
 
@@ -182,7 +181,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     from mpc_throttle.model.presets import load_throttle
 
     from .cycles import cycle
-    from .report import summary_table, write_csv, write_json, write_plots, write_report
+    from .report import plot_identified, summary_table, write_csv, write_json, write_plots, write_report
     from .runner import DEFAULT_CYCLES, BenchConfig, run_matrix
 
     t_start = time.perf_counter()
@@ -214,7 +213,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         extra_cols[(c, th)] = {"Pi µs": f"{compute.get(c, float('nan')):.0f}"}
 
     if not args.no_driveability and args.seconds is None:
-        drive = driveability_matrix(cycles, controllers, throttles, calib, not args.quiet)
+        drive = driveability_matrix(cycles, controllers, throttles, calib, args.seed, not args.quiet)
         for r in results:
             r.metrics.update({f"drive_{k}": v for k, v in drive[(r.cycle, r.controller, r.throttle)].items()})
         for (c, th) in summary["rms_deg"]:
@@ -234,6 +233,8 @@ def cmd_run(args: argparse.Namespace) -> int:
         write_json(Path(args.json), results, info, extra)
     write_csv(out / "results.csv", results)
     plots = write_plots(out, results, 1.0 / cfg.rate_hz)
+    if cfg.adaptive:
+        plots += plot_identified(out, results, throttles, calib)
     notes = findings(summary, throttle_names, args.calibration)
     write_report(out / "report.md", results, info, plots, table, notes, sections)
     sim = info["simulated_s_per_controller"]

@@ -16,7 +16,7 @@ import numpy as np
 from .metrics import METRIC_UNITS
 from .runner import LaneResult
 
-__all__ = ["versions", "write_json", "write_csv", "summary_table", "write_plots", "write_report"]
+__all__ = ["versions", "write_json", "write_csv", "summary_table", "write_plots", "write_report", "plot_identified"]
 
 _TABLE_COLS = (("rms_deg", "RMS °", "{:.3f}"), ("rms_settled_deg", "settled RMS °", "{:.4f}"),
                ("p99_deg", "p99 °", "{:.3f}"),
@@ -35,7 +35,15 @@ def versions() -> dict[str, str]:
 
 
 def _rows(results: list[LaneResult]) -> list[dict[str, Any]]:
-    return [{"cycle": r.cycle, "throttle": r.throttle, "controller": r.controller, **r.metrics} for r in results]
+    rows = []
+    for r in results:
+        row = {"cycle": r.cycle, "throttle": r.throttle, "controller": r.controller, **r.metrics}
+        if r.trace is not None and "published" in r.trace and len(r.trace["published"]):
+            from identification.regressors import NAMES
+
+            row.update({f"identified_{k}": float(v) for k, v in zip(NAMES, r.trace["published"][-1])})
+        rows.append(row)
+    return rows
 
 
 def write_json(path: Path, results: list[LaneResult], info: dict[str, Any],
@@ -156,6 +164,67 @@ def write_plots(out: Path, results: list[LaneResult], dt: float) -> list[str]:
     fig.savefig(out / "summary.png")
     plt.close(fig)
     files.append("summary.png")
+    return files
+
+
+def plot_identified(out: Path, results: list[LaneResult], throttles: dict[str, Any], calib: Any) -> list[str]:
+    """Hysteresis with the identified parameters over time (adaptive runs), one PNG per throttle."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from mpc_throttle.model.params import NormalisedParams, ThrottleParams
+    from mpc_throttle.model.static_map import static_map
+
+    files = []
+    done = set()
+    for res in results:
+        tr = res.trace
+        if tr is None or "published" not in tr or len(tr["published"]) == 0 or res.throttle in done:
+            continue
+        done.add(res.throttle)
+        truth = throttles[res.throttle]
+
+        def params_of(vec):
+            n = NormalisedParams(*[float(v) for v in vec], theta_lh_minus=float(calib.theta_lh_minus),
+                                 theta_lh_plus=float(calib.theta_lh_plus), theta_min=float(calib.theta_min),
+                                 theta_max=float(calib.theta_max))
+            return ThrottleParams.from_normalised(n, float(calib.K))
+
+        pub, t = tr["published"], tr["published_t"]
+        grid = np.linspace(truth.theta_min, truth.theta_max, 600)
+        fig, (a1, a2) = plt.subplots(1, 2, figsize=(12, 4.6), dpi=110)
+        for p, style, label in ((truth, "k-", f"true ({res.throttle})"), (calib, "--", "calibration")):
+            up, down = static_map(p, grid)
+            a1.plot(up, np.degrees(grid), style, lw=1.4, color="k" if style == "k-" else "0.55", label=label)
+            a1.plot(down, np.degrees(grid), style, lw=1.4, color="k" if style == "k-" else "0.55")
+        picks = sorted({0, len(pub) // 2, len(pub) - 1})
+        for j, idx in enumerate(picks):
+            up, down = static_map(params_of(pub[idx]), grid)
+            a1.plot(up, np.degrees(grid), color=f"C{j}", lw=1.0, label=f"identified at {t[idx]:.0f} s")
+            a1.plot(down, np.degrees(grid), color=f"C{j}", lw=1.0)
+        a1.set_xlabel("u [%]")
+        a1.set_ylabel("θ [°]")
+        a1.set_title(f"Static map: truth, calibration and online estimate ({res.controller}, {res.cycle})",
+                     fontsize=9)
+        a1.legend(fontsize=7)
+        a1.grid(alpha=0.3)
+        tn, cn = truth.normalised(), calib.normalised()
+        for k, (name, col) in enumerate((("T_c_K", 2), ("K_fv_K", 1), ("m_lh_plus_K", 4), ("k_plus_K", 6))):
+            a2.plot(t, pub[:, col] / getattr(tn, name), color=f"C{k}", label=f"{name} estimate / truth")
+            a2.axhline(getattr(cn, name) / getattr(tn, name), color=f"C{k}", ls=":", lw=0.8)
+        a2.axhline(1.0, color="k", lw=0.8)
+        a2.set_xlabel("time [s]")
+        a2.set_ylabel("ratio to the true value (dotted: calibration)")
+        a2.set_title("Published parameters over time", fontsize=9)
+        a2.legend(fontsize=7)
+        a2.grid(alpha=0.3)
+        fig.tight_layout()
+        name = f"identified_{res.throttle}.png"
+        fig.savefig(out / name)
+        plt.close(fig)
+        files.append(name)
     return files
 
 

@@ -98,6 +98,10 @@ def run_matrix(cfg: BenchConfig, progress: bool = True) -> tuple[list[LaneResult
         key = "mpc" if name in ("mpc", "empc") else name
         if key not in runs:
             runs.append(key)
+    # With adaptation on, the reference point is the PID calibrated on `calibration` without it.
+    baseline = "pid-fixed" if cfg.adaptive else None
+    if baseline:
+        runs.append(baseline)
     results: list[LaneResult] = []
     timing: dict[str, float] = {}
     sim_seconds = float(lengths.sum()) * dt
@@ -105,9 +109,9 @@ def run_matrix(cfg: BenchConfig, progress: bool = True) -> tuple[list[LaneResult
                desc="closed loops", dynamic_ncols=True)
     per_run: dict[str, Any] = {}
     for key in runs:
-        law = make_law(key, calib, dt)
+        law = make_law("pid" if key == baseline else key, calib, dt)
         adapt = None
-        if cfg.adaptive:
+        if cfg.adaptive and key != baseline:
             from identification.online_jax import jax_adaptation
 
             adapt = jax_adaptation(calib, dt=dt)
@@ -122,14 +126,20 @@ def run_matrix(cfg: BenchConfig, progress: bool = True) -> tuple[list[LaneResult
         per_run[key] = run_loops(law, p_c, p_a, p_b, LoopInputs(R, W, N), settings, adapt, tick)
         timing[key] = time.perf_counter() - t1
     bar.close()
-    for name in cfg.controllers:
+    for name in [*cfg.controllers, *([baseline] if baseline else [])]:
         key = "mpc" if name in ("mpc", "empc") else name
         res = per_run[key]
         for i, (c, th) in enumerate(lanes):
             m = lengths[i]
             r, theta, u = R[i, :m], res.theta[i, :m], res.u[i, :m]
             metrics = tracking_metrics(r, theta, u, throttles[th], dt)
-            trace = {"r": r, "theta": theta, "u": u} if cfg.keep_traces else None
+            trace = None
+            if cfg.keep_traces:
+                trace = {"r": r, "theta": theta, "u": u}
+                if res.published is not None:
+                    keep = res.published_k <= m
+                    trace["published"] = res.published[i][keep]
+                    trace["published_t"] = res.published_k[keep] * dt
             results.append(LaneResult(c, th, name, metrics, trace))
     info = {
         "config": asdict(cfg),
