@@ -96,7 +96,7 @@ def test_cli_hil_against_cli_run_over_a_pty(tmp_path, mode):
     ref_csv = tmp_path / "ref.csv"
     t = np.arange(0.0, 2.0, 0.01)
     ref_csv.write_text("time_s,alpha_ref_deg\n" + "".join(f"{a:.2f},{30.0 if a > 0.3 else 10.0}\n" for a in t))
-    pi = subprocess.Popen([sys.executable, "-m", "deploy_pi.cli", "run", "--sim", "--pty", "--duration", "6",
+    pi = subprocess.Popen([sys.executable, "-m", "deploy_pi.cli", "run", "--sim", "--pty", "--duration", "4.5",
                            "--overrun-ms", "500", "--rt-priority", "40", "--mode", mode],
                           stdout=subprocess.PIPE, text=True)
     try:

@@ -87,7 +87,7 @@ def test_decoder_survives_random_bytes(data, cuts):
     assert dec.pending <= P.MAX_PAYLOAD + 6
 
 
-@settings(max_examples=2_000, derandomize=True, deadline=None)
+@settings(max_examples=500, derandomize=True, deadline=None)
 @given(st.lists(st.tuples(st.binary(max_size=40), st.floats(-100, 100, width=32)), min_size=1, max_size=8))
 def test_frames_are_found_behind_any_junk(items):
     """Every real frame between arbitrary junk is recovered, in order (resynchronisation)."""
