@@ -111,26 +111,39 @@ def test_drift_below_threshold_keeps_the_table_and_above_rebuilds():
     np.testing.assert_allclose(st2.table.g, build_explicit(aged, SMALL).g)
 
 
-def test_background_recompute_swaps_the_table_atomically_between_steps():
+@pytest.mark.parametrize("worker", ["thread", "process"])
+def test_background_recompute_swaps_the_table_atomically_between_steps(worker):
     law = ExplicitMPC(SMALL)
     p, aged = preset("new"), preset("aged_350k")
     st = law.init(p, 0.3, 0.3)
-    bg = BackgroundRecompute(law)
-    old = st.table
-    st = bg.offer(st, aged)
-    assert st.params is aged and st.table is old  # compensation switched, table not yet
-    y = 0.3
-    while bg.busy:  # the loop keeps running on the old table meanwhile
-        st, _u = law.step(st, 0.35, y)
+    bg = BackgroundRecompute(law, worker=worker)
+    try:
+        old = st.table
+        st = bg.offer(st, aged)
+        assert st.params is aged and st.table is old  # compensation switched, table not yet
+        y = 0.3
+        n_old = 0
+        while bg.busy:  # the loop keeps running on the old table meanwhile
+            st, _u = law.step(st, 0.35, y)
+            st = bg.poll(st)
+            n_old += 1
+            bg.wait(0.01)
         st = bg.poll(st)
-        bg.wait(0.01)
-    st = bg.poll(st)
-    assert bg.n_rebuilds == 1
-    assert st.table is not old
-    np.testing.assert_allclose(st.table.ratios, [aged.K / aged.J, aged.K_fv / aged.J,
-                                                  aged.theta_max - aged.theta_min])
-    st, u = law.step(st, 0.35, y)
-    assert math.isfinite(u)
+        assert bg.n_rebuilds == 1 and n_old > 0
+        assert st.table is not old
+        np.testing.assert_allclose(st.table.ratios, [aged.K / aged.J, aged.K_fv / aged.J,
+                                                      aged.theta_max - aged.theta_min])
+        np.testing.assert_allclose(st.table.g, build_explicit(aged, SMALL).g)
+        st, u = law.step(st, 0.35, y)
+        assert math.isfinite(u)
+        assert bg.offer(st, aged).table is st.table and not bg.busy  # no drift now: no rebuild
+    finally:
+        bg.close()
+
+
+def test_background_worker_must_be_named():
+    with pytest.raises(MPCError, match="worker"):
+        BackgroundRecompute(ExplicitMPC(SMALL), worker="fork")
 
 
 def test_bad_explicit_settings_say_what_to_fix():

@@ -16,17 +16,18 @@ gaps and fills any it finds.  Everything is done in box-normalised coordinates �
 [−1, 1]⁵ so that the LPs and steps are well scaled.
 
 The law keeps only what the loop needs: per region, its facets (A ξ ≤ b) and the first move
-w₀ = g·ξ + g₀; the applied input is u = w₀ + c.  Point location checks the last region first, then
-all regions in order.  When the identified linear part (K/J, K_fv/J) drifts past a threshold,
-:class:`BackgroundRecompute` builds a new table on a worker thread and swaps it in atomically
-between two periods (one reference assignment under a lock).
+w₀ = g·ξ + g₀; the applied input is u = w₀ + c.  Point location checks the last region, then its
+neighbours across its facets, then all regions in order.  When the identified linear part (K/J,
+K_fv/J) drifts past a threshold, :class:`BackgroundRecompute` builds a new table in a worker
+process and swaps it in atomically between two periods (one reference assignment).
 """
 
 from __future__ import annotations
 
+import concurrent.futures
 import functools
 import math
-import threading
+import multiprocessing
 from dataclasses import dataclass, field
 from typing import Any, NamedTuple
 
@@ -446,49 +447,65 @@ class ExplicitMPC:
 
 
 class BackgroundRecompute:
-    """Rebuild the explicit table off the loop thread and swap it in atomically.
+    """Rebuild the explicit table off the loop and swap it in atomically.
 
     In the loop: ``runner.state = bg.offer(runner.state, params)`` when an estimator delivers new
-    parameters (cheap: compensation and observer switch at once; a rebuild is started on a worker
-    thread only if the linear part drifted past the threshold), and ``runner.state =
-    bg.poll(runner.state)`` once per period (a lock-free check of one reference; the swap replaces
-    the table in one assignment between two periods, so a step never sees half a table).
+    parameters (cheap: compensation and observer switch at once; a rebuild starts in the
+    background only if the linear part drifted past the threshold), and ``runner.state =
+    bg.poll(runner.state)`` once per period (a non-blocking check; the swap replaces the table in
+    one assignment between two periods, so a step never sees half a table).
+
+    ``worker="process"`` (default) builds in a separate, spawned process: the build is seconds of
+    Python and LP calls, and on a thread it would hold the GIL for up to the interpreter's switch
+    interval (5 ms) at a time, longer than a 2 ms period.  ``worker="thread"`` shares the process
+    (no start-up cost; fine off-line and in tests, not next to a hard real-time loop).
     """
 
-    def __init__(self, law: ExplicitMPC):
+    def __init__(self, law: ExplicitMPC, worker: str = "process"):
+        if worker not in ("process", "thread"):
+            raise MPCError(f"worker must be 'process' or 'thread', got {worker!r}")
         self.law = law
-        self._lock = threading.Lock()
-        self._ready: tuple[ThrottleParams, ExplicitLaw] | None = None
-        self._thread: threading.Thread | None = None
+        self.worker = worker
+        self._pool: concurrent.futures.Executor | None = None
+        self._future: concurrent.futures.Future | None = None
         self.n_rebuilds = 0
+
+    def _executor(self) -> concurrent.futures.Executor:
+        if self._pool is None:
+            if self.worker == "process":
+                ctx = multiprocessing.get_context("spawn")  # never fork a multithreaded (JAX) process
+                self._pool = concurrent.futures.ProcessPoolExecutor(max_workers=1, mp_context=ctx)
+            else:
+                self._pool = concurrent.futures.ThreadPoolExecutor(max_workers=1,
+                                                                   thread_name_prefix="empc-rebuild")
+        return self._pool
 
     @property
     def busy(self) -> bool:
-        return self._thread is not None and self._thread.is_alive()
+        return self._future is not None and not self._future.done()
 
     def offer(self, state: ExplicitState, params: ThrottleParams) -> ExplicitState:
         state = self.law.swap(state, params)
         if linear_drift(state.table, params) > self.law.settings.drift_threshold and not self.busy:
-            self._thread = threading.Thread(target=self._build, args=(params,), daemon=True,
-                                            name="empc-rebuild")
-            self._thread.start()
+            self._future = self._executor().submit(build_explicit, params, self.law.settings)
         return state
 
-    def _build(self, params: ThrottleParams) -> None:
-        table = build_explicit(params, self.law.settings)
-        with self._lock:
-            self._ready = (params, table)
-
     def poll(self, state: ExplicitState) -> ExplicitState:
-        if self._ready is None:
+        fut = self._future
+        if fut is None or not fut.done():
             return state
-        with self._lock:
-            _params, table = self._ready
-            self._ready = None
+        self._future = None
+        table = fut.result()  # a failed build raises here, in the loop's thread, with its message
         self.n_rebuilds += 1
         return state._replace(table=table, region=0)
 
     def wait(self, timeout: float | None = None) -> None:
         """Block until a running rebuild finishes (tests and off-line use, never in the loop)."""
-        if self._thread is not None:
-            self._thread.join(timeout)
+        if self._future is not None:
+            concurrent.futures.wait([self._future], timeout)
+
+    def close(self) -> None:
+        """Stop the worker (a running build is abandoned)."""
+        if self._pool is not None:
+            self._pool.shutdown(wait=False, cancel_futures=True)
+            self._pool = None
