@@ -29,7 +29,7 @@ from .cycles import DriveCycle, cycle
 __all__ = ["ReferenceTrace", "reference_trace", "cache_dir", "cache_key", "resample_reference", "MODEL_REVISION"]
 
 #: Bump when the chain's equations change, so cached traces of older code are not reused.
-MODEL_REVISION = "chain-2"
+MODEL_REVISION = "chain-3"
 
 
 class ReferenceTrace(NamedTuple):

@@ -6,6 +6,8 @@ from importlib import resources
 
 import numpy as np
 import pytest
+from hypothesis import Phase, given, settings
+from hypothesis import strategies as st
 
 from benchmarks.cycles import KMH, CycleFileError, DriveCycle, cycle, list_cycles, load_csv, tolerance_band
 
@@ -147,3 +149,23 @@ def test_tolerance_band_matches_brute_force():
         window = c.speed_at(np.linspace(tk - 1.0, tk + 1.0, 2001))
         assert lo[k] == pytest.approx(window.min() - 2 * KMH, abs=1e-3)
         assert hi[k] == pytest.approx(window.max() + 2 * KMH, abs=1e-3)
+
+
+@settings(max_examples=30, deadline=None, derandomize=True,
+          phases=(Phase.explicit, Phase.reuse, Phase.generate, Phase.shrink))  # no 'explain': needs libcst
+@given(
+    dts=st.lists(st.floats(0.05, 5.0), min_size=1, max_size=40),
+    speeds=st.lists(st.floats(0.0, 200.0), min_size=41, max_size=41),
+    gears=st.lists(st.integers(0, 6), min_size=41, max_size=41),
+)
+def test_csv_round_trip(tmp_path_factory, dts, speeds, gears):
+    t = np.concatenate([[0.0], np.cumsum(dts)])
+    v = np.array(speeds[: t.size])
+    g = np.array(gears[: t.size])
+    path = tmp_path_factory.mktemp("rt") / "c.csv"
+    path.write_text("time_s,speed_kmh,gear\n" + "".join(f"{float(a)!r},{float(b)!r},{c}\n" for a, b, c in zip(t, v, g)))
+    c = load_csv(path)
+    np.testing.assert_array_equal(c.time_s, t)
+    np.testing.assert_allclose(c.speed_mps * 3.6, v, rtol=1e-15, atol=1e-12)
+    np.testing.assert_array_equal(c.gear, g)
+    assert c.distance_km == pytest.approx(np.sum(0.5 * (v[1:] + v[:-1]) * np.diff(t)) / 3600, rel=1e-12, abs=1e-15)
