@@ -218,8 +218,10 @@ def fit_hysteresis(log: Log, prior: ThrottleParams | None = None, *, K: float | 
     s = settings
     dt = log.require_uniform()
     limits = (float(pr.theta_min), float(pr.theta_max))
+    # Motion is detected over the whole kernel half-width: in the limp-home region a slow sweep
+    # moves the plate by only a few mrad/s (60 s period: ≈ 0.007 rad/s for aged_350k).
     reg = build_regression(log.theta_rad, log.u_pct, dt, float(pr.theta_lh_minus), float(pr.theta_lh_plus),
-                           M=s.M, theta_limits=limits)
+                           M=s.M, theta_limits=limits, span=s.M)
     if len(reg.y) < 6 * s.min_rows:
         raise RegressionError(
             f"only {len(reg.y)} moving samples in the log; the hysteresis method needs a sweep that moves "

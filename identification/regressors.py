@@ -205,6 +205,7 @@ def build_regression(
     omega_min: float | None = None,
     theta_limits: tuple[float, float] | None = None,
     exclude_band: tuple[float, float] | None = None,
+    span: int | None = None,
 ) -> Regression:
     """The filtered rows of (R1) for every sample whose window the plate slides through one way.
 
@@ -213,9 +214,11 @@ def build_regression(
         theta_lh_minus, theta_lh_plus: limp-home edges [rad] used for the spring columns.
         M: kernel half-width [samples] (window 2M+1).
         omega_min: speed [rad/s] above which the plate counts as moving; default 6× the noise of
-            the detector (at least 0.01 rad/s).
+            the detector (at least 0.002 rad/s).
         theta_limits: (θ_min, θ_max) [rad]; windows reaching within 0.3° of a stop are dropped.
         exclude_band: (lo, hi) [rad]; windows touching this band are dropped (e.g. limp-home).
+        span: half-width [samples] of the central difference that detects motion; default
+            max(2, M//2).  A longer span sees slower motion above the noise (slow sweeps).
     """
     th = np.asarray(theta, dtype=float)
     uu = np.asarray(u, dtype=float)
@@ -225,9 +228,11 @@ def build_regression(
     if th.size < ker.width + 4:
         raise RegressionError(f"{th.size} samples are too few for a {ker.width}-sample kernel")
     sig = noise_sigma(th)
-    span = max(2, M // 2)
+    span = max(2, M // 2) if span is None else int(span)
+    if span < 1:
+        raise RegressionError(f"span must be ≥ 1 sample, got {span!r}")
     if omega_min is None:
-        omega_min = max(0.01, 6.0 * sig * math.sqrt(2.0) / (2 * span * dt))
+        omega_min = max(0.002, 6.0 * sig * math.sqrt(2.0) / (2 * span * dt))
     direc = moving_direction(th, dt, span, omega_min)
     W = ker.width
     dwin = _windows(direc, W)

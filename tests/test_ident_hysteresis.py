@@ -87,3 +87,10 @@ def test_plot_is_written(sweeps, tmp_path):
     out = tmp_path / "fit.png"
     plot_hysteresis(sweeps["new"], res, str(out))
     assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_a_slow_sweep_works_too():
+    """60 s period: the plate crosses limp-home at ≈ 7 mrad/s, which the motion detector must see."""
+    truth = CASES["aged_350k"]
+    log = simulate_open_loop(truth, triangle_sweep(40.0, 60.0, 1.0, 0.002), seed=13)
+    _check(fit_hysteresis(log, prior=preset("cold")), truth)

@@ -49,7 +49,9 @@ def test_noise_free_sweep_satisfies_the_regression_with_the_true_parameters():
     u = triangle_sweep(40, 20, 1)
     xs = simulate_jit(p, (p.theta_lh, 0.0), u)
     th = np.concatenate([[p.theta_lh], np.asarray(xs.theta)[:-1]])
-    reg = build_regression(th, u, 0.002, p.theta_lh_minus, p.theta_lh_plus, M=6,
+    # omega_min explicit: with no noise the default threshold falls to its 0.002 rad/s floor, where
+    # windows next to a stuck sample pass the ±span motion detector (the gate, not the equation).
+    reg = build_regression(th, u, 0.002, p.theta_lh_minus, p.theta_lh_plus, M=6, omega_min=0.01,
                            theta_limits=(p.theta_min, p.theta_max))
     truth = prior_vector(p)
     resid = reg.y - reg.Phi @ truth
