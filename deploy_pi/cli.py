@@ -237,18 +237,26 @@ def _cmd_calibrate(a: argparse.Namespace) -> int:
     from .loop import LoopSettings
 
     prior = _params(a.params, a.preset)
+    s = CalibrationSettings(sweep_period_s=a.sweep_period, sweep_periods=a.sweep_periods)
     if a.sim:
+        import time
+
         from mpc_throttle.model.presets import preset
 
         from .rig import sim_rig
+        from .sim import VirtualClock
 
-        io = sim_rig(preset(a.sim_preset), seed=a.seed).io
+        # a simulated calibration runs on virtual time (seconds, not the sweep's minute) unless --realtime
+        clock: Any = time.perf_counter if a.realtime else VirtualClock()
+        sleep = time.sleep if a.realtime else clock.sleep
+        io = sim_rig(preset(a.sim_preset), seed=a.seed, clock=clock).io
+        settings = LoopSettings(realtime_priority=a.rt_priority) if a.realtime else LoopSettings(spin_s=0.0)
+        rep = calibrate(io, prior, a.out, s, settings, clock=clock, sleep=sleep)
     else:
         from .rig import pi_io
 
         io, _ = pi_io(pwm=a.pwm)
-    s = CalibrationSettings(sweep_period_s=a.sweep_period, sweep_periods=a.sweep_periods)
-    rep = calibrate(io, prior, a.out, s, LoopSettings(realtime_priority=a.rt_priority))
+        rep = calibrate(io, prior, a.out, s, LoopSettings(realtime_priority=a.rt_priority))
     print(json.dumps(rep, indent=1))
     print(f"deploy-pi calibrate: wrote {Path(a.out) / 'params.json'}")
     return 0
@@ -363,6 +371,7 @@ def parser() -> argparse.ArgumentParser:
     c.add_argument("--sweep-periods", type=float, default=2.0)
     c.add_argument("--rt-priority", type=int, default=None)
     c.add_argument("--seed", type=int, default=0)
+    c.add_argument("--realtime", action="store_true", help="with --sim: run in real time, not virtual time")
     c.set_defaults(fn=_cmd_calibrate)
 
     b = sub.add_parser("build", help="bundle loop, controller, its C code and parameters")

@@ -31,7 +31,7 @@ from mpc_throttle.model.params import ThrottleParams
 from mpc_throttle.model.plant_py import PlantPy
 from mpc_throttle.model.sensors import ADS1115_FSR, ADS1115_RATES, DEFAULT_SENSORS, SensorPair
 
-__all__ = ["SimThrottle", "FakeI2C", "FakeADS1115", "FakeGPIO", "SimError", "DEFAULT_WIRING"]
+__all__ = ["SimThrottle", "FakeI2C", "FakeADS1115", "FakeGPIO", "SimError", "DEFAULT_WIRING", "VirtualClock"]
 
 #: (I2C address, AIN channel) → sensor index: sensor 1 on 0x48/AIN0, sensor 2 on 0x49/AIN0 (and
 #: also on 0x48/AIN1, for a single-chip setup).
@@ -40,6 +40,24 @@ DEFAULT_WIRING: dict[tuple[int, int], int] = {(0x48, 0): 0, (0x49, 0): 1, (0x48,
 
 class SimError(ValueError):
     """A simulated-hardware call the real device would reject."""
+
+
+class VirtualClock:
+    """Virtual time for running the loop on simulated hardware faster than real time.
+
+    ``clock()`` returns the time [s] and moves it on by ``tick`` (so a spin-wait ends);
+    ``sleep(d)`` advances it by d.  Pass both to :class:`deploy_pi.loop.ControlLoop` and the rig.
+    """
+
+    def __init__(self, start: float = 1000.0, tick: float = 1e-7):
+        self.t, self.tick = start, tick
+
+    def __call__(self) -> float:
+        self.t += self.tick
+        return self.t
+
+    def sleep(self, d: float) -> None:
+        self.t += max(d, 0.0)
 
 
 class SimThrottle:

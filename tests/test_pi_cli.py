@@ -35,3 +35,14 @@ def test_errors_say_what_to_do():
         reference_profile("zigzag")
     with pytest.raises(SystemExit):
         main(["run", "--sim", "--controller", "lqr"])
+
+
+def test_calibrate_sim_writes_params(tmp_path, capsys):
+    from mpc_throttle.model.params import ThrottleParams
+    from mpc_throttle.model.presets import preset
+
+    assert main(["calibrate", "--sim", "--sim-preset", "hot", "--out", str(tmp_path), "--sweep-periods", "1"]) == 0
+    got, true = ThrottleParams.from_json(tmp_path / "params.json"), preset("hot")
+    # K is held at the prior's (new) value: compare what is identifiable, T_c/K
+    assert float(got.T_c / got.K) == pytest.approx(float(true.T_c / true.K), rel=0.05)
+    assert "wrote" in capsys.readouterr().out

@@ -225,3 +225,14 @@ def test_remote_io_stale_pwm_is_not_held():
     assert not any(c for k, c, *_ in h.trace if K0 + 7 <= k < K0 + 45)
     rep = [r for r in h.monitor.reports if r.fault & Fault.LINK][0]
     assert K0 + 45 <= rep.cycle <= K0 + 55 and h.trace[-1][1]  # then the link fault latches
+
+
+def test_i2c_failure():
+    def inject(h, k):
+        if k == K0 - 1:
+            def fail(*a, **kw):
+                raise OSError(121, "Remote I/O error")
+            h.rig.bus.read_i2c_block_data = fail
+    h = Harness(inject=inject)
+    h.run(0.6)
+    _check_coast_and_latch(h, Fault.ADC, K0)
