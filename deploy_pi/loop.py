@@ -380,6 +380,8 @@ class ControlLoop:
                     if safety.latched != self._fault_sent:
                         link.send_fault(int(safety.latched), k)
                         self._fault_sent = safety.latched
+                    if k % 500 == 0:
+                        link.send_heartbeat(int(round(t * 1000.0)))
                     if k % s.telemetry_every == 0:
                         status = int(safety.latched) | (STATUS_ARMED if (ok and self.armed) else 0)
                         status |= STATUS_ONBOARD if self.mode == "onboard" else 0

@@ -236,3 +236,23 @@ def test_i2c_failure():
     h = Harness(inject=inject)
     h.run(0.6)
     _check_coast_and_latch(h, Fault.ADC, K0)
+
+
+def test_parameter_updates_over_the_link():
+    def inject(h, k):
+        if k == 1:
+            h.host.write(P.encode_command(0, P.Command.CLEAR_FAULTS))
+        if 2 <= k:
+            h.host.write(P.encode_reference(k, 100 * 30.0 / 85.0))
+        if k == 100:
+            h.host.write(P.encode_param(1, 3, 0.30))  # index 3 = T_c [N·m]
+        if k == 150:
+            h.host.write(P.encode_param(2, 3, -1.0))  # not a friction torque: refused
+    h = Harness(link=True, inject=inject, safety=SafetySettings(link_timeout_s=0.1))
+    h.loop.armed = False
+    h.run(0.5)
+    assert h.loop.params.T_c == pytest.approx(0.30, rel=1e-6)  # float32 on the wire
+    assert h.loop.runner.state.params.T_c == pytest.approx(0.30, rel=1e-6)  # the controller has it
+    assert h.monitor.ok and abs(h.rig.sim.theta / DEG - 30.0) < 1.0
+    beats = [P.decode_payload(f)[0] for f in h.received if f.type == P.MsgType.PI_HEARTBEAT]
+    assert beats[:1] == [0]
