@@ -352,7 +352,11 @@ class ControlLoop:
                     if self._new_runner is not None:
                         self.runner, self._new_runner, self.armed = self._new_runner, None, True
                     if ok and self.armed:
-                        u = self.runner.update(r, y)
+                        try:
+                            u = self.runner.update(r, y)
+                        except (ArithmeticError, ValueError, RuntimeError) as exc:  # a failing law faults
+                            u = math.nan
+                            safety.trip(Fault.OUTPUT, k, t, f"controller raised {type(exc).__name__}: {exc}")
                 elif link.pwm_pct is not None and start - link.pwm_time <= s.command_timeout_s:
                     u = float(link.pwm_pct)
                 age = link.link_age(start) if (link is not None and self.armed) else None
@@ -396,8 +400,8 @@ class ControlLoop:
                 overran = end - release - P
                 timing.push(late, end - start, miss)
                 k += 1
-                if end > release + 2 * P:  # whole periods lost: skip them, count them
-                    skip = int((end - release) / P) - 1
+                if end > release + 2 * P:  # whole periods lost: skip to the next release after now
+                    skip = math.ceil((end - release) / P) - 1
                     k += skip
                     stats.skipped += skip
                     timing.misses += skip

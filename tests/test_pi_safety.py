@@ -256,3 +256,19 @@ def test_parameter_updates_over_the_link():
     assert h.monitor.ok and abs(h.rig.sim.theta / DEG - 30.0) < 1.0
     beats = [P.decode_payload(f)[0] for f in h.received if f.type == P.MsgType.PI_HEARTBEAT]
     assert beats[:1] == [0]
+
+
+class RaisesAfter(NaNAfter):
+    def step(self, state, r, y):
+        n, s = state
+        if n >= self.k0:
+            raise FloatingPointError("QP solver diverged")
+        s, u = self.pid.step_py(s, r, y)
+        return (n + 1, s), u
+
+
+def test_a_controller_that_raises_faults_instead_of_killing_the_loop():
+    h = Harness(law=RaisesAfter(K0))
+    h.run(0.6)
+    rep = _check_coast_and_latch(h, Fault.OUTPUT, K0)
+    assert "FloatingPointError" in rep.detail and h.trace[-1][0] > K0 + 100  # the loop ran on
