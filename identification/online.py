@@ -251,6 +251,18 @@ class OnlineEstimator:
         return dict(zip(NAMES, (float(math.sqrt(v)) for v in var)))
 
     @property
+    def excitation(self) -> dict[str, float]:
+        """How much the data have informed each figure: prior variance / current variance [-].
+
+        1 means nothing learnt (the direction was never excited); a figure is published once this
+        exceeds 1/identified_ratio (20 by default).  A closed loop that only ever moves the plate
+        one way above limp-home, for instance, leaves T_c/K and the spring intercept confounded and
+        their ratios low: the monitor of spec ch. 6's closed-loop identifiability.
+        """
+        var = np.diag(np.linalg.inv(self._state.R))
+        return dict(zip(NAMES, (float(v) for v in self._P0diag / var)))
+
+    @property
     def published(self) -> ThrottleParams:
         """The parameters last offered (the prior before the first offer)."""
         return self._params(self._published)

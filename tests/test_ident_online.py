@@ -46,6 +46,11 @@ def test_tracks_aging_within_30_s(aging_log):
     after = t >= T_SWITCH + 30.0
     assert after.any()
     assert np.all(np.abs(e[after, i_tc] / aged[i_tc] - 1) < 0.05)
+    # the excitation monitor: WLTC-like driving informs the dynamic and upper-spring figures,
+    # never the lower spring (the plate stays above limp-home)
+    ex = est.excitation
+    assert min(ex[n] for n in ("J_K", "K_fv_K", "T_c_K", "m_lh_plus_K", "k_plus_K")) > 20
+    assert ex["k_minus_K"] == pytest.approx(1.0) and ex["m_lh_minus_K"] == pytest.approx(1.0)
     # the other dynamic figures follow too
     for name in ("J_K", "K_fv_K"):
         i = NAMES.index(name)
@@ -72,6 +77,8 @@ def test_constant_reference_for_ten_minutes_neither_drifts_nor_winds_up():
     P = np.diag(np.linalg.inv(est.state.R))
     assert np.all(P <= P0 * (1 + 1e-9))  # covariance bounded by the prior's (no wind-up)
     assert est.rejected > 0.99 * len(log)  # the gate kept nearly everything out
+    # the excitation monitor: at most the brief start-up transient informed anything
+    assert min(est.excitation.values()) >= 1.0 - 1e-9
     for _, p in pubs:
         assert abs(p.T_c / preset("new").T_c - 1) < 0.03
 
