@@ -269,6 +269,6 @@ class RaisesAfter(NaNAfter):
 
 def test_a_controller_that_raises_faults_instead_of_killing_the_loop():
     h = Harness(law=RaisesAfter(K0))
-    h.run(0.6)
+    h.run(0.8)
     rep = _check_coast_and_latch(h, Fault.OUTPUT, K0)
     assert "FloatingPointError" in rep.detail and h.trace[-1][0] > K0 + 100  # the loop ran on
