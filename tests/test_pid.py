@@ -17,7 +17,9 @@ from mpc_throttle.control.compensation import (
     feedforward,
     friction_compensation,
 )
+from mpc_throttle.control.mrac import MRAC
 from mpc_throttle.control.pid import PID, PIDError
+from mpc_throttle.control.str_ import STR
 from mpc_throttle.control.tuning import PoleSpec, TuningError, bandwidth, pid_pole_placement
 from mpc_throttle.model.plant_py import step_py
 from mpc_throttle.model.presets import preset
@@ -176,9 +178,10 @@ def test_bumpless_gain_change_keeps_u_of_the_old_gains():
     assert abs(s_changed.kp - s_same.kp) > 1.0  # and the new gains are in use
 
 
-def test_new_parameters_are_taken_without_a_bump():
+@pytest.mark.parametrize("make", [PID, STR, MRAC], ids=["PID", "STR", "MRAC"])
+def test_new_parameters_are_taken_without_a_bump(make):
     """Holding 20° at rest, the aged parameters arrive: |Δu| at the change ≤ 0.5 %."""
-    for law in (PID(), RateLimited(PID())):
+    for law in (make(), RateLimited(make())):
         s = law.init_py(NEW, 20 * DEG, 20 * DEG)
         th, om, us = 20 * DEG, 0.0, []
         for k in range(400):
@@ -202,6 +205,22 @@ def test_rate_limiter_ramps_parameters_at_the_stated_rate():
     assert s.current == AGED
     with pytest.raises(AdaptError):
         RateLimited(PID(), rate=0.0)
+
+
+def test_rate_limited_law_runs_jitted_and_agrees_with_its_python_form():
+    law = RateLimited(PID(), rate=0.2)
+    r, y = _random_trace(400, seed=8)
+    sj = law.init(NEW, y[0], r[0])
+    sp = law.init_py(NEW, float(y[0]), float(r[0]))
+    step, setp = jax.jit(law.step), jax.jit(law.set_params)
+    for k in range(len(r)):
+        if k == 100:
+            sj, sp = setp(sj, AGED), law.set_params_py(sp, AGED)
+        sj, uj = step(sj, r[k], y[k])
+        sp, up = law.step_py(sp, float(r[k]), float(y[k]))
+        assert abs(float(uj) - up) < 1e-8
+    assert float(sj.current.T_c) == pytest.approx(sp.current.T_c, rel=1e-12)
+    assert NEW.T_c < sp.current.T_c < AGED.T_c  # still on its way after 0.6 s at 0.2 /s
 
 
 def test_py_namespace_matches_jax_numpy():

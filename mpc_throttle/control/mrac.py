@@ -9,7 +9,7 @@ Spec §5.3 (Figure 14); Åström & Wittenmark, *Adaptive Control* 2nd ed., §5.2
     ż_m = r − y_m,   ÿ_m = (−K_fv·ẏ_m + K·(K_P°·(r − y_m) + K_I°·z_m − K_D°·ẏ_m))/J,
 
 with its poles at −ω0 (triple) — integrated by RK4, three substeps per period (a test compares it
-with the exact matrix exponential).  When the real throttle differs (aging: K −5 %, friction +60 %,
+with the exact matrix exponential).  When the real throttle differs (aging: K −5 %, friction +25 %,
 viscous ×2 …) the same gains give another loop; the MIT rule moves them until the plant follows
 the model.
 

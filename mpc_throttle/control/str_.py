@@ -23,7 +23,7 @@ nominally a1 = −(1 + a), a2 = a, b0 = g·(h − τ(1 − a)), b1 = g·(τ(1 �
   ZOH images of the pair (ω_c, ζ), ω_c = ``speed``·ω0 of :class:`.tuning.PoleSpec`; A_o a double
   pole at ``observer``·ω_c.
 * **Adaptive friction**: d·sgn(Δy) is the friction the static compensation misses (aging:
-  T_c up 60 %); it is added back in the shape of eq. 11 (:meth:`STR.friction_correction`).
+  T_c up 25 %); it is added back in the shape of eq. 11 (:meth:`STR.friction_correction`).
 * **Saturation** (A&W, *Computer-Controlled Systems* §9.4): the law runs in observer form
   A_o·v = T·r − S·y + (A_o − R)·u with u the duty actually applied, so neither saturation nor the
   large-signal mode winds it up.
