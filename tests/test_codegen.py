@@ -108,6 +108,24 @@ def test_explicit_c_agrees_with_python(tmp_path):
         hint = k_c
 
 
+def test_explicit_c_takes_a_new_table_without_recompiling(tmp_path):
+    from mpc_throttle.control.empc import ExplicitSettings, build_explicit
+
+    small = ExplicitSettings(mpc=MPCSettings(blocks=(2, 4, 8)), n_check=2000)
+    first, second = build_explicit(preset("new"), small), build_explicit(preset("aged_350k"), small)
+    c = ExplicitC(build_explicit_c(first, tmp_path))
+    c.set_table(second)
+    assert c.n_regions == second.n_regions
+    rng = np.random.default_rng(25)
+    moved = 0.0
+    for _ in range(500):
+        pv = second.centre + second.half * rng.uniform(-1.0, 1.0, NP)
+        w_c, _ = c.evaluate(pv)
+        assert abs(w_c - evaluate(second, pv)[0]) < 1e-6
+        moved = max(moved, abs(w_c - evaluate(first, pv)[0]))
+    assert moved > 1e-3  # it really is the other table
+
+
 def test_explicit_c_step_runs_the_same_loop_as_python(tmp_path):
     p = preset("aged_350k")
     table = cached_explicit(preset("new"))
@@ -148,15 +166,18 @@ def test_whole_period_in_c_runs_the_same_loop_as_python(tmp_path):
     law = ExplicitMPC()
     step_c = full_c_step(law, CasadiPrep(build_prep(tmp_path / "prep")),
                          ExplicitC(build_explicit_c(table, tmp_path / "empc")))
+    from mpc_throttle.control.empc import ExplicitSettings, build_explicit
+
+    rebuilt = build_explicit(preset("aged_350k"), ExplicitSettings(mpc=MPCSettings(blocks=(2, 4, 8)), n_check=2000))
     y0 = math.radians(10.0)
     s1 = law.init(p, y0, y0, table=table)
     s2 = law.init(p, y0, y0, table=table)
     y, om = y0, 0.0
     for k in range(200):
         r = math.radians(10.0 if k < 5 else (80.0 if k < 100 else 30.0))
-        if k == 120:  # new parameters mid-run reach the C prep too
-            s1 = law.swap(s1, preset("aged_350k"))
-            s2 = law.swap(s2, preset("aged_350k"))
+        if k == 120:  # new parameters and a rebuilt table mid-run reach the C prep and law too
+            s1 = law.swap(s1, preset("aged_350k"), table=rebuilt)
+            s2 = law.swap(s2, preset("aged_350k"), table=rebuilt)
         s1, u1 = law.step(s1, r, y)
         s2, u2 = step_c(s2, r, y)
         assert abs(u1 - u2) < 1e-6

@@ -59,10 +59,17 @@ StepFn = Callable[[ExplicitState, float, float], tuple[Any, float]]
 
 def explicit_c_step(law: ExplicitMPC, c: ExplicitC) -> StepFn:
     """A ``step_fn`` for :class:`~mpc_throttle.control.base.ControllerRunner`: ExplicitMPC.step with
-    the point location in C (the table in the state must be the one the C was emitted from)."""
+    the point location in C.  A new table in the state (``BackgroundRecompute``) is pushed into
+    the C on the next call (the C starts with the table it was emitted from)."""
     s = law.settings.mpc
+    tables: list[Any] = [None]
 
     def step(state: ExplicitState, r: float, y: float) -> tuple[ExplicitState, float]:
+        if tables[0] is None:
+            tables[0] = state.table  # assume the emitted table until the state brings another
+        elif state.table is not tables[0]:
+            c.set_table(state.table)
+            tables[0] = state.table
         xhat = observe(state.observer, state.xhat, state.v_prev, float(y))
         r_c = clip_reference(state.params, s, float(r))
         p, u_c = qp_parameter(state.params, s, xhat, state.v_prev, r_c, PY)
@@ -78,12 +85,17 @@ def full_c_step(law: ExplicitMPC, prep: CasadiPrep, c: ExplicitC) -> StepFn:
     compensation, p), then the explicit law's point location; Python only moves numbers between
     the two.  New parameters in the state (``law.swap``/``BackgroundRecompute``) are pushed into
     the prep's inputs on the next call."""
-    last: list[Any] = [None]
+    last: list[Any] = [None, None]
 
     def step(state: ExplicitState, r: float, y: float) -> tuple[ExplicitState, float]:
         if state.params is not last[0]:
             prep.set_model(state.params, state.observer)
             last[0] = state.params
+        if last[1] is None:
+            last[1] = state.table
+        elif state.table is not last[1]:
+            c.set_table(state.table)
+            last[1] = state.table
         xhat, p, u_c = prep(state.xhat, state.v_prev, float(r), float(y))
         w0, k = c.evaluate(p, state.region)
         u = min(max(w0 + p[P_C], -U_MAX), U_MAX)
