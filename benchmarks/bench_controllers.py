@@ -3,6 +3,7 @@ per-step cost of each law in its Pi form (plain Python, no JAX).
 
     python -m benchmarks.bench_controllers            # all laws, both throttles, timing
     python -m benchmarks.bench_controllers --no-timing --warmup 10
+    python -m benchmarks.bench_controllers --sensors      # angle through the ADS1115 (noise)
 
 Every law is built from the ``new`` parameters (as shipped) and runs on the plant named in the
 table: the ``aged_350k`` rows are "tuned for new, running on aged".  The adaptive laws (STR,
@@ -105,6 +106,8 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="bench_controllers", description=__doc__.splitlines()[0])
     ap.add_argument("--warmup", type=float, default=10.0, help="learning time for STR/MRAC on aged [s]")
     ap.add_argument("--no-timing", action="store_true", help="skip the Pi-form timing")
+    ap.add_argument("--sensors", action="store_true",
+                    help="measure through the potentiometers and the ADS1115 (seeded noise)")
     args = ap.parse_args(argv)
 
     new = preset("new")
@@ -117,7 +120,7 @@ def main(argv: list[str] | None = None) -> int:
             for warm in warms:
                 label = law.name if not warm else f"{law.name}+w"
                 res = run_step_suite(law, new, plant_params=preset(plant), plant_name=plant,
-                                     law_name=label, warmup_s=warm)
+                                     law_name=label, warmup_s=warm, sensors=args.sensors)
                 results[law.name, plant, warm] = res
                 print(res.table())
                 print()

@@ -273,24 +273,28 @@ def _jax_runner():
     from mpc_throttle._jax import jax, jnp
     from mpc_throttle.model.plant import PlantState
     from mpc_throttle.model.plant import step as plant_step
+    from mpc_throttle.model.sensors import measure_angle
 
-    def one(law, p_ctrl, p_plant, dt, substeps, theta0, r_seq):
+    def one(law, p_ctrl, p_plant, dt, substeps, sensed, theta0, r_seq, noise):
         state = law.init(p_ctrl, theta0, r_seq[0])
         x = PlantState(jnp.asarray(theta0, dtype=float), jnp.asarray(0.0))
 
-        def body(carry, r):
+        def body(carry, inp):
             x, s = carry
-            s, u = law.step(s, r, x.theta)
+            r, n = inp
+            y = measure_angle(x.theta, n, xp=jnp) if sensed else x.theta
+            s, u = law.step(s, r, y)
             x = plant_step(p_plant, x, u, dt, substeps)
             return (x, s), (x.theta, u)
 
-        _, (ys, us) = jax.lax.scan(body, (x, state), r_seq)
+        _, (ys, us) = jax.lax.scan(body, (x, state), (r_seq, noise))
         return ys, us
 
-    def batch(law, p_ctrl, p_plant, dt, substeps, theta0s, r_seqs):
-        return jax.vmap(lambda th, rs: one(law, p_ctrl, p_plant, dt, substeps, th, rs))(theta0s, r_seqs)
+    def batch(law, p_ctrl, p_plant, dt, substeps, sensed, theta0s, r_seqs, noise):
+        return jax.vmap(lambda th, rs, nz: one(law, p_ctrl, p_plant, dt, substeps, sensed, th, rs, nz))(
+            theta0s, r_seqs, noise)
 
-    return jax.jit(batch, static_argnums=(0, 3, 4))
+    return jax.jit(batch, static_argnums=(0, 3, 4, 5))
 
 
 _JAX_RUN: list[Any] = []
@@ -311,6 +315,8 @@ def run_step_suite(
     plant_name: str = "",
     warmup_s: float = 0.0,
     warmup_seed: int = 0,
+    sensors: bool = False,
+    noise_seed: int = 0,
 ) -> StepSuiteResult:
     """Run every move of ``cases`` in closed loop and compute its metrics.
 
@@ -324,6 +330,10 @@ def run_step_suite(
         warmup_s: before each move, this long [s] of seeded random steps between 15° and 70°
             (one every 0.25 s), then 0.3 s at rest on the start angle — time for an adaptive law
             to learn the plant it runs on.  The metrics only see the move itself.
+        sensors: measure the angle through the two potentiometers and the ADS1115 (16-bit
+            quantisation, ~190 µV RMS noise at 860 SPS; :func:`mpc_throttle.model.sensors.
+            measure_angle`) with noise seeded by ``noise_seed``, instead of using the exact angle.
+            The metrics are always computed on the true plate angle.
     """
     plant = params if plant_params is None else plant_params
     if backend not in ("jax", "python"):
@@ -343,14 +353,18 @@ def run_step_suite(
         levels = np.random.default_rng(warmup_seed).uniform(15.0, 70.0, n_warm // per + 1) * _DEG
         refs[:, :n_warm] = np.repeat(levels, per)[:n_warm]
     theta0s = np.array([c.start_deg * _DEG for c in cases])
+    noise = (np.random.default_rng(noise_seed).standard_normal((len(cases), n_max, 2)) if sensors
+             else np.zeros((len(cases), n_max, 2)))
 
     if backend == "jax":
         if not _JAX_RUN:
             _JAX_RUN.append(_jax_runner())
-        ys, us = _JAX_RUN[0](law, params, plant, float(dt), int(substeps), theta0s, refs)
+        ys, us = _JAX_RUN[0](law, params, plant, float(dt), int(substeps), bool(sensors), theta0s, refs,
+                             noise)
         ys, us = np.asarray(ys), np.asarray(us)
     else:
         from mpc_throttle.model.plant_py import step_py
+        from mpc_throttle.model.sensors import measure_angle
 
         step = step_fn or law.step
         init = init_fn or law.init
@@ -360,7 +374,8 @@ def run_step_suite(
             state = init(params, float(th0), float(refs[i, 0]))
             th, om = float(th0), 0.0
             for k in range(n_max):
-                state, u = step(state, float(refs[i, k]), th)
+                y = float(measure_angle(th, noise[i, k])) if sensors else th
+                state, u = step(state, float(refs[i, k]), y)
                 u = float(u)
                 th, om = step_py(plant, th, om, u, dt, substeps)
                 ys[i, k], us[i, k] = th, u

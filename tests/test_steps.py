@@ -103,6 +103,16 @@ def test_pid_meets_the_large_step_targets(suites, plant):
             assert m.ratio <= 2.0 and m.overshoot_deg <= 0.5 and m.sse_deg <= 0.1, m
 
 
+@pytest.mark.parametrize("seed", [0, 1])
+def test_pid_meets_the_targets_through_the_real_sensors(seed):
+    """The angle read through both potentiometers and the ADS1115 (quantisation + noise)."""
+    res = run_step_suite(PID(), NEW, plant_params=AGED, sensors=True, noise_seed=seed)
+    for m in res.metrics:
+        assert m.stable and m.sse_deg <= 0.1 and m.overshoot_deg <= 0.5, m
+        if m.case.large:
+            assert m.ratio <= 2.0, m
+
+
 def test_python_backend_agrees_with_jax():
     cases = (STEP_SUITE[2],)
     law = PID()
@@ -111,3 +121,7 @@ def test_python_backend_agrees_with_jax():
                        step_fn=law.step_py, init_fn=law.init_py)
     assert np.max(np.abs(a.traces[0]["y"] - b.traces[0]["y"])) < 1e-9
     assert a.metrics[0].settle_s == b.metrics[0].settle_s
+    a = run_step_suite(law, NEW, cases=cases, sensors=True, noise_seed=3)
+    b = run_step_suite(law, NEW, cases=cases, backend="python", step_fn=law.step_py, init_fn=law.init_py,
+                       sensors=True, noise_seed=3)
+    assert np.max(np.abs(a.traces[0]["u"] - b.traces[0]["u"])) < 1e-6
