@@ -193,7 +193,7 @@ def _chain_step(s: ChainSettings, loop_step, x: ChainState, inp):
         T_es.append(brake_torque(e, d.omega_e, p_man, fuel_on))
     loop, thetas, T_es = carry, jnp.stack(thetas), jnp.stack(T_es)
     T_e = jnp.mean(T_es)
-    drive, T_cl = driveline_step(veh, e.J_engine, d, sh.gear, sh.engage, T_e, brake, h)
+    drive, _ = driveline_step(veh, e.J_engine, d, sh.gear, sh.engage, T_e, brake, h)
     out = dict(speed=drive.speed, v_ref=v_now, omega_e=drive.omega_e, p_man=p_man, gear=sh.gear,
                alpha_ref=alpha_ref, theta=thetas, T_e=T_e, T_dem=T_dem, p_req=p_req, pedal=pedal,
                brake=brake, fuel_on=fuel_on, locked=drive.locked)
