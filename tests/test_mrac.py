@@ -9,6 +9,7 @@ from scipy.signal import cont2discrete
 
 from mpc_throttle._jax import jax, jnp
 from mpc_throttle.control.mrac import MRAC, MRACError, mit_update, model_step
+from mpc_throttle.control.tuning import bandwidth
 from mpc_throttle.model.plant_py import step_py
 from mpc_throttle.model.presets import preset
 
@@ -80,7 +81,8 @@ def test_reference_model_is_the_nominal_pid_loop():
     """Its poles are the pole-placement target: a triple pole at −ω0."""
     law = MRAC()
     A, _ = _model_matrices(NEW, law.nominal(NEW))
-    w0 = 0.3 / 0.002
+    w0 = bandwidth(NEW, 0.002)
+    assert w0 == pytest.approx(min(3 * NEW.K_fv / NEW.J, 0.2 / 0.002))
     assert np.allclose(np.sort(np.linalg.eigvals(A).real), [-w0] * 3, rtol=2e-3)
     assert np.allclose(np.linalg.eigvals(A).imag, 0.0, atol=w0 * 5e-3)
 

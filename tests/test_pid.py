@@ -84,7 +84,7 @@ def test_pole_placement_places_the_closed_loop_poles(k_r):
     want = np.concatenate([[-spec.alpha * w0], np.roots([1, 2 * spec.zeta * w0, w0 * w0])])
     got = np.roots(char)
     assert np.allclose(np.sort_complex(got), np.sort_complex(want), rtol=1e-8)
-    assert w0 == pytest.approx(min(3 * NEW.K_fv / NEW.J, 0.3 / 0.002))
+    assert w0 == pytest.approx(min(3 * NEW.K_fv / NEW.J, 0.2 / 0.002))
 
 
 def test_schedule_differs_by_region_when_the_spring_stays_in_the_loop():
@@ -157,11 +157,12 @@ def _stuck_then_released(law, p, theta, err, t_stuck=1.0, t_after=0.6):
 def test_anti_windup_keeps_overshoot_small_after_a_long_stuck_phase():
     over = {aw: _stuck_then_released(PID(anti_windup=aw), NEW, 30 * DEG, 0.5 * DEG)
             for aw in ("backcalc", "clamp", "none")}
-    for aw in ("backcalc", "clamp"):
+    for aw in ("backcalc", "clamp", "none"):  # "none" still has the derived integral cap (§5.4)
         assert over[aw][0] < 0.5, over
         assert abs(over[aw][1]) < 0.1, over
-    # Without anti-windup the integrator fills to its cap and the overshoot is much larger.
-    assert over["none"][0] > 1.5 * max(over["backcalc"][0], over["clamp"][0])
+    # Without any anti-windup (cap at 100 %) the integrator fills up and the overshoot is much larger.
+    wound = _stuck_then_released(PID(anti_windup="none", integral_cap=100.0), NEW, 30 * DEG, 0.5 * DEG)
+    assert wound[0] > 1.5 * max(over["backcalc"][0], over["clamp"][0]), (wound, over)
 
 
 def test_bumpless_gain_change_keeps_u_of_the_old_gains():

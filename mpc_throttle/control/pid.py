@@ -91,6 +91,8 @@ class PID:
         ptos_alpha: fraction of the braking deceleration the PTOS curve uses (dimensionless, < 1
             leaves margin for sampling and parameter error).
         integrate_in_deadzone: keep integrating while |e| ≤ θ_d (default False).
+        integral_cap: bound on |I| [%]; None derives it from the parameters
+            (:meth:`integral_limit`), at most 100.
         name: label.
     """
 
@@ -103,6 +105,7 @@ class PID:
     ptos: bool = True
     ptos_alpha: float = 0.9
     integrate_in_deadzone: bool = False
+    integral_cap: float | None = None
     name: str = "PID"
 
     def __post_init__(self) -> None:
@@ -114,6 +117,8 @@ class PID:
             raise PIDError(f"derivative_n must be > 0 (typically 8–20), got {self.derivative_n!r}")
         if not (math.isfinite(self.ptos_alpha) and 0 < self.ptos_alpha <= 1):
             raise PIDError(f"ptos_alpha must be in (0, 1], got {self.ptos_alpha!r}")
+        if self.integral_cap is not None and not (math.isfinite(self.integral_cap) and 0 < self.integral_cap <= 100):
+            raise PIDError(f"integral_cap must be in (0, 100] % (or None), got {self.integral_cap!r}")
         if not isinstance(self.comp, Compensation):
             raise PIDError(f"comp must be a Compensation, got {type(self.comp).__name__}")
         if not isinstance(self.poles, PoleSpec):
@@ -165,7 +170,9 @@ class PID:
         h = self.dt
         e = r - y
         kp, ki, kd = self._select(p, state.gains, y, xp)
-        tf = kd / (xp.maximum(kp, 1e-12) * self.derivative_n)  # T_f = T_d/N
+        # T_f = T_d/N of the gains in use until now: a gain switch must not change this step's
+        # derivative estimate, or the switch itself would move u (eq. 12–13 keep only e and ∫e).
+        tf = state.kd / (xp.maximum(state.kp, 1e-12) * self.derivative_n)
         a = tf / (tf + h)
         yd = a * state.yd + (1.0 - a) * (y - state.y_prev) / h
         uc = compensation(p, r, y, self.comp, xp)
@@ -197,8 +204,22 @@ class PID:
         if self.anti_windup == "backcalc":
             t_t = kd / xp.maximum(kp, 1e-12)  # T_t = T_d
             integ = integ + band * xp.minimum(h / xp.maximum(t_t, h), 1.0) * (u - v)
-        integ = xp.clip(integ, -U_MAX, U_MAX)
+        i_max = self.integral_limit(p)
+        integ = xp.clip(integ, -i_max, i_max)
         return PIDState(p, state.gains, kp, ki, kd, integ, y, yd, r, u), u
+
+    def integral_limit(self, p: ThrottleParams) -> Any:
+        """Cap on |I| [%] (spec §5.4): ``integral_cap`` if set, else 2·k_if·T_c/K + 10 %.
+
+        The integrator only has to carry what the static compensation gets wrong: a friction
+        error up to the whole calibrated Coulomb term (aging, cold grease) plus 10 % of duty for
+        spring and motor-gain mismatch (a hot winding lowers K by a third, so the spring
+        feed-forward falls short by up to ≈ 10 % at wide open).  More than that is windup: a plate
+        held against friction for a long time would otherwise leave with the integrator full.
+        """
+        if self.integral_cap is not None:
+            return self.integral_cap
+        return 2.0 * self.comp.friction.k_if * p.T_c / p.K + 10.0
 
     def step_py(self, state: PIDState, r: float, y: float) -> tuple[PIDState, float]:
         """The Pi form of :meth:`step`: the same code on plain floats."""

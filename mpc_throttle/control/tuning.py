@@ -15,9 +15,13 @@ characteristic polynomial
 so  K·K_D = J·(2ζ + α)·ω0 − K_fv,  K·K_P = J·(1 + 2ζα)·ω0² − k_r,  K·K_I = J·α·ω0³.
 
 **Bandwidth rule.** ω0 = n·K_fv/J (a multiple n of the open-loop mechanical pole, so it scales
-with the throttle) but at most ω0·dt ≤ 0.3, the upper end of Åström & Wittenmark's rule of thumb
-ω0·h ≈ 0.1–0.6 (*Computer-Controlled Systems*, §8.3) at which the continuous design still holds
-at the sampling period — at 500 Hz that is 150 rad/s.
+with the throttle) but at most ω0·dt ≤ 0.2, inside Åström & Wittenmark's rule of thumb
+ω0·h ≈ 0.1–0.6 (*Computer-Controlled Systems*, §8.3) — at 500 Hz that is 100 rad/s.  The cap
+leaves phase margin for the loop's delay, which the continuous design does not see: the ZOH's
+half period (1 ms) plus the ADS1115's conversion age (≈ 1.2 ms on average at 860 SPS, see
+:func:`mpc_throttle.model.sensors.conversion_age`), ≈ 2.2 ms, i.e. ω0·τ ≈ 0.22 rad (13°).  At
+ω0·h = 0.3 (150 rad/s) the PID limit-cycles by ±0.9° on the `new` throttle through the real
+sensor chain (tests/test_bench_loop.py), at 0.2 it holds within 0.01°.
 
 **Large errors: proximate time-optimal servo** (Workman 1987; Franklin, Powell & Workman,
 *Digital Control of Dynamic Systems* 3rd ed., §14.3).  A linear law with |u| ≤ 100 % brakes too
@@ -65,13 +69,14 @@ class PoleSpec:
 
     Attributes:
         factor: n in ω0 = n·K_fv/J (dimensionless).
-        max_omega_dt: cap on ω0·dt (dimensionless; 0.3 → 150 rad/s at 500 Hz).
+        max_omega_dt: cap on ω0·dt (dimensionless; 0.2 → 100 rad/s at 500 Hz, see the module
+            docstring for the delay margin behind it).
         zeta: damping of the complex pair (dimensionless).
         alpha: the real pole at −α·ω0 (dimensionless; it is the integral action's pole).
     """
 
     factor: float = 3.0
-    max_omega_dt: float = 0.3
+    max_omega_dt: float = 0.2
     zeta: float = 1.0
     alpha: float = 1.0
 
