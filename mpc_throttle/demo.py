@@ -2,9 +2,9 @@
 
 The law (a deliberately simple baseline, not one of the project's controllers):
 
-    u = [T_s(r) + T_c·tanh(e/e_f)]/K + K_p·e − K_d·ω̂
+    u = [T_s(r) + T_c·sat(e/e_f)]/K + K_p·e − K_d·ω̂
 
-with the spring/limp-home feed-forward T_s(r)/K of spec eq. 6, a softened friction feed-forward
+with the spring/limp-home feed-forward T_s(r)/K of spec eq. 6, a ramped friction feed-forward
 (cf. spec eq. 11) and PD gains from pole placement on the compensated plant J·θ̈ + K_fv·θ̇ = K·v:
 closed-loop poles at a double root −ω_n give K_p = J·ω_n²/K and K_d = (2·ω_n·J − K_fv)/K.
 ω̂ is the backward-difference velocity of the measured angle, low-pass filtered.
@@ -19,8 +19,7 @@ import numpy as np
 
 from ._jax import jax, jnp
 from .model.params import ThrottleParams
-from .model.plant import PlantState, step
-from .model.spring import spring_torque
+from .model.plant import PlantState, _spring, pack, packed_view, step_packed
 
 __all__ = ["PDGains", "pd_gains", "pd_closed_loop", "step_reference", "step_metrics"]
 
@@ -43,15 +42,18 @@ def pd_closed_loop(p: ThrottleParams, r, gains: PDGains, x0=None, dt: float = 0.
     """Closed loop over the reference samples r [rad]: returns (θ, u) arrays, one per period."""
     x0 = PlantState(p.theta_lh, 0.0) if x0 is None else x0
     alpha = dt / (gains.tau_v + dt)
+    c = pack(p)  # one loop operand instead of twelve (see mpc_throttle.model.plant.pack)
+    inv_K = 1.0 / p.K  # a division inside the loop body would split XLA's fused kernel
 
     def body(carry, rk):
         x, y_prev, w = carry
+        q = packed_view(c)
         y = x.theta
         w = w + alpha * ((y - y_prev) / dt - w)
         e = rk - y
-        u = (spring_torque(p, rk, jnp) + p.T_c * jnp.tanh(e / gains.e_f)) / p.K
+        u = (_spring(q, rk) + q.T_c * jnp.clip(e * (1.0 / gains.e_f), -1.0, 1.0)) * inv_K
         u = jnp.clip(u + gains.kp * e - gains.kd * w, -100.0, 100.0)
-        x1 = step(p, x, u, dt, substeps)
+        x1 = step_packed(c, x, u, dt, substeps)
         return (x1, y, w), (x1.theta, u)
 
     init = (PlantState(jnp.asarray(x0[0], float), jnp.asarray(x0[1], float)), jnp.asarray(x0[0], float), 0.0)

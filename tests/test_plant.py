@@ -41,6 +41,16 @@ def test_frictionless_free_motion_matches_solve_ivp(theta0_deg, u):
     np.testing.assert_allclose(np.asarray(xs.omega), ref.y[1], rtol=1e-6, atol=1e-6)
 
 
+def test_plant_spring_is_eq6():
+    """The plant's ramp form of the spring is the piecewise definition of spec eq. 6."""
+    from mpc_throttle.model.plant import _Packed, _spring, pack
+
+    for p in (NEW, preset("aged_350k")):
+        th = np.linspace(p.theta_min - 0.1, p.theta_max + 0.1, 5001)
+        got = np.asarray(_spring(_Packed(*pack(p)), jnp.asarray(th)))
+        np.testing.assert_allclose(got, spring_torque(p, th), rtol=0, atol=1e-13)
+
+
 def test_stiction_holds_below_breakaway_and_breaks_above():
     """Eq. 7: at rest the plate holds while |K·u − T_s| ≤ T_c and breaks away when it exceeds T_c."""
     for p in (NEW, preset("aged_350k")):

@@ -11,10 +11,11 @@ Integration, per substep of length h = dt/substeps:
 2. **Sliding**: otherwise the friction direction s is sign(ω) (or, at breakaway, the sign of the
    net torque) and the smooth ODE with T_f = T_c·s is integrated by classical RK4.
 3. **Stopping**: if the velocity changes sign within the substep (only possible with T_c > 0) the
-   plate stops there.  The stop time is found by linear interpolation of ω, the plate is put at
-   the stop angle, and over the rest of the substep it either sticks (stick test again) or starts
-   back the other way (one explicit step).  This keeps stick–slip exact to first order in h
-   without the velocity dead band of Karnopp's original formulation.
+   plate stops there: the stop time is found by linear interpolation of ω and the plate is put at
+   the stop angle at rest.  The next substep's stick test then decides whether it stays or starts
+   back the other way, so a restart is at most one substep (0.2 ms at 5 kHz) late.  This keeps
+   stick–slip exact to first order in h without the velocity dead band of Karnopp's original
+   formulation.
 4. **End stops** θ_min, θ_max are inelastic: the angle is clamped and the velocity set to zero.
 
 Between events the scheme is fourth order, so frictionless free motion matches an ODE solver to
@@ -28,9 +29,9 @@ from typing import NamedTuple
 
 from .._jax import jax, jnp
 from .params import ThrottleParams
-from .spring import spring_torque
 
-__all__ = ["PlantState", "U_MAX", "step", "simulate", "substep", "DEFAULT_DT", "DEFAULT_SUBSTEPS"]
+__all__ = ["PlantState", "U_MAX", "step", "step_packed", "pack", "complete_packed", "packed_view", "simulate",
+           "substep", "DEFAULT_DT", "DEFAULT_SUBSTEPS"]
 
 U_MAX = 100.0  #: input saturation [% duty]
 DEFAULT_DT = 0.002  #: control period [s] (500 Hz)
@@ -71,22 +72,44 @@ class _Packed(NamedTuple):
 _PARAM_FIELDS = _Packed._fields[:12]
 
 
-def _pack(p: ThrottleParams) -> jax.Array:
-    vals = [jnp.asarray(getattr(p, n), dtype=float) for n in _PARAM_FIELDS]
-    return jnp.stack(vals + [1.0 / vals[0], jnp.asarray(p.k_lh, dtype=float)])
+def pack(p: ThrottleParams) -> jax.Array:
+    """The parameters as one array (the 12 fields, 1/J and the limp-home slope) for :func:`step_packed`.
+
+    Closed loops that step the plant many times pack once, outside their scan: the loop then
+    carries one operand instead of twelve (see :class:`_Packed`).
+    """
+    return complete_packed(jnp.stack([jnp.asarray(getattr(p, n), dtype=float) for n in _PARAM_FIELDS]))
+
+
+def complete_packed(fields: jax.Array) -> jax.Array:
+    """The 12 fields in :data:`_PARAM_FIELDS` order → the packed array (adds 1/J and k_lh)."""
+    v = _Packed(*(fields[i] for i in range(12)), None, None)
+    k_lh = (v.m_lh_plus + v.m_lh_minus) / (v.theta_lh_plus - v.theta_lh_minus)
+    return jnp.concatenate([fields, jnp.stack([1.0 / v.J, k_lh])])
+
+
+
+
+
+def _spring(q: _Packed, theta):
+    """Spec eq. 6 written with ramps: the same piecewise-linear curve as :func:`.spring.spring_torque`
+    (a test checks), but two ``max`` instead of three branches and two selects per evaluation."""
+    return (-q.m_lh_minus + q.k_minus * (theta - q.theta_lh_minus)
+            + (q.k_lh - q.k_minus) * jnp.maximum(theta - q.theta_lh_minus, 0.0)
+            + (q.k_plus - q.k_lh) * jnp.maximum(theta - q.theta_lh_plus, 0.0))
 
 
 def _substep(q: _Packed, theta, omega, u, h):
     """One substep on the packed parameters; returns (θ, ω).  See the module docstring."""
     Tu = q.K * u
-    T_net0 = Tu - spring_torque(q, theta, jnp)
+    T_net0 = Tu - _spring(q, theta)
     moving = omega != 0.0
     stuck = jnp.logical_not(moving) & (jnp.abs(T_net0) <= q.T_c)
     s = jnp.where(moving, jnp.sign(omega), jnp.sign(T_net0))
     T_fric = q.T_c * s
 
     def accel(th, om):
-        return (Tu - spring_torque(q, th, jnp) - q.K_fv * om - T_fric) * q.inv_J
+        return (Tu - _spring(q, th) - q.K_fv * om - T_fric) * q.inv_J
 
     # Classical RK4 on (θ, ω) with the friction direction held over the substep.
     a1 = accel(theta, omega)
@@ -99,19 +122,13 @@ def _substep(q: _Packed, theta, omega, u, h):
     theta1 = theta + h / 6.0 * (omega + 2.0 * w2 + 2.0 * w3 + w4)
     omega1 = omega + h / 6.0 * (a1 + 2.0 * a2 + 2.0 * a3 + a4)
 
-    # The plate stops inside the substep when friction acts and the velocity reverses.
+    # The plate stops inside the substep when friction acts and the velocity reverses: it is put at
+    # the stop angle (stop time by linear interpolation of ω) with ω = 0, and the next substep's
+    # stick test decides whether it stays or starts back.
     reversed_ = moving & (omega1 * s < 0.0) & (q.T_c > 0.0)
-    denom = jnp.where(reversed_, omega - omega1, 1.0)
-    frac = jnp.clip(jnp.where(reversed_, omega / denom, 1.0), 0.0, 1.0)
-    theta_stop = theta + 0.5 * omega * frac * h
-    T_net_stop = Tu - spring_torque(q, theta_stop, jnp)
-    rest = (1.0 - frac) * h
-    breaks = jnp.abs(T_net_stop) > q.T_c
-    omega_after = jnp.where(breaks, rest * (T_net_stop - q.T_c * jnp.sign(T_net_stop)) * q.inv_J, 0.0)
-    theta_after = theta_stop + 0.5 * omega_after * rest
-
-    theta1 = jnp.where(reversed_, theta_after, theta1)
-    omega1 = jnp.where(reversed_, omega_after, omega1)
+    frac = omega / jnp.where(reversed_, omega - omega1, 1.0)
+    theta1 = jnp.where(reversed_, theta + 0.5 * omega * frac * h, theta1)
+    omega1 = jnp.where(reversed_, 0.0, omega1)
     theta1 = jnp.where(stuck, theta, theta1)
     omega1 = jnp.where(stuck, 0.0, omega1)
 
@@ -122,9 +139,14 @@ def _substep(q: _Packed, theta, omega, u, h):
     return theta1, omega1
 
 
+def packed_view(c: jax.Array) -> _Packed:
+    """Named access to a packed parameter array (fields, ``inv_J``, ``k_lh``)."""
+    return _Packed(*(c[i] for i in range(len(_Packed._fields))))
+
+
 def substep(p: ThrottleParams, x: PlantState, u: jax.Array, h: float) -> PlantState:
     """Advance the plant by one substep h [s] at duty u [%] (already saturated)."""
-    q = _Packed(*_pack(p))
+    q = _Packed(*pack(p))
     return PlantState(*_substep(q, jnp.asarray(x[0], float), jnp.asarray(x[1], float), u, h))
 
 
@@ -136,11 +158,21 @@ def step(
     substeps: int = DEFAULT_SUBSTEPS,
 ) -> PlantState:
     """Advance by one control period dt [s] with u [%] held (ZOH) over ``substeps`` substeps."""
+    return step_packed(pack(p), x, u, dt, substeps)
+
+
+def step_packed(
+    c: jax.Array,
+    x: PlantState,
+    u: jax.Array,
+    dt: float = DEFAULT_DT,
+    substeps: int = DEFAULT_SUBSTEPS,
+) -> PlantState:
+    """:func:`step` on parameters packed by :func:`pack`."""
     if int(substeps) < 1:
         raise ValueError(f"substeps must be a positive integer, got {substeps!r}")
     u = jnp.clip(u, -U_MAX, U_MAX)
     h = dt / substeps
-    c = _pack(p)
 
     def body(_, xx):
         q = _Packed(*(c[i] for i in range(len(_Packed._fields))))
@@ -164,9 +196,10 @@ def simulate(
     period k.  Jit- and vmap-friendly (``dt`` and ``substeps`` are static).
     """
     x0 = PlantState(jnp.asarray(x0[0], dtype=float), jnp.asarray(x0[1], dtype=float))
+    c = pack(p)
 
     def body(x, uk):
-        x1 = step(p, x, uk, dt, substeps)
+        x1 = step_packed(c, x, uk, dt, substeps)
         return x1, x1
 
     _, xs = jax.lax.scan(body, x0, jnp.asarray(u, dtype=float))

@@ -1,7 +1,7 @@
 """The exact plant of :mod:`.plant` in plain Python floats, for the Pi's simulated hardware.
 
 Same algorithm, line for line (see :mod:`.plant` for the reasoning): stick test, RK4 while
-sliding, stop-and-restart at a velocity reversal, inelastic end stops.  No NumPy or JAX on this
+sliding, a stop at a velocity reversal, inelastic end stops.  No NumPy or JAX on this
 path: one control period costs tens of microseconds in CPython, with no allocation beyond floats.
 """
 
@@ -43,15 +43,10 @@ def substep_py(p: ThrottleParams, theta: float, omega: float, u: float, h: float
     omega1 = omega + h / 6.0 * (a1 + 2.0 * a2 + 2.0 * a3 + a4)
 
     if omega != 0.0 and omega1 * s < 0.0 and p.T_c > 0.0:
-        frac = min(max(omega / (omega - omega1), 0.0), 1.0)
-        theta_stop = theta + 0.5 * omega * frac * h
-        T_net_stop = Tu - Ts(p, theta_stop)
-        rest = (1.0 - frac) * h
-        if abs(T_net_stop) > p.T_c:
-            omega1 = rest * (T_net_stop - p.T_c * _sign(T_net_stop)) / J
-        else:
-            omega1 = 0.0
-        theta1 = theta_stop + 0.5 * omega1 * rest
+        # stopped inside the substep: at the stop angle, at rest; the next stick test decides
+        frac = omega / (omega - omega1)
+        theta1 = theta + 0.5 * omega * frac * h
+        omega1 = 0.0
 
     if theta1 >= p.theta_max:
         theta1 = p.theta_max
