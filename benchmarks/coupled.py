@@ -22,7 +22,7 @@ import numpy as np
 
 from mpc_throttle._jax import jax, jnp
 from mpc_throttle.model.params import ThrottleParams
-from mpc_throttle.model.plant import PlantState, step
+from mpc_throttle.model.plant import PlantState, pack, step_packed
 from mpc_throttle.model.sensors import measure_angle
 
 from .closed_loop import LoopSettings
@@ -34,17 +34,23 @@ __all__ = ["coupled_runs", "drive_figures"]
 _CHUNK_S = 60.0
 
 
-def _loop_step(law, ls: LoopSettings):
+def _loop_step(law, ls: LoopSettings, noise: jax.Array):
+    """The throttle loop of :mod:`.closed_loop` as a drive-chain ThrottleLoop step.
+
+    ``noise`` (n, 2) is one standard-normal table shared by all lanes (common random numbers),
+    indexed by the control period (a table lookup costs far less than a counter-based draw).
+    """
     age, h = ls.age_substeps, ls.dt / ls.substeps
+    n = noise.shape[0]
 
     def loop_step(carry, alpha_ref):
-        cs, x, y, p, key, k = carry
+        cs, x, y, c, k = carry
         cs, u = law.step(cs, alpha_ref, y)
-        x_mid = step(p, x, u, h * (ls.substeps - age), ls.substeps - age)
-        nz = jax.random.normal(jax.random.fold_in(key, k), (2,)) if ls.noise else 0.0
+        x_mid = step_packed(c, x, u, h * (ls.substeps - age), ls.substeps - age)
+        nz = jax.lax.dynamic_index_in_dim(noise, k % n, keepdims=False) if ls.noise else 0.0
         y1 = measure_angle(x_mid.theta, nz, ls.sensors, ls.adc, xp=jnp)
-        x1 = step(p, x_mid, u, h * age, age) if age > 0 else x_mid
-        return (cs, x1, y1, p, key, k + 1), x1.theta
+        x1 = step_packed(c, x_mid, u, h * age, age) if age > 0 else x_mid
+        return (cs, x1, y1, c, k + 1), x1.theta
 
     return loop_step
 
@@ -123,15 +129,16 @@ def coupled_runs(
     lane_cols = tuple(np.stack([col[i] for i, _ in lanes]) for col in cols)
     theta0 = idle_point(settings)[1]
     P = ThrottleParams.stack([plants[th] for _, th in lanes])
-    key = jax.random.PRNGKey(seed)
+    n_ctrl = (lane_cols[0].shape[1] + 1) * settings.substeps
+    noise = jnp.asarray(np.random.default_rng(seed).standard_normal((n_ctrl, 2)))
 
     def init(p):
         cs = law.init(p_ctrl, theta0, theta0)
-        return (cs, PlantState(jnp.asarray(theta0), jnp.asarray(0.0)), jnp.asarray(theta0), p, key,
-                jnp.asarray(0, dtype=jnp.uint32))
+        return (cs, PlantState(jnp.asarray(theta0), jnp.asarray(0.0)), jnp.asarray(theta0), pack(p),
+                jnp.asarray(0, dtype=jnp.int32))
 
     carries = jax.vmap(init)(P)
-    res = _run_lanes(settings, _loop_step(law, loop_settings), carries, lane_cols, progress)
+    res = _run_lanes(settings, _loop_step(law, loop_settings, noise), carries, lane_cols, progress)
     out = {}
     for j, (i, th) in enumerate(lanes):
         m = len(ts[i])

@@ -25,8 +25,11 @@ K·K_P·s + K·K_I) (evaluated at the nominal gains, A&W eq. 5.8–5.10):
 
 (normalised; e_s is an angle scale).  ``rule="lyapunov"`` replaces the filtered sensitivities by
 the signals themselves (A&W §5.4), which needs no filters.  After every step each ρ_j is
-**projected** onto [lo, hi] (default [0.25, 4]): no excitation pattern, or its absence, can drive
-the gains out of that set.  The adaptation waits while the PID is in its large-signal (PTOS) or
+**projected** onto [lo, hi] (default [0.5, 1.5]): no excitation pattern, or its absence, can drive
+the gains out of that set.  The upper bound is a stability bound, not a convenience: the nominal
+gains already use the loop's delay margin (:mod:`.tuning`, ω0·h ≤ 0.2 for the ZOH and the ADS1115
+conversion age), and with the earlier set [0.25, 4] the MIT rule drove K_I up over a WLTC until the
+loop limit-cycled (settled RMS 1.0° on `new`, against 0.027° with [0.5, 1.5]).  The adaptation waits while the PID is in its large-signal (PTOS) or
 saturated mode (the gradient is not valid there) and inside the friction dead zone; meanwhile the
 reference model is re-seeded with the measured state.
 """
@@ -155,7 +158,7 @@ class MRAC:
     dt: float = 0.002
     poles: PoleSpec = PoleSpec()
     gamma: float = 5.0
-    bounds: tuple[float, float] = (0.25, 4.0)
+    bounds: tuple[float, float] = (0.5, 1.5)
     rule: str = "mit"
     e_scale: float = math.radians(0.1)
     adapt: bool = True
