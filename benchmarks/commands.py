@@ -122,7 +122,8 @@ def deploy_compute_times(names: list[str], p_ctrl, trace: dict[str, np.ndarray],
 
 
 def driveability_matrix(cycles: list[str], controllers: list[str], throttles: dict[str, Any], p_ctrl,
-                        seed: int, progress: bool) -> dict[tuple[str, str, str], dict[str, float]]:
+                        seed: int, progress: bool, adaptive: bool = False
+                        ) -> dict[tuple[str, str, str], dict[str, float]]:
     """Coupled runs (vehicle driven through controller + exact plant + sensors) against the ideal."""
     from tqdm.auto import tqdm
 
@@ -134,6 +135,9 @@ def driveability_matrix(cycles: list[str], controllers: list[str], throttles: di
     s = ChainSettings.for_throttle(p_ctrl)
     cyc = [cycle(c) for c in cycles]
     keys = list(dict.fromkeys("mpc" if c in ("mpc", "empc") else c for c in controllers))
+    if adaptive:
+        controllers = [*controllers, "pid-fixed"]
+        keys.append("pid-fixed")
     n_chunks = -(-max(int(c.duration_s) for c in cyc) // 60) + 1
     bar = tqdm(total=len(keys) * n_chunks, disable=not progress, desc="driveability", unit="chunk",
                dynamic_ncols=True)
@@ -141,8 +145,14 @@ def driveability_matrix(cycles: list[str], controllers: list[str], throttles: di
     out = {}
     for key in keys:
         bar.set_postfix_str(key)
-        res = coupled_runs(make_law(key, p_ctrl), p_ctrl, cyc, throttles, s, seed=seed, ideal_cache=cache,
-                           progress=lambda: bar.update(1))
+        adapt = None
+        if adaptive and key != "pid-fixed":
+            from identification.online_jax import jax_adaptation
+
+            adapt = jax_adaptation(p_ctrl)
+        law = make_law("pid" if key == "pid-fixed" else key, p_ctrl)
+        res = coupled_runs(law, p_ctrl, cyc, throttles, s, seed=seed, ideal_cache=cache,
+                           progress=lambda: bar.update(1), adapt=adapt)
         for name in controllers:
             if ("mpc" if name in ("mpc", "empc") else name) == key:
                 for (cy, th), d in res.items():
@@ -213,7 +223,8 @@ def cmd_run(args: argparse.Namespace) -> int:
         extra_cols[(c, th)] = {"Pi µs": f"{compute.get(c, float('nan')):.0f}"}
 
     if not args.no_driveability and args.seconds is None:
-        drive = driveability_matrix(cycles, controllers, throttles, calib, args.seed, not args.quiet)
+        drive = driveability_matrix(cycles, controllers, throttles, calib, args.seed, not args.quiet,
+                                    adaptive=cfg.adaptive)
         for r in results:
             r.metrics.update({f"drive_{k}": v for k, v in drive[(r.cycle, r.controller, r.throttle)].items()})
         for (c, th) in summary["rms_deg"]:

@@ -34,7 +34,7 @@ __all__ = ["coupled_runs", "drive_figures"]
 _CHUNK_S = 60.0
 
 
-def _loop_step(law, ls: LoopSettings, noise: jax.Array):
+def _loop_step(law, ls: LoopSettings, noise: jax.Array, adapt: Any = None):
     """The throttle loop of :mod:`.closed_loop` as a drive-chain ThrottleLoop step.
 
     ``noise`` (n, 2) is one standard-normal table shared by all lanes (common random numbers),
@@ -44,13 +44,16 @@ def _loop_step(law, ls: LoopSettings, noise: jax.Array):
     n = noise.shape[0]
 
     def loop_step(carry, alpha_ref):
-        cs, x, y, c, k = carry
+        cs, x, y, c, k, est = carry
         cs, u = law.step(cs, alpha_ref, y)
+        if adapt is not None:
+            est, p_new, publish = adapt.step(est, u, y)
+            cs = jax.lax.cond(publish, lambda s: law.set_params(s, p_new), lambda s: s, cs)
         x_mid = step_packed(c, x, u, h * (ls.substeps - age), ls.substeps - age)
         nz = jax.lax.dynamic_index_in_dim(noise, k % n, keepdims=False) if ls.noise else 0.0
         y1 = measure_angle(x_mid.theta, nz, ls.sensors, ls.adc, xp=jnp)
         x1 = step_packed(c, x_mid, u, h * age, age) if age > 0 else x_mid
-        return (cs, x1, y1, c, k + 1), x1.theta
+        return (cs, x1, y1, c, k + 1, est), x1.theta
 
     return loop_step
 
@@ -115,8 +118,13 @@ def coupled_runs(
     seed: int = 0,
     ideal_cache: dict | None = None,
     progress: Callable | None = None,
+    adapt: Any = None,
 ) -> dict[tuple[str, str], dict[str, float]]:
-    """Driveability figures per (cycle name, throttle name) for one controller law."""
+    """Driveability figures per (cycle name, throttle name) for one controller law.
+
+    ``adapt`` (an object with ``init``/``step``, e.g. :func:`identification.online_jax.jax_adaptation`)
+    runs the online estimator in the loop, as in :func:`.closed_loop.run_loops`.
+    """
     ts, cols = _lane_inputs(cycles, settings)
     if ideal_cache is None or "ideal" not in ideal_cache:
         ideal = _run_lanes(settings, ideal_throttle().step, jnp.zeros(len(cycles)), cols, None)
@@ -134,11 +142,12 @@ def coupled_runs(
 
     def init(p):
         cs = law.init(p_ctrl, theta0, theta0)
+        est = adapt.init if adapt is not None else jnp.asarray(0.0)
         return (cs, PlantState(jnp.asarray(theta0), jnp.asarray(0.0)), jnp.asarray(theta0), pack(p),
-                jnp.asarray(0, dtype=jnp.int32))
+                jnp.asarray(0, dtype=jnp.int32), est)
 
     carries = jax.vmap(init)(P)
-    res = _run_lanes(settings, _loop_step(law, loop_settings, noise), carries, lane_cols, progress)
+    res = _run_lanes(settings, _loop_step(law, loop_settings, noise, adapt), carries, lane_cols, progress)
     out = {}
     for j, (i, th) in enumerate(lanes):
         m = len(ts[i])

@@ -351,7 +351,7 @@ def parser() -> argparse.ArgumentParser:
     h.add_argument("--reference-csv", help="instead of --cycle: a CSV time_s,alpha_ref_deg")
     h.add_argument("--start", type=float, default=0.0, help="start this far into the cycle [s]")
     h.add_argument("--duration", type=float, help="only this many seconds")
-    h.add_argument("--params", help="params.json (its travel maps % ↔ angle)")
+    h.add_argument("--params", help="params.json (its travel maps %% ↔ angle)")
     h.add_argument("--preset", default=None)
     h.add_argument("--remote", action="store_true", help="remote-I/O mode: the host runs --controller, sends PWM")
     h.add_argument("--controller", default="pid", choices=["pid", "mpc", "empc", "str", "mrac"])

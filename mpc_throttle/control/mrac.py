@@ -29,7 +29,8 @@ the signals themselves (A&W §5.4), which needs no filters.  After every step ea
 the gains out of that set.  The upper bound is a stability bound, not a convenience: the nominal
 gains already use the loop's delay margin (:mod:`.tuning`, ω0·h ≤ 0.2 for the ZOH and the ADS1115
 conversion age), and with the earlier set [0.25, 4] the MIT rule drove K_I up over a WLTC until the
-loop limit-cycled (settled RMS 1.0° on `new`, against 0.027° with [0.5, 1.5]).  The adaptation waits while the PID is in its large-signal (PTOS) or
+loop limit-cycled (settled RMS 1.0° on `new`, against 0.027° with [0.5, 1.5]).
+The adaptation waits while the PID is in its large-signal (PTOS) or
 saturated mode (the gradient is not valid there) and inside the friction dead zone; meanwhile the
 reference model is re-seeded with the measured state.
 """
