@@ -60,7 +60,10 @@ def main() -> None:
     single = jax.jit(lambda pp, rr: pd_closed_loop(pp, rr, gains, substeps=args.substeps)[0])
     t1 = _timed(single, p, r)
     print(f"closed loop {args.seconds:.0f} s, 500 Hz control, {plant_hz / 1e3:.0f} kHz exact plant (JAX, 1 scenario):")
-    print(f"  wall {t1:.3f} s after compile -> {args.seconds / t1:,.0f}x real time")
+    print(f"  parameters as jit arguments: wall {t1:.3f} s after compile -> {args.seconds / t1:,.0f}x real time")
+    fixed = jax.jit(lambda rr: pd_closed_loop(p, rr, gains, substeps=args.substeps)[0])
+    t2 = _timed(fixed, r)
+    print(f"  parameters closed over (XLA folds them): wall {t2:.3f} s -> {args.seconds / t2:,.0f}x real time")
 
     rng = np.random.default_rng(2)
     scales = rng.uniform(0.8, 1.6, size=(args.batch, 2))
