@@ -13,7 +13,7 @@ import numpy as np
 from .registry import CONTROLLERS, SCENARIOS, BenchInputError, parse_controllers
 
 __all__ = ["add_run", "add_list", "add_sensitivity", "cmd_run", "cmd_list", "cmd_sensitivity", "findings",
-           "deploy_compute_times", "driveability_matrix", "busiest_window"]
+           "deploy_compute_times", "driveability_matrix"]
 
 
 def add_run(sub: argparse._SubParsersAction) -> None:
@@ -289,19 +289,12 @@ def add_sensitivity(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=cmd_sensitivity)
 
 
-def busiest_window(r: np.ndarray, seconds: float, dt: float) -> np.ndarray:
-    """The stretch of ``seconds`` with the most reference movement."""
-    win = min(int(round(seconds / dt)), len(r))
-    act = np.abs(np.diff(r, prepend=r[0]))
-    k = int(np.argmax(np.convolve(act, np.ones(win), mode="valid"))) if len(r) > win else 0
-    return np.asarray(r[k:k + win])
-
-
 def cmd_sensitivity(args: argparse.Namespace) -> int:
     import json
 
     from mpc_throttle.model.presets import load_throttle
 
+    from .metrics import busiest_window
     from .reference import reference_trace
     from .sensitivity import plot_sensitivity, run_sensitivity
 
@@ -309,7 +302,8 @@ def cmd_sensitivity(args: argparse.Namespace) -> int:
     if not (args.points >= 2 and args.seconds > 1.0):
         raise BenchInputError(f"--points must be ≥ 2 and --seconds > 1 s, got {args.points!r}, {args.seconds!r}")
     calib = load_throttle(args.calibration)
-    r = busiest_window(np.asarray(reference_trace(args.cycle).alpha_ref), args.seconds, 0.002)
+    alpha = np.asarray(reference_trace(args.cycle).alpha_ref)
+    r = alpha[busiest_window(alpha, args.seconds, 0.002)]
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()

@@ -24,7 +24,7 @@ import numpy as np
 
 from mpc_throttle.model.params import ThrottleParams
 
-__all__ = ["tracking_metrics", "settled_mask", "METRIC_UNITS"]
+__all__ = ["tracking_metrics", "settled_mask", "busiest_window", "METRIC_UNITS"]
 
 METRIC_UNITS = {
     "rms_deg": "°",
@@ -56,6 +56,14 @@ def settled_mask(r: np.ndarray, dt: float, window_s: float = 0.15, tol: float = 
     padded = np.concatenate([np.full(w - 1, r[0]), r])
     win = sliding_window_view(padded, w)
     return (win.max(axis=1) - win.min(axis=1)) < tol
+
+
+def busiest_window(r: np.ndarray, seconds: float, dt: float) -> slice:
+    """The stretch of ``seconds`` in which the reference moves most (sum of |Δr|)."""
+    win = min(max(int(round(seconds / dt)), 1), len(r))
+    act = np.abs(np.diff(r, prepend=r[0]))
+    k = int(np.argmax(np.convolve(act, np.ones(win), mode="valid"))) if len(r) > win else 0
+    return slice(k, k + win)
 
 
 def _limp_home_crossings(p: ThrottleParams, r: np.ndarray, theta: np.ndarray, dt: float,

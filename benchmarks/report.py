@@ -13,7 +13,7 @@ from typing import Any
 
 import numpy as np
 
-from .metrics import METRIC_UNITS
+from .metrics import METRIC_UNITS, busiest_window
 from .runner import LaneResult
 
 __all__ = ["versions", "write_json", "write_csv", "summary_table", "write_plots", "write_report", "plot_identified"]
@@ -113,10 +113,7 @@ def write_plots(out: Path, results: list[LaneResult], dt: float) -> list[str]:
         first = traced[0]
         r = first.trace["r"]
         # The 20 s window with the most reference activity.
-        win = int(round(20.0 / dt))
-        act = np.abs(np.diff(r, prepend=r[0]))
-        k = int(np.argmax(np.convolve(act, np.ones(win), mode="valid"))) if len(r) > win else 0
-        sl = slice(k, k + win)
+        sl = busiest_window(r, 20.0, dt)
         t = np.arange(len(r))[sl] * dt
         for th in dict.fromkeys(x.throttle for x in traced):
             fig, ax = plt.subplots(figsize=(10, 4.5), dpi=110)
