@@ -8,22 +8,10 @@ import pytest
 from deploy_pi.calibrate import CalibrationError, CalibrationSettings, calibrate
 from deploy_pi.loop import LoopSettings
 from deploy_pi.rig import sim_rig
+from deploy_pi.sim import VirtualClock
 from mpc_throttle.model.params import ThrottleParams
 from mpc_throttle.model.presets import preset
 from mpc_throttle.model.sensors import Potentiometer, SensorPair
-
-
-class VClock:
-    def __init__(self):
-        self.t = 1000.0
-
-    def __call__(self):
-        self.t += 1e-7
-        return self.t
-
-    def sleep(self, d):
-        self.t += max(d, 0.0)
-
 
 FAST = LoopSettings(spin_s=0.0, freeze_gc=False)
 
@@ -31,7 +19,7 @@ FAST = LoopSettings(spin_s=0.0, freeze_gc=False)
 def test_calibration_recovers_sensors_and_the_aged_throttle(tmp_path):
     true = preset("aged_350k")
     sensors = SensorPair(Potentiometer(0.62, 2.61), Potentiometer(4.43, -2.58))  # not the defaults
-    clock = VClock()
+    clock = VirtualClock()
     rig = sim_rig(true, sensors=sensors, clock=clock, seed=4)
     rep = calibrate(rig.io, preset("new"), str(tmp_path), CalibrationSettings(sweep_periods=1.0), FAST,
                     clock=clock, sleep=clock.sleep)
@@ -53,7 +41,7 @@ def test_calibration_recovers_sensors_and_the_aged_throttle(tmp_path):
 
 
 def test_a_dead_sensor_stops_calibration(tmp_path):
-    clock = VClock()
+    clock = VirtualClock()
     rig = sim_rig(preset("new"), clock=clock)
     rig.sim.sensor_override[1] = 0.0
     with pytest.raises(CalibrationError, match="sensor 2 reads 0.000 V"):

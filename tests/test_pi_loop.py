@@ -13,6 +13,7 @@ from deploy_pi.loop import ControlLoop, LoopSettings
 from deploy_pi.rig import sim_rig
 from deploy_pi.ring import LogDrain, LogRing
 from deploy_pi.safety import SafetyMonitor, SafetySettings
+from deploy_pi.sim import VirtualClock
 from identification.logs import read_log
 from mpc_throttle import PID
 from mpc_throttle.model.presets import preset
@@ -57,16 +58,6 @@ def test_ten_seconds_at_500_hz_holding_references(tmp_path):
     assert abs(math.degrees(rig.sim.theta) - 10.5) < 1.0  # the plant itself, not only the sensors
 
 
-class VClock:
-    def __init__(self):
-        self.t = 1000.0
-
-    def __call__(self):
-        self.t += 1e-7
-        return self.t
-
-    def sleep(self, d):
-        self.t += max(d, 0.0)
 
 
 def test_online_estimator_in_the_loop_moves_the_pid_towards_the_aged_throttle():
@@ -76,7 +67,7 @@ def test_online_estimator_in_the_loop_moves_the_pid_towards_the_aged_throttle():
     from identification.online import OnlineEstimator
 
     true, prior = preset("aged_350k"), preset("new")
-    clock = VClock()
+    clock = VirtualClock()
     rig = sim_rig(true, seed=3, clock=clock)
     ref = wltc_like_reference(30.0, seed=1)
     monitor = SafetyMonitor(SafetySettings(link_timeout_s=None), prior.theta_min, prior.theta_max)

@@ -10,6 +10,7 @@ from deploy_pi.link import PiLink, open_pty_pair
 from deploy_pi.loop import ControlLoop, LoopError, LoopSettings
 from deploy_pi.rig import sim_rig
 from deploy_pi.safety import Fault, SafetyError, SafetyMonitor, SafetySettings
+from deploy_pi.sim import VirtualClock
 from mpc_throttle import PID
 from mpc_throttle.model.presets import preset
 
@@ -17,24 +18,12 @@ P_NEW = preset("new")
 DEG = math.pi / 180
 
 
-class VClock:
-    """Virtual time: sleep advances it; every read moves it on by 0.1 µs (so spins end)."""
-
-    def __init__(self):
-        self.t = 1000.0
-
-    def __call__(self):
-        self.t += 1e-7
-        return self.t
-
-    def sleep(self, d):
-        self.t += max(d, 0.0)
 
 
 class Harness:
     def __init__(self, law=None, ref_deg=30.0, safety=SafetySettings(link_timeout_s=None), link=False,
                  inject=None, mode="onboard"):
-        self.clock = VClock()
+        self.clock = VirtualClock()
         self.rig = sim_rig(P_NEW, seed=5, clock=self.clock)
         self.monitor = SafetyMonitor(safety, P_NEW.theta_min, P_NEW.theta_max)
         self.host = None
