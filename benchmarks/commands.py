@@ -84,40 +84,29 @@ def _time_py(step, state, r: np.ndarray, y: np.ndarray, repeat: int = 3) -> floa
 
 
 def deploy_compute_times(names: list[str], p_ctrl, trace: dict[str, np.ndarray], n: int = 1500) -> dict[str, float]:
-    """µs per step of each controller's deployable (Pi) form, on a stretch of a recorded trace."""
+    """µs per step of each controller's deployable (Pi) form, on a stretch of a recorded trace.
+
+    PID/STR/MRAC run their plain-float ``step_py``; ``mpc`` is online OSQP from Python (500 steps:
+    each is a solve), ``empc`` the explicit law's point location in Python.
+    """
+    from mpc_throttle.control.empc import ExplicitMPC
+    from mpc_throttle.control.mpc import MPC
+    from mpc_throttle.control.mrac import MRAC
+    from mpc_throttle.control.pid import PID
+    from mpc_throttle.control.str_ import STR
+
     r = [float(v) for v in trace["r"][:n]]
     y = [float(v) for v in trace["theta"][:n]]
+    py_forms = {"pid": PID, "str": STR, "mrac": MRAC}
     out: dict[str, float] = {}
     for name in names:
-        try:
-            if name == "pid":
-                from mpc_throttle.control.pid import PID
-
-                law = PID()
-                out[name] = _time_py(law.step_py, law.init_py(p_ctrl, y[0], r[0]), r, y)
-            elif name == "str":
-                from mpc_throttle.control.str_ import STR
-
-                law = STR()
-                out[name] = _time_py(law.step_py, law.init_py(p_ctrl, y[0], r[0]), r, y)
-            elif name == "mrac":
-                from mpc_throttle.control.mrac import MRAC
-
-                law = MRAC()
-                out[name] = _time_py(law.step_py, law.init_py(p_ctrl, y[0], r[0]), r, y)
-            elif name == "mpc":
-                from mpc_throttle.control.mpc import MPC
-
-                law = MPC()
-                out[name] = _time_py(law.step, law.init(p_ctrl, y[0], r[0]), r[:500], y[:500])
-            elif name == "empc":
-                from mpc_throttle.control.empc import ExplicitMPC
-
-                law = ExplicitMPC()
-                out[name] = _time_py(law.step, law.init(p_ctrl, y[0], r[0]), r, y)
-        except (ImportError, AttributeError, TypeError) as exc:  # a law without a Pi form here
-            out[name] = float("nan")
-            print(f"throttle-bench: no Pi-form timing for {name}: {exc}")
+        if name in py_forms:
+            law = py_forms[name]()
+            out[name] = _time_py(law.step_py, law.init_py(p_ctrl, y[0], r[0]), r, y)
+        else:
+            law = MPC() if name == "mpc" else ExplicitMPC()
+            m = 500 if name == "mpc" else n
+            out[name] = _time_py(law.step, law.init(p_ctrl, y[0], r[0]), r[:m], y[:m])
     return out
 
 

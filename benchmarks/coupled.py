@@ -65,9 +65,8 @@ def _run_lanes(s: ChainSettings, loop_step, init_carries, inputs: tuple[np.ndarr
     n_chunks = math.ceil(n / L)
     pad = n_chunks * L - n
     padded = [np.concatenate([a, np.repeat(a[:, -1:], pad, axis=1)], axis=1) for a in inputs]
-    loop = ThrottleLoop(None, loop_step)
     x0 = jax.vmap(lambda c: _initial_state(s, ThrottleLoop(c, loop_step)))(init_carries)
-    run = jax.jit(jax.vmap(lambda x, xs: jax.lax.scan(lambda c, i: _chain_step(s, loop.step, c, i), x, xs)))
+    run = jax.jit(jax.vmap(lambda x, xs: jax.lax.scan(lambda c, i: _chain_step(s, loop_step, c, i), x, xs)))
     keep = ("speed", "T_e", "v_ref")
     outs = {k: [] for k in keep}
     x = x0

@@ -125,9 +125,3 @@ def scenario_weights(name: str, n: int, dt: float) -> np.ndarray:
     if name == "cold":
         return 1.0 - ramp
     raise BenchInputError(f"unknown scenario {name!r}; choose from {', '.join(SCENARIOS)}")
-
-
-def weights_describe(name: str) -> str:
-    return SCENARIOS.get(name, name)
-
-

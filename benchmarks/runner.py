@@ -54,7 +54,7 @@ class LaneResult:
     trace: dict[str, np.ndarray] | None = field(default=None, repr=False)
 
 
-def _references(cfg: BenchConfig, progress) -> dict[str, np.ndarray]:
+def _references(cfg: BenchConfig) -> dict[str, np.ndarray]:
     from .reference import reference_trace
 
     refs = {}
@@ -64,8 +64,6 @@ def _references(cfg: BenchConfig, progress) -> dict[str, np.ndarray]:
         if cfg.max_seconds is not None:
             r = r[: int(round(cfg.max_seconds * cfg.rate_hz))]
         refs[name] = r
-        if progress is not None:
-            progress.set_postfix_str(f"reference {name}")
     return refs
 
 
@@ -77,7 +75,7 @@ def run_matrix(cfg: BenchConfig, progress: bool = True) -> tuple[list[LaneResult
     calib = load_throttle(cfg.calibration)
     throttles = {name: load_throttle(name) for name in cfg.throttles}
     t0 = time.perf_counter()
-    refs = _references(cfg, None)
+    refs = _references(cfg)
     t_ref = time.perf_counter() - t0
     lanes = [(c, th) for c in cfg.cycles for th in cfg.throttles]
     lengths = np.array([len(refs[c]) for c, _ in lanes])

@@ -131,7 +131,8 @@ def _setup(log: Log, prior: ThrottleParams, s: KalmanSettings):
     Q = np.diag(np.concatenate([[s.q_theta**2, s.q_omega**2], (s.q_param_rel * np.abs(p0)) ** 2]))
     sig = s.sigma_theta if s.sigma_theta is not None else max(noise_sigma(log.theta_rad), 2e-5)
     R = np.array([[sig**2]])
-    return dt, model, x0, P0, Q, R, p0
+    lower = np.concatenate([[-np.inf, -np.inf], 1e-3 * np.abs(p0)])  # angles free, figures ≥ 1e-3·prior
+    return dt, model, x0, P0, Q, R, lower
 
 
 def _result(method, prior, s, x, P, K, trace, n, dt):
@@ -150,11 +151,9 @@ def fit_ekf(log: Log, prior: ThrottleParams | None = None, *, K: float | None = 
     """Joint state/parameter EKF over a log (see the module docstring)."""
     from filterpy.kalman import ExtendedKalmanFilter
 
-    pr = preset("new") if prior is None else prior
-    s = settings
-    dt, model, x0, P0, Q, R, p0 = _setup(log, pr, s)
+    pr, s = (preset("new") if prior is None else prior), settings
+    dt, model, x0, P0, Q, R, lower = _setup(log, pr, s)
     d = x0.size
-    lower = np.concatenate([[-np.inf, -np.inf], 1e-3 * np.abs(p0)])
 
     class _EKF(ExtendedKalmanFilter):
         x_next = None
@@ -185,11 +184,9 @@ def fit_ukf(log: Log, prior: ThrottleParams | None = None, *, K: float | None = 
     """Joint state/parameter UKF over a log (see the module docstring)."""
     from filterpy.kalman import MerweScaledSigmaPoints, UnscentedKalmanFilter
 
-    pr = preset("new") if prior is None else prior
-    s = settings
-    dt, model, x0, P0, Q, R, p0 = _setup(log, pr, s)
+    pr, s = (preset("new") if prior is None else prior), settings
+    dt, model, x0, P0, Q, R, lower = _setup(log, pr, s)
     d = x0.size
-    lower = np.concatenate([[-np.inf, -np.inf], 1e-3 * np.abs(p0)])
 
     class _UKF(UnscentedKalmanFilter):
         def compute_process_sigmas(self, dt, fx=None, **fx_args):
