@@ -64,17 +64,54 @@ def _model_matrices(p, gains):
     return A, B
 
 
-def test_reference_model_matches_the_matrix_exponential():
-    """One period of the RK4-propagated model against the exact ZOH solution (scipy)."""
+def test_reference_model_is_the_sampled_pid_loop_on_the_nominal_plant():
+    """The reference model, one period at a time, against an independent build of the same loop:
+    this package's PID (linear settings: no compensation, no PTOS, integrating everywhere, no
+    anti-windup) closing scipy's ZOH image of J·θ'' + K_fv·θ' = K·u."""
+    from mpc_throttle.control.compensation import Compensation, FrictionCompensation
+    from mpc_throttle.control.pid import PID
+
     law = MRAC()
     gains = law.nominal(NEW)
-    A, B = _model_matrices(NEW, gains)
-    Ad, Bd, *_ = cont2discrete((A, B[:, None], np.eye(3), np.zeros((3, 1))), 0.002, method="zoh")
-    x = (1e-4, 0.3, -2.0)
-    r = 0.32
-    got = model_step(NEW, gains, x, r, 0.002)
-    want = Ad @ np.array(x) + Bd[:, 0] * r
-    assert np.allclose(got, want, rtol=1e-4, atol=1e-9)
+    A = np.array([[0.0, 1.0], [0.0, -NEW.K_fv / NEW.J]])
+    B = np.array([[0.0], [NEW.K / NEW.J]])
+    Ad, Bd, *_ = cont2discrete((A, B, np.eye(2), np.zeros((2, 1))), 0.002, method="zoh")
+    pid = PID(comp=Compensation(spring=False, friction=FrictionCompensation(enabled=False)), ptos=False,
+              anti_windup="none", schedule=False, integrate_in_deadzone=True, integral_cap=100.0)
+    rng = np.random.default_rng(3)
+    refs = np.repeat(rng.uniform(-0.5, 0.5, 20), 25) * DEG + 30 * DEG
+    ps = pid.init_py(NEW, 30 * DEG, 30 * DEG)
+    ps = ps._replace(gains=(gains,) * 3, kp=gains[0], ki=gains[1], kd=gains[2])
+    x = np.array([30 * DEG, 0.0])
+    xm = (30 * DEG, 0.0, 0.0, 0.0, 30 * DEG)
+    worst = 0.0
+    for r in refs:
+        ps, u = pid.step_py(ps, float(r), float(x[0]))
+        assert abs(u) < 100.0  # the loop stays linear (no saturation)
+        x = Ad @ x + Bd[:, 0] * u
+        xm = model_step(NEW, gains, xm, float(r), 0.002, pid.derivative_n)
+        worst = max(worst, abs(xm[0] - x[0]), abs(xm[2] - ps.integ) * 1e-3)
+    assert worst < 1e-12
+
+
+def test_adaptation_stays_near_nominal_when_the_throttle_is_the_model():
+    """No mismatch, no learning: 10 s of random steps on the throttle the law was built for leave
+    every ratio within 5 % of 1 (before the sampled model, the stuck-plate gate and the seeded
+    velocity, the MIT rule sent ρ_I to its bound of 1.5 within 1 s), while on the aged throttle
+    the friction ratio rises toward the +25 % of T_c."""
+    law = MRAC()
+    rng = np.random.default_rng(0)
+    levels = rng.uniform(15, 70, 40) * DEG
+    rho = {}
+    for name, plant in (("new", NEW), ("aged", AGED)):
+        th, om = float(levels[0]), 0.0
+        s = law.init_py(NEW, th, th)
+        for k in range(5000):
+            s, u = law.step_py(s, float(levels[k // 150]), th)
+            th, om = step_py(plant, th, om, u)
+        rho[name] = [float(v) for v in s.rho]
+    assert max(abs(v - 1.0) for v in rho["new"]) < 0.05, rho["new"]
+    assert rho["aged"][3] > rho["new"][3] + 0.01, rho
 
 
 def test_reference_model_is_the_nominal_pid_loop():
@@ -105,7 +142,9 @@ def test_projection_keeps_gains_in_the_set_for_ten_minutes_without_excitation():
     theta, u = np.asarray(theta), np.asarray(u)
     lo, hi = law.bounds
     assert np.all(np.isfinite(theta)) and np.all(np.abs(u) <= 100.0)
-    assert np.all(theta >= lo - 1e-12) and np.all(theta <= hi + 1e-12)
+    assert np.all(theta[:, :3] >= lo - 1e-12) and np.all(theta[:, :3] <= hi + 1e-12)
+    flo, fhi = law.friction_bounds
+    assert np.all(theta[:, 3] >= flo - 1e-12) and np.all(theta[:, 3] <= fhi + 1e-12)
     # the noise does push the gains, some of them onto the edge of the set
     assert np.max(np.ptp(theta, axis=0)) > 0.25 * (hi - lo)
 
@@ -132,7 +171,7 @@ def test_jax_and_python_forms_agree_on_a_closed_loop_trace():
         sj, u = step(sj, r, ys[k])
         uj.append(float(u))
     assert np.max(np.abs(np.array(uj) - np.array(us))) < 1e-7
-    assert max(abs(v - 1.0) for v in s.rho) > 0.05  # the gains did adapt on the aged plant
+    assert max(abs(v - 1.0) for v in s.rho) > 0.01  # the adaptation ran (and agreed) on this trace
 
 
 def test_mrac_rejects_bad_settings():

@@ -4,17 +4,15 @@ Spec §5.3 (Figure 14); Åström & Wittenmark, *Adaptive Control* 2nd ed., §5.2
 §5.3 (normalisation), §5.4 (Lyapunov rule), §6.9 (projection).
 
 **Reference model** = the loop the throttle *should* have: the nominal pole-placement PID of
-:mod:`.tuning` around the compensated nominal plant K/(s·(J·s + K_fv)) (spec eq. 5),
-
-    ż_m = r − y_m,   ÿ_m = (−K_fv·ẏ_m + K·(K_P°·(r − y_m) + K_I°·z_m − K_D°·ẏ_m))/J,
-
-with its poles at −ω0 (triple) — integrated by RK4, three substeps per period (a test compares it
-with the exact matrix exponential).  When the real throttle differs (aging: K −5 %, friction +25 %,
-viscous ×2 …) the same gains give another loop; the MIT rule moves them until the plant follows
-the model.
+:mod:`.tuning` around the compensated nominal plant K/(s·(J·s + K_fv)) (spec eq. 5), designed in
+continuous time (triple pole at −ω0) but run as it really runs — sampled at h with the PID's
+derivative filter and forward-Euler integrator, the plant under ZOH (:func:`model_step`, exact).
+When the real throttle differs (aging: K −5 %, friction +25 %, J +5 % …) the same gains give
+another loop; the MIT rule moves them until the plant follows the model.
 
 **Controller**: the :class:`.PID` of this package (compensation, PTOS for large errors,
-anti-windup, bumpless gain changes) with gains (K_P, K_I, K_D) = (ρ_P·K_P°, ρ_I·K_I°, ρ_D·K_D°).
+anti-windup, bumpless gain changes) with gains (K_P, K_I, K_D) = (ρ_P·K_P°, ρ_I·K_I°, ρ_D·K_D°)
+and friction compensation ρ_F·u_f (eq. 11; aging raises T_c, which no gain can stand in for).
 
 **MIT rule** (gradient of ½e², e = y − y_m).  For a PID on this plant the output sensitivities
 are the signals e = r − y, z = ∫e and ẏ filtered by H(s) = K·s/(J·s³ + (K_fv + K·K_D)·s² +
@@ -23,16 +21,23 @@ K·K_P·s + K·K_I) (evaluated at the nominal gains, A&W eq. 5.8–5.10):
     ∂y/∂K_P = H·e,   ∂y/∂K_I = H·z,   ∂y/∂K_D = −H·ẏ
     dρ_j/dt = −γ·ε·φ_j/(1 + φᵀφ),    ε = e/e_s,   φ_j = K_j°·(∂y/∂K_j)/e_s
 
-(normalised; e_s is an angle scale).  ``rule="lyapunov"`` replaces the filtered sensitivities by
-the signals themselves (A&W §5.4), which needs no filters.  After every step each ρ_j is
-**projected** onto [lo, hi] (default [0.5, 1.5]): no excitation pattern, or its absence, can drive
-the gains out of that set.  The upper bound is a stability bound, not a convenience: the nominal
-gains already use the loop's delay margin (:mod:`.tuning`, ω0·h ≤ 0.2 for the ZOH and the ADS1115
-conversion age), and with the earlier set [0.25, 4] the MIT rule drove K_I up over a WLTC until the
-loop limit-cycled (settled RMS 1.0° on `new`, against 0.027° with [0.5, 1.5]).
-The adaptation waits while the PID is in its large-signal (PTOS) or
-saturated mode (the gradient is not valid there) and inside the friction dead zone; meanwhile the
-reference model is re-seeded with the measured state.
+(normalised; e_s is an angle scale), and for the friction ratio φ_F = H·u_f/e_s.
+``rule="lyapunov"`` replaces the filtered sensitivities by the signals themselves (A&W §5.4),
+which needs no filters.  After every step each gain ratio is **projected** onto [lo, hi] (default
+[0.5, 1.5]) and ρ_F onto ``friction_bounds`` (default [0.5, 2]): no excitation pattern, or its
+absence, can drive them out of that set.  The upper bound is a stability bound, not a
+convenience: the nominal gains already use the loop's delay margin (:mod:`.tuning`, ω0·h ≤ 0.2
+for the ZOH and the ADS1115 conversion age).
+
+**When it adapts.**  The gradient is only valid where the model is: the adaptation waits while the
+PID is in its large-signal (PTOS) or saturated mode, while the plate is stuck (|Δy| ≤ ``dy_min``
+per period: stiction, spec eq. 7–8, holds the plate while the model moves on) and inside the ramp
+of the friction compensation (|e| ≤ θ_d + θ_r); meanwhile the model is re-seeded on the plant
+(angle, velocity from the last three samples, the PID's integrator and filter memory) and the
+sensitivity filters restart from rest.  With a continuous-time model and without these gates
+the MIT rule "learnt" sampling lag and stiction on a perfectly nominal throttle (10 s of random
+steps on `new`: ρ_I at its bound of 1.5, ρ_D at 0.6 — and a slower loop); now ρ stays within 3 %
+of 1 there (tests/test_mrac.py).
 """
 
 from __future__ import annotations
@@ -43,11 +48,12 @@ from typing import Any, NamedTuple
 
 from ..model.params import ThrottleParams
 from .base import U_MAX
-from .compensation import PY, Compensation
+from .compensation import PY, Compensation, friction_compensation
 from .pid import PID, PIDState
 from .tuning import PoleSpec, bandwidth, linear_band
 
-__all__ = ["MRAC", "MRACState", "MRACError", "mit_update", "model_derivative", "model_step", "discretise"]
+__all__ = ["MRAC", "MRACState", "MRACError", "mit_update", "model_derivative", "model_step", "discretise",
+           "zoh_plant"]
 
 
 class MRACError(ValueError):
@@ -55,7 +61,8 @@ class MRACError(ValueError):
 
 
 class MRACState(NamedTuple):
-    """pid: the inner PID state; rho: gain ratios (ρ_P, ρ_I, ρ_D); xm: model (z_m, y_m, ẏ_m);
+    """pid: the inner PID state; rho: gain ratios (ρ_P, ρ_I, ρ_D); xm: reference model
+    (θ_m, ω_m, I_m, ẏ_f,m, θ_prev,m) of :func:`model_step`;
     sp, si, sd: sensitivity-filter states (3 each) for e, z, ẏ; mats: the one-period maps
     (M_m, N_m, M_f, N_f) of model and filters, x⁺ = M·x + N·w (from :func:`discretise`);
     nom: the nominal gains (K_P°, K_I°, K_D°) of the parameters in use."""
@@ -66,6 +73,8 @@ class MRACState(NamedTuple):
     sp: tuple
     si: tuple
     sd: tuple
+    sf: tuple
+    y2: Any
     mats: tuple
     nom: tuple
 
@@ -82,19 +91,50 @@ def mit_update(theta: tuple, e: Any, grad: tuple, gamma: tuple, h: float, normal
 
 
 def model_derivative(p: ThrottleParams, gains: tuple, x: tuple, r: Any) -> tuple:
-    """d/dt of the reference model state (z_m, y_m, ẏ_m) for reference r (module docstring)."""
+    """d/dt of the *continuous* nominal loop (z, y, ẏ) for reference r — the design target of
+    :mod:`.tuning` (triple pole at −ω0), kept for reference and tests; the reference model that
+    the MIT rule follows is its sampled form :func:`model_step`."""
     kp, ki, kd = gains
     z, y, v = x
     acc = (-p.K_fv * v + p.K * (kp * (r - y) + ki * z - kd * v)) / p.J
     return (r - y, v, acc)
 
 
-def model_step(p: ThrottleParams, gains: tuple, x: tuple, r: Any, h: float, substeps: int = 3) -> tuple:
-    """The reference model over one period h [s] with r held (RK4, ``substeps`` per period: at
-    ω0·h = 0.3 three keep it within 1e-4 of the exact ZOH solution)."""
-    for _ in range(substeps):
-        x = _rk4(lambda xx: model_derivative(p, gains, xx, r), x, h / substeps)
-    return x
+def zoh_plant(p: ThrottleParams, h: float, xp: Any = PY) -> tuple[Any, Any, Any, Any]:
+    """(φ12, φ22, γ1, γ2): exact ZOH of J·θ'' + K_fv·θ' = K·u over h [s] (u in %),
+    θ⁺ = θ + φ12·ω + γ1·u,  ω⁺ = φ22·ω + γ2·u."""
+    tau = p.J / p.K_fv
+    g = p.K / p.K_fv
+    a = xp.exp(-h / tau)
+    return tau * (1.0 - a), a, g * (h - tau * (1.0 - a)), g * (1.0 - a)
+
+
+def model_step(p: ThrottleParams, gains: tuple, x: tuple, r: Any, h: float, derivative_n: float = 10.0,
+               xp: Any = PY) -> tuple:
+    """One period of the reference model: the nominal **sampled** loop.
+
+    x = (θ, ω, I, ẏ_f, θ_prev): the compensated nominal plant J·θ'' + K_fv·θ' = K·u under ZOH
+    (exact, :func:`zoh_plant`) closed by the linear part of :class:`.PID` exactly as it runs —
+    derivative on the measurement filtered with T_f = T_d/N, forward-Euler integrator in %:
+
+        ẏ_f⁺ = a·ẏ_f + (1 − a)·(θ − θ_prev)/h,   u = K_P·(r − θ) + I − K_D·ẏ_f⁺,
+        I⁺ = I + K_I·h·(r − θ),   (θ, ω)⁺ = ZOH(θ, ω, u),   θ_prev⁺ = θ.
+
+    The continuous design it comes from (:func:`model_derivative`) is not what a 500 Hz loop
+    does at ω0·h = 0.2: the sampled loop lags it by about one period, and the MIT rule, asked to
+    remove that lag, drove K_I to its upper bound and K_D to its lower one on a perfectly nominal
+    throttle (10 s of random steps on `new`: ρ = (0.63, 1.5, 0.60)).  Against the sampled loop the
+    only mismatch left is the throttle's.
+    """
+    kp, ki, kd = gains
+    th, om, integ, ydf, yprev = x
+    tf = kd / xp.maximum(kp, 1e-12) / derivative_n
+    a = tf / (tf + h)
+    yd = a * ydf + (1.0 - a) * (th - yprev) / h
+    e = r - th
+    u = kp * e + integ - kd * yd
+    f12, f22, g1, g2 = zoh_plant(p, h, xp)
+    return (th + f12 * om + g1 * u, f22 * om + g2 * u, integ + ki * h * e, yd, th)
 
 
 def _filter_derivative(p: ThrottleParams, gains: tuple, q: tuple, w: Any) -> tuple:
@@ -106,30 +146,36 @@ def _filter_derivative(p: ThrottleParams, gains: tuple, q: tuple, w: Any) -> tup
     return (q[1], q[2], w - a2 * q[2] - a1 * q[1] - a0 * q[0])
 
 
-def discretise(p: ThrottleParams, gains: tuple, h: float, substeps: int = 3) -> tuple:
-    """One-period linear maps (M_m, N_m, M_f, N_f) of the reference model and of the sensitivity
-    filter: the RK4 map (``substeps`` per period) applied to the unit vectors, computed once per
-    parameter set so that each control period costs two 3×3 products per system."""
+def discretise(p: ThrottleParams, gains: tuple, h: float, substeps: int = 3, derivative_n: float = 10.0) -> tuple:
+    """One-period linear maps (M_m, N_m, M_f, N_f) of the reference model (5 states,
+    :func:`model_step`) and of the sensitivity filter (3 states, RK4 with ``substeps`` per
+    period), x⁺ = M·x + N·w: the maps applied to the unit vectors, computed once per parameter
+    set so that each control period costs matrix-vector products only."""
     zero = 0.0 * p.K
 
-    def cols(f: Any) -> tuple:
-        def run(x: tuple, w: Any) -> tuple:
-            for _ in range(substeps):
-                x = _rk4(lambda xx: f(xx, w), x, h / substeps)
-            return x
-
-        basis = [tuple(1.0 + zero if i == j else zero for i in range(3)) for j in range(3)]
+    def cols(run: Any, n: int) -> tuple:
+        basis = [tuple(1.0 + zero if i == j else zero for i in range(n)) for j in range(n)]
         M = [run(b, zero) for b in basis]  # columns
-        N = run((zero, zero, zero), 1.0 + zero)
-        return tuple(tuple(M[j][i] for j in range(3)) for i in range(3)), N
+        N = run(tuple(zero for _ in range(n)), 1.0 + zero)
+        return tuple(tuple(M[j][i] for j in range(n)) for i in range(n)), N
 
-    Mm, Nm = cols(lambda x, w: model_derivative(p, gains, x, w))
-    Mf, Nf = cols(lambda q, w: _filter_derivative(p, gains, q, w))
+    def run_filter(x: tuple, w: Any) -> tuple:
+        for _ in range(substeps):
+            x = _rk4(lambda xx: _filter_derivative(p, gains, xx, w), x, h / substeps)
+        return x
+
+    Mm, Nm = cols(lambda x, r: model_step(p, gains, x, r, h, derivative_n, _xp_of(p.K)), 5)
+    Mf, Nf = cols(run_filter, 3)
     return Mm, Nm, Mf, Nf
 
 
+def _xp_of(x: Any) -> Any:
+    return PY if isinstance(x, (int, float)) else _jnp()
+
+
 def _apply(M: tuple, N: tuple, x: tuple, w: Any) -> tuple:
-    return tuple(M[i][0] * x[0] + M[i][1] * x[1] + M[i][2] * x[2] + N[i] * w for i in range(3))
+    n = len(x)
+    return tuple(sum(M[i][j] * x[j] for j in range(n)) + N[i] * w for i in range(n))
 
 
 def _rk4(f: Any, x: tuple, h: float) -> tuple:
@@ -151,7 +197,12 @@ class MRAC:
         bounds: projection set (lo, hi) of every ratio ρ_j (dimensionless, lo ≤ 1 ≤ hi).
         rule: ``"mit"`` (model-filtered sensitivities) or ``"lyapunov"`` (the signals).
         e_scale: angle scale of the normalisation [rad].
+        dy_min: least motion per period [rad] for the plate to count as sliding; while it does
+            not, the adaptation waits and the model is re-seeded on the plant (as outside the
+            linear mode).
         adapt: False freezes ρ = 1 (the nominal PID).
+        adapt_friction: adapt ρ_F of the friction compensation too (False keeps ρ_F = 1).
+        friction_bounds: projection set (lo, hi) of ρ_F (dimensionless, lo ≤ 1 ≤ hi).
         comp, ptos_alpha: as in :class:`.PID`.
         name: label.
     """
@@ -162,6 +213,9 @@ class MRAC:
     bounds: tuple[float, float] = (0.5, 1.5)
     rule: str = "mit"
     e_scale: float = math.radians(0.1)
+    dy_min: float = math.radians(0.002)
+    adapt_friction: bool = True
+    friction_bounds: tuple[float, float] = (0.5, 2.0)
     adapt: bool = True
     comp: Compensation = Compensation()
     ptos_alpha: float = 0.9
@@ -176,6 +230,11 @@ class MRAC:
         lo, hi = self.bounds
         if not (0 < lo <= 1 <= hi and math.isfinite(hi)):
             raise MRACError(f"bounds must be (lo, hi) with 0 < lo ≤ 1 ≤ hi, got {self.bounds!r}")
+        flo, fhi = self.friction_bounds
+        if not (0 <= flo <= 1 <= fhi and math.isfinite(fhi)):
+            raise MRACError(f"friction_bounds must be (lo, hi) with 0 ≤ lo ≤ 1 ≤ hi, got {self.friction_bounds!r}")
+        if not (math.isfinite(self.dy_min) and 0 <= self.dy_min < 0.01):
+            raise MRACError(f"dy_min must be a small angle in rad (≥ 0, < 0.01), got {self.dy_min!r}")
         if self.rule not in ("mit", "lyapunov"):
             raise MRACError(f"rule must be 'mit' or 'lyapunov', got {self.rule!r}")
         if not (math.isfinite(self.e_scale) and self.e_scale > 0):
@@ -196,8 +255,9 @@ class MRAC:
         one = 1.0 + zero
         z3 = (zero, zero, zero)
         nom = self.nominal(params, xp)
-        mats = discretise(params, nom, self.dt)
-        return MRACState(pid, (one, one, one), (zero, pid.y_prev, zero), z3, z3, z3, mats, nom)
+        mats = discretise(params, nom, self.dt, derivative_n=self._pid.derivative_n)
+        xm = (pid.y_prev, zero, pid.integ, zero, pid.y_prev)
+        return MRACState(pid, (one, one, one, one), xm, z3, z3, z3, z3, pid.y_prev, mats, nom)
 
     def init_py(self, params: ThrottleParams, y0: float, r0: float) -> MRACState:
         return self.init(params, y0, r0, xp=PY)
@@ -213,38 +273,57 @@ class MRAC:
         # --- adaptation (uses the sensitivities and model propagated up to this sample)
         linear = xp.logical_and(xp.abs(e) <= linear_band(kp0, kd0, self._pid.braking_accel(p), xp),
                                 xp.abs(s.pid.u_prev) < U_MAX)
-        live = xp.logical_and(linear, xp.abs(e) > self.comp.friction.theta_d)
-        eps = (y - s.xm[1]) / self.e_scale
+        # the linear model holds only while the plate slides: stuck (stiction, spec eq. 7–8) it
+        # waits for the integrator while the model moves on, and adapting to that gap would only
+        # teach the gains the friction (on `new`, ρ_I went to its upper bound within 1 s)
+        linear = xp.logical_and(linear, xp.abs(y - s.pid.y_prev) > self.dy_min)
+        # ... and outside the ramp of the friction compensation (|e| ≤ θ_d + θ_r), where the plant
+        # behind it is not the linear one of the model either
+        fc = self.comp.friction
+        live = xp.logical_and(linear, xp.abs(e) > fc.theta_d + fc.theta_r)
+        eps = (y - s.xm[0]) / self.e_scale
+        uf0 = friction_compensation(p, e, self.comp.friction, xp)  # nominal eq. 11 term [%]
         if self.rule == "mit":
-            sens = (s.sp[1], s.si[1], -s.sd[1])  # H·e, H·z, −H·ẏ  (H = K·s/den: the q' state)
-            grad = tuple(g * nj * p.K / p.J / self.e_scale for g, nj in zip(sens, nom))
+            # H·e, H·z, −H·ẏ, H·u_f  (H = K·s/den: the q' state)
+            sens = (s.sp[1], s.si[1], -s.sd[1], s.sf[1])
+            grad = tuple(g * nj * p.K / p.J / self.e_scale for g, nj in zip(sens, nom + (1.0,)))
         else:  # the signals themselves, scaled like H at ω0: (K/J)/ω0²
             z = s.pid.integ / xp.maximum(ki0 * s.rho[1], 1e-12)
             w0 = bandwidth(p, h, self.poles, xp)
             c = p.K / p.J / (w0 * w0 * self.e_scale)
-            grad = (c * kp0 * e, c * ki0 * z, -c * kd0 * s.pid.yd)
+            grad = (c * kp0 * e, c * ki0 * z, -c * kd0 * s.pid.yd, c * uf0)
+        if not self.adapt_friction:
+            grad = grad[:3] + (0.0 * grad[3],)
         rho = s.rho
         if self.adapt:
-            upd = mit_update(rho, eps, grad, (self.gamma,) * 3, h, True, xp)
+            upd = mit_update(rho, eps, grad, (self.gamma,) * 4, h, True, xp)
             rho = tuple(xp.where(live, un, ro) for un, ro in zip(upd, rho))
         lo, hi = self.bounds
-        rho = tuple(xp.clip(v, lo, hi) for v in rho)
+        flo, fhi = self.friction_bounds
+        rho = tuple(xp.clip(v, lo, hi) for v in rho[:3]) + (xp.clip(rho[3], flo, fhi),)
 
-        # --- the PID with the adapted gains (its bumpless transfer absorbs the gain change)
+        # --- the PID with the adapted gains (its bumpless transfer absorbs the gain change) and
+        # the adapted friction compensation ρ_F·u_f (the correction rides inside its saturation)
         g = (rho[0] * kp0, rho[1] * ki0, rho[2] * kd0)
-        pid, u = self._pid.step(s.pid._replace(gains=(g, g, g)), r, y, xp=xp)
+        pid, u = self._pid.step_with(s.pid._replace(gains=(g, g, g)), r, y, (rho[3] - 1.0) * uf0, xp=xp)
 
-        # --- advance the model (re-seeded on the plant outside the linear mode) and the filters
+        # --- advance the model (re-seeded outside the linear mode with the state this PID step
+        # started from: angle, velocity estimate, integrator, filter memory) and the filters
         z_now = pid.integ / xp.maximum(g[1], 1e-12)
-        xm = tuple(xp.where(linear, a, b) for a, b in zip(s.xm, (z_now, y, pid.yd)))
+        # velocity at this sample from the last three angles (exact for constant acceleration;
+        # the filtered ẏ of the PID lags it by ≈ T_f + h/2, i.e. ≈ 2 rad/s while braking hard)
+        om = (3.0 * y - 4.0 * s.pid.y_prev + s.y2) / (2.0 * h)
+        seed = (y, om, s.pid.integ, s.pid.yd, s.pid.y_prev)
+        xm = tuple(xp.where(linear, a, b) for a, b in zip(s.xm, seed))
         Mm, Nm, Mf, Nf = s.mats
         xm = _apply(Mm, Nm, xm, r)
         sp = _apply(Mf, Nf, s.sp, e)
         si = _apply(Mf, Nf, s.si, z_now)
         sd = _apply(Mf, Nf, s.sd, pid.yd)
-        # outside the linear mode the sensitivities restart from rest with the model
-        sp, si, sd = (tuple(xp.where(linear, v, 0.0 * v) for v in f) for f in (sp, si, sd))
-        return MRACState(pid, rho, xm, sp, si, sd, s.mats, nom), u
+        sf = _apply(Mf, Nf, s.sf, uf0)
+        # outside the linear mode (or stuck) the sensitivities restart from rest with the model
+        sp, si, sd, sf = (tuple(xp.where(linear, v, 0.0 * v) for v in f) for f in (sp, si, sd, sf))
+        return MRACState(pid, rho, xm, sp, si, sd, sf, s.pid.y_prev, s.mats, nom), u
 
     def step_py(self, state: MRACState, r: float, y: float) -> tuple[MRACState, float]:
         return self.step(state, r, y, xp=PY)
@@ -254,7 +333,7 @@ class MRAC:
         ratios ρ are kept."""
         xp = _jnp() if xp is None else xp
         nom = self.nominal(params, xp)
-        mats = discretise(params, nom, self.dt)
+        mats = discretise(params, nom, self.dt, derivative_n=self._pid.derivative_n)
         return state._replace(pid=self._pid.set_params(state.pid, params, xp=xp), mats=mats, nom=nom)
 
     def set_params_py(self, state: MRACState, params: ThrottleParams) -> MRACState:

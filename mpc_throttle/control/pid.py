@@ -165,6 +165,12 @@ class PID:
 
     def step(self, state: PIDState, r: Any, y: Any, xp: Any = None) -> tuple[PIDState, Any]:
         """One control period: (new state, u [%])."""
+        return self.step_with(state, r, y, 0.0, xp)
+
+    def step_with(self, state: PIDState, r: Any, y: Any, u_extra: Any, xp: Any = None) -> tuple[PIDState, Any]:
+        """:meth:`step` with ``u_extra`` [%] added to the static compensation (inside the
+        saturation and the anti-windup, as part of u_s + u_f): the hook through which an adaptive
+        law (:class:`.MRAC`) corrects the friction compensation."""
         xp = _jnp() if xp is None else xp
         p = state.params
         h = self.dt
@@ -175,7 +181,7 @@ class PID:
         tf = state.kd / (xp.maximum(state.kp, 1e-12) * self.derivative_n)
         a = tf / (tf + h)
         yd = a * state.yd + (1.0 - a) * (y - state.y_prev) / h
-        uc = compensation(p, r, y, self.comp, xp)
+        uc = compensation(p, r, y, self.comp, xp) + u_extra
         acc = self.braking_accel(p)
 
         # Bumpless transfer (eq. 12–13), only where the old output was not saturated.

@@ -20,7 +20,7 @@ nominally a1 = −(1 + a), a2 = a, b0 = g·(h − τ(1 − a)), b1 = g·(τ(1 �
 * **Design**: A·R + B·S = A_c·A_o with R = (q − 1)·(q + r1) (integral action), S = s0·q² + s1·q
   + s2, T = t0·A_o, t0 = A_c(1)/B(1).  The four coefficients of this Diophantine equation are
   solved in closed form each period (elimination of the 4×4 Sylvester system below).  A_c has the
-  ZOH images of the pair (ω_c, ζ), ω_c = ``speed``·ω0 of :class:`.tuning.PoleSpec`; A_o a double
+  ZOH images of the pair (ω_c, ``zeta``), ω_c = ``speed``·ω0 (ω0 of :class:`.tuning.PoleSpec`); A_o a double
   pole at ``observer``·ω_c.
 * **Adaptive friction**: d·sgn(Δy) is the friction the static compensation misses (aging:
   T_c up 25 %); it is added back in the shape of eq. 11 (:meth:`STR.friction_correction`).
@@ -127,9 +127,13 @@ class STR:
     Attributes:
         dt: control period [s].
         poles: ω0 rule and damping of A_c (and the gains of the large-signal mode).
-        speed: A_c at ``speed``·ω0 (dimensionless).  The default 2 puts ω_c·h at 0.6, the upper end
-            of Åström & Wittenmark's ω·h ≈ 0.1–0.6, which holds for a design made in discrete time
-            (the PID's continuous design stops at 0.3).
+        speed: A_c at ``speed``·ω0 (dimensionless).  The default 2.25 puts ω_c·h at 0.45 (with the
+            PID's cap ω0·h = 0.2), inside Åström & Wittenmark's ω·h ≈ 0.1–0.6, which holds for a
+            design made in discrete time (the PID's continuous design stops at 0.2).
+        zeta: damping of the pair of A_c (dimensionless).  0.8 rather than the PID's 1: the
+            response to r is t0·B/A_c, with no controller zeros to hasten it (a PID's K_P·e and
+            K_I·∫e add them), so critical damping would make the small steps slower than the PID's
+            (9→11°: 24 against 14 ms); at 0.8 the overshoot of A_c alone is 1.5 %.
         observer: observer poles at ``observer``·ω_c (dimensionless, > 0).
         lam: forgetting factor λ (dimensionless, 0.9–1).
         p0: initial covariance of the scaled estimate (dimensionless: the safe start is trusted).
@@ -155,7 +159,8 @@ class STR:
     comp: Compensation = Compensation()
     ptos_alpha: float = 0.9
     far_band: float = 1.0
-    speed: float = 2.0
+    speed: float = 2.25
+    zeta: float = 0.8
     error_feedback: bool = False
     name: str = "STR"
 
@@ -177,6 +182,8 @@ class STR:
                 f"speed·max_omega_dt = {self.speed * self.poles.max_omega_dt:.3g} must lie in (0, 1]: "
                 "closed-loop poles faster than ω·h = 1 ask for more than the sampling can give"
             )
+        if not (math.isfinite(self.zeta) and 0.3 <= self.zeta <= 2.0):
+            raise STRError(f"zeta (damping of A_c) must lie in [0.3, 2], got {self.zeta!r}")
         if not (0 < self.ptos_alpha <= 1):
             raise STRError(f"ptos_alpha must be in (0, 1], got {self.ptos_alpha!r}")
 
@@ -184,7 +191,7 @@ class STR:
     def design_polynomial(self, p: ThrottleParams, xp: Any = PY) -> tuple[Any, tuple, tuple]:
         """(ω0, (c1..c4) of A_c·A_o, (o1, o2) of A_o)."""
         w0 = self.speed * bandwidth(p, self.dt, self.poles, xp)
-        ac1, ac2 = _pair(w0, self.poles.zeta, self.dt, xp)
+        ac1, ac2 = _pair(w0, self.zeta, self.dt, xp)
         po = xp.exp(-self.observer * w0 * self.dt)
         o1, o2 = -2.0 * po, po * po
         c = (ac1 + o1, ac2 + ac1 * o1 + o2, ac1 * o2 + ac2 * o1, ac2 * o2)
