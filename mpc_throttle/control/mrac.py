@@ -203,6 +203,7 @@ class MRAC:
         adapt: False freezes ρ = 1 (the nominal PID).
         adapt_friction: adapt ρ_F of the friction compensation too (False keeps ρ_F = 1).
         friction_bounds: projection set (lo, hi) of ρ_F (dimensionless, lo ≤ 1 ≤ hi).
+        gamma_friction: adaptation rate of ρ_F [1/s] (None: ``gamma``).
         comp, ptos_alpha: as in :class:`.PID`.
         name: label.
     """
@@ -215,6 +216,7 @@ class MRAC:
     e_scale: float = math.radians(0.1)
     dy_min: float = math.radians(0.002)
     adapt_friction: bool = True
+    gamma_friction: float | None = None
     friction_bounds: tuple[float, float] = (0.5, 2.0)
     adapt: bool = True
     comp: Compensation = Compensation()
@@ -225,6 +227,8 @@ class MRAC:
     def __post_init__(self) -> None:
         if not (isinstance(self.dt, (int, float)) and 0 < self.dt < 0.1):
             raise MRACError(f"dt must be a control period in (0, 0.1) s, got {self.dt!r}")
+        if self.gamma_friction is not None and not (math.isfinite(self.gamma_friction) and self.gamma_friction >= 0):
+            raise MRACError(f"gamma_friction must be ≥ 0 per second (or None), got {self.gamma_friction!r}")
         if not (math.isfinite(self.gamma) and self.gamma >= 0):
             raise MRACError(f"gamma must be ≥ 0 per second, got {self.gamma!r}")
         lo, hi = self.bounds
@@ -296,7 +300,8 @@ class MRAC:
             grad = grad[:3] + (0.0 * grad[3],)
         rho = s.rho
         if self.adapt:
-            upd = mit_update(rho, eps, grad, (self.gamma,) * 4, h, True, xp)
+            gf = self.gamma if self.gamma_friction is None else self.gamma_friction
+            upd = mit_update(rho, eps, grad, (self.gamma,) * 3 + (gf,), h, True, xp)
             rho = tuple(xp.where(live, un, ro) for un, ro in zip(upd, rho))
         lo, hi = self.bounds
         flo, fhi = self.friction_bounds
