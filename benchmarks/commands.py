@@ -17,6 +17,7 @@ __all__ = ["add_run", "add_list", "add_sensitivity", "cmd_run", "cmd_list", "cmd
 
 
 def add_run(sub: argparse._SubParsersAction) -> None:
+    from .reference import DEFAULT_REF_RATE_DEG_S
     from .runner import DEFAULT_CYCLES
 
     p = sub.add_parser("run", help="every controller over drive cycles on new and aged throttles",
@@ -34,6 +35,9 @@ def add_run(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--adaptive", choices=("on", "off"), default="off",
                    help="online identification feeding the controllers (default: off)")
     p.add_argument("--seed", type=int, default=0, help="seed of the sensor noise (default 0)")
+    p.add_argument("--ref-rate", type=float, default=DEFAULT_REF_RATE_DEG_S, metavar="DEG_PER_S",
+                   help="setpoint gradient limit of the throttle task on the ECU's α_ref "
+                        f"(default {DEFAULT_REF_RATE_DEG_S:g} °/s; 0: track the raw α_ref)")
     p.add_argument("--seconds", type=float, default=None, help="cut every cycle to this many seconds")
     p.add_argument("--no-driveability", action="store_true", help="skip the coupled vehicle runs")
     p.add_argument("--no-steps", action="store_true", help="skip the step suite")
@@ -153,7 +157,8 @@ def driveability_matrix(cycles: list[str], controllers: list[str], throttles: di
 def findings(summary: dict[str, dict[tuple[str, str], float]], throttles: list[str], calib: str) -> list[str]:
     """Plain statements from the cycle-averaged figures: who wins where, and by how much."""
     lines = []
-    labels = {"rms_deg": "RMS error", "rms_settled_deg": "settled RMS error"}
+    labels = {"rms_deg": "RMS error", "rms_settled_deg": "settled RMS error",
+              "rms_ecu_deg": "RMS error against the raw ECU α_ref"}
     for metric, table in summary.items():
         ctrls = list(dict.fromkeys(c for c, _ in table))
         for th in throttles:
@@ -191,14 +196,16 @@ def cmd_run(args: argparse.Namespace) -> int:
     calib = load_throttle(args.calibration)
     if args.seconds is not None and not args.seconds > 1.0:
         raise BenchInputError(f"--seconds must be > 1 s, got {args.seconds!r}")
+    if not (math.isfinite(args.ref_rate) and args.ref_rate >= 0):
+        raise BenchInputError(f"--ref-rate must be ≥ 0 °/s (0: no limit), got {args.ref_rate!r}")
     cfg = BenchConfig(cycles=tuple(cycles), controllers=tuple(controllers), throttles=tuple(throttle_names),
                       calibration=args.calibration, scenario=args.scenario, adaptive=args.adaptive == "on",
-                      seed=args.seed, max_seconds=args.seconds)
+                      seed=args.seed, max_seconds=args.seconds, ref_rate_deg_s=args.ref_rate)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     results, info = run_matrix(cfg, progress=not args.quiet)
 
-    summary: dict[str, dict[tuple[str, str], float]] = {"rms_deg": {}, "rms_settled_deg": {}}
+    summary: dict[str, dict[tuple[str, str], float]] = {"rms_deg": {}, "rms_settled_deg": {}, "rms_ecu_deg": {}}
     for (c, th) in dict.fromkeys((r.controller, r.throttle) for r in results):
         rs = [r for r in results if r.controller == c and r.throttle == th]
         for key, table in summary.items():
@@ -264,6 +271,8 @@ def _step_suite_text(controllers: list[str], calib, throttles: dict[str, Any]) -
 
 
 def add_sensitivity(sub: argparse._SubParsersAction) -> None:
+    from .reference import DEFAULT_REF_RATE_DEG_S
+
     p = sub.add_parser("sensitivity", help="sweep each parameter over its aging/temperature range",
                        description="Sweep each physical parameter alone over the range spanned by the presets "
                                    "(widened 25 %) while the controllers keep their calibration; tabulate and "
@@ -273,6 +282,8 @@ def add_sensitivity(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--cycle", default="wltc3b", metavar="NAME|FILE.csv", help="cycle whose α_ref is used")
     p.add_argument("--seconds", type=float, default=60.0, help="length of the busiest window used [s]")
     p.add_argument("--points", type=int, default=7, help="sweep points per parameter (default 7)")
+    p.add_argument("--ref-rate", type=float, default=DEFAULT_REF_RATE_DEG_S, metavar="DEG_PER_S",
+                   help=f"setpoint gradient limit on α_ref (default {DEFAULT_REF_RATE_DEG_S:g} °/s; 0: none)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", default="bench_out", help="output directory")
     p.set_defaults(func=cmd_sensitivity)
@@ -284,14 +295,16 @@ def cmd_sensitivity(args: argparse.Namespace) -> int:
     from mpc_throttle.model.presets import load_throttle
 
     from .metrics import busiest_window
-    from .reference import reference_trace
+    from .reference import reference_trace, shape_reference
     from .sensitivity import plot_sensitivity, run_sensitivity
 
     controllers = parse_controllers(args.controllers)
     if not (args.points >= 2 and args.seconds > 1.0):
         raise BenchInputError(f"--points must be ≥ 2 and --seconds > 1 s, got {args.points!r}, {args.seconds!r}")
+    if not (math.isfinite(args.ref_rate) and args.ref_rate >= 0):
+        raise BenchInputError(f"--ref-rate must be ≥ 0 °/s (0: no limit), got {args.ref_rate!r}")
     calib = load_throttle(args.calibration)
-    alpha = np.asarray(reference_trace(args.cycle).alpha_ref)
+    alpha = shape_reference(np.asarray(reference_trace(args.cycle).alpha_ref), args.ref_rate, 0.002)
     r = alpha[busiest_window(alpha, args.seconds, 0.002)]
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -301,7 +314,8 @@ def cmd_sensitivity(args: argparse.Namespace) -> int:
     print(res.table())
     plot_sensitivity(res, str(out / "sensitivity.png"), calib)
     doc = {"calibration": args.calibration, "cycle": args.cycle, "seconds": args.seconds,
-           "values": {k: v.tolist() for k, v in res.values.items()}, "metrics": res.metrics}
+           "ref_rate_deg_s": args.ref_rate, "values": {k: v.tolist() for k, v in res.values.items()},
+           "metrics": res.metrics}
     (out / "sensitivity.json").write_text(json.dumps(doc, indent=2) + "\n")
     print(f"wrote {out / 'sensitivity.png'} and {out / 'sensitivity.json'} ({time.perf_counter() - t0:.0f} s)")
     return 0

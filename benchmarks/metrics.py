@@ -2,15 +2,18 @@
 
 All angle figures in degrees, duty in percent.  Definitions:
 
-* ``rms_deg``, ``max_deg``, ``p99_deg``: of the tracking error e = θ − r over the run.
+* ``rms_deg``, ``max_deg``, ``p99_deg``: of the tracking error e = θ − r over the run (r: the
+  reference the throttle task tracks, i.e. the ECU's α_ref after the setpoint gradient limit of
+  :func:`benchmarks.reference.shape_reference`); ``rms_ecu_deg`` (set by the runner): the RMS of
+  θ − α_ref against the raw ECU reference.
 * ``outside_0p5_s``: time with |e| > 0.5° [s]; ``outside_0p5_pct`` the same as a share of the run.
 * ``effort_rms_pct``: RMS of u; ``reversals_per_s``: sign changes of Δu larger than 1 % of duty
   per second (actuator and gear wear: a chattering law reverses hundreds of times a second).
 * ``rms_settled_deg``, ``p99_settled_deg``: the same over the *settled* samples only — those
-  where the reference moved less than 1° over the preceding 150 ms.  Drive-cycle references jump
-  (tip-ins, gear shifts: tens of degrees within one 10 ms ECU period) and no throttle follows a
-  70° step faster than ≈ 80 ms, so the plain RMS is dominated by physics; the settled figures show
-  the precision that friction and limp-home compensation, and adaptation, are about.
+  where the reference moved less than 1° over the preceding 150 ms: the precision that friction and
+  limp-home compensation, and adaptation, are about (the plain RMS is dominated by how the ramps
+  of the shaped reference are followed; against the raw ECU reference, which jumps by tens of
+  degrees in one 10 ms period, by physics alone).
 * ``lh_crossings``: reference crossings of the limp-home region, and ``lh_crossings_ok``: those
   after which the plate was within 0.5° of the reference within ``lh_window_s`` (a crossing means
   working against the steep limp-home step of spec eq. 6).
@@ -28,6 +31,7 @@ __all__ = ["tracking_metrics", "settled_mask", "busiest_window", "METRIC_UNITS"]
 
 METRIC_UNITS = {
     "rms_deg": "°",
+    "rms_ecu_deg": "°",
     "max_deg": "°",
     "p99_deg": "°",
     "rms_settled_deg": "°",

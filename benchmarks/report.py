@@ -19,7 +19,7 @@ from .runner import LaneResult
 __all__ = ["versions", "write_json", "write_csv", "summary_table", "write_plots", "write_report", "plot_identified"]
 
 _TABLE_COLS = (("rms_deg", "RMS °", "{:.3f}"), ("rms_settled_deg", "settled RMS °", "{:.4f}"),
-               ("p99_deg", "p99 °", "{:.3f}"),
+               ("rms_ecu_deg", "RMS vs ECU °", "{:.3f}"), ("p99_deg", "p99 °", "{:.3f}"),
                ("outside_0p5_pct", ">0.5° %", "{:.2f}"), ("effort_rms_pct", "u RMS %", "{:.1f}"),
                ("reversals_per_s", "rev/s", "{:.0f}"))
 
@@ -76,8 +76,9 @@ def summary_table(results: list[LaneResult], extra_cols: dict[tuple[str, str], d
     head += extra_names
     lines = []
     for (ctrl, th), rs in _by(results).items():
-        vals = {k: math.sqrt(np.mean([r.metrics[k] ** 2 for r in rs])) for k in ("rms_deg", "rms_settled_deg")}
-        for key, _, _ in _TABLE_COLS[2:]:
+        vals = {k: math.sqrt(np.mean([r.metrics[k] ** 2 for r in rs]))
+                for k in ("rms_deg", "rms_settled_deg", "rms_ecu_deg")}
+        for key, _, _ in _TABLE_COLS[3:]:
             vals[key] = float(np.mean([r.metrics[key] for r in rs]))
         row = [ctrl, th, *[fmt.format(vals[k]) for k, _, fmt in _TABLE_COLS]]
         row += [(extra_cols or {}).get((ctrl, th), {}).get(n, "") for n in extra_names]
@@ -117,7 +118,9 @@ def write_plots(out: Path, results: list[LaneResult], dt: float) -> list[str]:
         t = np.arange(len(r))[sl] * dt
         for th in dict.fromkeys(x.throttle for x in traced):
             fig, ax = plt.subplots(figsize=(10, 4.5), dpi=110)
-            ax.plot(t, np.degrees(r[sl]), "k--", lw=1.2, label="α_ref")
+            if "r_ecu" in first.trace:
+                ax.plot(t, np.degrees(first.trace["r_ecu"][sl]), color="0.6", lw=0.9, label="α_ref (ECU)")
+            ax.plot(t, np.degrees(r[sl]), "k--", lw=1.2, label="α_ref (shaped)" if "r_ecu" in first.trace else "α_ref")
             for x in traced:
                 if x.cycle == first.cycle and x.throttle == th:
                     ax.plot(t, np.degrees(x.trace["theta"][sl]), lw=1.0, label=x.controller)
@@ -235,7 +238,10 @@ def write_report(path: Path, results: list[LaneResult], info: dict[str, Any], pl
         f"{', '.join(cfg['controllers'])}; calibration (the parameters the controllers start from): "
         f"`{cfg['calibration']}`; scenario: `{cfg['scenario']}`; adaptation: {'on' if cfg['adaptive'] else 'off'}; "
         f"seed {cfg['seed']}; {cfg['rate_hz']:.0f} Hz control, {cfg['rate_hz'] * cfg['substeps'] / 1e3:.0f} kHz "
-        "exact plant, ADS1115 sensor chain (quantisation, noise, 1.2 ms conversion age).",
+        "exact plant, ADS1115 sensor chain (quantisation, noise, 1.2 ms conversion age).  "
+        + (f"The throttle task limits the ECU's α_ref to {cfg['ref_rate_deg_s']:g} °/s (setpoint gradient "
+           "limit); RMS, p99 and settled figures are against that shaped reference, 'RMS vs ECU' against the "
+           "raw α_ref." if cfg.get("ref_rate_deg_s") else "The controllers track the raw ECU α_ref."),
         "",
         "## Summary (averaged over cycles)",
         "",

@@ -21,6 +21,7 @@ from mpc_throttle.model.presets import load_throttle
 
 from .closed_loop import LoopInputs, LoopSettings, run_loops
 from .metrics import tracking_metrics
+from .reference import DEFAULT_REF_RATE_DEG_S
 from .registry import make_law, scenario_target, scenario_weights
 
 __all__ = ["BenchConfig", "LaneResult", "run_matrix", "DEFAULT_CYCLES"]
@@ -42,6 +43,7 @@ class BenchConfig:
     rate_hz: float = 500.0
     substeps: int = 10
     max_seconds: float | None = None  # cut every cycle to this length (quick runs, tests)
+    ref_rate_deg_s: float = DEFAULT_REF_RATE_DEG_S  # setpoint gradient limit of the throttle task (0: none)
     keep_traces: bool = True
 
 
@@ -54,17 +56,19 @@ class LaneResult:
     trace: dict[str, np.ndarray] | None = field(default=None, repr=False)
 
 
-def _references(cfg: BenchConfig) -> dict[str, np.ndarray]:
-    from .reference import reference_trace
+def _references(cfg: BenchConfig) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
+    """(shaped, raw): the throttle task's reference per cycle, and the ECU's α_ref it came from."""
+    from .reference import reference_trace, shape_reference
 
-    refs = {}
+    refs, raw = {}, {}
     for name in cfg.cycles:
         tr = reference_trace(name, rate_hz=cfg.rate_hz)
         r = np.asarray(tr.alpha_ref, dtype=float)
         if cfg.max_seconds is not None:
             r = r[: int(round(cfg.max_seconds * cfg.rate_hz))]
-        refs[name] = r
-    return refs
+        raw[name] = r
+        refs[name] = shape_reference(r, cfg.ref_rate_deg_s, 1.0 / cfg.rate_hz)
+    return refs, raw
 
 
 def run_matrix(cfg: BenchConfig, progress: bool = True) -> tuple[list[LaneResult], dict[str, Any]]:
@@ -75,7 +79,7 @@ def run_matrix(cfg: BenchConfig, progress: bool = True) -> tuple[list[LaneResult
     calib = load_throttle(cfg.calibration)
     throttles = {name: load_throttle(name) for name in cfg.throttles}
     t0 = time.perf_counter()
-    refs = _references(cfg)
+    refs, raw_refs = _references(cfg)
     t_ref = time.perf_counter() - t0
     lanes = [(c, th) for c in cfg.cycles for th in cfg.throttles]
     lengths = np.array([len(refs[c]) for c, _ in lanes])
@@ -131,9 +135,10 @@ def run_matrix(cfg: BenchConfig, progress: bool = True) -> tuple[list[LaneResult
             m = lengths[i]
             r, theta, u = R[i, :m], res.theta[i, :m], res.u[i, :m]
             metrics = tracking_metrics(r, theta, u, throttles[th], dt)
+            metrics["rms_ecu_deg"] = float(np.degrees(np.sqrt(np.mean((theta - raw_refs[c]) ** 2))))
             trace = None
             if cfg.keep_traces:
-                trace = {"r": r, "theta": theta, "u": u}
+                trace = {"r": r, "theta": theta, "u": u, "r_ecu": raw_refs[c]}
                 if res.published is not None:
                     keep = res.published_k <= m
                     trace["published"] = res.published[i][keep]

@@ -21,6 +21,7 @@ def test_short_matrix_end_to_end(tmp_path, capsys):
     doc = json.loads(jf.read_text())
     assert doc == json.loads((out / "results.json").read_text())
     assert doc["config"]["cycles"] == ["us06", "ece15"] and doc["config"]["scenario"] == "none"
+    assert doc["config"]["ref_rate_deg_s"] == 400.0
     assert doc["versions"]["jax"] and doc["versions"]["numpy"]
     rows = doc["results"]
     assert len(rows) == 2 * 2 * 3  # cycles × throttles × controllers
@@ -28,6 +29,8 @@ def test_short_matrix_end_to_end(tmp_path, capsys):
     for r in rows:
         assert all(math.isfinite(v) for k, v in r.items() if isinstance(v, float)), r
         assert 0 <= r["settled_pct"] <= 100 and r["rms_settled_deg"] <= r["max_deg"]
+        # the shaped reference is easier to follow than the ECU's raw one, never harder
+        assert r["rms_deg"] <= r["rms_ecu_deg"] + 1e-9
     # mpc and empc are the same QP in the loop: identical tracking, separate compute-time figures
     by = {(r["cycle"], r["throttle"], r["controller"]): r for r in rows}
     assert by[("us06", "new", "mpc")]["rms_deg"] == by[("us06", "new", "empc")]["rms_deg"]
@@ -50,6 +53,7 @@ def test_list_shows_everything(capsys):
     (["run", "--controllers", "pid,lqr"], "unknown controller"),
     (["run", "--cycle", "nosuchcycle"], "unknown drive cycle"),
     (["run", "--throttle", "missing.json"], "cannot read"),
+    (["run", "--ref-rate", "-5"], "--ref-rate must be"),
 ])
 def test_bad_input_exits_2_with_one_line(args, fragment, tmp_path):
     r = subprocess.run([sys.executable, "-m", "benchmarks.cli", *args, "--out", str(tmp_path)],
