@@ -179,3 +179,15 @@ def test_mrac_rejects_bad_settings():
         MRAC(bounds=(2.0, 3.0))
     with pytest.raises(MRACError, match="rule"):
         MRAC(rule="gradient")
+
+
+def test_set_params_traces_with_partly_constant_parameters():
+    """An estimator publishes parameters whose K is a Python constant and whose J, K_fv are traced:
+    set_params must build the model maps with jax.numpy then (it used K alone to decide)."""
+    law = MRAC()
+    s = law.init(NEW, 20 * DEG, 20 * DEG)
+    f = jax.jit(lambda st, j, kfv: law.set_params(st, AGED.replace(J=j, K_fv=kfv)))
+    got = f(s, AGED.J, AGED.K_fv)
+    want = law.set_params_py(law.init_py(NEW, 20 * DEG, 20 * DEG), AGED)
+    assert np.allclose(np.asarray(got.mats[0]), np.asarray(want.mats[0]), rtol=1e-12, atol=1e-15)
+

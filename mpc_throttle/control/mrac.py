@@ -164,13 +164,16 @@ def discretise(p: ThrottleParams, gains: tuple, h: float, substeps: int = 3, der
             x = _rk4(lambda xx: _filter_derivative(p, gains, xx, w), x, h / substeps)
         return x
 
-    Mm, Nm = cols(lambda x, r: model_step(p, gains, x, r, h, derivative_n, _xp_of(p.K)), 5)
+    xp = _xp_of(p.J, p.K, p.K_fv, *gains)
+    Mm, Nm = cols(lambda x, r: model_step(p, gains, x, r, h, derivative_n, xp), 5)
     Mf, Nf = cols(run_filter, 3)
     return Mm, Nm, Mf, Nf
 
 
-def _xp_of(x: Any) -> Any:
-    return PY if isinstance(x, (int, float)) else _jnp()
+def _xp_of(*values: Any) -> Any:
+    """Plain floats when every value is one, else jax.numpy (traced or array parameters; an
+    estimator may publish a set whose K is a Python constant and whose J is traced)."""
+    return PY if all(isinstance(v, (int, float)) for v in values) else _jnp()
 
 
 def _apply(M: tuple, N: tuple, x: tuple, w: Any) -> tuple:
