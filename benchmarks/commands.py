@@ -171,6 +171,22 @@ def findings(summary: dict[str, dict[tuple[str, str], float]], throttles: list[s
                 if mpcs and ranked[0][1] not in ("mpc", "empc"):
                     lines.append(f"MPC does not win the {labels[metric]} on `{th}`: {ranked[0][1]} is better by "
                                  f"{mpcs[0][0] - ranked[0][0]:.4f}°.")
+        if "pid-fixed" in ctrls:  # adaptive run: the best adaptive law against the fixed PID
+            for th in throttles:
+                if (("pid-fixed", th) not in table) or th == calib:
+                    continue
+                ranked = sorted((table[(c, th)], c) for c in ctrls if c != "pid-fixed" and (c, th) in table)
+                if not ranked:
+                    continue
+                v, best = ranked[0]
+                fixed = table[("pid-fixed", th)]
+                own = table.get((best, calib))
+                gain = 1.0 - v / fixed if fixed > 0 else float("nan")
+                lines.append(
+                    f"Best adaptive law on `{th}` by {labels[metric]}: {best} {v:.4f}°"
+                    + (f" ({v / own:.2f}× its {own:.4f}° on `{calib}`)" if own else "")
+                    + f", {100 * gain:.0f} % {'better' if gain > 0 else 'worse'} than the PID tuned for `{calib}` "
+                    f"without adaptation (pid-fixed {fixed:.4f}°).")
         if calib in throttles:
             for th in (t for t in throttles if t != calib):
                 for c in ctrls:
