@@ -72,14 +72,24 @@ class LoopInputs(NamedTuple):
 
 
 class Adaptation(NamedTuple):
-    """An online estimator inside the loop: ``step(est, u, y) -> (est, params or None-mask)``.
+    """An online estimator inside the loop: ``step(est, u, y) -> (est, params, publish)``.
 
     ``init`` is the estimator's state; ``step`` returns (new state, proposed ThrottleParams, a
     boolean "publish now"); the loop passes published parameters to ``law.set_params``.
+
+    Optional block form (:class:`identification.online_jax.JaxEstimator` has it): the estimator
+    publishes only at the last sample of every block of ``period`` samples counted from the start;
+    ``sample(est, u, y) -> (est, row)`` is its per-sample part and ``close(est, rows) -> (est,
+    params, publish)`` finishes a block (rows stacked over the block).  With it, and a chunk that
+    is a multiple of ``period``, the loop runs blocks: ``period`` control periods, then one
+    ``close`` and at most one ``law.set_params`` (see :func:`run_loops`).
     """
 
     init: Any
     step: Callable[[Any, Any, Any], tuple[Any, ThrottleParams, Any]]
+    period: int | None = None
+    sample: Callable[[Any, Any, Any], tuple[Any, Any]] | None = None
+    close: Callable[[Any, Any], tuple[Any, ThrottleParams, Any]] | None = None
 
 
 class LoopResult(NamedTuple):
@@ -95,9 +105,19 @@ def interpolate_params(a: ThrottleParams, b: ThrottleParams, w: Any) -> Throttle
     return jax.tree.map(lambda x, y: x + w * (y - x), a, b)
 
 
+def _plant_period(s: LoopSettings, p, x, u, nz):
+    """ZOH u over one period on the exact plant; the sensor sample ``age_substeps`` before its end."""
+    age, h = s.age_substeps, s.dt / s.substeps
+    x_mid = step(p, x, u, h * (s.substeps - age), s.substeps - age)
+    y_next = measure_angle(x_mid.theta, nz if s.noise else 0.0, s.sensors, s.adc, xp=jnp)
+    x1 = step(p, x_mid, u, h * age, age) if age > 0 else x_mid
+    return x1, y_next
+
+
 def _loop_step(law, s: LoopSettings, adapt: Adaptation | None):
-    age = s.age_substeps
-    h = s.dt / s.substeps
+    """One control period (scan body).  With ``adapt`` the estimator's ``step`` runs every period
+    and its publications reach ``law.set_params`` at once (the per-step form; the block form of
+    :func:`_block_step` is the same loop, cheaper)."""
 
     def body(carry, xs):
         x, cstate, est, y, p_a, p_b = carry
@@ -106,13 +126,44 @@ def _loop_step(law, s: LoopSettings, adapt: Adaptation | None):
         if adapt is not None:
             est, p_new, publish = adapt.step(est, u, y)
             cstate = jax.lax.cond(publish, lambda c: law.set_params(c, p_new), lambda c: c, cstate)
-        p = interpolate_params(p_a, p_b, w)
-        x_mid = step(p, x, u, h * (s.substeps - age), s.substeps - age)
-        y_next = measure_angle(x_mid.theta, nz if s.noise else 0.0, s.sensors, s.adc, xp=jnp)
-        x1 = step(p, x_mid, u, h * age, age) if age > 0 else x_mid
+        x1, y_next = _plant_period(s, interpolate_params(p_a, p_b, w), x, u, nz)
         return (x1, cstate, est, y_next, p_a, p_b), (x.theta, y, u)
 
     return body
+
+
+def _block_step(law, s: LoopSettings, adapt: Adaptation):
+    """One publication block of ``adapt.period`` control periods (scan body over blocks).
+
+    The estimator publishes only at a block's last period, and there the per-step form applies the
+    parameters after ``law.step`` — they first act at the next period, the first of the next
+    block.  So running the block with ``adapt.sample`` and then ``adapt.close`` and one
+    ``law.set_params`` gives the per-step form's numbers, while the costly parts (the estimator's
+    RLS and offer, the law's re-tuning) run once per block instead of every period, which matters
+    under ``vmap``, where ``lax.cond`` evaluates both branches.
+    """
+
+    def period(carry, xs):
+        x, cstate, est, y, p_a, p_b = carry
+        r, w, nz = xs
+        cstate, u = law.step(cstate, r, y)
+        est, row = adapt.sample(est, u, y)
+        x1, y_next = _plant_period(s, interpolate_params(p_a, p_b, w), x, u, nz)
+        return (x1, cstate, est, y_next, p_a, p_b), ((x.theta, y, u), row)
+
+    def block(carry, xs):
+        carry, (out, rows) = jax.lax.scan(period, carry, xs)
+        x, cstate, est, y, p_a, p_b = carry
+        est, p_new, publish = adapt.close(est, rows)
+        cstate = jax.lax.cond(publish, lambda c: law.set_params(c, p_new), lambda c: c, cstate)
+        return (x, cstate, est, y, p_a, p_b), out
+
+    return block
+
+
+def _has_block_form(adapt: Any) -> bool:
+    return (adapt is not None and getattr(adapt, "period", None) is not None
+            and getattr(adapt, "sample", None) is not None and getattr(adapt, "close", None) is not None)
 
 
 def run_loops(
@@ -124,12 +175,19 @@ def run_loops(
     settings: LoopSettings = LoopSettings(),
     adapt: Adaptation | None = None,
     progress: Callable[[int], None] | None = None,
+    per_step: bool = False,
 ) -> LoopResult:
     """Run a batch of closed loops (leading axis of every input = lanes) for len(r) periods.
 
     The controller starts at rest on the first reference sample with the parameters ``p_ctrl``
     (batched or shared); the plant starts at rest at r[0].  ``progress(k)`` is called with the
     number of periods done in each lane after every chunk.
+
+    With an ``adapt`` that has the block form (:class:`Adaptation`) and a chunk (``settings.chunk``,
+    or the run's length if shorter) that is a multiple of its ``period``, the loop runs in
+    publication blocks (:func:`_block_step`): the same numbers as the per-step form, several times
+    faster.  Otherwise, or with ``per_step=True`` (the reference for tests and benchmarks), the
+    estimator's ``step`` runs every period.
     """
     r = np.asarray(inputs.r, dtype=float)
     if r.ndim != 2:
@@ -150,7 +208,18 @@ def run_loops(
             lambda v: jnp.full((lanes,), v, dtype=float), p)
 
     pc, pa, pb = _lane_batch(p_ctrl), _lane_batch(p_a), _lane_batch(p_b)
-    body = _loop_step(law, settings, adapt)
+    B = int(adapt.period) if _has_block_form(adapt) else 0
+    if B and chunk % B == 0 and not per_step:
+        block = _block_step(law, settings, adapt)
+
+        def scan_chunk(c, xs):  # (chunk, …) → (chunk/B, B, …): blocks of one publication period
+            c, out = jax.lax.scan(block, c, jax.tree.map(lambda a: a.reshape(chunk // B, B, *a.shape[1:]), xs))
+            return c, jax.tree.map(lambda a: a.reshape(chunk, *a.shape[2:]), out)
+    else:
+        body = _loop_step(law, settings, adapt)
+
+        def scan_chunk(c, xs):
+            return jax.lax.scan(body, c, xs)
     est0 = adapt.init if adapt is not None else jnp.asarray(0.0)
 
     def init_lane(pc_, pa_, pb_, r0):
@@ -158,7 +227,10 @@ def run_loops(
         return (x0, law.init(pc_, r0, r0), est0, jnp.asarray(r0, dtype=float), pa_, pb_)
 
     carry = jax.jit(jax.vmap(init_lane))(pc, pa, pb, jnp.asarray(r[:, 0]))
-    run_chunk = jax.jit(jax.vmap(lambda c, xs: jax.lax.scan(body, c, xs)))
+    # Without weak types (law.init and the plant's ω₀ have some): the scan's output carry has none,
+    # so with them the second chunk would compile the loop a second time.
+    carry = jax.tree.map(lambda a: jnp.asarray(a, dtype=a.dtype), carry)
+    run_chunk = jax.jit(jax.vmap(scan_chunk))
     out_th, out_y, out_u = (np.empty((lanes, n_pad)) for _ in range(3))
     published, published_k = [], []
     for k0 in range(0, n_pad, chunk):

@@ -34,19 +34,30 @@ __all__ = ["coupled_runs", "drive_figures"]
 _CHUNK_S = 60.0
 
 
-def _loop_step(law, ls: LoopSettings, noise: jax.Array, adapt: Any = None):
+def _loop_step(law, ls: LoopSettings, noise: jax.Array, adapt: Any = None, block: bool = False):
     """The throttle loop of :mod:`.closed_loop` as a drive-chain ThrottleLoop step.
 
     ``noise`` (n, 2) is one standard-normal table shared by all lanes (common random numbers),
     indexed by the control period (a table lookup costs far less than a counter-based draw).
+
+    ``block``: the estimator's block form (as :func:`.closed_loop._block_step`): each period runs
+    ``adapt.sample`` and stores its row in the carry (est is then ``(estimator state, BlockRows of
+    one period each)``); :func:`_close_block` finishes the block after its last period.
     """
     age, h = ls.age_substeps, ls.dt / ls.substeps
     n = noise.shape[0]
+    B = int(adapt.period) if block else 0
 
     def loop_step(carry, alpha_ref):
         cs, x, y, c, k, est = carry
         cs, u = law.step(cs, alpha_ref, y)
-        if adapt is not None:
+        if block:
+            e, rows = est
+            e, row = adapt.sample(e, u, y)
+            i = k % B
+            rows = jax.tree.map(lambda buf, v: jax.lax.dynamic_update_index_in_dim(buf, v, i, 0), rows, row)
+            est = (e, rows)
+        elif adapt is not None:
             est, p_new, publish = adapt.step(est, u, y)
             cs = jax.lax.cond(publish, lambda s: law.set_params(s, p_new), lambda s: s, cs)
         x_mid = step_packed(c, x, u, h * (ls.substeps - age), ls.substeps - age)
@@ -58,15 +69,65 @@ def _loop_step(law, ls: LoopSettings, noise: jax.Array, adapt: Any = None):
     return loop_step
 
 
-def _run_lanes(s: ChainSettings, loop_step, init_carries, inputs: tuple[np.ndarray, ...], progress: Callable | None):
-    """Vmapped chunked scan of the chain; inputs have shape (lanes, n)."""
+def _close_block(law, adapt):
+    """After a block of ``adapt.period`` periods: the estimator's RLS and offer, one ``set_params``."""
+
+    def close(carry):
+        cs, x, y, c, k, (e, rows) = carry
+        e, p_new, publish = adapt.close(e, rows)
+        cs = jax.lax.cond(publish, lambda s: law.set_params(s, p_new), lambda s: s, cs)
+        return (cs, x, y, c, k, (e, rows))
+
+    return close
+
+
+def _block_chain_steps(s: ChainSettings, L: int, adapt: Any) -> int:
+    """Chain steps per publication block, or 0 if the blocks do not tile the chunks of L steps."""
+    if not (adapt is not None and getattr(adapt, "period", None) is not None
+            and getattr(adapt, "sample", None) is not None and getattr(adapt, "close", None) is not None):
+        return 0
+    B = int(adapt.period)
+    if B % s.substeps or L % (B // s.substeps):
+        return 0
+    return B // s.substeps
+
+
+def _run_lanes(s: ChainSettings, loop_step, init_carries, inputs: tuple[np.ndarray, ...], progress: Callable | None,
+               block: tuple[int, Callable] | None = None):
+    """Vmapped chunked scan of the chain; inputs have shape (lanes, n).
+
+    ``block = (b, after)``: scan blocks of b chain steps and apply ``after`` to the throttle loop's
+    carry after each (b must divide the chunk length).
+    """
     lanes, n = inputs[0].shape
     L = int(round(_CHUNK_S * s.rate_hz))
     n_chunks = math.ceil(n / L)
     pad = n_chunks * L - n
     padded = [np.concatenate([a, np.repeat(a[:, -1:], pad, axis=1)], axis=1) for a in inputs]
     x0 = jax.vmap(lambda c: _initial_state(s, ThrottleLoop(c, loop_step)))(init_carries)
-    run = jax.jit(jax.vmap(lambda x, xs: jax.lax.scan(lambda c, i: _chain_step(s, loop_step, c, i), x, xs)))
+    # Without weak types: the scan's output carry has none, so chunks 2, 3, … would recompile.
+    x0 = jax.tree.map(lambda a: jnp.asarray(a, dtype=a.dtype), x0)
+
+    def chain(c, i):
+        return _chain_step(s, loop_step, c, i)
+
+    if block is None:
+        def scan_chunk(x, xs):
+            return jax.lax.scan(chain, x, xs)
+    else:
+        b, after = block
+        if L % b:
+            raise ValueError(f"a block of {b} chain steps does not divide the chunk of {L}")
+
+        def one_block(x, xs):
+            x, out = jax.lax.scan(chain, x, xs)
+            return x._replace(loop=after(x.loop)), out
+
+        def scan_chunk(x, xs):
+            x, out = jax.lax.scan(one_block, x, jax.tree.map(lambda a: a.reshape(L // b, b, *a.shape[1:]), xs))
+            return x, jax.tree.map(lambda a: a.reshape(L, *a.shape[2:]), out)
+
+    run = jax.jit(jax.vmap(scan_chunk))
     keep = ("speed", "T_e", "v_ref")
     outs = {k: [] for k in keep}
     x = x0
@@ -118,11 +179,14 @@ def coupled_runs(
     ideal_cache: dict | None = None,
     progress: Callable | None = None,
     adapt: Any = None,
+    per_step: bool = False,
 ) -> dict[tuple[str, str], dict[str, float]]:
     """Driveability figures per (cycle name, throttle name) for one controller law.
 
     ``adapt`` (an object with ``init``/``step``, e.g. :func:`identification.online_jax.jax_adaptation`)
-    runs the online estimator in the loop, as in :func:`.closed_loop.run_loops`.
+    runs the online estimator in the loop, as in :func:`.closed_loop.run_loops`: in publication
+    blocks when it has the block form and its period is a whole number of chain steps dividing the
+    chunk (the same numbers, faster), else (or with ``per_step``) its ``step`` every period.
     """
     ts, cols = _lane_inputs(cycles, settings)
     if ideal_cache is None or "ideal" not in ideal_cache:
@@ -139,14 +203,24 @@ def coupled_runs(
     n_ctrl = (lane_cols[0].shape[1] + 1) * settings.substeps
     noise = jnp.asarray(np.random.default_rng(seed).standard_normal((n_ctrl, 2)))
 
+    b = 0 if per_step else _block_chain_steps(settings, int(round(_CHUNK_S * settings.rate_hz)), adapt)
+    if b:
+        # one period's row, repeated: the layout of the block's row buffer
+        row0 = adapt.sample(adapt.init, jnp.asarray(0.0), jnp.asarray(theta0))[1]
+        rows0 = jax.tree.map(lambda v: jnp.zeros((int(adapt.period), *jnp.shape(v)), jnp.result_type(v)), row0)
+
     def init(p):
         cs = law.init(p_ctrl, theta0, theta0)
         est = adapt.init if adapt is not None else jnp.asarray(0.0)
+        if b:
+            est = (est, rows0)
         return (cs, PlantState(jnp.asarray(theta0), jnp.asarray(0.0)), jnp.asarray(theta0), pack(p),
                 jnp.asarray(0, dtype=jnp.int32), est)
 
     carries = jax.vmap(init)(P)
-    res = _run_lanes(settings, _loop_step(law, loop_settings, noise, adapt), carries, lane_cols, progress)
+    step_fn = _loop_step(law, loop_settings, noise, adapt, block=bool(b))
+    res = _run_lanes(settings, step_fn, carries, lane_cols, progress,
+                     block=(b, _close_block(law, adapt)) if b else None)
     out = {}
     for j, (i, th) in enumerate(lanes):
         m = len(ts[i])

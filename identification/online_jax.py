@@ -46,7 +46,7 @@ from .regressors import Kernel
 
 lu_factor, lu_solve = jax.scipy.linalg.lu_factor, jax.scipy.linalg.lu_solve
 
-__all__ = ["JaxEstimator", "EstimatorState", "jax_adaptation", "estimate", "estimate_std"]
+__all__ = ["JaxEstimator", "EstimatorState", "BlockRows", "jax_adaptation", "estimate", "estimate_std"]
 
 #: Lower bounds of the read-out estimate (as ``identification.online``): J/K, K_fv/K > 0, the rest ≥ 0.
 _LOWER = np.array([1e-6, 1e-6, 0.0, 0.0, 0.0, 0.0, 0.0])
@@ -84,15 +84,47 @@ class EstimatorState(NamedTuple):
     published: Any
 
 
+class BlockRows(NamedTuple):
+    """The regression rows of one publication block (leading axis: the block's samples, in order).
+
+    ``phi`` (B, 7) and ``y`` (B,): the row and the filtered duty; ``accept`` (B,): the gate let it in
+    (and the sample was finite).  Only accepted rows enter the RLS.
+    """
+
+    phi: Any
+    y: Any
+    accept: Any
+
+
 class JaxEstimator(NamedTuple):
     """``init``: an :class:`EstimatorState`; ``step(est, u, theta) -> (est, ThrottleParams, publish)``.
 
-    Same two fields as ``benchmarks.closed_loop.Adaptation`` (identification does not import the
+    Same fields as ``benchmarks.closed_loop.Adaptation`` (identification does not import the
     benchmarks).  ``params`` is the parameter set published so far (the new one when ``publish``).
+
+    **Block form** (for loops that scan many samples).  Offers fall on the last sample of every
+    block of ``period`` samples counted from the first one (``since_publish`` starts at 0 and an
+    offer is due when it reaches ``period``).  Between offers nothing outside the estimator reads
+    its estimate, so the RLS of a block can run after the block, on its accepted rows only:
+
+        est, row = sample(est, u, theta)        # every sample: buffers, gate, regression row
+        ...                                     # collect the ``period`` rows as BlockRows
+        est, params, publish = close(est, rows) # after the block: RLS on the accepted rows, the offer
+
+    ``period`` samples of ``sample`` then one ``close`` give the same state, parameters and
+    ``publish`` as ``period`` samples of ``step`` (the same operations in the same order: bit for
+    bit), because ``step`` publishes only at the last sample of a block.  The block form is cheaper
+    where ``lax.cond`` turns into a select (under ``vmap``): ``step`` factorises the 7×7 R at every
+    sample and forms diag(R⁻¹) at every sample, the block form once per accepted row and once per
+    block.  One difference: ``step`` skips a non-finite sample including its publication clock
+    (later offers shift by one sample), ``close`` offers at every block end regardless.
     """
 
     init: EstimatorState
     step: Callable[[EstimatorState, Any, Any], tuple[EstimatorState, ThrottleParams, Any]]
+    period: int | None = None
+    sample: Callable[[EstimatorState, Any, Any], tuple[EstimatorState, BlockRows]] | None = None
+    close: Callable[[EstimatorState, BlockRows], tuple[EstimatorState, ThrottleParams, Any]] | None = None
 
 
 def _spring_columns(th, lh_minus: float, lh_plus: float):
@@ -232,7 +264,51 @@ def jax_adaptation(prior: ThrottleParams, dt: float = 0.002, settings: OnlineSet
         new = jax.tree.map(lambda a, b: jnp.where(finite, a, b), new, est)
         return new, params_of(new.published), publish & finite
 
-    return JaxEstimator(init, step)
+    def sample(est: EstimatorState, u, theta):
+        # step() without the RLS update and the offer (both done by close): same buffers, gate,
+        # counters and publication clock.
+        u = jnp.asarray(u, dtype=float)
+        theta = jnp.asarray(theta, dtype=float)
+        th = jnp.concatenate([est.theta[1:], theta[None]])
+        uu = jnp.concatenate([est.u[1:], u[None]])
+        count = est.count + 1
+        full = count >= nbuf
+        phi, y, good = row(th, uu)
+        accept = full & good
+        rows = est.rows + accept.astype(i64)
+        rejected = est.rejected + (full & ~good).astype(i64)
+        since = est.since_publish + 1
+        since = jnp.where(since >= publish_every, 0, since)
+        new = est._replace(theta=th, u=uu, count=count, rows=rows, rejected=rejected, since_publish=since)
+        finite = jnp.isfinite(u) & jnp.isfinite(theta)
+        new = jax.tree.map(lambda a, b: jnp.where(finite, a, b), new, est)
+        return new, BlockRows(phi, y, accept & finite)
+
+    def rls_row(p, R, phi, y):
+        # factor() on an accepted row: the same operations, so the same numbers.
+        R1 = lam * R + (1.0 - lam) * R0 + jnp.outer(phi, phi) / sig2
+        lu = lu_factor(R1)
+        e = y - phi @ p
+        return p + lu_solve(lu, phi) * (e / sig2), R1
+
+    def close(est: EstimatorState, rows: BlockRows):
+        acc = jnp.asarray(rows.accept)
+        order = jnp.argsort(~acc, stable=True)  # the accepted rows first, in their order
+        n_acc = jnp.sum(acc.astype(i64))
+
+        def body(c):
+            i, p, R = c
+            j = order[i]
+            p, R = rls_row(p, R, rows.phi[j], rows.y[j])
+            return i + 1, p, R
+
+        _, p, R = jax.lax.while_loop(lambda c: c[0] < n_acc, body, (jnp.asarray(0, i64), est.p, est.R))
+        pub, rows_at, publish = offer((lu_factor(R), p, est.published, est.rows, est.rows_at_publish))
+        new = est._replace(p=p, R=R, published=pub, rows_at_publish=rows_at,
+                           since_publish=jnp.zeros_like(est.since_publish))
+        return new, params_of(pub), publish
+
+    return JaxEstimator(init, step, publish_every, sample, close)
 
 
 def estimate(est: EstimatorState) -> Any:
