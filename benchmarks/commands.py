@@ -115,7 +115,7 @@ def deploy_compute_times(names: list[str], p_ctrl, trace: dict[str, np.ndarray],
 
 
 def driveability_matrix(cycles: list[str], controllers: list[str], throttles: dict[str, Any], p_ctrl,
-                        seed: int, progress: bool, adaptive: bool = False
+                        seed: int, progress: bool, adaptive: bool = False, ref_rate_deg_s: float | None = None
                         ) -> dict[tuple[str, str, str], dict[str, float]]:
     """Coupled runs (vehicle driven through controller + exact plant + sensors) against the ideal."""
     from tqdm.auto import tqdm
@@ -145,7 +145,7 @@ def driveability_matrix(cycles: list[str], controllers: list[str], throttles: di
             adapt = jax_adaptation(p_ctrl)
         law = make_law("pid" if key == "pid-fixed" else key, p_ctrl)
         res = coupled_runs(law, p_ctrl, cyc, throttles, s, seed=seed, ideal_cache=cache,
-                           progress=lambda: bar.update(1), adapt=adapt)
+                           progress=lambda: bar.update(1), adapt=adapt, ref_rate_deg_s=ref_rate_deg_s)
         for name in controllers:
             if ("mpc" if name in ("mpc", "empc") else name) == key:
                 for (cy, th), d in res.items():
@@ -236,7 +236,7 @@ def cmd_run(args: argparse.Namespace) -> int:
 
     if not args.no_driveability and args.seconds is None:
         drive = driveability_matrix(cycles, controllers, throttles, calib, args.seed, not args.quiet,
-                                    adaptive=cfg.adaptive)
+                                    adaptive=cfg.adaptive, ref_rate_deg_s=cfg.ref_rate_deg_s)
         for r in results:
             r.metrics.update({f"drive_{k}": v for k, v in drive[(r.cycle, r.controller, r.throttle)].items()})
         for (c, th) in summary["rms_deg"]:

@@ -34,7 +34,8 @@ __all__ = ["coupled_runs", "drive_figures"]
 _CHUNK_S = 60.0
 
 
-def _loop_step(law, ls: LoopSettings, noise: jax.Array, adapt: Any = None, block: bool = False):
+def _loop_step(law, ls: LoopSettings, noise: jax.Array, adapt: Any = None, block: bool = False,
+               ref_rate_deg_s: float | None = None):
     """The throttle loop of :mod:`.closed_loop` as a drive-chain ThrottleLoop step.
 
     ``noise`` (n, 2) is one standard-normal table shared by all lanes (common random numbers),
@@ -43,14 +44,19 @@ def _loop_step(law, ls: LoopSettings, noise: jax.Array, adapt: Any = None, block
     ``block``: the estimator's block form (as :func:`.closed_loop._block_step`): each period runs
     ``adapt.sample`` and stores its row in the carry (est is then ``(estimator state, BlockRows of
     one period each)``); :func:`_close_block` finishes the block after its last period.
+
+    ``ref_rate_deg_s``: the throttle task's setpoint gradient limit on α_ref, as in the benchmark
+    matrix (:func:`benchmarks.reference.shape_reference`); None or 0: the raw α_ref.
     """
     age, h = ls.age_substeps, ls.dt / ls.substeps
     n = noise.shape[0]
     B = int(adapt.period) if block else 0
+    lim = math.radians(ref_rate_deg_s) * ls.dt if ref_rate_deg_s else None
 
     def loop_step(carry, alpha_ref):
-        cs, x, y, c, k, est = carry
-        cs, u = law.step(cs, alpha_ref, y)
+        cs, x, y, c, k, est, r_prev = carry
+        r = alpha_ref if lim is None else r_prev + jnp.clip(alpha_ref - r_prev, -lim, lim)
+        cs, u = law.step(cs, r, y)
         if block:
             e, rows = est
             e, row = adapt.sample(e, u, y)
@@ -64,7 +70,7 @@ def _loop_step(law, ls: LoopSettings, noise: jax.Array, adapt: Any = None, block
         nz = jax.lax.dynamic_index_in_dim(noise, k % n, keepdims=False) if ls.noise else 0.0
         y1 = measure_angle(x_mid.theta, nz, ls.sensors, ls.adc, xp=jnp)
         x1 = step_packed(c, x_mid, u, h * age, age) if age > 0 else x_mid
-        return (cs, x1, y1, c, k + 1, est), x1.theta
+        return (cs, x1, y1, c, k + 1, est, r), x1.theta
 
     return loop_step
 
@@ -73,10 +79,10 @@ def _close_block(law, adapt):
     """After a block of ``adapt.period`` periods: the estimator's RLS and offer, one ``set_params``."""
 
     def close(carry):
-        cs, x, y, c, k, (e, rows) = carry
+        cs, x, y, c, k, (e, rows), r = carry
         e, p_new, publish = adapt.close(e, rows)
         cs = jax.lax.cond(publish, lambda s: law.set_params(s, p_new), lambda s: s, cs)
-        return (cs, x, y, c, k, (e, rows))
+        return (cs, x, y, c, k, (e, rows), r)
 
     return close
 
@@ -180,6 +186,7 @@ def coupled_runs(
     progress: Callable | None = None,
     adapt: Any = None,
     per_step: bool = False,
+    ref_rate_deg_s: float | None = None,
 ) -> dict[tuple[str, str], dict[str, float]]:
     """Driveability figures per (cycle name, throttle name) for one controller law.
 
@@ -187,6 +194,9 @@ def coupled_runs(
     runs the online estimator in the loop, as in :func:`.closed_loop.run_loops`: in publication
     blocks when it has the block form and its period is a whole number of chain steps dividing the
     chunk (the same numbers, faster), else (or with ``per_step``) its ``step`` every period.
+    ``ref_rate_deg_s``: the throttle task's setpoint gradient limit (None/0: the raw α_ref); the
+    ideal-throttle run it is compared with follows the raw α_ref, so the figures include what the
+    limit costs the driver.
     """
     ts, cols = _lane_inputs(cycles, settings)
     if ideal_cache is None or "ideal" not in ideal_cache:
@@ -215,10 +225,10 @@ def coupled_runs(
         if b:
             est = (est, rows0)
         return (cs, PlantState(jnp.asarray(theta0), jnp.asarray(0.0)), jnp.asarray(theta0), pack(p),
-                jnp.asarray(0, dtype=jnp.int32), est)
+                jnp.asarray(0, dtype=jnp.int32), est, jnp.asarray(theta0))
 
     carries = jax.vmap(init)(P)
-    step_fn = _loop_step(law, loop_settings, noise, adapt, block=bool(b))
+    step_fn = _loop_step(law, loop_settings, noise, adapt, block=bool(b), ref_rate_deg_s=ref_rate_deg_s)
     res = _run_lanes(settings, step_fn, carries, lane_cols, progress,
                      block=(b, _close_block(law, adapt)) if b else None)
     out = {}

@@ -125,7 +125,7 @@ def test_coupled_throttle_loop_in_blocks_gives_the_per_step_angles(estimator):
     def carry0(p, block):
         est = (estimator.init, rows0) if block else estimator.init
         return (law.init(NEW, a0, a0), PlantState(jnp.asarray(a0), jnp.asarray(0.0)), jnp.asarray(a0),
-                pack(p), jnp.asarray(0, dtype=jnp.int32), est)
+                pack(p), jnp.asarray(0, dtype=jnp.int32), est, jnp.asarray(a0))
 
     per_step = _loop_step(law, ls, noise, estimator)
     in_blocks = _loop_step(law, ls, noise, estimator, block=True)
@@ -139,7 +139,7 @@ def test_coupled_throttle_loop_in_blocks_gives_the_per_step_angles(estimator):
             c, th = jax.lax.scan(in_blocks, c, a)
             return after(c), th
         c, th = jax.lax.scan(block, carry0(p, True), alpha.reshape(n_blocks, B))
-        return c[-1][0].published, th.reshape(-1)
+        return c[-2][0].published, th.reshape(-1)
 
     ref = np.asarray(jax.jit(jax.vmap(run_per_step))(PLANTS))
     published, got = jax.jit(jax.vmap(run_blocks))(PLANTS)

@@ -29,3 +29,31 @@ def test_vmapped_coupled_runs_match_drive_sim_with_an_ideal_sensor():
         assert d["band_coupled"] == pytest.approx(ref["band_coupled"], abs=1e-3)
         assert d["band_ideal"] == pytest.approx(ideal.band_fraction(), abs=1e-9)
     assert np.isfinite(got[("ece15", "aged")]["speed_max_kmh"])
+
+
+def test_setpoint_limit_in_the_chain_is_the_benchmark_shaping():
+    """The drive chain's throttle task with ``ref_rate_deg_s`` gives exactly the angles of the same
+    loop fed with :func:`benchmarks.reference.shape_reference` of the raw α_ref."""
+    import jax
+    import jax.numpy as jnp
+
+    from benchmarks.coupled import _loop_step
+    from benchmarks.reference import shape_reference
+    from mpc_throttle.model.plant import PlantState, pack
+
+    new = preset("new")
+    law = make_law("pid", new)
+    ls = LoopSettings()
+    rng = np.random.default_rng(2)
+    alpha = np.repeat(rng.uniform(0.1, 1.3, 12), 150)  # jumps of up to 69°, held 0.3 s
+    noise = jnp.asarray(rng.standard_normal((len(alpha) + 1, 2)))
+    a0 = float(alpha[0])
+    carry = (law.init(new, a0, a0), PlantState(jnp.asarray(a0), jnp.asarray(0.0)), jnp.asarray(a0), pack(new),
+             jnp.asarray(0, dtype=jnp.int32), jnp.asarray(0.0), jnp.asarray(a0))
+    limited = _loop_step(law, ls, noise, ref_rate_deg_s=400.0)
+    raw = _loop_step(law, ls, noise)
+    got = jax.jit(lambda c, a: jax.lax.scan(limited, c, a)[1])(carry, jnp.asarray(alpha))
+    want = jax.jit(lambda c, a: jax.lax.scan(raw, c, a)[1])(carry, jnp.asarray(shape_reference(alpha, 400.0, ls.dt)))
+    np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=0, atol=1e-12)
+    unshaped = jax.jit(lambda c, a: jax.lax.scan(raw, c, a)[1])(carry, jnp.asarray(alpha))
+    assert np.max(np.abs(np.asarray(unshaped) - np.asarray(got))) > 0.1  # the limit did act
