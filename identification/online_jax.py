@@ -243,7 +243,9 @@ def jax_adaptation(prior: ThrottleParams, dt: float = 0.002, settings: OnlineSet
         _, _, pub, _, rows_at = args
         return pub, rows_at, jnp.asarray(False)
 
-    def step(est: EstimatorState, u, theta):
+    def advance(est: EstimatorState, u, theta):
+        # What step() and sample() share: the buffers, the regression row and its gate, the
+        # counters and the publication clock.
         u = jnp.asarray(u, dtype=float)
         theta = jnp.asarray(theta, dtype=float)
         th = jnp.concatenate([est.theta[1:], theta[None]])
@@ -257,30 +259,22 @@ def jax_adaptation(prior: ThrottleParams, dt: float = 0.002, settings: OnlineSet
         since = est.since_publish + 1
         due = since >= publish_every
         since = jnp.where(due, 0, since)
-        p, R, lu = jax.lax.cond(accept | due, factor, no_factor, (est.p, est.R, phi, y, accept))
-        pub, rows_at, publish = jax.lax.cond(due, offer, no_offer, (lu, p, est.published, rows, est.rows_at_publish))
-        new = EstimatorState(th, uu, count, p, R, rows, rejected, rows_at, since, pub)
         finite = jnp.isfinite(u) & jnp.isfinite(theta)
+        new = est._replace(theta=th, u=uu, count=count, rows=rows, rejected=rejected, since_publish=since)
+        return new, phi, y, accept, due, finite
+
+    def step(est: EstimatorState, u, theta):
+        new, phi, y, accept, due, finite = advance(est, u, theta)
+        p, R, lu = jax.lax.cond(accept | due, factor, no_factor, (est.p, est.R, phi, y, accept))
+        pub, rows_at, publish = jax.lax.cond(due, offer, no_offer,
+                                             (lu, p, est.published, new.rows, est.rows_at_publish))
+        new = new._replace(p=p, R=R, rows_at_publish=rows_at, published=pub)
         new = jax.tree.map(lambda a, b: jnp.where(finite, a, b), new, est)
         return new, params_of(new.published), publish & finite
 
     def sample(est: EstimatorState, u, theta):
-        # step() without the RLS update and the offer (both done by close): same buffers, gate,
-        # counters and publication clock.
-        u = jnp.asarray(u, dtype=float)
-        theta = jnp.asarray(theta, dtype=float)
-        th = jnp.concatenate([est.theta[1:], theta[None]])
-        uu = jnp.concatenate([est.u[1:], u[None]])
-        count = est.count + 1
-        full = count >= nbuf
-        phi, y, good = row(th, uu)
-        accept = full & good
-        rows = est.rows + accept.astype(i64)
-        rejected = est.rejected + (full & ~good).astype(i64)
-        since = est.since_publish + 1
-        since = jnp.where(since >= publish_every, 0, since)
-        new = est._replace(theta=th, u=uu, count=count, rows=rows, rejected=rejected, since_publish=since)
-        finite = jnp.isfinite(u) & jnp.isfinite(theta)
+        # step() without the RLS update and the offer (both done by close).
+        new, phi, y, accept, _, finite = advance(est, u, theta)
         new = jax.tree.map(lambda a, b: jnp.where(finite, a, b), new, est)
         return new, BlockRows(phi, y, accept & finite)
 
