@@ -50,10 +50,9 @@ from ..model.params import ThrottleParams
 from .base import U_MAX
 from .compensation import PY, Compensation, friction_compensation
 from .pid import PID, PIDState
-from .tuning import PoleSpec, bandwidth, linear_band
+from .tuning import PoleSpec, bandwidth, linear_band, zoh_plant
 
-__all__ = ["MRAC", "MRACState", "MRACError", "mit_update", "model_derivative", "model_step", "discretise",
-           "zoh_plant"]
+__all__ = ["MRAC", "MRACState", "MRACError", "mit_update", "model_derivative", "model_step", "discretise"]
 
 
 class MRACError(ValueError):
@@ -61,9 +60,10 @@ class MRACError(ValueError):
 
 
 class MRACState(NamedTuple):
-    """pid: the inner PID state; rho: gain ratios (ρ_P, ρ_I, ρ_D); xm: reference model
-    (θ_m, ω_m, I_m, ẏ_f,m, θ_prev,m) of :func:`model_step`;
-    sp, si, sd: sensitivity-filter states (3 each) for e, z, ẏ; mats: the one-period maps
+    """pid: the inner PID state; rho: ratios (ρ_P, ρ_I, ρ_D, ρ_F) of the gains and the friction
+    compensation; xm: reference model (θ_m, ω_m, I_m, ẏ_f,m, θ_prev,m) of :func:`model_step`;
+    sp, si, sd, sf: sensitivity-filter states (3 each) for e, z, ẏ, u_f; y2: the angle two samples
+    back (for the re-seeding velocity); mats: the one-period maps
     (M_m, N_m, M_f, N_f) of model and filters, x⁺ = M·x + N·w (from :func:`discretise`);
     nom: the nominal gains (K_P°, K_I°, K_D°) of the parameters in use."""
 
@@ -98,15 +98,6 @@ def model_derivative(p: ThrottleParams, gains: tuple, x: tuple, r: Any) -> tuple
     z, y, v = x
     acc = (-p.K_fv * v + p.K * (kp * (r - y) + ki * z - kd * v)) / p.J
     return (r - y, v, acc)
-
-
-def zoh_plant(p: ThrottleParams, h: float, xp: Any = PY) -> tuple[Any, Any, Any, Any]:
-    """(φ12, φ22, γ1, γ2): exact ZOH of J·θ'' + K_fv·θ' = K·u over h [s] (u in %),
-    θ⁺ = θ + φ12·ω + γ1·u,  ω⁺ = φ22·ω + γ2·u."""
-    tau = p.J / p.K_fv
-    g = p.K / p.K_fv
-    a = xp.exp(-h / tau)
-    return tau * (1.0 - a), a, g * (h - tau * (1.0 - a)), g * (1.0 - a)
 
 
 def model_step(p: ThrottleParams, gains: tuple, x: tuple, r: Any, h: float, derivative_n: float = 10.0,
@@ -146,11 +137,13 @@ def _filter_derivative(p: ThrottleParams, gains: tuple, q: tuple, w: Any) -> tup
     return (q[1], q[2], w - a2 * q[2] - a1 * q[1] - a0 * q[0])
 
 
-def discretise(p: ThrottleParams, gains: tuple, h: float, substeps: int = 3, derivative_n: float = 10.0) -> tuple:
+def discretise(p: ThrottleParams, gains: tuple, h: float, substeps: int = 3, derivative_n: float = 10.0,
+               xp: Any = PY) -> tuple:
     """One-period linear maps (M_m, N_m, M_f, N_f) of the reference model (5 states,
     :func:`model_step`) and of the sensitivity filter (3 states, RK4 with ``substeps`` per
     period), x⁺ = M·x + N·w: the maps applied to the unit vectors, computed once per parameter
-    set so that each control period costs matrix-vector products only."""
+    set so that each control period costs matrix-vector products only.  ``xp``: the array
+    namespace of the caller (jax.numpy when any parameter may be traced)."""
     zero = 0.0 * p.K
 
     def cols(run: Any, n: int) -> tuple:
@@ -164,16 +157,9 @@ def discretise(p: ThrottleParams, gains: tuple, h: float, substeps: int = 3, der
             x = _rk4(lambda xx: _filter_derivative(p, gains, xx, w), x, h / substeps)
         return x
 
-    xp = _xp_of(p.J, p.K, p.K_fv, *gains)
     Mm, Nm = cols(lambda x, r: model_step(p, gains, x, r, h, derivative_n, xp), 5)
     Mf, Nf = cols(run_filter, 3)
     return Mm, Nm, Mf, Nf
-
-
-def _xp_of(*values: Any) -> Any:
-    """Plain floats when every value is one, else jax.numpy (traced or array parameters; an
-    estimator may publish a set whose K is a Python constant and whose J is traced)."""
-    return PY if all(isinstance(v, (int, float)) for v in values) else _jnp()
 
 
 def _apply(M: tuple, N: tuple, x: tuple, w: Any) -> tuple:
@@ -262,7 +248,7 @@ class MRAC:
         one = 1.0 + zero
         z3 = (zero, zero, zero)
         nom = self.nominal(params, xp)
-        mats = discretise(params, nom, self.dt, derivative_n=self._pid.derivative_n)
+        mats = discretise(params, nom, self.dt, derivative_n=self._pid.derivative_n, xp=xp)
         xm = (pid.y_prev, zero, pid.integ, zero, pid.y_prev)
         return MRACState(pid, (one, one, one, one), xm, z3, z3, z3, z3, pid.y_prev, mats, nom)
 
@@ -341,7 +327,7 @@ class MRAC:
         ratios ρ are kept."""
         xp = _jnp() if xp is None else xp
         nom = self.nominal(params, xp)
-        mats = discretise(params, nom, self.dt, derivative_n=self._pid.derivative_n)
+        mats = discretise(params, nom, self.dt, derivative_n=self._pid.derivative_n, xp=xp)
         return state._replace(pid=self._pid.set_params(state.pid, params, xp=xp), mats=mats, nom=nom)
 
     def set_params_py(self, state: MRACState, params: ThrottleParams) -> MRACState:

@@ -41,7 +41,15 @@ from ..model.params import ThrottleParams
 from .base import U_MAX
 from .compensation import PY, Compensation, compensation, friction_compensation
 from .rls import RLSState, rls_init, rls_update
-from .tuning import PoleSpec, bandwidth, braking_accel, linear_band, pid_pole_placement, ptos_proportional
+from .tuning import (
+    PoleSpec,
+    bandwidth,
+    braking_accel,
+    linear_band,
+    pid_pole_placement,
+    ptos_proportional,
+    zoh_plant,
+)
 
 __all__ = ["STR", "STRState", "STRError", "nominal_model", "diophantine"]
 
@@ -78,11 +86,10 @@ class STRState(NamedTuple):
 
 
 def nominal_model(p: ThrottleParams, h: float, xp: Any = PY) -> tuple[Any, Any, Any, Any]:
-    """(a1, a2, b0, b1) of (1): the exact ZOH image of K/(s(Js + K_fv)) at period h [s]."""
-    tau = p.J / p.K_fv
-    g = p.K / p.K_fv
-    a = xp.exp(-h / tau)
-    return -(1.0 + a), a, g * (h - tau * (1.0 - a)), g * (tau * (1.0 - a) - a * h)
+    """(a1, a2, b0, b1) of (1): the exact ZOH image of K/(s(Js + K_fv)) at period h [s], the
+    transfer function of :func:`.tuning.zoh_plant` (b1 = φ12·γ2 − φ22·γ1)."""
+    f12, a, g1, g2 = zoh_plant(p, h, xp)
+    return -(1.0 + a), a, g1, f12 * g2 - a * g1
 
 
 def _pair(w: Any, zeta: float, h: float, xp: Any) -> tuple[Any, Any]:

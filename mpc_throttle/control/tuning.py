@@ -56,6 +56,7 @@ __all__ = [
     "braking_accel",
     "linear_band",
     "ptos_proportional",
+    "zoh_plant",
 ]
 
 
@@ -125,6 +126,15 @@ def pid_schedule(
     w0 = bandwidth(p, dt, spec, xp)
     rates = (0.0, 0.0, 0.0) if spring_cancelled else (p.k_minus, p.k_lh, p.k_plus)
     return tuple(pid_pole_placement(p, w0, spec, k, xp) for k in rates)
+
+
+def zoh_plant(p: ThrottleParams, h: float, xp: Any = PY) -> tuple[Any, Any, Any, Any]:
+    """(φ12, φ22, γ1, γ2): exact ZOH over h [s] of the compensated plant J·θ'' + K_fv·θ' = K·u
+    (u in %), θ⁺ = θ + φ12·ω + γ1·u,  ω⁺ = φ22·ω + γ2·u."""
+    tau = p.J / p.K_fv
+    g = p.K / p.K_fv
+    a = xp.exp(-h / tau)
+    return tau * (1.0 - a), a, g * (h - tau * (1.0 - a)), g * (1.0 - a)
 
 
 def braking_accel(p: ThrottleParams, comp: Compensation, alpha: float) -> Any:
