@@ -25,9 +25,10 @@ from mpc_throttle.model.params import ThrottleParams
 from mpc_throttle.model.plant import PlantState, pack, step_packed
 from mpc_throttle.model.sensors import measure_angle
 
-from .closed_loop import LoopSettings
+from .closed_loop import LoopSettings, _has_block_form
 from .cycles import DriveCycle, tolerance_band
 from .drive_sim import ChainSettings, ThrottleLoop, _chain_step, _initial_state, _inputs, ideal_throttle, idle_point
+from .reference import shape_step
 
 __all__ = ["coupled_runs", "drive_figures"]
 
@@ -55,7 +56,7 @@ def _loop_step(law, ls: LoopSettings, noise: jax.Array, adapt: Any = None, block
 
     def loop_step(carry, alpha_ref):
         cs, x, y, c, k, est, r_prev = carry
-        r = alpha_ref if lim is None else r_prev + jnp.clip(alpha_ref - r_prev, -lim, lim)
+        r = alpha_ref if lim is None else shape_step(r_prev, alpha_ref, lim)
         cs, u = law.step(cs, r, y)
         if block:
             e, rows = est
@@ -89,8 +90,7 @@ def _close_block(law, adapt):
 
 def _block_chain_steps(s: ChainSettings, L: int, adapt: Any) -> int:
     """Chain steps per publication block, or 0 if the blocks do not tile the chunks of L steps."""
-    if not (adapt is not None and getattr(adapt, "period", None) is not None
-            and getattr(adapt, "sample", None) is not None and getattr(adapt, "close", None) is not None):
+    if not _has_block_form(adapt):
         return 0
     B = int(adapt.period)
     if B % s.substeps or L % (B // s.substeps):

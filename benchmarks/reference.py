@@ -35,7 +35,7 @@ import numpy as np
 from .cycles import DriveCycle, cycle
 
 __all__ = ["ReferenceTrace", "reference_trace", "cache_dir", "cache_key", "resample_reference", "MODEL_REVISION",
-           "shape_reference", "DEFAULT_REF_RATE_DEG_S"]
+           "shape_reference", "shape_step", "DEFAULT_REF_RATE_DEG_S"]
 
 #: Setpoint gradient limit of the throttle task [°/s] (:func:`shape_reference`).  Every preset
 #: holds 400 °/s at wide open with 50–61 % duty (a third of its top speed), which leaves the rest
@@ -144,17 +144,37 @@ def shape_reference(alpha: np.ndarray, rate_deg_s: float | None, dt: float) -> n
         raise ValueError(f"the setpoint rate limit must be > 0 °/s (or 0 for none), got {rate_deg_s!r}")
     if alpha.ndim not in (1, 2) or alpha.shape[-1] == 0:
         raise ValueError(f"alpha must be a non-empty (n,) or (lanes, n) array, got shape {alpha.shape}")
+    from mpc_throttle._jax import jnp
+
+    if not _SHAPE:
+        _SHAPE.append(_shape_fn())
+    a2 = alpha if alpha.ndim == 2 else alpha[None]
+    out = np.asarray(_SHAPE[0](jnp.asarray(a2), float(np.radians(rate_deg_s) * dt)))
+    return out if alpha.ndim == 2 else out[0]
+
+
+def shape_step(r_prev, alpha, max_step):
+    """One throttle-task period of the setpoint limit: r_prev + clip(α − r_prev, ±max_step) [rad]
+    (the recursion of :func:`shape_reference`; the drive chain runs it inside its loop)."""
+    from mpc_throttle._jax import jnp
+
+    return r_prev + jnp.clip(alpha - r_prev, -max_step, max_step)
+
+
+_SHAPE: list = []
+
+
+def _shape_fn():
+    """shape_reference's compiled scan, (lanes, n) and the step limit as arguments (one compile
+    per shape, not per call)."""
     from mpc_throttle._jax import jax, jnp
 
-    lim = float(np.radians(rate_deg_s) * dt)
-
-    def run(a):
+    def run(a, lim):
         def body(prev, x):
-            y = prev + jnp.clip(x - prev, -lim, lim)
+            y = shape_step(prev, x, lim)
             return y, y
 
         _, ys = jax.lax.scan(body, a[0], a[1:])
         return jnp.concatenate([a[:1], ys])
 
-    f = jax.jit(jax.vmap(run) if alpha.ndim == 2 else run)
-    return np.asarray(f(jnp.asarray(alpha)))
+    return jax.jit(jax.vmap(run, in_axes=(0, None)))

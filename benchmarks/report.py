@@ -76,10 +76,9 @@ def summary_table(results: list[LaneResult], extra_cols: dict[tuple[str, str], d
     head += extra_names
     lines = []
     for (ctrl, th), rs in _by(results).items():
-        vals = {k: math.sqrt(np.mean([r.metrics[k] ** 2 for r in rs]))
-                for k in ("rms_deg", "rms_settled_deg", "rms_ecu_deg")}
-        for key, _, _ in _TABLE_COLS[3:]:
-            vals[key] = float(np.mean([r.metrics[key] for r in rs]))
+        # RMS figures combine as RMS over the cycles, the others as means
+        vals = {k: math.sqrt(np.mean([r.metrics[k] ** 2 for r in rs])) if k.startswith("rms_")
+                else float(np.mean([r.metrics[k] for r in rs])) for k, _, _ in _TABLE_COLS}
         row = [ctrl, th, *[fmt.format(vals[k]) for k, _, fmt in _TABLE_COLS]]
         row += [(extra_cols or {}).get((ctrl, th), {}).get(n, "") for n in extra_names]
         lines.append(row)
