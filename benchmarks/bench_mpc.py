@@ -26,8 +26,18 @@ from mpc_throttle.codegen.casadi_c import CasadiPrep, build_prep
 from mpc_throttle.codegen.explicit_c import ExplicitC, build_explicit_c
 from mpc_throttle.codegen.loop import explicit_c_step, full_c_step, with_generated_osqp
 from mpc_throttle.codegen.osqp_c import OSQPC, build_osqp, generate_osqp
-from mpc_throttle.control.empc import ExplicitMPC, ExplicitSettings, build_explicit, evaluate
-from mpc_throttle.control.mpc import MPC, MPCSettings, _OSQPSolver, clip_reference, observe, qp_parameter
+from mpc_throttle.control.mpc import (
+    MPC,
+    ExplicitMPC,
+    ExplicitSettings,
+    MPCSettings,
+    OSQPSolver,
+    build_explicit,
+    clip_reference,
+    evaluate,
+    observe,
+    qp_parameter,
+)
 from mpc_throttle.model.plant_py import step_py
 from mpc_throttle.model.presets import preset
 
@@ -80,7 +90,7 @@ def _time_calls(fn, P: np.ndarray) -> list[int]:
 def _jax_cycle(params, table, es: ExplicitSettings, ref: np.ndarray, lanes: int = 0) -> tuple[float, float, float]:
     """(wall time [s], compile + first run [s], cycle length [s]) of the JAX closed loop."""
     from mpc_throttle._jax import jax, jnp
-    from mpc_throttle.control.qp_jax import ExplicitMPCJax
+    from mpc_throttle.control.mpc import ExplicitMPCJax
     from mpc_throttle.model.plant import PlantState
     from mpc_throttle.model.plant import step as plant_step
 
@@ -172,10 +182,10 @@ def main(argv: list[str] | None = None) -> None:
     P, Y = _record(params, settings, seg)
     print(f"\nper-step solve time over {len(P)} periods of {args.cycle} from t = {k0 * 0.002:.1f} s "
           "(same QP sequence for every form)")
-    py = _OSQPSolver(MPC(settings).init(params, 0.0, 0.0).form, settings)
+    py = OSQPSolver(MPC(settings).init(params, 0.0, 0.0).form, settings)
     print(f"  online OSQP, Python      {_stats(_time_calls(py.solve, P))}")
     with tempfile.TemporaryDirectory() as tmp:
-        generate_osqp(py._form, f"{tmp}/osqp", settings=settings)
+        generate_osqp(py.form, f"{tmp}/osqp", settings=settings)
         c_osqp = OSQPC(build_osqp(f"{tmp}/osqp"))
         c_emp = ExplicitC(build_explicit_c(table, f"{tmp}/empc"))
         print(f"  generated OSQP C, ctypes {_stats(_time_calls(c_osqp.solve, P))}")

@@ -93,8 +93,7 @@ def deploy_compute_times(names: list[str], p_ctrl, trace: dict[str, np.ndarray],
     PID/STR/MRAC run their plain-float ``step_py``; ``mpc`` is online OSQP from Python (500 steps:
     each is a solve), ``empc`` the explicit law's point location in Python.
     """
-    from mpc_throttle.control.empc import ExplicitMPC
-    from mpc_throttle.control.mpc import MPC
+    from mpc_throttle.control.mpc import MPC, ExplicitMPC
     from mpc_throttle.control.mrac import MRAC
     from mpc_throttle.control.pid import PID
     from mpc_throttle.control.str_ import STR

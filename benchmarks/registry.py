@@ -80,7 +80,7 @@ def make_law(name: str, p_ctrl: ThrottleParams, dt: float = 0.002) -> Any:
 
         return MRAC(dt=dt)
     if name in ("mpc", "empc"):
-        from mpc_throttle.control.qp_jax import ExplicitMPCJax
+        from mpc_throttle.control.mpc import ExplicitMPCJax
 
         return ExplicitMPCJax.from_params(p_ctrl)
     raise BenchInputError(f"unknown controller {name!r}; choose from {', '.join(CONTROLLERS)}")

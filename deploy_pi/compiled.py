@@ -1,6 +1,6 @@
 """Controllers whose heavy part runs in the C generated at ``deploy-pi build`` and compiled on the Pi.
 
-:class:`GeneratedMPC` is the online MPC (:class:`mpc_throttle.control.mpc.MPC`) with its QP solved
+:class:`GeneratedMPC` is the online MPC (:class:`mpc_throttle.control.mpc.online.MPC`) with its QP solved
 by the embedded OSQP C (``lib/libthr_mpc.so``, loaded with ctypes through
 :func:`mpc_throttle.codegen.loop.with_generated_osqp`); observer, compensation and saturation stay
 the law's own.  On a Pi 3 B+ the Python OSQP call alone would use most of the 2 ms period

@@ -127,7 +127,7 @@ def _generate_c(controller: str, params: ThrottleParams, csrc: Path) -> list[str
         return ["csrc/osqp (embedded OSQP, matrices mode)"]
     if controller == "empc":
         from mpc_throttle.codegen.explicit_c import emit_explicit
-        from mpc_throttle.control.empc import ExplicitSettings, build_explicit
+        from mpc_throttle.control.mpc import ExplicitSettings, build_explicit
 
         (csrc / "empc").mkdir(parents=True, exist_ok=True)
         emit_explicit(build_explicit(params, ExplicitSettings()), csrc / "empc" / "thr_empc.c")

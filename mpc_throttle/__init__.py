@@ -29,7 +29,7 @@ _LAZY = {
     "STR": "mpc_throttle.control.str_",
     "MRAC": "mpc_throttle.control.mrac",
     "MPC": "mpc_throttle.control.mpc",
-    "ExplicitMPC": "mpc_throttle.control.empc",
+    "ExplicitMPC": "mpc_throttle.control.mpc",
 }
 
 __all__ = ["__version__", *_LAZY]

@@ -10,15 +10,17 @@ from mpc_throttle.codegen.casadi_c import CasadiPrep, build_prep
 from mpc_throttle.codegen.explicit_c import ExplicitC, build_explicit_c
 from mpc_throttle.codegen.loop import explicit_c_step, full_c_step, with_generated_osqp
 from mpc_throttle.codegen.osqp_c import OSQPC, build_osqp, generate_osqp
-from mpc_throttle.control.empc import ExplicitMPC, cached_explicit, evaluate
 from mpc_throttle.control.mpc import (
     MPC,
     NP,
+    ExplicitMPC,
     MPCSettings,
-    _OSQPSolver,
+    OSQPSolver,
     build_observer,
     build_qp,
+    cached_explicit,
     clip_reference,
+    evaluate,
     observe,
     qp_parameter,
 )
@@ -48,7 +50,7 @@ def osqp_lib(tmp_path_factory):
 def test_generated_osqp_agrees_with_python_osqp(osqp_lib):
     p = preset("new")
     c = OSQPC(osqp_lib)
-    py = _OSQPSolver(build_qp(p, TIGHT), TIGHT)
+    py = OSQPSolver(build_qp(p, TIGHT), TIGHT)
     worst = 0.0
     for pv in random_parameters(p, 200, seed=21):
         z, status = c.solve(pv)
@@ -63,7 +65,7 @@ def test_generated_osqp_matrix_update_equals_a_fresh_python_setup(osqp_lib):
     c = OSQPC(osqp_lib)
     form = build_qp(aged, TIGHT)
     c.update_form(form)
-    fresh = _OSQPSolver(form, TIGHT)
+    fresh = OSQPSolver(form, TIGHT)
     P = random_parameters(aged, 50, seed=22)
     assert max(abs(c.solve(pv)[0][0] - fresh.solve(pv)[0][0]) for pv in P) < 1e-6
     c.update_form(build_qp(preset("new"), TIGHT))  # back, for the other tests of this module
@@ -109,7 +111,7 @@ def test_explicit_c_agrees_with_python(tmp_path):
 
 
 def test_explicit_c_takes_a_new_table_without_recompiling(tmp_path):
-    from mpc_throttle.control.empc import ExplicitSettings, build_explicit
+    from mpc_throttle.control.mpc import ExplicitSettings, build_explicit
 
     small = ExplicitSettings(mpc=MPCSettings(blocks=(2, 4, 8)), n_check=2000)
     first, second = build_explicit(preset("new"), small), build_explicit(preset("aged_350k"), small)
@@ -166,7 +168,7 @@ def test_whole_period_in_c_runs_the_same_loop_as_python(tmp_path):
     law = ExplicitMPC()
     step_c = full_c_step(law, CasadiPrep(build_prep(tmp_path / "prep")),
                          ExplicitC(build_explicit_c(table, tmp_path / "empc")))
-    from mpc_throttle.control.empc import ExplicitSettings, build_explicit
+    from mpc_throttle.control.mpc import ExplicitSettings, build_explicit
 
     rebuilt = build_explicit(preset("aged_350k"), ExplicitSettings(mpc=MPCSettings(blocks=(2, 4, 8)), n_check=2000))
     y0 = math.radians(10.0)

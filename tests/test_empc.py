@@ -1,4 +1,4 @@
-"""Explicit MPC (mpc_throttle.control.empc): same u as cvxpy, no gaps, closed loop = online MPC."""
+"""Explicit MPC (mpc_throttle.control.mpc.explicit): same u as cvxpy, no gaps, closed loop = online MPC."""
 
 import math
 
@@ -6,17 +6,22 @@ import cvxpy as cp
 import numpy as np
 import pytest
 
-from mpc_throttle.control.empc import (
+from mpc_throttle.control.mpc import (
+    MPC,
+    NP,
+    P_C,
     BackgroundRecompute,
     ExplicitMPC,
     ExplicitSettings,
+    MPCError,
+    MPCSettings,
     build_explicit,
+    build_qp,
     cached_explicit,
     evaluate,
     linear_drift,
     locate,
 )
-from mpc_throttle.control.mpc import MPC, NP, P_C, MPCError, MPCSettings, build_qp
 from mpc_throttle.model.plant_py import step_py
 from mpc_throttle.model.presets import preset
 
@@ -162,9 +167,9 @@ def test_neighbours_are_adjacent_regions(law_new):
     for i in rng.choice(law_new.n_regions, 20, replace=False):
         for j in set(nb[i][1:]) - {i}:
             # the two polytopes touch: their intersection, slightly relaxed, is not empty
-            from mpc_throttle.control.empc import _chebyshev
+            from mpc_throttle.control.mpc import chebyshev_ball
 
             A = np.vstack([law_new.A[i], law_new.A[j]])
             b = np.concatenate([law_new.b[i], law_new.b[j]]) + 1e-6
-            _, radius = _chebyshev(A, b)
+            _, radius = chebyshev_ball(A, b)
             assert radius >= 0.0

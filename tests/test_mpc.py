@@ -1,4 +1,4 @@
-"""Online MPC (mpc_throttle.control.mpc): the QP against cvxpy, matrix updates, fallback, steps."""
+"""Online MPC (mpc_throttle.control.mpc.online): the QP against cvxpy, matrix updates, fallback, steps."""
 
 import math
 
@@ -12,7 +12,7 @@ from mpc_throttle.control.mpc import (
     P_C,
     MPCError,
     MPCSettings,
-    _OSQPSolver,
+    OSQPSolver,
     build_qp,
     compensated_model,
 )
@@ -62,7 +62,7 @@ def test_compensated_model_is_the_zoh_of_the_spring_free_linearisation():
 def test_osqp_gives_the_same_u_as_cvxpy_on_200_random_states(name):
     p = preset(name)
     form = build_qp(p, TIGHT)
-    solver = _OSQPSolver(form, TIGHT)
+    solver = OSQPSolver(form, TIGHT)
     ref = cvxpy_reference(form)
     errs = []
     for pv in random_parameters(p, 200, seed=5):
@@ -75,7 +75,7 @@ def test_osqp_gives_the_same_u_as_cvxpy_on_200_random_states(name):
 def test_input_and_soft_angle_limits_hold_at_the_solution():
     p = preset("new")
     form = build_qp(p, TIGHT)
-    solver = _OSQPSolver(form, TIGHT)
+    solver = OSQPSolver(form, TIGHT)
     for pv in random_parameters(p, 50, seed=2):
         z, _ = solver.solve(pv)
         u = z[:-1] + pv[P_C]
@@ -86,17 +86,17 @@ def test_input_and_soft_angle_limits_hold_at_the_solution():
 
 def test_matrix_update_after_a_parameter_change_equals_a_fresh_setup():
     new, aged = preset("new"), preset("aged_350k")
-    solver = _OSQPSolver(build_qp(new, TIGHT), TIGHT)
+    solver = OSQPSolver(build_qp(new, TIGHT), TIGHT)
     P = random_parameters(new, 30, seed=3)
     for pv in P[:10]:
         solver.solve(pv)  # warm history on the old matrices
     form = build_qp(aged, TIGHT)
     solver.update_form(form)
-    fresh = _OSQPSolver(form, TIGHT)
+    fresh = OSQPSolver(form, TIGHT)
     for pv in P:
         np.testing.assert_allclose(solver.solve(pv)[0][0], fresh.solve(pv)[0][0], atol=1e-7)
     # and it is a different QP than before the update (the test would catch a no-op update)
-    old = _OSQPSolver(build_qp(new, TIGHT), TIGHT)
+    old = OSQPSolver(build_qp(new, TIGHT), TIGHT)
     assert max(abs(old.solve(pv)[0][0] - fresh.solve(pv)[0][0]) for pv in P) > 1e-3
 
 

@@ -1,4 +1,4 @@
-"""The MPC in JAX (mpc_throttle.control.qp_jax): same u as OSQP, same loop as the NumPy law."""
+"""The MPC in JAX (mpc_throttle.control.mpc.jax_form): same u as OSQP, same loop as the NumPy law."""
 
 import math
 
@@ -6,9 +6,19 @@ import numpy as np
 import pytest
 
 from mpc_throttle._jax import jax, jnp
-from mpc_throttle.control.empc import ExplicitMPC, ExplicitSettings, cached_explicit
-from mpc_throttle.control.mpc import NP, P_C, MPCSettings, _OSQPSolver, build_qp
-from mpc_throttle.control.qp_jax import ExplicitMPCJax, evaluate_jax, jax_table
+from mpc_throttle.control.mpc import (
+    NP,
+    P_C,
+    ExplicitMPC,
+    ExplicitMPCJax,
+    ExplicitSettings,
+    MPCSettings,
+    OSQPSolver,
+    build_qp,
+    cached_explicit,
+    evaluate_jax,
+    jax_table,
+)
 from mpc_throttle.model.plant_py import step_py
 from mpc_throttle.model.presets import preset
 
@@ -21,7 +31,7 @@ def table():
 def test_jax_law_gives_the_same_u_as_osqp_on_200_random_states(table):
     p = preset("new")
     s = MPCSettings(eps_abs=1e-9, eps_rel=1e-9)
-    osqp = _OSQPSolver(build_qp(p, s), s)
+    osqp = OSQPSolver(build_qp(p, s), s)
     jt = jax_table(table)
     ev = jax.jit(lambda pv, h: evaluate_jax(jt, pv, h))
     rng = np.random.default_rng(31)
@@ -37,7 +47,7 @@ def test_jax_law_gives_the_same_u_as_osqp_on_200_random_states(table):
 
 
 def test_vmapped_searches_agree_with_the_full_search_and_numpy(table):
-    from mpc_throttle.control.empc import evaluate
+    from mpc_throttle.control.mpc import evaluate
 
     jt = jax_table(table)
     rng = np.random.default_rng(32)

@@ -29,8 +29,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--cflags", default="-O2", help="gcc flags, e.g. '-O2 -mcpu=cortex-a53' on a Pi 3")
     args = ap.parse_args(argv)
 
-    from ..control.empc import ExplicitSettings, cached_explicit
-    from ..control.mpc import MPCSettings, build_qp
+    from ..control.mpc import ExplicitSettings, MPCSettings, build_qp, cached_explicit
     from ..model.params import ParameterError, ThrottleParams
     from .build import CodegenError
     from .casadi_c import build_prep, prep_function

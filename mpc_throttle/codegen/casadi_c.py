@@ -3,8 +3,8 @@
 Besides the QP (generated OSQP or the explicit law), one period of the MPC evaluates the
 disturbance observer and the static compensation (spring feed-forward of spec eq. 6 at θ̂ and the
 eq. 11 friction compensator) and forms p = (e₀, ω₀, w₋₁, c, r).  Those are the *same* Python
-functions the laws use (:func:`~mpc_throttle.control.mpc.observe`,
-:func:`~mpc_throttle.control.mpc.qp_parameter`, which take an array namespace): here they are
+functions the laws use (:func:`~mpc_throttle.control.mpc.observer.observe`,
+:func:`~mpc_throttle.control.mpc.qp.qp_parameter`, which take an array namespace): here they are
 traced with CasADi symbols and CasADi writes them as plain C, so the Pi can run the whole period
 in C with no second hand-written copy of the model to drift from the Python one.
 

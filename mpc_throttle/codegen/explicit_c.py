@@ -11,7 +11,7 @@ every region in order, else takes the least-violated one, writes the region back
 ``<prefix>empc_set_table(...)`` switches to another table (a background rebuild) without
 recompiling: the loop pushes the arrays of the new table (:meth:`ExplicitC.set_table`).
 The applied input is u = w₀ + c (c = p[3]), saturated to ±100 %, exactly as
-:func:`mpc_throttle.control.empc.evaluate` does in Python; tests/test_codegen.py compiles the file
+:func:`mpc_throttle.control.mpc.explicit.evaluate` does in Python; tests/test_codegen.py compiles the file
 with gcc and checks both agree to 1e-6.
 """
 
@@ -22,8 +22,7 @@ import os
 
 import numpy as np
 
-from ..control.empc import ExplicitLaw
-from ..control.mpc import NP
+from ..control.mpc import NP, ExplicitLaw
 from .build import CodegenError, as_double_ptr, c_array, compile_shared, load_library
 
 __all__ = ["emit_explicit", "build_explicit_c", "ExplicitC", "compact"]

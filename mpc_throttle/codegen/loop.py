@@ -20,8 +20,7 @@ import numpy as np
 
 from ..control.base import U_MAX
 from ..control.compensation import PY
-from ..control.empc import ExplicitMPC, ExplicitState
-from ..control.mpc import P_C, MPCState, QPForm, clip_reference, observe, qp_parameter
+from ..control.mpc import P_C, ExplicitMPC, ExplicitState, MPCState, QPForm, clip_reference, observe, qp_parameter
 from .casadi_c import CasadiPrep
 from .explicit_c import ExplicitC
 from .osqp_c import OSQPC

@@ -1,6 +1,6 @@
 """Embedded OSQP C for the throttle QP (matrices mode), a parameter wrapper, gcc build, loader.
 
-``generate_osqp`` sets OSQP up on the QP of :func:`mpc_throttle.control.mpc.build_qp` and calls
+``generate_osqp`` sets OSQP up on the QP of :func:`mpc_throttle.control.mpc.qp.build_qp` and calls
 OSQP 1.x ``codegen(folder, parameters='matrices', compile=False, extension_name=None)`` (the
 ``compile=True`` path builds a Python extension and clones pybind11 from the internet; it is not
 needed).  Next to the generated solver it writes ``<prefix>mpc.c``, the only entry points the
@@ -30,7 +30,8 @@ from dataclasses import replace
 
 import numpy as np
 
-from ..control.mpc import NP, MPCSettings, QPForm, _OSQPSolver
+from ..control.mpc.online import OSQPSolver, osqp_ax, osqp_px
+from ..control.mpc.qp import NP, MPCSettings, QPForm
 from .build import CodegenError, as_double_ptr, c_array, compile_shared, load_library
 
 __all__ = ["generate_osqp", "build_osqp", "OSQPC"]
@@ -152,7 +153,7 @@ def generate_osqp(form: QPForm, folder: str | os.PathLike[str], *, settings: MPC
     if not prefix.isidentifier():
         raise CodegenError(f"prefix must be a C identifier prefix such as 'thr_', got {prefix!r}")
     folder = os.path.abspath(os.fspath(folder))
-    solver = _OSQPSolver(form, replace(settings, polish=False))
+    solver = OSQPSolver(form, replace(settings, polish=False))
     solver.solver.codegen(folder, parameters="matrices", prefix=prefix, extension_name=None,
                           compile=False, force_rewrite=True)
     nz, m = form.nz, form.m
@@ -160,7 +161,7 @@ def generate_osqp(form: QPForm, folder: str | os.PathLike[str], *, settings: MPC
         prefix=prefix, nz=nz, m=m, np=NP, nnzp=nz * (nz + 1) // 2, nnza=nz * m,
         F=c_array("F_map", form.F, const=False), f=c_array("f_map", form.f, const=False),
         W=c_array("W_map", form.W, const=False), S=c_array("S_map", form.S, const=False),
-        Px0=c_array("Px0", _OSQPSolver._px(form)), Ax0=c_array("Ax0", _OSQPSolver._ax(form)),
+        Px0=c_array("Px0", osqp_px(form)), Ax0=c_array("Ax0", osqp_ax(form)),
     )
     with open(os.path.join(folder, f"{prefix}mpc.c"), "w", encoding="utf-8") as fh:
         fh.write(text)
@@ -210,7 +211,7 @@ class OSQPC:
             raise CodegenError(f"the new QP is {form.nz}×{form.m}, the generated solver {self.nz}×{self.m}; "
                                "regenerate the C for settings that change the QP's size")
         arrays = [np.ascontiguousarray(a, dtype=float) for a in (
-            _OSQPSolver._px(form), _OSQPSolver._ax(form), form.F, form.f, form.W, form.S)]
+            osqp_px(form), osqp_ax(form), form.F, form.f, form.W, form.S)]
         status = self._update(*[as_double_ptr(a) for a in arrays])
         if status != 0:
             raise CodegenError(f"osqp_update_data_mat returned {status}")

@@ -1,7 +1,7 @@
-"""Model predictive control of the compensated throttle: the QP, and the online OSQP law ``MPC``.
+"""The throttle QP: settings, the compensated linear model, the condensed QP and its parameter map.
 
 **Compensation, then a linear model.**  The static nonlinearities are cancelled from the current
-parameters (:mod:`.compensation`: spring/limp-home feed-forward T_s(θ̂)/K, spec eq. 6, at the
+parameters (:mod:`mpc_throttle.control.compensation`: spring/limp-home feed-forward T_s(θ̂)/K, spec eq. 6, at the
 estimated angle, and the eq. 11 friction compensator), so the plant seen by the MPC is the linear
 part of the smooth model (spec eq. 5) with the spring removed, discretised by ZOH at dt = 2 ms
 (:func:`mpc_throttle.model.smooth.linearise` on the spring-free parameters):
@@ -25,9 +25,9 @@ Everything is affine in the parameter vector p = (e₀, ω₀, w₋₁, c, r):
 
     min ½ z'Hz + (F·p + f)'z    s.t.   G·z ≤ W + S·p
 
-the one form that the online OSQP law, the explicit law (:mod:`.empc`), the JAX form
-(:mod:`.qp_jax`), the generated C (:mod:`mpc_throttle.codegen`) and the cvxpy reference of the
-tests all solve.  The applied input is u = w₀* + c.
+the one form that the online OSQP law (:mod:`.online`), the explicit law (:mod:`.mpqp`,
+:mod:`.explicit`), the JAX form (:mod:`.jax_form`), the generated C (:mod:`mpc_throttle.codegen`)
+and the cvxpy reference of the tests all solve.  The applied input is u = w₀* + c.
 """
 
 from __future__ import annotations
@@ -38,22 +38,19 @@ from typing import Any, NamedTuple
 
 import numpy as np
 import scipy.linalg
-import scipy.sparse as sp
 
-from ..model.params import ThrottleParams
-from .base import U_MAX
-from .compensation import PY, Compensation, compensation, feedforward
+from ...model.params import ThrottleParams
+from ..base import U_MAX
+from ..compensation import PY, Compensation, compensation
 
 __all__ = [
     "MPCError",
     "MPCSettings",
     "QPForm",
-    "ObserverModel",
-    "MPCState",
-    "MPC",
     "build_qp",
-    "build_observer",
     "compensated_model",
+    "qp_parameter",
+    "clip_reference",
     "check_inputs",
     "NP",
     "P_E",
@@ -62,6 +59,7 @@ __all__ = [
     "P_C",
     "P_R",
 ]
+
 
 #: Indices of the QP parameter vector p = (e₀ [rad], ω₀ [rad/s], w₋₁ [%], c [%], r [rad]).
 P_E, P_OMEGA, P_WPREV, P_C, P_R = range(5)
@@ -285,45 +283,7 @@ def build_qp(params: ThrottleParams, settings: MPCSettings = MPCSettings()) -> Q
                   K_lqr, phi, gamma)
 
 
-# --------------------------------------------------------------------------- the observer
-class ObserverModel(NamedTuple):
-    """Augmented model (θ, ω, d) and its steady-state Kalman gain L (filter form)."""
-
-    phi: np.ndarray  # (3, 3)
-    gamma: np.ndarray  # (3,)
-    L: np.ndarray  # (3,)
-
-
-def build_observer(params: ThrottleParams, settings: MPCSettings = MPCSettings()) -> ObserverModel:
-    """Steady-state Kalman filter for x⁺ = Φ x + Γ (v + d), d⁺ = d, y = θ (offset-free MPC).
-
-    Pannocchia & Rawlings (2003): an integrating input disturbance with an observer gives zero
-    steady-state error whenever the closed loop settles, whatever the model error.
-    """
-    phi, gamma = compensated_model(params, settings.dt)
-    Pa = np.zeros((3, 3))
-    Pa[:2, :2] = phi
-    Pa[:2, 2] = gamma
-    Pa[2, 2] = 1.0
-    Ga = np.array([gamma[0], gamma[1], 0.0])
-    C = np.array([[1.0, 0.0, 0.0]])
-    Qn = np.diag([1e-14, settings.sigma_omega ** 2, settings.sigma_d ** 2])
-    Rn = np.array([[settings.sigma_theta ** 2]])
-    Pp = scipy.linalg.solve_discrete_are(Pa.T, C.T, Qn, Rn)
-    L = (Pp @ C.T / (C @ Pp @ C.T + Rn)).ravel()
-    return ObserverModel(Pa, Ga, L)
-
-
-def observe(obs: ObserverModel, xhat: Any, v_prev: Any, y: Any) -> tuple[Any, Any, Any]:
-    """One filter step on scalars (works on floats and JAX scalars): predict with v_prev, correct."""
-    P, G, L = obs.phi, obs.gamma, obs.L
-    th, om, d = xhat
-    th_p = P[0, 0] * th + P[0, 1] * om + P[0, 2] * d + G[0] * v_prev
-    om_p = P[1, 1] * om + P[1, 2] * d + G[1] * v_prev
-    innov = y - th_p
-    return th_p + L[0] * innov, om_p + L[1] * innov, d + L[2] * innov
-
-
+# --------------------------------------------------------------------------- the parameter map
 def qp_parameter(params: ThrottleParams, settings: MPCSettings, xhat: Any, v_prev: Any, r: Any,
                  xp: Any = PY) -> tuple[tuple[Any, ...], Any]:
     """(p, u_c): the QP parameter vector and the compensation u_c [%] for estimate x̂ and r."""
@@ -337,80 +297,6 @@ def clip_reference(params: ThrottleParams, settings: MPCSettings, r: Any, xp: An
     return xp.clip(r, params.theta_min + settings.angle_margin, params.theta_max - settings.angle_margin)
 
 
-# --------------------------------------------------------------------------- online OSQP
-class _OSQPSolver:
-    """OSQP set up once on the dense-pattern QP; per step only q and u are updated (warm start).
-
-    All matrix entries are stored explicitly (dense pattern: the QP is small), so a parameter
-    change is an in-place ``update(Px=, Ax=)`` with the same sparsity, never a new setup.
-    """
-
-    def __init__(self, form: QPForm, settings: MPCSettings):
-        import osqp
-
-        self.settings = settings
-        self._form = form
-        P = sp.csc_matrix(np.triu(np.ones((form.nz, form.nz))))
-        P.data = self._px(form)
-        A = sp.csc_matrix(np.ones_like(form.G))
-        A.data = self._ax(form)
-        self.solver = osqp.OSQP()
-        self.solver.setup(
-            P, form.f.copy(), A, np.full(form.m, -np.inf), form.W.copy(),
-            eps_abs=settings.eps_abs, eps_rel=settings.eps_rel, polishing=settings.polish,
-            warm_starting=True, max_iter=settings.max_iter, verbose=False,
-            eps_prim_inf=1e-6, eps_dual_inf=1e-6, polish_refine_iter=10,
-        )
-        self._solved = int(osqp.SolverStatus.OSQP_SOLVED)
-
-    @staticmethod
-    def _px(form: QPForm) -> np.ndarray:
-        # CSC of the upper triangle, column-major: for column j rows 0..j.
-        return np.concatenate([form.H[: j + 1, j] for j in range(form.nz)])
-
-    @staticmethod
-    def _ax(form: QPForm) -> np.ndarray:
-        return form.G.T.ravel().copy()  # column-major, all rows
-
-    def update_form(self, form: QPForm) -> None:
-        """New matrices in place (same pattern): Px, Ax and the vectors' affine maps."""
-        if form.G.shape != self._form.G.shape:
-            raise MPCError(
-                f"the new QP has {form.G.shape} constraints, the solver was set up with "
-                f"{self._form.G.shape}: settings that change the QP's size need a new law"
-            )
-        self._form = form
-        self.solver.update(Px=self._px(form), Ax=self._ax(form))
-
-    def solve(self, p: np.ndarray) -> tuple[np.ndarray, bool]:
-        form = self._form
-        self.solver.update(q=form.F @ p + form.f, u=form.W + form.S @ p)
-        res = self.solver.solve(raise_error=False)
-        ok = res.info.status_val == self._solved and bool(np.all(np.isfinite(res.x)))
-        if not ok:
-            # do not warm-start the next period from a failed iterate
-            self.solver.warm_start(x=np.zeros(self._form.nz), y=np.zeros(self._form.m))
-        return res.x, ok
-
-
-class MPCState(NamedTuple):
-    """State of the online MPC.
-
-    ``solver`` is the OSQP workspace (a resource handle, updated in place: warm start and
-    matrices); everything else is a value.  ``n_fallback`` counts failed solves.
-    """
-
-    params: ThrottleParams
-    form: QPForm
-    observer: ObserverModel
-    xhat: tuple[float, float, float]  # θ̂ [rad], ω̂ [rad/s], d̂ [%]
-    v_prev: float  # last input beyond the compensation [%]
-    u_prev: float  # last applied input [%]
-    n_fallback: int
-    n_steps: int
-    solver: Any
-
-
 def check_inputs(r: float, y: float) -> None:
     """Refuse a non-finite reference or measurement (the observer would never recover from it)."""
     if not (math.isfinite(r) and math.isfinite(y)):
@@ -418,67 +304,3 @@ def check_inputs(r: float, y: float) -> None:
             f"the reference and the measured angle must be finite radians, got r={r!r}, y={y!r}; "
             "a failed sensor read belongs to the safety monitor, not to the controller"
         )
-
-
-def fallback_input(form: QPForm, p: tuple[float, ...], xp: Any = PY) -> Any:
-    """The safe input when a solve fails: the saturated LQR tail law w = −K·x̃, u = w + c [%]."""
-    w = -(form.K_lqr[0] * p[P_E] + form.K_lqr[1] * p[P_OMEGA])
-    return xp.clip(w + p[P_C], -U_MAX, U_MAX)
-
-
-@dataclass(frozen=True)
-class MPC:
-    """Online MPC: OSQP set up once, vectors updated each period, matrices on a parameter change.
-
-    Use through :class:`~mpc_throttle.control.base.ControllerRunner` in a loop; ``step`` is the
-    reference implementation against which the explicit, JAX and C forms are tested.
-    """
-
-    settings: MPCSettings = field(default_factory=MPCSettings)
-    name: str = "MPC"
-
-    def init(self, params: ThrottleParams, y0: float, r0: float) -> MPCState:
-        form = build_qp(params, self.settings)
-        obs = build_observer(params, self.settings)
-        xhat = (float(y0), 0.0, 0.0)
-        return MPCState(params, form, obs, xhat, 0.0, 0.0, 0, 0, _OSQPSolver(form, self.settings))
-
-    def step(self, state: MPCState, r: float, y: float) -> tuple[MPCState, float]:
-        check_inputs(r, y)
-        p_th = state.params
-        s = self.settings
-        xhat = observe(state.observer, state.xhat, state.v_prev, float(y))
-        r_c = clip_reference(p_th, s, float(r))
-        p, u_c = qp_parameter(p_th, s, xhat, state.v_prev, r_c)
-        z, ok = state.solver.solve(np.array(p))
-        if ok:
-            u = min(max(float(z[0]) + p[P_C], -U_MAX), U_MAX)
-        else:
-            u = float(fallback_input(state.form, p))
-        return state._replace(
-            xhat=xhat, v_prev=u - u_c, u_prev=u, n_fallback=state.n_fallback + (not ok),
-            n_steps=state.n_steps + 1,
-        ), u
-
-    def set_params(self, state: MPCState, params: ThrottleParams) -> MPCState:
-        """New parameters: compensation at once, QP matrices updated in place (no re-setup).
-
-        Bumpless: the disturbance estimate d̂ is rebased by the change of the spring feed-forward
-        at θ̂ (:func:`rebase_disturbance`), so the net torque, and with it u, does not jump.
-        """
-        form = build_qp(params, self.settings)
-        obs = build_observer(params, self.settings)
-        state.solver.update_form(form)
-        return state._replace(params=params, form=form, observer=obs,
-                              xhat=rebase_disturbance(state.params, params, state.xhat))
-
-
-def rebase_disturbance(old: ThrottleParams, new: ThrottleParams, xhat: Any, xp: Any = PY) -> Any:
-    """x̂ with d̂ shifted by the change of the spring feed-forward at θ̂, so u does not jump.
-
-    The estimate d̂ has absorbed the old compensation's error; the new feed-forward corrects
-    part of it, so that part leaves d̂ (the next u is then the same as with the old parameters).
-    """
-    th, om, d = xhat
-    delta = feedforward(new, th, xp) - feedforward(old, th, xp)
-    return (th, om, d - delta)

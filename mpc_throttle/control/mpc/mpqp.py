@@ -1,4 +1,4 @@
-"""Explicit MPC: the throttle QP of :mod:`.mpc` solved off-line into a piecewise-affine law.
+"""The multi-parametric solution of the throttle QP (:mod:`.qp`): the region table of the explicit law.
 
 The QP  min ½z'Hz + (F p + f)'z  s.t. G z ≤ W + S p  is a multi-parametric QP in the parameter
 p = (e₀, ω₀, w₋₁, c, r).  For a fixed optimal active set 𝒜 (rows with G_𝒜 of full row rank) the
@@ -15,50 +15,30 @@ facet-crossing of Tøndel, Johansen & Bemporad, 2003).  A dense sample of the bo
 gaps and fills any it finds.  Everything is done in box-normalised coordinates ξ = (p − p̄)/Δp ∈
 [−1, 1]⁵ so that the LPs and steps are well scaled.
 
-The law keeps only what the loop needs: per region, its facets (A ξ ≤ b) and the first move
-w₀ = g·ξ + g₀; the applied input is u = w₀ + c.  Point location checks the last region, then its
-neighbours across its facets, then all regions in order.  When the identified linear part (K/J,
-K_fv/J) drifts past a threshold, :class:`BackgroundRecompute` builds a new table in a worker
-process and swaps it in atomically between two periods (one reference assignment).
+The table keeps only what the loop needs: per region, its facets (A ξ ≤ b), the first move
+w₀ = g·ξ + g₀ (the applied input is u = w₀ + c) and its neighbours across the facets, for the point
+location of :mod:`.explicit` (NumPy), :mod:`.jax_form` and :mod:`mpc_throttle.codegen.explicit_c`.
 """
 
 from __future__ import annotations
 
-import concurrent.futures
 import functools
 import math
-import multiprocessing
 from dataclasses import dataclass, field
 from typing import Any, NamedTuple
 
 import numpy as np
 from scipy.optimize import linprog
 
-from ..model.params import ThrottleParams
-from .base import U_MAX
-from .compensation import PY
-from .mpc import (
-    NP,
-    P_C,
-    MPCError,
-    MPCSettings,
-    ObserverModel,
-    QPForm,
-    build_observer,
-    build_qp,
-    check_inputs,
-    clip_reference,
-    observe,
-    qp_parameter,
-    rebase_disturbance,
-)
+from ...model.params import ThrottleParams
+from .qp import NP, MPCError, MPCSettings, QPForm, build_qp
 
-__all__ = ["ExplicitLaw", "ExplicitSettings", "ExplicitMPC", "ExplicitState", "BackgroundRecompute",
-           "build_explicit", "cached_explicit", "parameter_box", "linear_signature", "locate", "evaluate",
-           "linear_drift"]
+__all__ = ["ExplicitLaw", "ExplicitSettings", "build_explicit", "cached_explicit", "parameter_box",
+           "linear_signature", "linear_drift", "chebyshev_ball", "REGION_TOL"]
 
 _ACTIVE_TOL = 1e-10
-_SLACK_TOL = 1e-9  # region membership tolerance in ξ
+#: Region membership tolerance in box coordinates ξ (NumPy, JAX and C point location alike).
+REGION_TOL = 1e-9
 
 
 @dataclass(frozen=True)
@@ -184,7 +164,7 @@ def _lp_max(c, A, b, bounds_lo=None, bounds_hi=None):
     return res.x if res.status == 0 else None
 
 
-def _chebyshev(A, b, eq: int | None = None):
+def chebyshev_ball(A, b, eq: int | None = None):
     """Centre and radius of the largest ball in {A x ≤ b} (on facet ``eq`` if given); rows of A
     have unit norm."""
     n = A.shape[1]
@@ -266,7 +246,7 @@ def build_explicit(params: ThrottleParams, es: ExplicitSettings = ExplicitSettin
         out = np.zeros(len(X), dtype=bool)
         for i in range(0, len(X), 2000):
             V = (A2 @ X[i:i + 2000].T).reshape(R, m, -1) - b_s[:, :, None]
-            out[i:i + 2000] = np.any(np.all(V <= _SLACK_TOL, axis=1), axis=0)
+            out[i:i + 2000] = np.any(np.all(V <= REGION_TOL, axis=1), axis=0)
         return out
 
     def covered(xi):
@@ -278,7 +258,7 @@ def build_explicit(params: ThrottleParams, es: ExplicitSettings = ExplicitSettin
             return []
         seen.add(act)
         A, b, Zp, zc = _region(Hi, F, f, G, W, S, act)
-        _, radius = _chebyshev(A, b)
+        _, radius = chebyshev_ball(A, b)
         if radius < 1e-7:
             return []  # lower-dimensional (degenerate) region: its neighbours cover it
         A, b = _irredundant(A, b)
@@ -291,7 +271,7 @@ def build_explicit(params: ThrottleParams, es: ExplicitSettings = ExplicitSettin
         for i in range(A.shape[0]):
             if np.count_nonzero(np.abs(A[i]) > 1e-12) == 1 and abs(abs(b[i]) - np.max(np.abs(A[i]))) < 1e-9:
                 continue  # a face of the box
-            xc, r = _chebyshev(A, b, eq=i)
+            xc, r = chebyshev_ball(A, b, eq=i)
             if xc is not None and r > 1e-8:
                 steps.append(xc + min(1e-5, 0.5 * r) * A[i])
         return steps
@@ -332,7 +312,7 @@ def build_explicit(params: ThrottleParams, es: ExplicitSettings = ExplicitSettin
             X = np.array(pts)
             V = np.max(np.einsum("rmn,sn->srm", A_all, X) - b_all[None], axis=2)  # (points, R)
             for row in V:
-                inside = np.nonzero(row <= _SLACK_TOL)[0]
+                inside = np.nonzero(row <= REGION_TOL)[0]
                 if len(inside) and int(inside[0]) not in found:
                     found.append(int(inside[0]))
         nb_lists.append(found)
@@ -361,151 +341,3 @@ def linear_signature(params: ThrottleParams) -> np.ndarray:
 def linear_drift(law: ExplicitLaw, params: ThrottleParams) -> float:
     """Largest relative change of K/J, K_fv/J and the travel since the table was built."""
     return float(np.max(np.abs(linear_signature(params) / law.ratios - 1.0)))
-
-
-# --------------------------------------------------------------------------- evaluation
-def locate(law: ExplicitLaw, xi: np.ndarray, hint: int = 0) -> int:
-    """Index of a region containing ξ: the hint and its neighbours first (in the order of
-    ``law.neighbours[hint]``), then all regions in order, else the least violated."""
-    if np.all(law.A[hint] @ xi <= law.b[hint] + _SLACK_TOL):
-        return hint  # the first entry of the neighbour row, checked alone: the common case
-    cand = law.neighbours[hint]
-    v_c = np.max(np.einsum("rmn,n->rm", law.A[cand], xi) - law.b[cand], axis=1)
-    ok = np.nonzero(v_c <= _SLACK_TOL)[0]
-    if len(ok):
-        return int(cand[ok[0]])
-    viol = np.max(np.einsum("rmn,n->rm", law.A, xi) - law.b, axis=1)
-    inside = np.nonzero(viol <= _SLACK_TOL)[0]
-    return int(inside[0]) if len(inside) else int(np.argmin(viol))
-
-
-def evaluate(law: ExplicitLaw, p: np.ndarray, hint: int = 0) -> tuple[float, int]:
-    """(w₀*, region) for the QP parameter p (clipped into the box)."""
-    xi = np.clip((np.asarray(p, dtype=float) - law.centre) / law.half, -1.0, 1.0)
-    k = locate(law, xi, hint)
-    return float(law.g[k] @ xi + law.g0[k]), k
-
-
-class ExplicitState(NamedTuple):
-    """State of the explicit law (all values; the table travels with the state)."""
-
-    params: ThrottleParams
-    table: ExplicitLaw
-    observer: ObserverModel
-    xhat: tuple[float, float, float]
-    v_prev: float
-    region: int
-
-
-@dataclass(frozen=True)
-class ExplicitMPC:
-    """The explicit law: the same QP as :class:`~mpc_throttle.control.mpc.MPC`, solved off-line.
-
-    ``step`` runs on NumPy (the Pi loop's Python path; the C form is in :mod:`mpc_throttle.codegen`,
-    the JAX form in :mod:`.qp_jax`).  ``set_params`` takes the compensation and observer at once and
-    rebuilds the table synchronously when the linear part drifted past the threshold; in a loop use
-    :class:`BackgroundRecompute` to rebuild it off the loop thread instead.
-    """
-
-    settings: ExplicitSettings = field(default_factory=ExplicitSettings)
-    name: str = "eMPC"
-
-    def init(self, params: ThrottleParams, y0: float, r0: float,
-             table: ExplicitLaw | None = None) -> ExplicitState:
-        """The initial state; ``table`` reuses a built law (else the memoised build for these
-        parameters, a few seconds the first time)."""
-        if table is None:
-            try:
-                table = cached_explicit(params, self.settings)
-            except TypeError:  # unhashable (array-valued) parameters: build without the memo
-                table = build_explicit(params, self.settings)
-        obs = build_observer(params, self.settings.mpc)
-        return ExplicitState(params, table, obs, (float(y0), 0.0, 0.0), 0.0, 0)
-
-    def step(self, state: ExplicitState, r: float, y: float) -> tuple[ExplicitState, float]:
-        check_inputs(r, y)
-        s = self.settings.mpc
-        xhat = observe(state.observer, state.xhat, state.v_prev, float(y))
-        r_c = clip_reference(state.params, s, float(r))
-        p, u_c = qp_parameter(state.params, s, xhat, state.v_prev, r_c, PY)
-        w0, k = evaluate(state.table, np.array(p), state.region)
-        u = min(max(w0 + p[P_C], -U_MAX), U_MAX)
-        return state._replace(xhat=xhat, v_prev=u - u_c, region=k), u
-
-    def set_params(self, state: ExplicitState, params: ThrottleParams) -> ExplicitState:
-        table = state.table
-        if linear_drift(table, params) > self.settings.drift_threshold:
-            table = build_explicit(params, self.settings)
-        return self.swap(state, params, table)
-
-    def swap(self, state: ExplicitState, params: ThrottleParams,
-             table: ExplicitLaw | None = None) -> ExplicitState:
-        """New parameters (and optionally a new table) without a bump (see ``MPC.set_params``)."""
-        obs = build_observer(params, self.settings.mpc)
-        return state._replace(params=params, observer=obs, table=state.table if table is None else table,
-                              xhat=rebase_disturbance(state.params, params, state.xhat), region=0)
-
-
-class BackgroundRecompute:
-    """Rebuild the explicit table off the loop and swap it in atomically.
-
-    In the loop: ``runner.state = bg.offer(runner.state, params)`` when an estimator delivers new
-    parameters (cheap: compensation and observer switch at once; a rebuild starts in the
-    background only if the linear part drifted past the threshold), and ``runner.state =
-    bg.poll(runner.state)`` once per period (a non-blocking check; the swap replaces the table in
-    one assignment between two periods, so a step never sees half a table).
-
-    ``worker="process"`` (default) builds in a separate, spawned process: the build is seconds of
-    Python and LP calls, and on a thread it would hold the GIL for up to the interpreter's switch
-    interval (5 ms) at a time, longer than a 2 ms period.  ``worker="thread"`` shares the process
-    (no start-up cost; fine off-line and in tests, not next to a hard real-time loop).
-    """
-
-    def __init__(self, law: ExplicitMPC, worker: str = "process"):
-        if worker not in ("process", "thread"):
-            raise MPCError(f"worker must be 'process' or 'thread', got {worker!r}")
-        self.law = law
-        self.worker = worker
-        self._pool: concurrent.futures.Executor | None = None
-        self._future: concurrent.futures.Future | None = None
-        self.n_rebuilds = 0
-
-    def _executor(self) -> concurrent.futures.Executor:
-        if self._pool is None:
-            if self.worker == "process":
-                ctx = multiprocessing.get_context("spawn")  # never fork a multithreaded (JAX) process
-                self._pool = concurrent.futures.ProcessPoolExecutor(max_workers=1, mp_context=ctx)
-            else:
-                self._pool = concurrent.futures.ThreadPoolExecutor(max_workers=1,
-                                                                   thread_name_prefix="empc-rebuild")
-        return self._pool
-
-    @property
-    def busy(self) -> bool:
-        return self._future is not None and not self._future.done()
-
-    def offer(self, state: ExplicitState, params: ThrottleParams) -> ExplicitState:
-        state = self.law.swap(state, params)
-        if linear_drift(state.table, params) > self.law.settings.drift_threshold and not self.busy:
-            self._future = self._executor().submit(build_explicit, params, self.law.settings)
-        return state
-
-    def poll(self, state: ExplicitState) -> ExplicitState:
-        fut = self._future
-        if fut is None or not fut.done():
-            return state
-        self._future = None
-        table = fut.result()  # a failed build raises here, in the loop's thread, with its message
-        self.n_rebuilds += 1
-        return state._replace(table=table, region=0)
-
-    def wait(self, timeout: float | None = None) -> None:
-        """Block until a running rebuild finishes (tests and off-line use, never in the loop)."""
-        if self._future is not None:
-            concurrent.futures.wait([self._future], timeout)
-
-    def close(self) -> None:
-        """Stop the worker (a running build is abandoned)."""
-        if self._pool is not None:
-            self._pool.shutdown(wait=False, cancel_futures=True)
-            self._pool = None

@@ -1,7 +1,7 @@
 """The throttle MPC in JAX: the explicit law (same QP as OSQP) as a jit/scan/vmap-able controller.
 
 The benchmark closed loop runs whole drive cycles under ``jax.lax.scan``, where OSQP cannot be
-called.  The explicit law of :mod:`.empc` *is* the solution of the same QP (exact inside every
+called.  The explicit law of :mod:`.mpqp` *is* the solution of the same QP (exact inside every
 critical region, so it agrees with OSQP to the solvers' tolerances: tests/test_mpc_jax.py checks
 1e-5 in u on random states), and point location is a few array operations:
 
@@ -23,15 +23,16 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
-from .._jax import jax, jnp
-from ..model.params import ThrottleParams
-from .base import U_MAX
-from .empc import ExplicitLaw, ExplicitSettings, build_explicit, cached_explicit, linear_signature
-from .mpc import P_C, build_observer, clip_reference, observe, qp_parameter, rebase_disturbance
+from ..._jax import jax, jnp
+from ...model.params import ThrottleParams
+from ..base import U_MAX
+from .mpqp import REGION_TOL, ExplicitLaw, ExplicitSettings, build_explicit, cached_explicit, linear_signature
+from .observer import build_observer, observe, rebase_disturbance
+from .qp import P_C, clip_reference, qp_parameter
 
 __all__ = ["ExplicitMPCJax", "JaxTable", "JaxMPCState", "evaluate_jax", "jax_table"]
 
-_TOL = 1e-9
+_TOL = REGION_TOL
 
 
 class JaxTable(NamedTuple):
@@ -70,7 +71,7 @@ def _full_search(table: JaxTable, xi: jax.Array, dtype) -> jax.Array:
 
 def evaluate_jax(table: JaxTable, p: jax.Array, hint: jax.Array, search_always: bool = False,
                  batched: bool = True):
-    """(w₀*, region) for the QP parameter p; the JAX twin of :func:`.empc.evaluate`.
+    """(w₀*, region) for the QP parameter p; the JAX twin of :func:`.explicit.evaluate`.
 
     The hint is checked first (20 rows).  Only if it does not hold ξ does a ``while_loop`` run:
     its first pass checks the hint's neighbours, the next ones the regions in order, a chunk at a
@@ -183,7 +184,7 @@ class ExplicitMPCJax:
 
     def set_params(self, state: JaxMPCState, params: ThrottleParams) -> JaxMPCState:
         """New parameters: compensation at once (traceable); outside ``jit``, a drift past the
-        threshold rebuilds the table and observer (use :class:`.empc.BackgroundRecompute` in a loop)."""
+        threshold rebuilds the table and observer (use :class:`.explicit.BackgroundRecompute` in a loop)."""
         xhat = rebase_disturbance(state.params, params, (state.xhat[0], state.xhat[1], state.xhat[2]), jnp)
         state = state._replace(params=params, xhat=jnp.stack(xhat))
         leaves = jax.tree_util.tree_leaves(params)

@@ -1,0 +1,166 @@
+"""The online MPC law ``MPC``: OSQP set up once, vectors updated each period, warm-started.
+
+Each period: observer step (:mod:`.observer`), QP parameter p (:func:`.qp.qp_parameter`), OSQP
+solve of the QP of :func:`.qp.build_qp`, u = w₀* + c.  A parameter change updates the matrices in
+place (``update(Px=, Ax=)``, the same sparsity), never a new setup.  A solve that fails falls back
+to the saturated LQR tail law and is counted.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, NamedTuple
+
+import numpy as np
+import scipy.sparse as sp
+
+from ...model.params import ThrottleParams
+from ..base import U_MAX
+from ..compensation import PY
+from .observer import ObserverModel, build_observer, observe, rebase_disturbance
+from .qp import (
+    P_C,
+    P_E,
+    P_OMEGA,
+    MPCError,
+    MPCSettings,
+    QPForm,
+    build_qp,
+    check_inputs,
+    clip_reference,
+    qp_parameter,
+)
+
+__all__ = ["OSQPSolver", "MPCState", "MPC", "fallback_input", "osqp_px", "osqp_ax"]
+
+
+def osqp_px(form: QPForm) -> np.ndarray:
+    """OSQP's P data of the QP: the CSC of H's upper triangle, column-major (column j: rows 0..j)."""
+    return np.concatenate([form.H[: j + 1, j] for j in range(form.nz)])
+
+
+def osqp_ax(form: QPForm) -> np.ndarray:
+    """OSQP's A data of the QP: every entry of G, column-major (the dense pattern)."""
+    return form.G.T.ravel().copy()
+
+
+class OSQPSolver:
+    """OSQP set up once on the dense-pattern QP; per step only q and u are updated (warm start).
+
+    All matrix entries are stored explicitly (dense pattern: the QP is small), so a parameter
+    change is an in-place ``update(Px=, Ax=)`` with the same sparsity, never a new setup.
+    """
+
+    def __init__(self, form: QPForm, settings: MPCSettings):
+        import osqp
+
+        self.settings = settings
+        self._form = form
+        P = sp.csc_matrix(np.triu(np.ones((form.nz, form.nz))))
+        P.data = osqp_px(form)
+        A = sp.csc_matrix(np.ones_like(form.G))
+        A.data = osqp_ax(form)
+        self.solver = osqp.OSQP()
+        self.solver.setup(
+            P, form.f.copy(), A, np.full(form.m, -np.inf), form.W.copy(),
+            eps_abs=settings.eps_abs, eps_rel=settings.eps_rel, polishing=settings.polish,
+            warm_starting=True, max_iter=settings.max_iter, verbose=False,
+            eps_prim_inf=1e-6, eps_dual_inf=1e-6, polish_refine_iter=10,
+        )
+        self._solved = int(osqp.SolverStatus.OSQP_SOLVED)
+
+    @property
+    def form(self) -> QPForm:
+        """The QP the solver holds now."""
+        return self._form
+
+    def update_form(self, form: QPForm) -> None:
+        """New matrices in place (same pattern): Px, Ax and the vectors' affine maps."""
+        if form.G.shape != self._form.G.shape:
+            raise MPCError(
+                f"the new QP has {form.G.shape} constraints, the solver was set up with "
+                f"{self._form.G.shape}: settings that change the QP's size need a new law"
+            )
+        self._form = form
+        self.solver.update(Px=osqp_px(form), Ax=osqp_ax(form))
+
+    def solve(self, p: np.ndarray) -> tuple[np.ndarray, bool]:
+        form = self._form
+        self.solver.update(q=form.F @ p + form.f, u=form.W + form.S @ p)
+        res = self.solver.solve(raise_error=False)
+        ok = res.info.status_val == self._solved and bool(np.all(np.isfinite(res.x)))
+        if not ok:
+            # do not warm-start the next period from a failed iterate
+            self.solver.warm_start(x=np.zeros(self._form.nz), y=np.zeros(self._form.m))
+        return res.x, ok
+
+
+class MPCState(NamedTuple):
+    """State of the online MPC.
+
+    ``solver`` is the OSQP workspace (a resource handle, updated in place: warm start and
+    matrices); everything else is a value.  ``n_fallback`` counts failed solves.
+    """
+
+    params: ThrottleParams
+    form: QPForm
+    observer: ObserverModel
+    xhat: tuple[float, float, float]  # θ̂ [rad], ω̂ [rad/s], d̂ [%]
+    v_prev: float  # last input beyond the compensation [%]
+    u_prev: float  # last applied input [%]
+    n_fallback: int
+    n_steps: int
+    solver: Any
+
+
+def fallback_input(form: QPForm, p: tuple[float, ...], xp: Any = PY) -> Any:
+    """The safe input when a solve fails: the saturated LQR tail law w = −K·x̃, u = w + c [%]."""
+    w = -(form.K_lqr[0] * p[P_E] + form.K_lqr[1] * p[P_OMEGA])
+    return xp.clip(w + p[P_C], -U_MAX, U_MAX)
+
+
+@dataclass(frozen=True)
+class MPC:
+    """Online MPC: OSQP set up once, vectors updated each period, matrices on a parameter change.
+
+    Use through :class:`~mpc_throttle.control.base.ControllerRunner` in a loop; ``step`` is the
+    reference implementation against which the explicit, JAX and C forms are tested.
+    """
+
+    settings: MPCSettings = field(default_factory=MPCSettings)
+    name: str = "MPC"
+
+    def init(self, params: ThrottleParams, y0: float, r0: float) -> MPCState:
+        form = build_qp(params, self.settings)
+        obs = build_observer(params, self.settings)
+        xhat = (float(y0), 0.0, 0.0)
+        return MPCState(params, form, obs, xhat, 0.0, 0.0, 0, 0, OSQPSolver(form, self.settings))
+
+    def step(self, state: MPCState, r: float, y: float) -> tuple[MPCState, float]:
+        check_inputs(r, y)
+        p_th = state.params
+        s = self.settings
+        xhat = observe(state.observer, state.xhat, state.v_prev, float(y))
+        r_c = clip_reference(p_th, s, float(r))
+        p, u_c = qp_parameter(p_th, s, xhat, state.v_prev, r_c)
+        z, ok = state.solver.solve(np.array(p))
+        if ok:
+            u = min(max(float(z[0]) + p[P_C], -U_MAX), U_MAX)
+        else:
+            u = float(fallback_input(state.form, p))
+        return state._replace(
+            xhat=xhat, v_prev=u - u_c, u_prev=u, n_fallback=state.n_fallback + (not ok),
+            n_steps=state.n_steps + 1,
+        ), u
+
+    def set_params(self, state: MPCState, params: ThrottleParams) -> MPCState:
+        """New parameters: compensation at once, QP matrices updated in place (no re-setup).
+
+        Bumpless: the disturbance estimate d̂ is rebased by the change of the spring feed-forward
+        at θ̂ (:func:`rebase_disturbance`), so the net torque, and with it u, does not jump.
+        """
+        form = build_qp(params, self.settings)
+        obs = build_observer(params, self.settings)
+        state.solver.update_form(form)
+        return state._replace(params=params, form=form, observer=obs,
+                              xhat=rebase_disturbance(state.params, params, state.xhat))
