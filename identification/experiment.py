@@ -120,18 +120,34 @@ def _as_log(theta_meas: np.ndarray, u: np.ndarray, dt: float, comments: tuple[st
     return Log(t, np.asarray(u, dtype=float), np.asarray(theta_meas, dtype=float), extra or {}, comments)
 
 
-def _noise(n: int, seed: int | None) -> np.ndarray:
+def _noise(n: int, seed: int | None, angle_noise_deg: float | None = None) -> np.ndarray:
+    """Standard-normal ADC noise per sensor, shape (n, 2), scaled so that the calibrated mean of
+    the two sensors has ``angle_noise_deg`` [°] RMS when given (the ADS1115's own ≈ 190 µV when
+    None); quantisation is applied after it by the sensor model."""
     if seed is None:
         return np.zeros((n, 2))
-    return np.random.default_rng(seed).standard_normal((n, 2))
+    z = np.random.default_rng(seed).standard_normal((n, 2))
+    if angle_noise_deg is None:
+        return z
+    from mpc_throttle.model.sensors import ADS1115, DEFAULT_SENSORS
+
+    if not (angle_noise_deg >= 0 and math.isfinite(angle_noise_deg)):
+        raise ExperimentError(f"angle_noise_deg must be a finite RMS ≥ 0 °, got {angle_noise_deg!r}")
+    gains = (abs(DEFAULT_SENSORS.first.gain_V_per_rad), abs(DEFAULT_SENSORS.second.gain_V_per_rad))
+    # mean of two independent sensor angles: σ_mean² = (σ1² + σ2²)/4 with σ_i = σ_V/g_i
+    per_volt = 0.5 * math.sqrt(1.0 / gains[0] ** 2 + 1.0 / gains[1] ** 2)  # rad of the mean per V
+    sigma_v = math.radians(angle_noise_deg) / per_volt
+    return z * (sigma_v / ADS1115().noise_V)
 
 
 def simulate_open_loop(p: ThrottleParams, u: np.ndarray, dt: float = 0.002, *, seed: int | None = 0,
-                       substeps: int = 10, theta0: float | None = None) -> Log:
+                       substeps: int = 10, theta0: float | None = None,
+                       angle_noise_deg: float | None = None) -> Log:
     """A log of the exact plant driven by ``u`` [%] from rest, measured through the sensor model.
 
     Row k holds (t_k, u_k, θ_meas(t_k)): the angle read at t_k, then u_k applied until t_k+dt.
-    ``seed=None`` gives noise-free (but still quantised) readings.
+    ``seed=None`` gives noise-free (but still quantised) readings; ``angle_noise_deg`` sets the RMS
+    angle noise [°] before the ADS1115's quantisation (default: the ADC's own noise, ≈ 0.003°).
     """
     from mpc_throttle.model.plant import simulate_jit
     from mpc_throttle.model.sensors import measure_angle
@@ -140,7 +156,7 @@ def simulate_open_loop(p: ThrottleParams, u: np.ndarray, dt: float = 0.002, *, s
     th0 = float(p.theta_lh if theta0 is None else theta0)
     xs = simulate_jit(p, (th0, 0.0), u, dt=dt, substeps=substeps)
     theta = np.concatenate([[th0], np.asarray(xs.theta)[:-1]])
-    meas = measure_angle(theta, _noise(u.size, seed))
+    meas = measure_angle(theta, _noise(u.size, seed, angle_noise_deg))
     return _as_log(meas, u, dt, ("open-loop experiment, exact plant, ADS1115 860 SPS",),
                    {"theta_true_deg": np.degrees(theta)})
 
@@ -149,13 +165,14 @@ def simulate_closed_loop(p: ThrottleParams, reference: np.ndarray, dt: float = 0
                          prior: ThrottleParams | None = None, seed: int | None = 0,
                          controller: ExperimentController = ExperimentController(),
                          switch: tuple[float, ThrottleParams] | None = None,
-                         substeps: int = 10) -> Log:
+                         substeps: int = 10, angle_noise_deg: float | None = None) -> Log:
     """A closed-loop log: the experiment controller tracking ``reference`` [rad] on the exact plant.
 
     Args:
         p: the plant.  prior: the parameters the controller's feed-forward uses (default ``p``).
         switch: (t_s [s], params) — the plant becomes ``params`` from time t_s on (aging test).
         seed: sensor-noise seed (None: no noise).
+        angle_noise_deg: RMS angle noise [°] before quantisation (default: the ADC's own).
     """
     from mpc_throttle._jax import jnp
 
@@ -163,7 +180,7 @@ def simulate_closed_loop(p: ThrottleParams, reference: np.ndarray, dt: float = 0
     n = int(np.asarray(reference).shape[0])
     p2 = p if switch is None else switch[1]
     k_switch = n if switch is None else int(round(switch[0] / dt))
-    xs = (jnp.arange(n), jnp.asarray(reference, dtype=float), jnp.asarray(_noise(n, seed)))
+    xs = (jnp.arange(n), jnp.asarray(reference, dtype=float), jnp.asarray(_noise(n, seed, angle_noise_deg)))
     y, u, theta = _closed_loop_scan()(p, p2, q, k_switch, xs, controller, dt, substeps)
     return _as_log(np.asarray(y), np.asarray(u), dt, ("closed-loop experiment, exact plant, ADS1115 860 SPS",),
                    {"theta_true_deg": np.degrees(np.asarray(theta)), "r_deg": np.degrees(np.asarray(reference))})

@@ -27,6 +27,12 @@ of noise).  This is still the spec's method — six lines, their intersections a
 on dynamics-corrected samples; as by-products it gives K_fv/K and J/K.  ``dynamic=False`` gives
 the plain quasi-static variant (only samples slower than ``omega_static``), for slow sweeps.
 
+Noise: motion is told from rest by a least-squares slope over a window sized from the angle noise
+measured in the log and the slowest slide of the sweep (through the steep limp-home band), so a
+noisy sensor widens the window instead of hiding the band; the θ' column is bias-compensated for
+that noise (errors in variables).  When the noise is too high for the sweep, the error says so with
+the measured noise, the band speed and the window it would need.
+
 Robustness: stuck samples are never used (the plate must slide one way through the kernel
 window), samples within ``kink_margin`` of an edge are left out of the line fits (they belong to
 neither line), Huber IRLS downweights outliers, and the classification is iterated with the edges
@@ -44,7 +50,7 @@ from mpc_throttle.model.params import ThrottleParams
 from mpc_throttle.model.presets import preset
 
 from .logs import Log
-from .regressors import Regression, RegressionError, build_regression, spring_columns
+from .regressors import Regression, RegressionError, build_regression, noise_sigma, slope_noise, spring_columns
 from .result import IdentResult, normalised_from
 
 __all__ = ["HysteresisSettings", "HysteresisFit", "fit_hysteresis", "REGIONS", "plot_hysteresis"]
@@ -93,6 +99,50 @@ class HysteresisFit:
     rows: dict[str, int]
 
 
+@dataclass(frozen=True)
+class _DetectorPlan:
+    """How motion is told from rest in this log (all derived from the log and the prior).
+
+    The slowest slide of a sweep is through the limp-home band, where the spring is steep: the
+    plate follows the ramp at ω_band = u̇·(θ_lh+ − θ_lh-)/((m_lh+ + m_lh-)/K).  The least-squares
+    slope over ±span samples has std σ/(dt·√Σj²) for white angle noise σ (measured from the log);
+    the span is the shortest (≥ M) whose 6σ threshold is a third of ω_band, so that the band's
+    samples clear it with margin even if the true band is half as wide as the prior's.
+    """
+
+    sigma: float          # measured angle noise [rad]
+    span: int             # detector half-width [samples]
+    omega_min: float      # motion threshold [rad/s]
+    omega_band: float     # expected slide speed through the band [rad/s]
+    band_s: float         # time the plate spends in the band per crossing [s]
+    width: float          # the prior's band width the speed was computed for [rad]
+    noise_limited: bool   # the span the noise asks for does not fit in the band crossing
+
+
+def _detector_plan(log: Log, pr: ThrottleParams, s: HysteresisSettings, dt: float) -> _DetectorPlan:
+    sig = noise_sigma(log.theta_rad)
+    du = np.abs(np.diff(log.u_pct))
+    du = du[du > 0]
+    rate = float(np.median(du)) / dt if du.size else 0.0  # sweep rate [%/s]
+    width = max(float(pr.theta_lh_plus - pr.theta_lh_minus), 1e-3)
+    step = max(float((pr.m_lh_plus + pr.m_lh_minus) / pr.K), 1e-6)
+    omega_band = max(rate * width / step, 1e-6)
+    band_s = width / omega_band
+    target = omega_band / 3.0
+    span = int(s.M)
+    # smallest span with 6·slope_noise ≤ target (closed form from Σj² ≈ 2span³/3, then refined)
+    if sig > 0:
+        span = max(span, int((1.5 * (6.0 * sig / (target * dt)) ** 2) ** (1.0 / 3.0)) - 2)
+        while 6.0 * slope_noise(sig, span, dt) > target:
+            span += 1
+    # the kernel window plus the settle margins must fit well inside one band crossing
+    cap = max(int(0.25 * band_s / dt) - s.M, s.M)
+    limited = span > cap
+    span = min(span, cap)
+    omega_min = max(0.002, 6.0 * slope_noise(sig, span, dt))
+    return _DetectorPlan(sig, span, omega_min, omega_band, band_s, width, limited)
+
+
 def _initial_kinks(reg: Regression, lo: float) -> tuple[float, float]:
     """Grid search of (θ_lh-, θ_lh+) for a continuous piecewise-linear spring + dynamics."""
     th = reg.theta
@@ -128,7 +178,35 @@ def _initial_kinks(reg: Regression, lo: float) -> tuple[float, float]:
     return a0, b0
 
 
-def _line_fit(reg: Regression, lh: tuple[float, float], s: HysteresisSettings, mask: np.ndarray):
+def _not_enough_rows(need: str, rows: int, lh: tuple[float, float], reg: Regression,
+                     plan: _DetectorPlan) -> RegressionError:
+    """The error for a region without rows, naming the real cause."""
+    where = f"region {need!r} has {rows} usable sliding samples (limp-home edges at " \
+            f"{math.degrees(lh[0]):.2f}° and {math.degrees(lh[1]):.2f}°)"
+    reached = reg.theta.size and float(np.max(reg.theta_hi)) > lh[1] + math.radians(2.0)
+    if not reached:
+        return RegressionError(
+            f"the hysteresis method cannot fit the spring: {where}, and the plate never slid above "
+            f"{math.degrees(lh[1]) + 2.0:.1f}°; it needs a triangular sweep that drives the plate through and "
+            "above limp-home in both directions (throttle-ident experiment sweep)")
+    return RegressionError(
+        f"the hysteresis method cannot resolve the plate's slide through limp-home: {where}. The angle noise "
+        f"measured from the log is {math.degrees(plan.sigma):.3f}° RMS; this sweep moves the plate through the "
+        f"{math.degrees(plan.width):.1f}° band of the prior at ≈{math.degrees(plan.omega_band):.2f}°/s for "
+        f"≈{plan.band_s:.1f} s per crossing, and telling that slide from rest through this noise takes a "
+        f"±{plan.span * reg.kernel.dt:.2f} s slope window (threshold {math.degrees(plan.omega_min):.3f}°/s)"
+        + (", longer than the crossing allows" if plan.noise_limited else "")
+        + ". Lower the angle noise (shielding, filtering, both potentiometers) or sweep slower (a longer "
+        "--period: the time in the band grows faster than the window the noise needs)")
+
+
+def _corr_len(reg: Regression) -> float:
+    """Rows per independent residual: neighbouring rows share the kernel window (1/Σw0²)."""
+    return 1.0 / float(np.sum(reg.kernel.w0**2))
+
+
+def _line_fit(reg: Regression, lh: tuple[float, float], s: HysteresisSettings, mask: np.ndarray,
+              plan: _DetectorPlan):
     th = reg.theta
     m = s.kink_margin
     lo, hi = reg.theta_lo, reg.theta_hi  # the whole kernel window must lie in one region
@@ -140,12 +218,7 @@ def _line_fit(reg: Regression, lh: tuple[float, float], s: HysteresisSettings, m
     used = [i for i, name in enumerate(REGIONS) if rows[name] >= s.min_rows]
     for need in ("up_during", "up_over", "down_during", "down_over"):
         if REGIONS.index(need) not in used:
-            raise RegressionError(
-                f"the hysteresis method found only {rows[need]} moving samples in region {need!r} "
-                f"(limp-home edges at {math.degrees(lh[0]):.2f}° and {math.degrees(lh[1]):.2f}°); it needs a "
-                "triangular sweep that drives the plate through and above limp-home in both directions "
-                "(throttle-ident experiment sweep)"
-            )
+            raise _not_enough_rows(need, rows[need], lh, reg, plan)
     sel = region >= 0
     sel &= np.isin(region, used)
     cols = []
@@ -157,18 +230,36 @@ def _line_fit(reg: Regression, lh: tuple[float, float], s: HysteresisSettings, m
         cols += [reg.omega, reg.accel]
     X = np.column_stack(cols)[sel]
     y = reg.y[sel]
+    # Bias compensation (errors in variables).  θ' = w1·θ carries the angle noise through the
+    # kernel's derivative weights.  Its share of the θ' column's total spread is small, but K_fv/K
+    # is set by the part of θ' that the region lines do not explain (the lag of the fast crossings
+    # above and below limp-home), and there the noise is a large share: plain LS attenuates K_fv/K
+    # (−8 % at 0.1° RMS on a ±40 %/20 s sweep) and k+/K takes up the lag (+11 %).  With white
+    # angle noise of std σ (measured from the log), E[Σ w·θ'²] = Σ w·θ'₀² + σ²‖w1‖²·Σ w, and the
+    # second term is subtracted from the normal equations (bias-compensated least squares,
+    # Söderström, Errors-in-Variables Methods in System Identification, 2018, ch. 6).  The θ̄ and θ''
+    # columns are left alone: the noise share of θ̄ is negligible, and J/K is hardly determined by a
+    # sweep, so correcting θ'' only adds variance.
+    ncol = X.shape[1]
+
+    def noise_gram(wts):
+        C = np.zeros((ncol, ncol))
+        if s.dynamic:
+            C[-2, -2] = plan.sigma**2 * float(reg.kernel.w1 @ reg.kernel.w1) * float(np.sum(wts))
+        return C
+
+    scale = np.maximum(np.sqrt(np.mean(X**2, axis=0)), 1e-12)
+    Xs = X / scale
     w = np.ones(len(y))
     for _ in range(6):
-        sw = np.sqrt(w)
-        coef = np.linalg.lstsq(X * sw[:, None], y * sw, rcond=None)[0]
+        A = Xs.T @ (Xs * w[:, None]) - noise_gram(w) / np.outer(scale, scale)
+        coef = np.linalg.solve(A, Xs.T @ (w * y)) / scale
         r = y - X @ coef
         sigma = max(1.4826 * float(np.median(np.abs(r))), 1e-12)
         a = np.abs(r) / (s.huber * sigma)
         w = np.where(a <= 1.0, 1.0, 1.0 / np.maximum(a, 1e-12))
-    dof = max(len(y) - X.shape[1], 1)
-    s2 = float(np.sum(w * r**2) / dof)
-    corr = 1.0 / float(np.sum(reg.kernel.w0**2))
-    cov = s2 * corr * np.linalg.inv(X.T @ (X * w[:, None]))
+    s2 = float(np.sum(w * r**2) / max(len(y) - X.shape[1], 1))
+    cov = s2 * _corr_len(reg) * np.linalg.inv(X.T @ (X * w[:, None]) - noise_gram(w))
     return used, coef, cov, rows, ndyn, math.sqrt(s2)
 
 
@@ -218,10 +309,10 @@ def fit_hysteresis(log: Log, prior: ThrottleParams | None = None, *, K: float | 
     s = settings
     dt = log.require_uniform()
     limits = (float(pr.theta_min), float(pr.theta_max))
-    # Motion is detected over the whole kernel half-width: in the limp-home region a slow sweep
-    # moves the plate by only a few mrad/s (60 s period: ≈ 0.007 rad/s for aged_350k).
+    plan = _detector_plan(log, pr, s, dt)
     reg = build_regression(log.theta_rad, log.u_pct, dt, float(pr.theta_lh_minus), float(pr.theta_lh_plus),
-                           M=s.M, theta_limits=limits, span=s.M)
+                           M=s.M, theta_limits=limits, span=plan.span, detector="slope",
+                           omega_min=plan.omega_min, settle=plan.span)
     if len(reg.y) < 6 * s.min_rows:
         raise RegressionError(
             f"only {len(reg.y)} moving samples in the log; the hysteresis method needs a sweep that moves "
@@ -232,7 +323,7 @@ def fit_hysteresis(log: Log, prior: ThrottleParams | None = None, *, K: float | 
         mask = np.abs(reg.omega) < s.omega_static
     lh = _initial_kinks(reg, float(np.min(reg.theta)) / _DEG)
     for _ in range(s.iterations):
-        used, coef, cov, rows, ndyn, sigma = _line_fit(reg, lh, s, mask)
+        used, coef, cov, rows, ndyn, sigma = _line_fit(reg, lh, s, mask, plan)
         fig, lines, pts, th_m = _derive(used, coef, ndyn, lh)
         new = (th_m, fig["theta_lh_plus"])
         done = max(abs(new[0] - lh[0]), abs(new[1] - lh[1])) < 1e-4 * _DEG
@@ -263,7 +354,9 @@ def fit_hysteresis(log: Log, prior: ThrottleParams | None = None, *, K: float | 
     hfit = HysteresisFit(lines, n.theta_lh_minus, n.theta_lh_plus, A2, B2, A3, B3,
                          values.get("K_fv_K", math.nan), values.get("J_K", math.nan), rows)
     diag = {"fit": hfit, "residual_rms_pct": sigma, "rows": int(sum(rows.values())), "kernel_M": s.M,
-            "dynamic": s.dynamic, "theta_lh_deg": math.degrees(0.5 * (n.theta_lh_minus + n.theta_lh_plus))}
+            "dynamic": s.dynamic, "angle_noise_deg": math.degrees(plan.sigma),
+            "detector_window_s": 2 * plan.span * dt,
+            "theta_lh_deg": math.degrees(0.5 * (n.theta_lh_minus + n.theta_lh_plus))}
     return IdentResult("hysteresis", n, stds, tuple(names),
                        float(pr.K if K is None else K), diag)
 

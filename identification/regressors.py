@@ -34,7 +34,7 @@ from dataclasses import dataclass
 import numpy as np
 
 __all__ = ["NAMES", "Kernel", "spring_columns", "noise_sigma", "Regression", "build_regression",
-           "moving_direction"]
+           "moving_direction", "slope_noise"]
 
 #: Order of the normalised parameter vector p of (R1) [units: %·s²/rad, %·s/rad, %, %, %, %/rad, %/rad].
 NAMES = ("J_K", "K_fv_K", "T_c_K", "m_lh_minus_K", "m_lh_plus_K", "k_minus_K", "k_plus_K")
@@ -146,17 +146,37 @@ def noise_sigma(theta: np.ndarray) -> float:
     return float(1.4826 * np.median(np.abs(d3 - np.median(d3))) / math.sqrt(20.0))
 
 
-def moving_direction(theta: np.ndarray, dt: float, span: int, omega_min: float) -> np.ndarray:
+def slope_noise(sigma: float, span: int, dt: float) -> float:
+    """Std [rad/s] of the least-squares slope of 2·span+1 samples of white noise of std ``sigma`` [rad].
+
+    slope = Σ j·θ_{k+j} / (dt·Σ j²), j = −span…span, so std = σ/(dt·√Σj²), Σj² = span(span+1)(2span+1)/3.
+    """
+    s2 = span * (span + 1) * (2 * span + 1) / 3.0
+    return float(sigma / (dt * math.sqrt(s2)))
+
+
+def moving_direction(theta: np.ndarray, dt: float, span: int, omega_min: float,
+                     method: str = "difference") -> np.ndarray:
     """Direction of motion per sample: +1, −1 or 0 (at rest / unsure).
 
-    Central difference over ±``span`` samples; |ω̂| must exceed ``omega_min`` [rad/s].
+    ``method="difference"``: central difference over ±``span`` samples; ``"slope"``: the
+    least-squares slope over the same ±``span`` samples (≈ √(span/3) times less noisy than the
+    difference: what a slow sweep through a noisy sensor needs, see :func:`slope_noise`).  |ω̂| must
+    exceed ``omega_min`` [rad/s].
     """
     th = np.asarray(theta, dtype=float)
     n = th.size
     out = np.zeros(n)
     if n <= 2 * span:
         return out
-    om = (th[2 * span:] - th[: n - 2 * span]) / (2 * span * dt)
+    if method == "difference":
+        om = (th[2 * span:] - th[: n - 2 * span]) / (2 * span * dt)
+    elif method == "slope":
+        j = np.arange(-span, span + 1, dtype=float)
+        # np.convolve flips its second argument: correlate with j by convolving with j reversed.
+        om = np.convolve(th, j[::-1], mode="valid") / (dt * float(j @ j))
+    else:
+        raise RegressionError(f"motion detector must be 'difference' or 'slope', got {method!r}")
     d = np.where(om > omega_min, 1.0, np.where(om < -omega_min, -1.0, 0.0))
     out[span: n - span] = d
     return out
@@ -206,6 +226,8 @@ def build_regression(
     theta_limits: tuple[float, float] | None = None,
     exclude_band: tuple[float, float] | None = None,
     span: int | None = None,
+    detector: str = "difference",
+    settle: int = 0,
 ) -> Regression:
     """The filtered rows of (R1) for every sample whose window the plate slides through one way.
 
@@ -219,6 +241,11 @@ def build_regression(
         exclude_band: (lo, hi) [rad]; windows touching this band are dropped (e.g. limp-home).
         span: half-width [samples] of the central difference that detects motion; default
             max(2, M//2).  A longer span sees slower motion above the noise (slow sweeps).
+        detector: ``"difference"`` or ``"slope"`` (see :func:`moving_direction`; with "slope" the
+            default omega_min is 6× :func:`slope_noise`).
+        settle: a row also needs the detector to agree for ``settle`` samples before and after its
+            kernel window [samples] — with a long detector span, the span itself, so that a window
+            that is partly stuck (the detector sees motion up to a span early) is not taken.
     """
     th = np.asarray(theta, dtype=float)
     uu = np.asarray(u, dtype=float)
@@ -232,11 +259,15 @@ def build_regression(
     if span < 1:
         raise RegressionError(f"span must be ≥ 1 sample, got {span!r}")
     if omega_min is None:
-        omega_min = max(0.002, 6.0 * sig * math.sqrt(2.0) / (2 * span * dt))
-    direc = moving_direction(th, dt, span, omega_min)
+        noise = slope_noise(sig, span, dt) if detector == "slope" else sig * math.sqrt(2.0) / (2 * span * dt)
+        omega_min = max(0.002, 6.0 * noise)
+    direc = moving_direction(th, dt, span, omega_min, detector)
     W = ker.width
-    dwin = _windows(direc, W)
-    same = (np.all(dwin > 0, axis=1) | np.all(dwin < 0, axis=1))
+    settle = max(int(settle), 0)
+    dwin = _windows(direc, W + 2 * settle)
+    same = np.zeros(th.size - W + 1, dtype=bool)
+    agree = (np.all(dwin > 0, axis=1) | np.all(dwin < 0, axis=1))
+    same[settle: settle + agree.size] = agree
     thw = _windows(th, W)
     keep = same.copy()
     if theta_limits is not None:

@@ -94,3 +94,55 @@ def test_a_slow_sweep_works_too():
     truth = CASES["aged_350k"]
     log = simulate_open_loop(truth, triangle_sweep(40.0, 60.0, 1.0, 0.002), seed=13)
     _check(fit_hysteresis(log, prior=preset("cold")), truth)
+
+
+# Issue 12: a ±40 %/20 s sweep through the ADS1115 quantisation with angle noise σ before it.
+# Targets: θ_lh± within 0.1°, 0.15°, 0.3° and torque figures within 2 %, 3 %, 5 % at σ = 0.01°,
+# 0.02°, 0.05°.  k-/K is held to twice that: below limp-home a sweep gives only ≈ 0.1 s transients
+# per crossing, whose lines depend on J/K, which a sweep hardly determines (docs/identification.md).
+NOISY = {0.01: (0.1, 0.02), 0.02: (0.15, 0.03), 0.05: (0.3, 0.05)}
+NOISY_CASES = {"aged_350k": preset("aged_350k"), "random_3": random_params(3), "random_11": random_params(11)}
+
+
+@pytest.mark.parametrize("sigma_deg", list(NOISY))
+@pytest.mark.parametrize("name", list(NOISY_CASES))
+def test_noisy_sensor(name, sigma_deg):
+    truth = NOISY_CASES[name]
+    seed = 100 + int(sigma_deg * 1000) + list(NOISY_CASES).index(name)
+    log = simulate_open_loop(truth, triangle_sweep(40.0, 20.0, 2.0, 0.002), seed=seed, angle_noise_deg=sigma_deg)
+    res = fit_hysteresis(log)
+    err = relative_errors(res, truth)
+    tol_deg, tol = NOISY[sigma_deg]
+    for k in ("theta_lh_minus", "theta_lh_plus"):
+        assert abs(math.degrees(err[k])) < tol_deg, (k, math.degrees(err[k]))
+    for k in ("T_c_K", "m_lh_minus_K", "m_lh_plus_K", "k_plus_K"):
+        assert abs(err[k]) < tol, (k, err[k])
+    assert abs(err["k_minus_K"]) < 2 * tol
+    # the noise the method used is the one in the log
+    assert res.diagnostics["angle_noise_deg"] == pytest.approx(sigma_deg, rel=0.1)
+
+
+def test_noise_too_high_for_the_sweep_names_the_noise_not_the_sweep():
+    """σ = 0.3° on a throttle with a 2° band: the error gives the measured noise and the band speed."""
+    truth = preset("new").replace(theta_lh_minus=math.radians(9.0), theta_lh_plus=math.radians(10.5))
+    log = simulate_open_loop(truth, triangle_sweep(40.0, 20.0, 1.0, 0.002), seed=5, angle_noise_deg=0.3)
+    with pytest.raises(RegressionError) as exc:
+        fit_hysteresis(log)
+    msg = str(exc.value)
+    assert "angle noise measured from the log is 0.3" in msg and "°/s" in msg
+    assert "triangular sweep" not in msg
+
+
+def test_degrades_gracefully_the_std_grows_with_the_noise():
+    truth = preset("new")
+    u = triangle_sweep(40.0, 20.0, 2.0, 0.002)
+    stds = []
+    for sigma in (0.02, 0.1):
+        res = fit_hysteresis(simulate_open_loop(truth, u, seed=8, angle_noise_deg=sigma))
+        err = relative_errors(res, truth)
+        n = truth.normalised()
+        for k in ("T_c_K", "m_lh_plus_K", "k_plus_K", "theta_lh_plus"):
+            scale = 1.0 if k.startswith("theta") else abs(float(getattr(n, k)))
+            assert abs(err[k]) * scale <= 3 * res.std[k] + 1e-3 * scale, k
+        stds.append(res.std["m_lh_plus_K"])
+    assert stds[1] > 2 * stds[0]
