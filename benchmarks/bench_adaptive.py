@@ -25,20 +25,24 @@ import time
 
 import numpy as np
 
-CONTROLLERS = ("pid", "str", "mrac", "mpc")
+from mpc_throttle.control.catalog import CATALOG, loop_names
+from mpc_throttle.model.timing import CONTROL_PERIOD_S
+
+#: one run per JAX loop (mpc and empc share one)
+CONTROLLERS = tuple(loop_names(list(CATALOG)))
 _IDEAL: dict = {}
 
 
 def _closed_loop(name: str, seconds: float, seed: int, per_step: bool):
     from identification.online_jax import jax_adaptation
+    from mpc_throttle.control.catalog import jax_law
     from mpc_throttle.model.params import ThrottleParams
     from mpc_throttle.model.presets import preset
 
     from .closed_loop import LoopInputs, LoopSettings, run_loops
     from .reference import reference_trace
-    from .registry import make_law
 
-    dt = 0.002
+    dt = CONTROL_PERIOD_S
     s = LoopSettings(dt=dt)
     n = int(round(seconds / dt))
     r = np.asarray(reference_trace("wltc3b", rate_hz=1 / dt).alpha_ref, dtype=float)[:n]
@@ -48,7 +52,7 @@ def _closed_loop(name: str, seconds: float, seed: int, per_step: bool):
     inputs = LoopInputs(np.stack([r] * lanes), np.zeros((lanes, n)), np.stack([rng.standard_normal((n, 2))] * lanes))
     calib = preset("new")
     plants = ThrottleParams.stack([preset("new"), preset("aged_350k")])
-    law = make_law(name, calib, dt)
+    law = jax_law(name, calib, dt)
     marks = []
     t0 = time.perf_counter()
     res = run_loops(law, calib, plants, plants, inputs, s, jax_adaptation(calib, dt=dt),
@@ -64,12 +68,12 @@ def _closed_loop(name: str, seconds: float, seed: int, per_step: bool):
 def _coupled(name: str, cycle_name: str, seed: int, per_step: bool):
     from identification.online_jax import jax_adaptation
     from mpc_throttle._jax import jnp
+    from mpc_throttle.control.catalog import jax_law
     from mpc_throttle.model.presets import preset
 
     from .coupled import _lane_inputs, _run_lanes, coupled_runs
     from .cycles import cycle
     from .drive_sim import ChainSettings, ideal_throttle
-    from .registry import make_law
 
     new, aged = preset("new"), preset("aged_350k")
     s = ChainSettings.for_throttle(new)
@@ -78,7 +82,7 @@ def _coupled(name: str, cycle_name: str, seed: int, per_step: bool):
     if cycle_name not in _IDEAL:  # the ideal-throttle run, once (not part of the timing)
         _IDEAL[cycle_name] = _run_lanes(s, ideal_throttle().step, jnp.zeros(1), _lane_inputs([c], s)[1], None)
     cache = {"ideal": _IDEAL[cycle_name]}
-    law = make_law(name, new)
+    law = jax_law(name, new)
     t0 = time.perf_counter()
     out = coupled_runs(law, new, [c], {"new": new, "aged": aged}, s, seed=seed, ideal_cache=cache,
                        progress=lambda: marks.append(time.perf_counter()), adapt=jax_adaptation(new),
@@ -92,7 +96,8 @@ def _coupled(name: str, cycle_name: str, seed: int, per_step: bool):
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m benchmarks.bench_adaptive", description=__doc__.split("\n\n")[0])
     ap.add_argument("--seconds", type=float, default=120.0, help="simulated seconds of wltc3b per lane (default 120)")
-    ap.add_argument("--controllers", default=",".join(CONTROLLERS), help="comma-separated (default pid,str,mrac,mpc)")
+    ap.add_argument("--controllers", default=",".join(CONTROLLERS),
+                    help=f"comma-separated (default {','.join(CONTROLLERS)})")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--coupled", metavar="CYCLE", default=None,
                     help="also time the coupled driveability chain over this whole cycle (e.g. ece15)")

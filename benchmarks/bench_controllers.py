@@ -27,10 +27,11 @@ import numpy as np
 
 from benchmarks.steps import STEP_SUITE, StepMetrics, StepSuiteResult, run_step_suite
 from mpc_throttle.model.presets import preset
+from mpc_throttle.model.timing import CONTROL_PERIOD_S
 
 __all__ = ["main", "laws", "pi_step_cost_us"]
 
-DT = 0.002  #: control period [s]; "no worse" allows one sample of settle time, 0.05° overshoot, 0.02° sse
+DT = CONTROL_PERIOD_S  #: control period [s]; "no worse" allows one sample of settle time, 0.05° overshoot, 0.02° sse
 
 
 def laws() -> list[Any]:

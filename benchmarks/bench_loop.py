@@ -33,6 +33,8 @@ from array import array
 
 import numpy as np
 
+from mpc_throttle.model.timing import CONTROL_PERIOD_S
+
 PI_FACTOR = 10.0
 I2C_PI_US = 230.0
 
@@ -103,7 +105,7 @@ def run_one(name: str, duration: float, priority: int | None, seed: int = 0) -> 
         c_lib = build_generated_mpc(p, tempfile.mkdtemp(prefix="bench_loop_osqp_"))
     rig = sim_rig(p, seed=seed)
     timed_sim = TimedSim(rig.sim)
-    n = int(duration / 0.002) + 10
+    n = int(duration / CONTROL_PERIOD_S) + 10
     law = TimedLaw(make_law("mpc" if name == "mpc-c" else name, c_lib), n)
     # overrun relaxed: the benchmark measures misses, it must not stop at the first one
     monitor = SafetyMonitor(SafetySettings(link_timeout_s=None, overrun_s=1.0), p.theta_min, p.theta_max)

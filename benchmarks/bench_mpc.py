@@ -40,6 +40,7 @@ from mpc_throttle.control.mpc import (
 )
 from mpc_throttle.model.plant_py import step_py
 from mpc_throttle.model.presets import preset
+from mpc_throttle.model.timing import CONTROL_PERIOD_S, CONTROL_RATE_HZ
 
 from .reference import reference_trace
 
@@ -140,7 +141,7 @@ def _jax_cycle(params, table, es: ExplicitSettings, ref: np.ndarray, lanes: int 
         t1 = time.perf_counter()
         e = jax.block_until_ready(many(plants, rs))
         w = time.perf_counter() - t1
-        t_all = len(names) * len(ref) * 0.002
+        t_all = len(names) * len(ref) * CONTROL_PERIOD_S
         print(f"  vmap over {len(names)} plants {names} (controller built for new): {t_all:.0f} s of cycle in "
               f"{w:.2f} s ({t_all / w:.0f}× real time aggregate); mean |α_ref − θ| "
               + ", ".join(f"{math.degrees(float(v)):.3f}°" for v in e))
@@ -149,7 +150,7 @@ def _jax_cycle(params, table, es: ExplicitSettings, ref: np.ndarray, lanes: int 
     wall = time.perf_counter() - t0
     print(f"  |α_ref − θ|: mean {math.degrees(float(e_mean)):.3f}°, p99 {math.degrees(float(e_99)):.3f}°, "
           f"max {math.degrees(float(e_max)):.1f}° (at the ECU's 10 ms reference steps)")
-    return wall, t_compile, len(ref) * 0.002
+    return wall, t_compile, len(ref) * CONTROL_PERIOD_S
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -164,12 +165,12 @@ def main(argv: list[str] | None = None) -> None:
     params = preset("new")
     settings = MPCSettings()
     es = ExplicitSettings(mpc=settings)
-    trace = reference_trace(args.cycle, rate_hz=500.0)
+    trace = reference_trace(args.cycle, rate_hz=CONTROL_RATE_HZ)
     ref = np.asarray(trace.alpha_ref)
-    n = int(args.seconds / 0.002)
+    n = int(args.seconds / CONTROL_PERIOD_S)
     # start where the cycle moves the throttle (skip the idle start)
     moving = np.nonzero(np.abs(np.diff(ref)) > 1e-6)[0]
-    k0 = max(int(moving[0]) - 500, 0) if len(moving) else 0
+    k0 = max(int(moving[0]) - int(CONTROL_RATE_HZ), 0) if len(moving) else 0
     seg = ref[k0:k0 + n]
 
     t0 = time.perf_counter()
@@ -180,7 +181,7 @@ def main(argv: list[str] | None = None) -> None:
     print(f"explicit law: {table.n_regions} regions over the parameter box, built in {t_build:.1f} s")
 
     P, Y = _record(params, settings, seg)
-    print(f"\nper-step solve time over {len(P)} periods of {args.cycle} from t = {k0 * 0.002:.1f} s "
+    print(f"\nper-step solve time over {len(P)} periods of {args.cycle} from t = {k0 * CONTROL_PERIOD_S:.1f} s "
           "(same QP sequence for every form)")
     py = OSQPSolver(MPC(settings).init(params, 0.0, 0.0).form, settings)
     print(f"  online OSQP, Python      {_stats(_time_calls(py.solve, P))}")

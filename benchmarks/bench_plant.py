@@ -23,6 +23,7 @@ from mpc_throttle._jax import jax, jnp  # noqa: E402
 from mpc_throttle.demo import pd_closed_loop, pd_gains  # noqa: E402
 from mpc_throttle.model import ThrottleParams, preset  # noqa: E402
 from mpc_throttle.model.plant_py import step_py  # noqa: E402
+from mpc_throttle.model.timing import CONTROL_PERIOD_S
 
 
 def _reference(seconds: float, dt: float, seed: int) -> np.ndarray:
@@ -51,7 +52,7 @@ def main() -> None:
     ap.add_argument("--batch", type=int, default=64)
     ap.add_argument("--substeps", type=int, default=10)
     args = ap.parse_args()
-    dt = 0.002
+    dt = CONTROL_PERIOD_S
     p = preset("new")
     gains = pd_gains(p)
     r = jnp.asarray(_reference(args.seconds, dt, seed=1))

@@ -7,6 +7,7 @@ Subcommands (one function each; add new ones with :func:`_add_<name>` + ``_cmd_<
     throttle-bench sensitivity                 sweep each parameter over its aging/temperature range
     throttle-bench list-cycles                 built-in cycles with duration, distance, top speed
     throttle-bench plot-cycle wltc3b -o w.png  run one cycle (ideal throttle) and plot it
+    throttle-bench reference --cycle wltc3b --out wltc.csv   α_ref of a cycle as CSV (for deploy-pi hil)
 """
 
 from __future__ import annotations
@@ -14,6 +15,7 @@ from __future__ import annotations
 import argparse
 import sys
 from collections.abc import Sequence
+from pathlib import Path
 
 __all__ = ["main", "build_parser"]
 
@@ -62,6 +64,42 @@ def _cmd_plot_cycle(args: argparse.Namespace) -> int:
     return 0
 
 
+def _add_reference(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("reference", help="a cycle's throttle reference α_ref (ideal throttle) as CSV",
+                       description="Write time_s,alpha_ref_deg at the control rate: the reference "
+                                   "`deploy-pi hil --reference-csv` streams to the Pi.")
+    p.add_argument("--cycle", required=True, metavar="NAME|FILE.csv",
+                   help="built-in cycle name (see list-cycles) or a CSV time_s,speed_kmh[,gear]")
+    p.add_argument("--out", required=True, help="CSV file to write (must not be a directory)")
+    p.set_defaults(func=_cmd_reference)
+
+
+def _cmd_reference(args: argparse.Namespace) -> int:
+    import os
+    import tempfile
+
+    import numpy as np
+
+    from .reference import reference_trace
+
+    out = Path(args.out)
+    if out.is_dir() or not out.parent.is_dir():
+        raise ValueError(f"--out {args.out!r} must be a file path in an existing directory")
+    tr = reference_trace(args.cycle)
+    fd, tmp = tempfile.mkstemp(dir=out.parent, prefix=out.name, suffix=".tmp")
+    try:
+        with os.fdopen(fd, "w") as f:
+            np.savetxt(f, np.column_stack([tr.t, np.degrees(tr.alpha_ref)]), delimiter=",",
+                       header="time_s,alpha_ref_deg", comments="", fmt="%.6f")
+        os.replace(tmp, out)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+    print(f"wrote {out} ({tr.t.size} samples, {tr.t[-1] - tr.t[0]:.0f} s)")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="throttle-bench", description=__doc__.splitlines()[0],
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -73,6 +111,7 @@ def build_parser() -> argparse.ArgumentParser:
     add_sensitivity(sub)
     _add_list_cycles(sub)
     _add_plot_cycle(sub)
+    _add_reference(sub)
     return parser
 
 

@@ -29,6 +29,7 @@ from mpc_throttle._jax import jax, jnp
 from mpc_throttle.model.params import ThrottleParams
 from mpc_throttle.model.plant import PlantState, step
 from mpc_throttle.model.sensors import ADS1115, DEFAULT_SENSORS, SensorPair, measure_angle
+from mpc_throttle.model.timing import CONTROL_PERIOD_S
 
 __all__ = ["LoopSettings", "LoopInputs", "LoopResult", "run_loops", "interpolate_params", "Adaptation"]
 
@@ -46,7 +47,7 @@ class LoopSettings:
         chunk: control periods per compiled scan chunk.
     """
 
-    dt: float = 0.002
+    dt: float = CONTROL_PERIOD_S
     substeps: int = 10
     age_substeps: int = 6
     noise: bool = True

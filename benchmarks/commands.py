@@ -10,14 +10,18 @@ from typing import Any
 
 import numpy as np
 
-from .registry import CONTROLLERS, SCENARIOS, BenchInputError, parse_controllers
+from mpc_throttle.control.catalog import CATALOG, jax_law, loop_names, parse_controllers
+from mpc_throttle.model.timing import CONTROL_PERIOD_S
+
+from .registry import SCENARIOS, BenchInputError
 
 __all__ = ["add_run", "add_list", "add_sensitivity", "cmd_run", "cmd_list", "cmd_sensitivity", "findings",
            "deploy_compute_times", "driveability_matrix"]
 
 
 def add_run(sub: argparse._SubParsersAction) -> None:
-    from .reference import DEFAULT_REF_RATE_DEG_S
+    from mpc_throttle.control.setpoint import DEFAULT_REF_RATE_DEG_S
+
     from .runner import DEFAULT_CYCLES
 
     p = sub.add_parser("run", help="every controller over drive cycles on new and aged throttles",
@@ -25,8 +29,8 @@ def add_run(sub: argparse._SubParsersAction) -> None:
                                    "results.json, results.csv, PNG plots and report.md to --out.")
     p.add_argument("--cycle", action="append", dest="cycles", metavar="NAME|FILE.csv",
                    help=f"drive cycle (repeatable; default: {', '.join(DEFAULT_CYCLES)})")
-    p.add_argument("--controllers", default=",".join(CONTROLLERS),
-                   help=f"comma-separated, from {', '.join(CONTROLLERS)} (default: all)")
+    p.add_argument("--controllers", default=",".join(CATALOG),
+                   help=f"comma-separated, from {', '.join(CATALOG)} (default: all)")
     p.add_argument("--throttle", action="append", dest="throttles", metavar="PRESET|FILE.json",
                    help="throttle under test (repeatable; default: new and aged_350k)")
     p.add_argument("--calibration", default="new", metavar="PRESET|FILE.json",
@@ -67,8 +71,10 @@ def cmd_list(args: argparse.Namespace) -> int:
         print(f"  {name:10s} T_c/K {n.T_c_K:5.2f} %  K_fv/K {n.K_fv_K:5.2f} %·s/rad  "
               f"limp-home {math.degrees(p.theta_lh):5.2f}°")
     print("controllers:")
-    for name, text in CONTROLLERS.items():
-        print(f"  {name:6s} {text}")
+    for name, spec in CATALOG.items():
+        caps = [c for c, on in (("adaptive", spec.adaptive), ("explicit", spec.explicit)) if on]
+        caps += [f"C: {spec.codegen}"] if spec.codegen else []
+        print(f"  {name:6s} {spec.description}" + (f" [{', '.join(caps)}]" if caps else ""))
     print("scenarios:")
     for name, text in SCENARIOS.items():
         print(f"  {name:14s} {text}")
@@ -122,11 +128,9 @@ def driveability_matrix(cycles: list[str], controllers: list[str], throttles: di
     from .coupled import coupled_runs
     from .cycles import cycle
     from .drive_sim import ChainSettings
-    from .registry import make_law
-
     s = ChainSettings.for_throttle(p_ctrl)
     cyc = [cycle(c) for c in cycles]
-    keys = list(dict.fromkeys("mpc" if c in ("mpc", "empc") else c for c in controllers))
+    keys = loop_names(controllers)
     if adaptive:
         controllers = [*controllers, "pid-fixed"]
         keys.append("pid-fixed")
@@ -142,11 +146,11 @@ def driveability_matrix(cycles: list[str], controllers: list[str], throttles: di
             from identification.online_jax import jax_adaptation
 
             adapt = jax_adaptation(p_ctrl)
-        law = make_law("pid" if key == "pid-fixed" else key, p_ctrl)
+        law = jax_law("pid" if key == "pid-fixed" else key, p_ctrl)
         res = coupled_runs(law, p_ctrl, cyc, throttles, s, seed=seed, ideal_cache=cache,
                            progress=lambda: bar.update(1), adapt=adapt, ref_rate_deg_s=ref_rate_deg_s)
         for name in controllers:
-            if ("mpc" if name in ("mpc", "empc") else name) == key:
+            if (key if name == "pid-fixed" else CATALOG[name].loop) == key:
                 for (cy, th), d in res.items():
                     out[(cy, name, th)] = d
     bar.close()
@@ -273,12 +277,11 @@ def cmd_run(args: argparse.Namespace) -> int:
 
 
 def _step_suite_text(controllers: list[str], calib, throttles: dict[str, Any]) -> str:
-    from .registry import make_law
     from .steps import run_step_suite
 
     parts = []
-    for key in dict.fromkeys("mpc" if c in ("mpc", "empc") else c for c in controllers):
-        law = make_law(key, calib)
+    for key in loop_names(controllers):
+        law = jax_law(key, calib)
         for th_name, plant in throttles.items():
             res = run_step_suite(law, calib, plant_params=plant, law_name=key, plant_name=th_name)
             parts.append(res.table())
@@ -286,7 +289,7 @@ def _step_suite_text(controllers: list[str], calib, throttles: dict[str, Any]) -
 
 
 def add_sensitivity(sub: argparse._SubParsersAction) -> None:
-    from .reference import DEFAULT_REF_RATE_DEG_S
+    from mpc_throttle.control.setpoint import DEFAULT_REF_RATE_DEG_S
 
     p = sub.add_parser("sensitivity", help="sweep each parameter over its aging/temperature range",
                        description="Sweep each physical parameter alone over the range spanned by the presets "
@@ -307,10 +310,11 @@ def add_sensitivity(sub: argparse._SubParsersAction) -> None:
 def cmd_sensitivity(args: argparse.Namespace) -> int:
     import json
 
+    from mpc_throttle.control.setpoint import shape_reference
     from mpc_throttle.model.presets import load_throttle
 
     from .metrics import busiest_window
-    from .reference import reference_trace, shape_reference
+    from .reference import reference_trace
     from .sensitivity import plot_sensitivity, run_sensitivity
 
     controllers = parse_controllers(args.controllers)
@@ -319,8 +323,8 @@ def cmd_sensitivity(args: argparse.Namespace) -> int:
     if not (math.isfinite(args.ref_rate) and args.ref_rate >= 0):
         raise BenchInputError(f"--ref-rate must be ≥ 0 °/s (0: no limit), got {args.ref_rate!r}")
     calib = load_throttle(args.calibration)
-    alpha = shape_reference(np.asarray(reference_trace(args.cycle).alpha_ref), args.ref_rate, 0.002)
-    r = alpha[busiest_window(alpha, args.seconds, 0.002)]
+    alpha = shape_reference(np.asarray(reference_trace(args.cycle).alpha_ref), args.ref_rate, CONTROL_PERIOD_S)
+    r = alpha[busiest_window(alpha, args.seconds, CONTROL_PERIOD_S)]
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()

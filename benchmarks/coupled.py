@@ -21,6 +21,7 @@ from typing import Any
 import numpy as np
 
 from mpc_throttle._jax import jax, jnp
+from mpc_throttle.control.setpoint import shape_step
 from mpc_throttle.model.params import ThrottleParams
 from mpc_throttle.model.plant import PlantState, pack, step_packed
 from mpc_throttle.model.sensors import measure_angle
@@ -28,7 +29,6 @@ from mpc_throttle.model.sensors import measure_angle
 from .closed_loop import LoopSettings, _has_block_form
 from .cycles import DriveCycle, tolerance_band
 from .drive_sim import ChainSettings, ThrottleLoop, _chain_step, _initial_state, _inputs, ideal_throttle, idle_point
-from .reference import shape_step
 
 __all__ = ["coupled_runs", "drive_figures"]
 
@@ -47,7 +47,7 @@ def _loop_step(law, ls: LoopSettings, noise: jax.Array, adapt: Any = None, block
     one period each)``); :func:`_close_block` finishes the block after its last period.
 
     ``ref_rate_deg_s``: the throttle task's setpoint gradient limit on α_ref, as in the benchmark
-    matrix (:func:`benchmarks.reference.shape_reference`); None or 0: the raw α_ref.
+    matrix (:func:`mpc_throttle.control.setpoint.shape_reference`); None or 0: the raw α_ref.
     """
     age, h = ls.age_substeps, ls.dt / ls.substeps
     n = noise.shape[0]

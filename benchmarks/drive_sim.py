@@ -29,6 +29,7 @@ from typing import Any, NamedTuple
 import numpy as np
 
 from mpc_throttle._jax import jax, jnp
+from mpc_throttle.model.timing import CONTROL_PERIOD_S, CONTROL_RATE_HZ
 
 from .cycles import DriveCycle, tolerance_band
 from .driver import DriverParams, DriverState, driver_init, driver_step
@@ -69,7 +70,7 @@ class ChainSettings:
     driver: DriverParams = field(default_factory=DriverParams)
     ecu: ECUParams = field(default_factory=ECUParams)
     rate_hz: float = 100.0
-    control_rate_hz: float = 500.0
+    control_rate_hz: float = CONTROL_RATE_HZ
     ecu_engine: EngineParams | None = None
 
     def __post_init__(self) -> None:
@@ -105,7 +106,7 @@ def ideal_throttle() -> ThrottleLoop:
     return ThrottleLoop(jnp.asarray(0.0), _ideal_step)
 
 
-def p_spring_loop(params, theta0: float, kp: float = 800.0, dt: float = 0.002) -> ThrottleLoop:
+def p_spring_loop(params, theta0: float, kp: float = 800.0, dt: float = CONTROL_PERIOD_S) -> ThrottleLoop:
     """Demonstration coupling: u = T_s(α_ref)/K + kp·(α_ref − θ) [%] on the exact plant.
 
     Not a benchmark controller (no friction compensation, no integral action): it exists to show
@@ -122,7 +123,7 @@ def p_spring_loop(params, theta0: float, kp: float = 800.0, dt: float = 0.002) -
     return ThrottleLoop(PlantState(jnp.asarray(float(theta0)), jnp.asarray(0.0)), loop_step)
 
 
-def controller_loop(law, params, theta0: float, plant_params=None, dt: float = 0.002,
+def controller_loop(law, params, theta0: float, plant_params=None, dt: float = CONTROL_PERIOD_S,
                     substeps: int = 10) -> ThrottleLoop:
     """A :class:`~mpc_throttle.control.base.ControllerLaw` closing the loop on the exact plant.
 

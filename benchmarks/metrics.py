@@ -4,7 +4,7 @@ All angle figures in degrees, duty in percent.  Definitions:
 
 * ``rms_deg``, ``max_deg``, ``p99_deg``: of the tracking error e = θ − r over the run (r: the
   reference the throttle task tracks, i.e. the ECU's α_ref after the setpoint gradient limit of
-  :func:`benchmarks.reference.shape_reference`); ``rms_ecu_deg`` (set by the runner): the RMS of
+  :func:`mpc_throttle.control.setpoint.shape_reference`); ``rms_ecu_deg`` (set by the runner): the RMS of
   θ − α_ref against the raw ECU reference.
 * ``outside_0p5_s``: time with |e| > 0.5° [s]; ``outside_0p5_pct`` the same as a share of the run.
 * ``effort_rms_pct``: RMS of u; ``reversals_per_s``: sign changes of Δu larger than 1 % of duty
@@ -26,6 +26,7 @@ import math
 import numpy as np
 
 from mpc_throttle.model.params import ThrottleParams
+from mpc_throttle.model.timing import CONTROL_PERIOD_S
 
 __all__ = ["tracking_metrics", "settled_mask", "busiest_window", "METRIC_UNITS"]
 
@@ -89,7 +90,7 @@ def _limp_home_crossings(p: ThrottleParams, r: np.ndarray, theta: np.ndarray, dt
 
 
 def tracking_metrics(r: np.ndarray, theta: np.ndarray, u: np.ndarray, p: ThrottleParams,
-                     dt: float = 0.002, lh_window_s: float = 0.3, skip_s: float = 0.0) -> dict[str, float]:
+                     dt: float = CONTROL_PERIOD_S, lh_window_s: float = 0.3, skip_s: float = 0.0) -> dict[str, float]:
     """The figures above for one run (r, θ in rad, u in %); ``skip_s`` leaves out a start-up."""
     k0 = int(round(skip_s / dt))
     r, theta, u = (np.asarray(a, dtype=float)[k0:] for a in (r, theta, u))

@@ -8,13 +8,11 @@ in ``$MPC_THROTTLE_CACHE``, else ``$XDG_CACHE_HOME/mpc-throttle``, else
 ``~/.cache/mpc-throttle``.  Files are written to a temporary name and renamed (atomic on POSIX),
 so parallel runs never read half a file; an unreadable file is recomputed.
 
-Setpoint shaping (:func:`shape_reference`): the ECU of :mod:`.ecu` has no torque-rate shaping,
-so at tip-ins and gear shifts its α_ref jumps by tens of degrees within one 10 ms period (104
-jumps over 20° in a WLTC, up to 54°).  No throttle follows that (the 10→80° time-optimal move
-takes 80 ms), every controller then shows the same ≈ 0.75° RMS error, and the plain RMS measures
-physics, not control.  Production throttle tasks limit the setpoint gradient; the benchmark does
-the same at the throttle-task rate (default :data:`DEFAULT_REF_RATE_DEG_S`), tracks the shaped
-reference, and also reports the error against the raw α_ref.
+Setpoint shaping: the ECU of :mod:`.ecu` has no torque-rate shaping, so every controller tracking
+the raw α_ref shows the same ≈ 0.75° RMS error (physics, not control).  The benchmark limits the
+setpoint gradient as a production throttle task does
+(:func:`mpc_throttle.control.setpoint.shape_reference`), tracks the shaped reference, and also
+reports the error against the raw α_ref.
 
 Resampling: the ECU computes α_ref once per model period h (100 Hz); ``method="hold"`` keeps each
 value for its period (what a 2 ms throttle task sees from a 10 ms ECU task), ``"linear"``
@@ -32,15 +30,11 @@ from typing import NamedTuple
 
 import numpy as np
 
+from mpc_throttle.model.timing import CONTROL_RATE_HZ
+
 from .cycles import DriveCycle, cycle
 
-__all__ = ["ReferenceTrace", "reference_trace", "cache_dir", "cache_key", "resample_reference", "MODEL_REVISION",
-           "shape_reference", "shape_step", "DEFAULT_REF_RATE_DEG_S"]
-
-#: Setpoint gradient limit of the throttle task [°/s] (:func:`shape_reference`).  Every preset
-#: holds 400 °/s at wide open with 50–61 % duty (a third of its top speed), which leaves the rest
-#: for acceleration and feedback; the ECU's α_ref jumps by up to 54° in one 10 ms period.
-DEFAULT_REF_RATE_DEG_S = 400.0
+__all__ = ["ReferenceTrace", "reference_trace", "cache_dir", "cache_key", "resample_reference", "MODEL_REVISION"]
 
 #: Bump when the chain's equations change, so cached traces of older code are not reused.
 MODEL_REVISION = "chain-3"
@@ -110,7 +104,7 @@ def _write_atomic(path: Path, **arrays: np.ndarray) -> None:
         raise
 
 
-def reference_trace(c: DriveCycle | str, rate_hz: float = 500.0, settings=None, method: str = "hold",
+def reference_trace(c: DriveCycle | str, rate_hz: float = CONTROL_RATE_HZ, settings=None, method: str = "hold",
                     use_cache: bool = True) -> ReferenceTrace:
     """α_ref(t) [rad] of cycle c with an ideal throttle, at rate_hz, from the cache when present."""
     from .drive_sim import ChainSettings, simulate
@@ -131,50 +125,3 @@ def reference_trace(c: DriveCycle | str, rate_hz: float = 500.0, settings=None, 
     if use_cache:
         _write_atomic(path, t=trace.t, alpha_ref=trace.alpha_ref)
     return trace
-
-
-def shape_reference(alpha: np.ndarray, rate_deg_s: float | None, dt: float) -> np.ndarray:
-    """α_ref rate-limited to ``rate_deg_s`` [°/s] at the throttle-task period dt [s] (None or 0:
-    unchanged): r_k = r_{k−1} + clip(α_k − r_{k−1}, ±rate·dt), r_0 = α_0.  Along the leading axis
-    of a 1-D or 2-D (lanes, n) array."""
-    alpha = np.asarray(alpha, dtype=float)
-    if rate_deg_s is None or rate_deg_s == 0:
-        return alpha
-    if not (np.isfinite(rate_deg_s) and rate_deg_s > 0):
-        raise ValueError(f"the setpoint rate limit must be > 0 °/s (or 0 for none), got {rate_deg_s!r}")
-    if alpha.ndim not in (1, 2) or alpha.shape[-1] == 0:
-        raise ValueError(f"alpha must be a non-empty (n,) or (lanes, n) array, got shape {alpha.shape}")
-    from mpc_throttle._jax import jnp
-
-    if not _SHAPE:
-        _SHAPE.append(_shape_fn())
-    a2 = alpha if alpha.ndim == 2 else alpha[None]
-    out = np.asarray(_SHAPE[0](jnp.asarray(a2), float(np.radians(rate_deg_s) * dt)))
-    return out if alpha.ndim == 2 else out[0]
-
-
-def shape_step(r_prev, alpha, max_step):
-    """One throttle-task period of the setpoint limit: r_prev + clip(α − r_prev, ±max_step) [rad]
-    (the recursion of :func:`shape_reference`; the drive chain runs it inside its loop)."""
-    from mpc_throttle._jax import jnp
-
-    return r_prev + jnp.clip(alpha - r_prev, -max_step, max_step)
-
-
-_SHAPE: list = []
-
-
-def _shape_fn():
-    """shape_reference's compiled scan, (lanes, n) and the step limit as arguments (one compile
-    per shape, not per call)."""
-    from mpc_throttle._jax import jax, jnp
-
-    def run(a, lim):
-        def body(prev, x):
-            y = shape_step(prev, x, lim)
-            return y, y
-
-        _, ys = jax.lax.scan(body, a[0], a[1:])
-        return jnp.concatenate([a[:1], ys])
-
-    return jax.jit(jax.vmap(run, in_axes=(0, None)))

@@ -1,15 +1,6 @@
-"""What the benchmark can run: controllers by name, throttles, and drift scenarios.
+"""The drift scenarios of the benchmark: the true plant changes during a run.
 
-Controllers (``--controllers``):
-
-* ``pid``  — :class:`mpc_throttle.PID`, tuned from the controller's parameters.
-* ``str``  — :class:`mpc_throttle.STR` (self-tuning: RLS + pole placement).
-* ``mrac`` — :class:`mpc_throttle.MRAC` (MIT rule with projection).
-* ``mpc``  — the online MPC (OSQP on the Pi).  In the JAX closed loop it runs as the explicit
-  solution of the *same* QP (exact in every critical region; tests/test_mpc_jax.py: same u as
-  OSQP to 1e-5), so its tracking figures equal ``empc``'s; the two differ in their deployable
-  form and its compute time.
-* ``empc`` — the explicit MPC (piecewise-affine law, point location; plain C on the Pi).
+Controllers are the catalogue's (:mod:`mpc_throttle.control.catalog`).
 
 Scenarios (``--scenario``): the true plant drifts during the run while the controller starts from
 the throttle's nominal parameters; p(t) = p_a + w(t)·(p_b − p_a):
@@ -24,23 +15,12 @@ the throttle's nominal parameters; p(t) = p_a + w(t)·(p_b − p_a):
 
 from __future__ import annotations
 
-from typing import Any
-
 import numpy as np
 
 from mpc_throttle.model.params import FIELD_UNITS, ThrottleParams
 from mpc_throttle.model.presets import preset
 
-__all__ = ["CONTROLLERS", "SCENARIOS", "BenchInputError", "make_law", "scenario_target", "scenario_weights",
-           "parse_controllers"]
-
-CONTROLLERS = {
-    "pid": "PID with friction/limp-home compensation, anti-windup, bumpless transfer, scheduling",
-    "str": "self-tuning regulator: RLS + pole placement (Åström–Wittenmark)",
-    "mrac": "model-reference adaptive control, MIT rule with normalisation and projection",
-    "mpc": "online MPC (OSQP); in the JAX loop the same QP solved explicitly",
-    "empc": "explicit MPC: piecewise-affine law over critical regions",
-}
+__all__ = ["SCENARIOS", "BenchInputError", "scenario_target", "scenario_weights"]
 
 SCENARIOS = {
     "none": "no drift",
@@ -54,36 +34,7 @@ _ANGLES = ("theta_lh_minus", "theta_lh_plus", "theta_min", "theta_max")
 
 
 class BenchInputError(ValueError):
-    """A controller, cycle, throttle or scenario the benchmark does not know."""
-
-
-def parse_controllers(text: str) -> list[str]:
-    names = [t.strip().lower() for t in text.split(",") if t.strip()]
-    unknown = [n for n in names if n not in CONTROLLERS]
-    if unknown or not names:
-        raise BenchInputError(f"unknown controller(s) {unknown or text!r}; choose from {', '.join(CONTROLLERS)}")
-    return list(dict.fromkeys(names))
-
-
-def make_law(name: str, p_ctrl: ThrottleParams, dt: float = 0.002) -> Any:
-    """The JAX form of controller ``name`` built for the nominal parameters ``p_ctrl``."""
-    if name == "pid":
-        from mpc_throttle.control.pid import PID
-
-        return PID(dt=dt)
-    if name == "str":
-        from mpc_throttle.control.str_ import STR
-
-        return STR(dt=dt)
-    if name == "mrac":
-        from mpc_throttle.control.mrac import MRAC
-
-        return MRAC(dt=dt)
-    if name in ("mpc", "empc"):
-        from mpc_throttle.control.mpc import ExplicitMPCJax
-
-        return ExplicitMPCJax.from_params(p_ctrl)
-    raise BenchInputError(f"unknown controller {name!r}; choose from {', '.join(CONTROLLERS)}")
+    """A cycle, throttle, scenario or option value the benchmark cannot run."""
 
 
 def _apply_ratios(p: ThrottleParams, ref: ThrottleParams, changed: ThrottleParams) -> ThrottleParams:

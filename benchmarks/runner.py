@@ -16,13 +16,15 @@ from typing import Any
 
 import numpy as np
 
+from mpc_throttle.control.catalog import CATALOG, jax_law, loop_names
+from mpc_throttle.control.setpoint import DEFAULT_REF_RATE_DEG_S
 from mpc_throttle.model.params import ThrottleParams
 from mpc_throttle.model.presets import load_throttle
+from mpc_throttle.model.timing import CONTROL_RATE_HZ
 
 from .closed_loop import LoopInputs, LoopSettings, run_loops
 from .metrics import tracking_metrics
-from .reference import DEFAULT_REF_RATE_DEG_S
-from .registry import make_law, scenario_target, scenario_weights
+from .registry import scenario_target, scenario_weights
 
 __all__ = ["BenchConfig", "LaneResult", "run_matrix", "DEFAULT_CYCLES"]
 
@@ -34,13 +36,13 @@ class BenchConfig:
     """One benchmark run's settings (all stored with the results)."""
 
     cycles: tuple[str, ...] = DEFAULT_CYCLES
-    controllers: tuple[str, ...] = ("pid", "str", "mrac", "mpc", "empc")
+    controllers: tuple[str, ...] = tuple(CATALOG)
     throttles: tuple[str, ...] = ("new", "aged_350k")
     calibration: str = "new"
     scenario: str = "none"
     adaptive: bool = False
     seed: int = 0
-    rate_hz: float = 500.0
+    rate_hz: float = CONTROL_RATE_HZ
     substeps: int = 10
     max_seconds: float | None = None  # cut every cycle to this length (quick runs, tests)
     ref_rate_deg_s: float = DEFAULT_REF_RATE_DEG_S  # setpoint gradient limit of the throttle task (0: none)
@@ -58,7 +60,9 @@ class LaneResult:
 
 def _references(cfg: BenchConfig) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
     """(shaped, raw): the throttle task's reference per cycle, and the ECU's α_ref it came from."""
-    from .reference import reference_trace, shape_reference
+    from mpc_throttle.control.setpoint import shape_reference
+
+    from .reference import reference_trace
 
     refs, raw = {}, {}
     for name in cfg.cycles:
@@ -94,12 +98,8 @@ def run_matrix(cfg: BenchConfig, progress: bool = True) -> tuple[list[LaneResult
     p_c = ThrottleParams.stack([calib] * len(lanes))
     settings = LoopSettings(dt=dt, substeps=cfg.substeps)
 
-    # mpc and empc are the same QP in the JAX loop (see registry): run it once for both.
-    runs = []
-    for name in cfg.controllers:
-        key = "mpc" if name in ("mpc", "empc") else name
-        if key not in runs:
-            runs.append(key)
+    # controllers sharing a JAX loop (mpc and empc: the same QP) run it once (see the catalogue)
+    runs = loop_names(list(cfg.controllers))
     # With adaptation on, the reference point is the PID calibrated on `calibration` without it.
     baseline = "pid-fixed" if cfg.adaptive else None
     if baseline:
@@ -111,7 +111,7 @@ def run_matrix(cfg: BenchConfig, progress: bool = True) -> tuple[list[LaneResult
                desc="closed loops", dynamic_ncols=True)
     per_run: dict[str, Any] = {}
     for key in runs:
-        law = make_law("pid" if key == baseline else key, calib, dt)
+        law = jax_law("pid" if key == baseline else key, calib, dt)
         adapt = None
         if cfg.adaptive and key != baseline:
             from identification.online_jax import jax_adaptation
@@ -129,8 +129,7 @@ def run_matrix(cfg: BenchConfig, progress: bool = True) -> tuple[list[LaneResult
         timing[key] = time.perf_counter() - t1
     bar.close()
     for name in [*cfg.controllers, *([baseline] if baseline else [])]:
-        key = "mpc" if name in ("mpc", "empc") else name
-        res = per_run[key]
+        res = per_run[name if name == baseline else CATALOG[name].loop]
         for i, (c, th) in enumerate(lanes):
             m = lengths[i]
             r, theta, u = R[i, :m], res.theta[i, :m], res.u[i, :m]

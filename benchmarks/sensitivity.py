@@ -16,12 +16,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from mpc_throttle.control.catalog import jax_law
 from mpc_throttle.model.params import ThrottleParams
 from mpc_throttle.model.presets import preset
 
 from .closed_loop import LoopInputs, LoopSettings, run_loops
 from .metrics import tracking_metrics
-from .registry import make_law
 
 __all__ = ["SWEPT", "sweep_ranges", "SensitivityResult", "run_sensitivity", "plot_sensitivity"]
 
@@ -87,7 +87,7 @@ def run_sensitivity(controllers: list[str], reference: np.ndarray, calibration: 
     C = ThrottleParams.stack([calibration] * lanes)
     metrics: dict[str, dict[str, list[dict[str, float]]]] = {}
     for ctrl in controllers:
-        law = make_law("mpc" if ctrl == "empc" else ctrl, calibration, settings.dt)
+        law = jax_law(ctrl, calibration, settings.dt)
         res = run_loops(law, C, P, P, LoopInputs(R, np.zeros((lanes, n)), noise), settings)
         per: dict[str, list[dict[str, float]]] = {name: [] for name in values}
         for j, (name, _, p) in enumerate(plants):

@@ -33,6 +33,7 @@ import numpy as np
 
 from mpc_throttle.model.params import ThrottleParams
 from mpc_throttle.model.spring import spring_torque_scalar
+from mpc_throttle.model.timing import CONTROL_PERIOD_S
 
 __all__ = [
     "StepCase",
@@ -309,7 +310,7 @@ def run_step_suite(
     backend: str = "jax",
     step_fn: Callable[[Any, float, float], tuple[Any, float]] | None = None,
     init_fn: Callable[[ThrottleParams, float, float], Any] | None = None,
-    dt: float = 0.002,
+    dt: float = CONTROL_PERIOD_S,
     substeps: int = 10,
     law_name: str | None = None,
     plant_name: str = "",

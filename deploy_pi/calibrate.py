@@ -30,6 +30,7 @@ import numpy as np
 from mpc_throttle.model.params import ThrottleParams
 from mpc_throttle.model.sensors import Calibration
 from mpc_throttle.model.static_map import triangle_sweep
+from mpc_throttle.model.timing import CONTROL_PERIOD_S
 
 from .loop import ControlLoop, LoopSettings, PiIO
 from .ring import LogDrain, LogRing
@@ -77,7 +78,7 @@ def _hold(io: PiIO, u: float, hold_s: float, period_s: float, clock: Callable[[]
 
 
 def calibrate_sensors(io: PiIO, prior: ThrottleParams, s: CalibrationSettings = CalibrationSettings(),
-                      period_s: float = 0.002, clock: Callable[[], float] = time.perf_counter,
+                      period_s: float = CONTROL_PERIOD_S, clock: Callable[[], float] = time.perf_counter,
                       sleep: Callable[[float], None] = time.sleep) -> tuple[Calibration, dict[str, Any]]:
     """Both sensors' offsets and gains from the closed and open stops (io must be started)."""
     try:

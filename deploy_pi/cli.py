@@ -3,7 +3,7 @@
     deploy-pi run --sim --controller pid --duration 10          # simulated hardware, real time
     deploy-pi run --sim --pty                                   # ... serving a pty as its UART
     deploy-pi run --config ~/mpc-throttle/loop.json             # on the Pi (what the service runs)
-    deploy-pi hil --port /dev/ttyUSB0 --cycle WLTC              # host: stream α_ref, record θ
+    deploy-pi hil --port /dev/ttyUSB0 --reference-csv wltc.csv  # host: stream α_ref, record θ
     deploy-pi calibrate [--sim] --out cal/                      # sensors at the stops + sweep → params.json
     deploy-pi build --controller mpc --params params.json       # bundle (+ generated C)
     deploy-pi push pi@raspberrypi --identity ~/.ssh/id_ed25519  # copy, venv, gcc, systemd unit
@@ -21,26 +21,27 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from mpc_throttle.control.catalog import controller_names
+
 __all__ = ["main", "make_law", "reference_profile"]
 
 _DEG = math.pi / 180.0
 
 
 def make_law(name: str, c_library: str | None = None) -> Any:
-    """The controller law by name (``pid``, ``mpc``, ``empc``, ``str``, ``mrac``); ``mpc`` with
-    ``c_library`` (the bundle's compiled ``lib/libthr_mpc.so``) solves its QP in the generated C."""
-    import mpc_throttle
+    """The deployable law of a catalogue controller (:mod:`mpc_throttle.control.catalog`); ``mpc``
+    with ``c_library`` (the bundle's compiled ``lib/libthr_mpc.so``) solves its QP in the generated C."""
+    from mpc_throttle.control.catalog import UnknownControllerError, pi_law
 
     if name == "mpc" and c_library:
         from .compiled import GeneratedMPC
 
         return GeneratedMPC(c_library)
-    names = {"pid": "PID", "mpc": "MPC", "empc": "ExplicitMPC", "str": "STR", "mrac": "MRAC"}
-    if name not in names:
-        raise SystemExit(f"deploy-pi: unknown controller {name!r}; choose one of {sorted(names)}")
     try:
-        return getattr(mpc_throttle, names[name])()
-    except (ImportError, AttributeError) as exc:
+        return pi_law(name)
+    except UnknownControllerError as exc:
+        raise SystemExit(f"deploy-pi: {exc}") from None
+    except ImportError as exc:
         raise SystemExit(f"deploy-pi: controller {name!r} is not available in this install ({exc})") from exc
 
 
@@ -181,23 +182,20 @@ def _cmd_run(a: argparse.Namespace) -> int:
 def _cmd_hil(a: argparse.Namespace) -> int:
     import numpy as np
 
+    from mpc_throttle.model.timing import CONTROL_PERIOD_S
+
     from .host import HILClient
     from .link import open_serial
 
     params = _params(a.params, a.preset)
-    if a.reference_csv:
-        data = np.loadtxt(a.reference_csv, delimiter=",", skiprows=1, ndmin=2)
-        if data.shape[1] < 2:
-            raise SystemExit(f"deploy-pi hil: {a.reference_csv} needs columns time_s,alpha_ref_deg")
-        t, ref = data[:, 0], np.radians(data[:, 1])
-        ref = np.interp(np.arange(0.0, t[-1], 0.002), t, ref)
-    else:
-        from benchmarks.reference import reference_trace
-
-        ref = np.asarray(reference_trace(a.cycle, rate_hz=500.0).alpha_ref)
-    ref = ref[int(round(a.start / 0.002)):]
+    data = np.loadtxt(a.reference_csv, delimiter=",", skiprows=1, ndmin=2)
+    if data.shape[1] < 2:
+        raise SystemExit(f"deploy-pi hil: {a.reference_csv} needs columns time_s,alpha_ref_deg")
+    t, ref = data[:, 0], np.radians(data[:, 1])
+    ref = np.interp(np.arange(0.0, t[-1], CONTROL_PERIOD_S), t, ref)
+    ref = ref[int(round(a.start / CONTROL_PERIOD_S)):]
     if a.duration is not None:
-        ref = ref[: int(a.duration / 0.002)]
+        ref = ref[: int(a.duration / CONTROL_PERIOD_S)]
     if ref.size == 0:
         raise SystemExit("deploy-pi hil: --start/--duration leave no reference samples")
 
@@ -315,7 +313,7 @@ def parser() -> argparse.ArgumentParser:
     r = sub.add_parser("run", help="run the 500 Hz loop (on the Pi, or --sim)")
     r.add_argument("--sim", action="store_true", help="simulated hardware (plant + fake ADS1115/GPIO) in real time")
     r.add_argument("--config", help="loop.json from a bundle (its values are the defaults)")
-    r.add_argument("--controller", choices=["pid", "mpc", "empc", "str", "mrac"])
+    r.add_argument("--controller", choices=controller_names())
     r.add_argument("--params", help="params.json")
     r.add_argument("--preset", default=None, help="parameter preset when no --params (default new)")
     r.add_argument("--mode", choices=["onboard", "remote"])
@@ -346,15 +344,14 @@ def parser() -> argparse.ArgumentParser:
     h = sub.add_parser("hil", help="host side: stream a drive cycle's α_ref to the Pi, record the angle")
     h.add_argument("--port", required=True)
     h.add_argument("--baudrate", type=int, default=115200)
-    h.add_argument("--cycle", default="WLTC",
-                   help="drive cycle (WLTC, NEDC, UDDS, FTP75, HWFET, US06, ECE15, EUDC, or a CSV time_s,speed_kmh)")
-    h.add_argument("--reference-csv", help="instead of --cycle: a CSV time_s,alpha_ref_deg")
-    h.add_argument("--start", type=float, default=0.0, help="start this far into the cycle [s]")
+    h.add_argument("--reference-csv", required=True,
+                   help="a CSV time_s,alpha_ref_deg (a drive cycle's: throttle-bench reference --cycle WLTC)")
+    h.add_argument("--start", type=float, default=0.0, help="start this far into the reference [s]")
     h.add_argument("--duration", type=float, help="only this many seconds")
     h.add_argument("--params", help="params.json (its travel maps %% ↔ angle)")
     h.add_argument("--preset", default=None)
     h.add_argument("--remote", action="store_true", help="remote-I/O mode: the host runs --controller, sends PWM")
-    h.add_argument("--controller", default="pid", choices=["pid", "mpc", "empc", "str", "mrac"])
+    h.add_argument("--controller", default="pid", choices=controller_names())
     h.add_argument("--out", help="CSV of the session")
     h.add_argument("--rt-priority", type=int, default=None, help="run the host loop SCHED_FIFO (Linux)")
     h.add_argument("--plot", help="PNG of reference, angle and u")
@@ -375,7 +372,7 @@ def parser() -> argparse.ArgumentParser:
     c.set_defaults(fn=_cmd_calibrate)
 
     b = sub.add_parser("build", help="bundle loop, controller, its C code and parameters")
-    b.add_argument("--controller", default="pid", choices=["pid", "mpc", "empc", "str", "mrac"])
+    b.add_argument("--controller", default="pid", choices=controller_names())
     b.add_argument("--params", help="params.json (default: --preset)")
     b.add_argument("--preset", default=None)
     b.add_argument("--mode", default="onboard", choices=["onboard", "remote"])

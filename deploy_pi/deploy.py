@@ -32,11 +32,12 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from mpc_throttle.control.catalog import controller_names
 from mpc_throttle.model.params import ThrottleParams
 
 __all__ = ["SSHTarget", "DeployError", "build_bundle", "push", "remote_status", "CONTROLLERS"]
 
-CONTROLLERS = ("pid", "mpc", "empc", "str", "mrac")
+CONTROLLERS = tuple(controller_names())  #: the catalogue's (mpc_throttle.control.catalog)
 _PACKAGES = ("deploy_pi", "mpc_throttle", "identification")
 _HOST_RE = re.compile(r"^[A-Za-z0-9_.:\[\]-]+$")
 _USER_RE = re.compile(r"^[a-z_][a-z0-9_.-]*$", re.IGNORECASE)

@@ -24,6 +24,7 @@ from typing import Any
 import numpy as np
 
 from mpc_throttle.model.params import ThrottleParams
+from mpc_throttle.model.timing import CONTROL_PERIOD_S
 
 from . import protocol as P
 from .link import FdPort
@@ -68,7 +69,7 @@ class HILClient:
         period_s: host period [s] (500 Hz).
     """
 
-    def __init__(self, port: FdPort, params: ThrottleParams, period_s: float = 0.002):
+    def __init__(self, port: FdPort, params: ThrottleParams, period_s: float = CONTROL_PERIOD_S):
         self.port, self.params, self.period_s = port, params, period_s
         self._span = float(params.theta_max - params.theta_min)
         self._th0 = float(params.theta_min)

@@ -35,6 +35,7 @@ from typing import Any
 
 from mpc_throttle.model.params import FIELD_UNITS, ParameterError, ThrottleParams
 from mpc_throttle.model.sensors import Calibration
+from mpc_throttle.model.timing import CONTROL_PERIOD_S
 
 from .link import STATUS_ARMED, STATUS_MISS, STATUS_ONBOARD, PiLink
 from .protocol import Command
@@ -69,7 +70,7 @@ class LoopSettings:
             latches, comes later: SafetySettings.link_timeout_s).
     """
 
-    period_s: float = 0.002
+    period_s: float = CONTROL_PERIOD_S
     spin_s: float = 250e-6
     realtime_priority: int | None = None
     cpu: int | None = None

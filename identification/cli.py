@@ -23,6 +23,8 @@ import sys
 
 import numpy as np
 
+from mpc_throttle.model.timing import CONTROL_PERIOD_S
+
 __all__ = ["main", "build_parser", "METHODS"]
 
 METHODS = ("hysteresis", "batch-ls", "mhe", "ekf", "ukf")
@@ -46,7 +48,8 @@ def build_parser() -> argparse.ArgumentParser:
     e = sub.add_parser("experiment", help="write recommended identification inputs (or simulate them)")
     e.add_argument("kind", choices=("sweep", "steps", "wltc"))
     e.add_argument("--out", required=True, help="output CSV")
-    e.add_argument("--dt", type=float, default=0.002, help="sample period [s] (default 0.002: 500 Hz)")
+    e.add_argument("--dt", type=float, default=CONTROL_PERIOD_S,
+                   help=f"sample period [s] (default {CONTROL_PERIOD_S:g}: the control period)")
     e.add_argument("--duration", type=float, default=None, help="[s] (steps: 20, wltc: 60; sweep: periods × period)")
     e.add_argument("--amplitude", type=float, default=40.0, help="sweep amplitude [%%] (default 40)")
     e.add_argument("--period", type=float, default=20.0, help="sweep period [s] (default 20)")

@@ -26,6 +26,7 @@ import numpy as np
 
 from mpc_throttle.model.params import ThrottleParams
 from mpc_throttle.model.static_map import triangle_sweep
+from mpc_throttle.model.timing import CONTROL_PERIOD_S
 
 from .logs import Log
 
@@ -46,7 +47,7 @@ class ExperimentError(ValueError):
     """An experiment definition that cannot be run."""
 
 
-def random_steps_reference(duration_s: float = 20.0, dt: float = 0.002, *, seed: int = 0,
+def random_steps_reference(duration_s: float = 20.0, dt: float = CONTROL_PERIOD_S, *, seed: int = 0,
                            lo_deg: float = 3.0, hi_deg: float = 80.0,
                            hold_s: tuple[float, float] = (0.3, 1.0)) -> np.ndarray:
     """Angle reference [rad]: steps to uniform random levels in [lo, hi] °, held hold_s [s]."""
@@ -65,7 +66,7 @@ def random_steps_reference(duration_s: float = 20.0, dt: float = 0.002, *, seed:
     return r * _DEG
 
 
-def wltc_like_reference(duration_s: float = 60.0, dt: float = 0.002, *, seed: int = 0,
+def wltc_like_reference(duration_s: float = 60.0, dt: float = CONTROL_PERIOD_S, *, seed: int = 0,
                         lo_deg: float = 14.0, hi_deg: float = 60.0) -> np.ndarray:
     """Angle reference [rad] with the texture of a WLTC drive: ramps, holds, tip-ins, ripple.
 
@@ -140,7 +141,7 @@ def _noise(n: int, seed: int | None, angle_noise_deg: float | None = None) -> np
     return z * (sigma_v / ADS1115().noise_V)
 
 
-def simulate_open_loop(p: ThrottleParams, u: np.ndarray, dt: float = 0.002, *, seed: int | None = 0,
+def simulate_open_loop(p: ThrottleParams, u: np.ndarray, dt: float = CONTROL_PERIOD_S, *, seed: int | None = 0,
                        substeps: int = 10, theta0: float | None = None,
                        angle_noise_deg: float | None = None) -> Log:
     """A log of the exact plant driven by ``u`` [%] from rest, measured through the sensor model.
@@ -161,7 +162,7 @@ def simulate_open_loop(p: ThrottleParams, u: np.ndarray, dt: float = 0.002, *, s
                    {"theta_true_deg": np.degrees(theta)})
 
 
-def simulate_closed_loop(p: ThrottleParams, reference: np.ndarray, dt: float = 0.002, *,
+def simulate_closed_loop(p: ThrottleParams, reference: np.ndarray, dt: float = CONTROL_PERIOD_S, *,
                          prior: ThrottleParams | None = None, seed: int | None = 0,
                          controller: ExperimentController = ExperimentController(),
                          switch: tuple[float, ThrottleParams] | None = None,

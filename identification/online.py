@@ -40,6 +40,7 @@ from typing import NamedTuple
 import numpy as np
 
 from mpc_throttle.model.params import NormalisedParams, ThrottleParams
+from mpc_throttle.model.timing import CONTROL_PERIOD_S
 
 from .regressors import NAMES, Kernel, spring_columns
 
@@ -70,7 +71,7 @@ class OnlineSettings:
         min_rows: accepted rows needed since the last offer before a new one is made.
     """
 
-    dt: float = 0.002
+    dt: float = CONTROL_PERIOD_S
     M: int = 6
     forgetting: float = 0.999
     sigma_eq: float = 0.1

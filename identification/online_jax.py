@@ -40,6 +40,7 @@ import numpy as np
 
 from mpc_throttle._jax import jax, jnp
 from mpc_throttle.model.params import NormalisedParams, ThrottleParams
+from mpc_throttle.model.timing import CONTROL_PERIOD_S
 
 from .online import OnlineSettings, prior_vector, rls_init
 from .regressors import Kernel
@@ -143,7 +144,8 @@ def _spring_columns(th, lh_minus: float, lh_plus: float):
     ], axis=-1)
 
 
-def jax_adaptation(prior: ThrottleParams, dt: float = 0.002, settings: OnlineSettings | None = None) -> JaxEstimator:
+def jax_adaptation(prior: ThrottleParams, dt: float = CONTROL_PERIOD_S,
+                   settings: OnlineSettings | None = None) -> JaxEstimator:
     """The online estimator of :class:`~identification.online.OnlineEstimator` as (init, step).
 
     Args:
@@ -327,7 +329,7 @@ def _bench(duration_s: float = 20.0, lanes: int = 10, repeats: int = 5) -> None:
 
     from .experiment import simulate_closed_loop, wltc_like_reference
 
-    p, dt = preset("new"), 0.002
+    p, dt = preset("new"), CONTROL_PERIOD_S
     refs = [wltc_like_reference(duration_s, dt, seed=s) for s in range(lanes)]
     logs = [simulate_closed_loop(p, r, dt, seed=100 + s) for s, r in enumerate(refs)]
     U = jnp.asarray(np.stack([lg.u_pct for lg in logs]))

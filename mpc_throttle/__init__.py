@@ -2,8 +2,8 @@
 
 Top-level names load lazily, so ``import mpc_throttle`` stays cheap (no JAX until it is needed):
 
->>> from mpc_throttle import ThrottleParams
->>> p = ThrottleParams.preset("aged_350k")
+>>> from mpc_throttle import preset
+>>> p = preset("aged_350k")
 """
 
 from __future__ import annotations
@@ -18,6 +18,8 @@ _LAZY = {
     "NormalisedParams": "mpc_throttle.model.params",
     "ParameterError": "mpc_throttle.model.params",
     "preset": "mpc_throttle.model.presets",
+    "CONTROL_PERIOD_S": "mpc_throttle.model.timing",
+    "CONTROL_RATE_HZ": "mpc_throttle.model.timing",
     "preset_names": "mpc_throttle.model.presets",
     "PRESETS": "mpc_throttle.model.presets",
     "PlantState": "mpc_throttle.model.plant",

@@ -11,4 +11,8 @@ import jax.numpy as jnp
 
 jax.config.update("jax_enable_x64", True)
 
+from mpc_throttle.model.params import register_pytree  # noqa: E402  (the pytree needs jax loaded)
+
+register_pytree()
+
 __all__ = ["jax", "jnp"]

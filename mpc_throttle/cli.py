@@ -15,6 +15,8 @@ import math
 import os
 import sys
 
+from mpc_throttle.model.timing import CONTROL_PERIOD_S
+
 __all__ = ["main"]
 
 
@@ -65,7 +67,7 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     gains = pd_gains(p)
     x0 = (math.radians(steps[0][0]), 0.0)
     theta, u = (np.asarray(a) for a in pd_closed_loop(p, r, gains, x0=x0))
-    n = int(round(hold / 0.002))
+    n = int(round(hold / CONTROL_PERIOD_S))
     print(f"PD + static compensation on '{args.throttle}' (500 Hz control, 5 kHz exact plant; "
           f"K_p = {gains.kp:.1f} %/rad, K_d = {gains.kd:.2f} %·s/rad)")
     print(f"{'step':>12} {'settle ±0.1°':>13} {'overshoot':>10} {'final err':>10}")
@@ -82,7 +84,7 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    t = np.arange(len(r)) * 0.002
+    t = np.arange(len(r)) * CONTROL_PERIOD_S
     fig, (a1, a2) = plt.subplots(2, 1, figsize=(9, 5.5), sharex=True, dpi=110)
     a1.plot(t, np.degrees(r), "k--", lw=1, label="reference")
     a1.plot(t, np.degrees(theta), "C0", lw=1.2, label="plate angle")

@@ -17,6 +17,8 @@ from typing import NamedTuple
 
 import numpy as np
 
+from mpc_throttle.model.timing import CONTROL_PERIOD_S
+
 from ._jax import jax, jnp
 from .model.params import ThrottleParams
 from .model.plant import PlantState, _spring, pack, packed_view, step_packed
@@ -38,7 +40,7 @@ def pd_gains(p: ThrottleParams, omega_n: float = 70.0) -> PDGains:
     return PDGains(kp=kp, kd=kd, e_f=math.radians(0.02), tau_v=0.004)
 
 
-def pd_closed_loop(p: ThrottleParams, r, gains: PDGains, x0=None, dt: float = 0.002, substeps: int = 10):
+def pd_closed_loop(p: ThrottleParams, r, gains: PDGains, x0=None, dt: float = CONTROL_PERIOD_S, substeps: int = 10):
     """Closed loop over the reference samples r [rad]: returns (θ, u) arrays, one per period."""
     x0 = PlantState(p.theta_lh, 0.0) if x0 is None else x0
     alpha = dt / (gains.tau_v + dt)
@@ -62,14 +64,14 @@ def pd_closed_loop(p: ThrottleParams, r, gains: PDGains, x0=None, dt: float = 0.
     return theta, u
 
 
-def step_reference(steps_deg: list[tuple[float, float]], hold: float = 0.6, dt: float = 0.002) -> np.ndarray:
+def step_reference(steps_deg: list[tuple[float, float]], hold: float = 0.6, dt: float = CONTROL_PERIOD_S) -> np.ndarray:
     """A reference [rad] of consecutive held steps: ``[(from_deg, to_deg), …]`` each as pre-hold + hold."""
     n = int(round(hold / dt))
     parts = [np.r_[np.full(n, math.radians(a)), np.full(n, math.radians(b))] for a, b in steps_deg]
     return np.concatenate(parts)
 
 
-def step_metrics(theta: np.ndarray, target: float, start: float, dt: float = 0.002,
+def step_metrics(theta: np.ndarray, target: float, start: float, dt: float = CONTROL_PERIOD_S,
                  band: float = math.radians(0.1)) -> dict[str, float]:
     """Settle time into ±band (and staying there), overshoot [°] and final error [°] of one step."""
     err = theta - target

@@ -12,10 +12,10 @@ import pytest
 import benchmarks.closed_loop as cl
 from benchmarks.closed_loop import Adaptation, LoopInputs, LoopSettings, run_loops
 from benchmarks.coupled import _close_block, _loop_step
-from benchmarks.registry import make_law
 from identification.experiment import simulate_closed_loop, wltc_like_reference
 from identification.online_jax import jax_adaptation
 from mpc_throttle._jax import jax, jnp
+from mpc_throttle.control.catalog import jax_law as make_law
 from mpc_throttle.model.params import ThrottleParams
 from mpc_throttle.model.plant import PlantState, pack
 from mpc_throttle.model.presets import preset

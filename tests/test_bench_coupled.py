@@ -7,7 +7,7 @@ from benchmarks.closed_loop import LoopSettings
 from benchmarks.coupled import coupled_runs
 from benchmarks.cycles import cycle
 from benchmarks.drive_sim import ChainSettings, controller_loop, driveability, idle_point, simulate
-from benchmarks.registry import make_law
+from mpc_throttle.control.catalog import jax_law as make_law
 from mpc_throttle.model import preset
 
 
@@ -38,7 +38,7 @@ def test_setpoint_limit_in_the_chain_is_the_benchmark_shaping():
     import jax.numpy as jnp
 
     from benchmarks.coupled import _loop_step
-    from benchmarks.reference import shape_reference
+    from mpc_throttle.control.setpoint import shape_reference
     from mpc_throttle.model.plant import PlantState, pack
 
     new = preset("new")

@@ -8,8 +8,9 @@ import pytest
 
 from benchmarks.closed_loop import LoopInputs, LoopSettings, interpolate_params, run_loops
 from benchmarks.metrics import settled_mask, tracking_metrics
-from benchmarks.registry import BenchInputError, parse_controllers, scenario_target, scenario_weights
+from benchmarks.registry import BenchInputError, scenario_target, scenario_weights
 from mpc_throttle._jax import jnp
+from mpc_throttle.control.catalog import UnknownControllerError, parse_controllers
 from mpc_throttle.model import ThrottleParams, preset
 from mpc_throttle.model.plant import PlantState, simulate_jit, step
 from mpc_throttle.model.sensors import measure_angle
@@ -111,7 +112,7 @@ def test_pid_loop_vmaps_over_throttles_like_single_runs():
 @pytest.mark.parametrize("name", ["pid", "str", "mrac", "mpc"])
 def test_every_controller_holds_the_reference_through_the_real_sensor_chain(name):
     """Quantised, noisy, 1.2 ms old measurements (ADS1115 at 860 SPS): no limit cycle above 0.2°."""
-    from benchmarks.registry import make_law
+    from mpc_throttle.control.catalog import jax_law as make_law
 
     n = 2000
     r = np.where(np.arange(n) < 500, math.radians(20.0), math.radians(45.0))
@@ -125,5 +126,5 @@ def test_every_controller_holds_the_reference_through_the_real_sensor_chain(name
 
 def test_controller_names_are_checked():
     assert parse_controllers("PID, mpc,pid") == ["pid", "mpc"]
-    with pytest.raises(BenchInputError, match="choose from"):
+    with pytest.raises(UnknownControllerError, match="choose from"):
         parse_controllers("pid,lqg")

@@ -31,13 +31,14 @@ def main(argv: list[str] | None = None) -> int:
 
     from ..control.mpc import ExplicitSettings, MPCSettings, build_qp, cached_explicit
     from ..model.params import ParameterError, ThrottleParams
+    from ..model.presets import preset
     from .build import CodegenError
     from .casadi_c import build_prep, prep_function
     from .explicit_c import build_explicit_c, emit_explicit
     from .osqp_c import build_osqp, generate_osqp
 
     try:
-        params = ThrottleParams.from_json(args.params) if args.params else ThrottleParams.preset(args.preset)
+        params = ThrottleParams.from_json(args.params) if args.params else preset(args.preset)
     except ParameterError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

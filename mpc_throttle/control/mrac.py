@@ -46,6 +46,8 @@ import math
 from dataclasses import dataclass, field
 from typing import Any, NamedTuple
 
+from mpc_throttle.model.timing import CONTROL_PERIOD_S
+
 from ..model.params import ThrottleParams
 from .base import U_MAX
 from .compensation import PY, Compensation, friction_compensation
@@ -197,7 +199,7 @@ class MRAC:
         name: label.
     """
 
-    dt: float = 0.002
+    dt: float = CONTROL_PERIOD_S
     poles: PoleSpec = PoleSpec()
     gamma: float = 5.0
     bounds: tuple[float, float] = (0.5, 1.5)

@@ -42,6 +42,8 @@ import math
 from dataclasses import dataclass
 from typing import Any, NamedTuple
 
+from mpc_throttle.model.timing import CONTROL_PERIOD_S
+
 from ..model.params import ThrottleParams
 from .base import U_MAX
 from .compensation import PY, Compensation, compensation
@@ -96,7 +98,7 @@ class PID:
         name: label.
     """
 
-    dt: float = 0.002
+    dt: float = CONTROL_PERIOD_S
     poles: PoleSpec = PoleSpec()
     comp: Compensation = Compensation()
     anti_windup: str = "backcalc"

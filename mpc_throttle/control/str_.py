@@ -37,6 +37,8 @@ import math
 from dataclasses import dataclass
 from typing import Any, NamedTuple
 
+from mpc_throttle.model.timing import CONTROL_PERIOD_S
+
 from ..model.params import ThrottleParams
 from .base import U_MAX
 from .compensation import PY, Compensation, compensation, friction_compensation
@@ -154,7 +156,7 @@ class STR:
         name: label.
     """
 
-    dt: float = 0.002
+    dt: float = CONTROL_PERIOD_S
     poles: PoleSpec = PoleSpec()
     observer: float = 2.0
     lam: float = 0.995

@@ -19,12 +19,13 @@ import dataclasses
 import json
 import math
 import os
+import sys
 from dataclasses import dataclass, fields
 from typing import Any
 
 import numpy as np
 
-__all__ = ["ThrottleParams", "NormalisedParams", "ParameterError", "FIELD_UNITS"]
+__all__ = ["ThrottleParams", "NormalisedParams", "ParameterError", "FIELD_UNITS", "register_pytree"]
 
 
 class ParameterError(ValueError):
@@ -209,13 +210,6 @@ class ThrottleParams:
         return cls.from_dict(data, source=source)
 
     @classmethod
-    def preset(cls, name: str) -> ThrottleParams:
-        """A named preset: ``new``, ``aged_350k``, ``hot``, ``cold`` (see ``presets.py``)."""
-        from .presets import preset
-
-        return preset(name)
-
-    @classmethod
     def stack(cls, items: Any) -> ThrottleParams:
         """A batch (for ``jax.vmap`` with ``in_axes=0``): every field an array of len(items)."""
         items = list(items)
@@ -320,15 +314,21 @@ class NormalisedParams:
         return {f.name: float(getattr(self, f.name)) for f in fields(self)}
 
 
-def _register_pytree() -> None:
-    """Register both dataclasses with JAX when JAX is installed (the Pi loop may run without it).
+_REGISTERED: list[bool] = []
 
-    Unflattening bypasses ``__init__`` so transformations may carry tracers or placeholders.
+
+def register_pytree() -> None:
+    """Register both dataclasses as JAX pytrees (idempotent).
+
+    This module does not import JAX (a Pi running the NumPy laws loads parameter files without
+    it): it registers at import when JAX is already loaded, and :mod:`mpc_throttle._jax`, through
+    which every JAX part of the package imports JAX, calls this when it loads.  Unflattening
+    bypasses ``__init__`` so transformations may carry tracers or placeholders.
     """
-    try:
-        import jax
-    except ImportError:  # pragma: no cover - exercised only where JAX is absent
+    if _REGISTERED:
         return
+    import jax
+
     for cls in (ThrottleParams, NormalisedParams):
         names = tuple(f.name for f in fields(cls))
 
@@ -342,6 +342,8 @@ def _register_pytree() -> None:
             return obj
 
         jax.tree_util.register_pytree_node(cls, flatten, unflatten)
+    _REGISTERED.append(True)
 
 
-_register_pytree()
+if "jax" in sys.modules:
+    register_pytree()

@@ -29,12 +29,12 @@ from typing import NamedTuple
 
 from .._jax import jax, jnp
 from .params import ThrottleParams
+from .timing import CONTROL_PERIOD_S
 
 __all__ = ["PlantState", "U_MAX", "step", "step_packed", "pack", "complete_packed", "packed_view", "simulate",
-           "substep", "DEFAULT_DT", "DEFAULT_SUBSTEPS"]
+           "substep", "DEFAULT_SUBSTEPS"]
 
 U_MAX = 100.0  #: input saturation [% duty]
-DEFAULT_DT = 0.002  #: control period [s] (500 Hz)
 DEFAULT_SUBSTEPS = 10  #: plant substeps per control period (5 kHz at 500 Hz)
 
 
@@ -154,7 +154,7 @@ def step(
     p: ThrottleParams,
     x: PlantState,
     u: jax.Array,
-    dt: float = DEFAULT_DT,
+    dt: float = CONTROL_PERIOD_S,
     substeps: int = DEFAULT_SUBSTEPS,
 ) -> PlantState:
     """Advance by one control period dt [s] with u [%] held (ZOH) over ``substeps`` substeps."""
@@ -165,7 +165,7 @@ def step_packed(
     c: jax.Array,
     x: PlantState,
     u: jax.Array,
-    dt: float = DEFAULT_DT,
+    dt: float = CONTROL_PERIOD_S,
     substeps: int = DEFAULT_SUBSTEPS,
 ) -> PlantState:
     """:func:`step` on parameters packed by :func:`pack`."""
@@ -187,7 +187,7 @@ def simulate(
     p: ThrottleParams,
     x0: PlantState | tuple[float, float],
     u: jax.Array,
-    dt: float = DEFAULT_DT,
+    dt: float = CONTROL_PERIOD_S,
     substeps: int = DEFAULT_SUBSTEPS,
 ) -> PlantState:
     """Open-loop simulation: states after each of the len(u) control periods.

@@ -11,6 +11,7 @@ import math
 
 from .params import ThrottleParams
 from .spring import spring_torque_scalar
+from .timing import CONTROL_PERIOD_S
 
 __all__ = ["PlantPy", "substep_py", "step_py"]
 
@@ -60,7 +61,7 @@ def substep_py(p: ThrottleParams, theta: float, omega: float, u: float, h: float
 
 
 def step_py(
-    p: ThrottleParams, theta: float, omega: float, u: float, dt: float = 0.002, substeps: int = 10
+    p: ThrottleParams, theta: float, omega: float, u: float, dt: float = CONTROL_PERIOD_S, substeps: int = 10
 ) -> tuple[float, float]:
     """One control period dt [s] with u [%] held; returns (θ, ω)."""
     if not math.isfinite(u):

@@ -23,6 +23,7 @@ from typing import NamedTuple
 
 from .._jax import jax, jnp
 from .params import ThrottleParams
+from .timing import CONTROL_PERIOD_S
 
 __all__ = [
     "SmoothSettings",
@@ -69,7 +70,7 @@ def smooth_dynamics(p: ThrottleParams, x, u, s: SmoothSettings = SmoothSettings(
     return jnp.stack([omega, torque / p.J])
 
 
-def smooth_step(p: ThrottleParams, x, u, dt: float = 0.002, substeps: int = 10,
+def smooth_step(p: ThrottleParams, x, u, dt: float = CONTROL_PERIOD_S, substeps: int = 10,
                 s: SmoothSettings = SmoothSettings()):
     """One control period of the smooth model by RK4 substeps; x = array (θ, ω)."""
     u = jnp.clip(u, -100.0, 100.0)
@@ -85,7 +86,7 @@ def smooth_step(p: ThrottleParams, x, u, dt: float = 0.002, substeps: int = 10,
     return jax.lax.fori_loop(0, substeps, rk4, jnp.asarray(x, dtype=float))
 
 
-def smooth_simulate(p: ThrottleParams, x0, u, dt: float = 0.002, substeps: int = 10,
+def smooth_simulate(p: ThrottleParams, x0, u, dt: float = CONTROL_PERIOD_S, substeps: int = 10,
                     s: SmoothSettings = SmoothSettings()):
     """States (len(u), 2) after each control period; differentiable in p, x0 and u."""
 
@@ -107,7 +108,7 @@ def zoh(A, B, dt: float):
     return E[:n, :n], E[:n, n:]
 
 
-def linearise(p: ThrottleParams, theta0, u0=0.0, omega0=0.0, dt: float = 0.002,
+def linearise(p: ThrottleParams, theta0, u0=0.0, omega0=0.0, dt: float = CONTROL_PERIOD_S,
               s: SmoothSettings = SmoothSettings(), friction: bool = False):
     """Linearise the smooth model at (θ0, ω0, u0).
 

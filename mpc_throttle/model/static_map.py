@@ -16,6 +16,7 @@ import numpy as np
 
 from .params import ThrottleParams
 from .spring import spring_torque
+from .timing import CONTROL_PERIOD_S
 
 __all__ = ["static_map", "triangle_sweep", "simulate_sweep", "plot_static_map"]
 
@@ -27,7 +28,7 @@ def static_map(p: ThrottleParams, theta: Any) -> tuple[np.ndarray, np.ndarray]:
 
 
 def triangle_sweep(amplitude: float = 40.0, period: float = 20.0, periods: float = 2.0,
-                   dt: float = 0.002, offset: float = 0.0) -> np.ndarray:
+                   dt: float = CONTROL_PERIOD_S, offset: float = 0.0) -> np.ndarray:
     """A triangular duty sweep [%]: from offset−amplitude up to offset+amplitude and back.
 
     Starts at the bottom so the first half period is a ramp up.
@@ -40,7 +41,7 @@ def triangle_sweep(amplitude: float = 40.0, period: float = 20.0, periods: float
     return offset + amplitude * tri
 
 
-def simulate_sweep(p: ThrottleParams, u: np.ndarray, dt: float = 0.002, substeps: int = 10):
+def simulate_sweep(p: ThrottleParams, u: np.ndarray, dt: float = CONTROL_PERIOD_S, substeps: int = 10):
     """Angles [rad] of the exact plant driven open loop by ``u``, from rest at limp-home."""
     from .plant import simulate_jit
 

@@ -39,6 +39,8 @@ from typing import Any, NamedTuple
 import numpy as np
 import scipy.linalg
 
+from mpc_throttle.model.timing import CONTROL_PERIOD_S
+
 from ...model.params import ThrottleParams
 from ..base import U_MAX
 from ..compensation import PY, Compensation, compensation
@@ -104,7 +106,7 @@ class MPCSettings:
     """
 
     blocks: tuple[int, ...] = (1, 1, 2, 4, 4, 8)
-    dt: float = 0.002
+    dt: float = CONTROL_PERIOD_S
     q_theta: float = 2.0e4
     q_omega: float = 0.5
     r_u: float = 1.0e-4

@@ -1,0 +1,165 @@
+"""The controller catalogue: every controller by name, with its builders and what it can do.
+
+The benchmark CLI (``throttle-bench run --controllers``, ``throttle-bench list``), the benchmark
+runs and ``deploy-pi`` read this table, so a new controller is one file (its law) plus one entry
+here.  Each entry builds two forms of the same law:
+
+* ``jax(p_ctrl, dt)``: the form for the JAX closed loop (``init/step/set_params`` on arrays, for
+  ``jit``, ``lax.scan`` and ``vmap``), built for the calibration parameters ``p_ctrl``;
+* ``pi(dt)``: the deployable form the Pi loop runs (``init_py/step_py`` on plain floats, or the
+  online OSQP / explicit law), no JAX needed.
+
+``loop`` names the JAX closed loop an entry runs: ``mpc`` and ``empc`` are the same QP in the JAX
+loop (the explicit solution is exact in every critical region; tests/test_mpc_jax.py: same u as
+OSQP to 1e-5), so a benchmark runs that loop once for both; they differ in their deployable form
+and its compute time.
+
+Builders import their law lazily: reading the table costs no JAX, SciPy or OSQP import.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+from mpc_throttle.model.params import ThrottleParams
+from mpc_throttle.model.timing import CONTROL_PERIOD_S
+
+__all__ = ["ControllerSpec", "CATALOG", "UnknownControllerError", "controller", "controller_names",
+           "parse_controllers", "jax_law", "pi_law", "loop_names"]
+
+
+class UnknownControllerError(ValueError):
+    """A controller name the catalogue does not have."""
+
+
+@dataclass(frozen=True)
+class ControllerSpec:
+    """One catalogue entry.
+
+    Attributes:
+        name: the name users type (``--controllers pid,mpc``).
+        description: one line for ``list`` and reports.
+        jax: ``(p_ctrl, dt) -> law``, the JAX form built for the calibration ``p_ctrl`` [SI], period dt [s].
+        pi: ``(dt) -> law``, the deployable form (plain floats / OSQP / explicit table), period dt [s].
+        loop: the JAX closed loop it runs (entries with the same ``loop`` share one run).
+        adaptive: the law adapts by itself (its own estimator inside the law).
+        codegen: the C code the Pi build generates for it (``"osqp"``, ``"explicit"``) or None.
+        explicit: the law is a precomputed piecewise-affine table.
+    """
+
+    name: str
+    description: str
+    jax: Callable[[ThrottleParams, float], Any]
+    pi: Callable[[float], Any]
+    loop: str
+    adaptive: bool = False
+    codegen: str | None = None
+    explicit: bool = False
+
+
+def _pid_jax(p: ThrottleParams, dt: float) -> Any:
+    from .pid import PID
+
+    return PID(dt=dt)
+
+
+def _pid_pi(dt: float) -> Any:
+    from .pid import PID
+
+    return PID(dt=dt)
+
+
+def _str_jax(p: ThrottleParams, dt: float) -> Any:
+    from .str_ import STR
+
+    return STR(dt=dt)
+
+
+def _str_pi(dt: float) -> Any:
+    from .str_ import STR
+
+    return STR(dt=dt)
+
+
+def _mrac_jax(p: ThrottleParams, dt: float) -> Any:
+    from .mrac import MRAC
+
+    return MRAC(dt=dt)
+
+
+def _mrac_pi(dt: float) -> Any:
+    from .mrac import MRAC
+
+    return MRAC(dt=dt)
+
+
+def _mpc_jax(p: ThrottleParams, dt: float) -> Any:
+    from .mpc import ExplicitMPCJax, ExplicitSettings, MPCSettings
+
+    return ExplicitMPCJax.from_params(p, ExplicitSettings(mpc=MPCSettings(dt=dt)))
+
+
+def _mpc_pi(dt: float) -> Any:
+    from .mpc import MPC, MPCSettings
+
+    return MPC(MPCSettings(dt=dt))
+
+
+def _empc_pi(dt: float) -> Any:
+    from .mpc import ExplicitMPC, ExplicitSettings, MPCSettings
+
+    return ExplicitMPC(ExplicitSettings(mpc=MPCSettings(dt=dt)))
+
+
+CATALOG: dict[str, ControllerSpec] = {s.name: s for s in (
+    ControllerSpec("pid", "PID with friction/limp-home compensation, anti-windup, bumpless transfer, scheduling",
+                   _pid_jax, _pid_pi, loop="pid"),
+    ControllerSpec("str", "self-tuning regulator: RLS + pole placement (Åström–Wittenmark)",
+                   _str_jax, _str_pi, loop="str", adaptive=True),
+    ControllerSpec("mrac", "model-reference adaptive control, MIT rule with normalisation and projection",
+                   _mrac_jax, _mrac_pi, loop="mrac", adaptive=True),
+    ControllerSpec("mpc", "online MPC (OSQP); in the JAX loop the same QP solved explicitly",
+                   _mpc_jax, _mpc_pi, loop="mpc", codegen="osqp"),
+    ControllerSpec("empc", "explicit MPC: piecewise-affine law over critical regions",
+                   _mpc_jax, _empc_pi, loop="mpc", codegen="explicit", explicit=True),
+)}
+
+
+def controller_names() -> list[str]:
+    """Every controller name, in the catalogue's order."""
+    return list(CATALOG)
+
+
+def controller(name: str) -> ControllerSpec:
+    """The entry of ``name`` (case-insensitive)."""
+    spec = CATALOG.get(str(name).strip().lower())
+    if spec is None:
+        raise UnknownControllerError(f"unknown controller {name!r}; choose from {', '.join(CATALOG)}")
+    return spec
+
+
+def parse_controllers(text: str) -> list[str]:
+    """``"pid, MPC"`` → ``["pid", "mpc"]`` (order kept, duplicates dropped)."""
+    names = [t.strip().lower() for t in str(text).split(",") if t.strip()]
+    unknown = [n for n in names if n not in CATALOG]
+    if unknown or not names:
+        raise UnknownControllerError(f"unknown controller(s) {', '.join(unknown) if unknown else repr(text)}; "
+                                     f"choose from {', '.join(CATALOG)}")
+    return list(dict.fromkeys(names))
+
+
+def loop_names(names: list[str]) -> list[str]:
+    """The JAX closed loops the controllers ``names`` need, once each, in order."""
+    return list(dict.fromkeys(controller(n).loop for n in names))
+
+
+def jax_law(name: str, p_ctrl: ThrottleParams, dt: float = CONTROL_PERIOD_S) -> Any:
+    """The JAX form of controller ``name`` (or of a loop name) for the calibration ``p_ctrl``."""
+    return controller(name).jax(p_ctrl, dt)
+
+
+def pi_law(name: str, dt: float = CONTROL_PERIOD_S) -> Any:
+    """The deployable form of controller ``name`` (no JAX needed for pid/str/mrac/mpc/empc)."""
+    return controller(name).pi(dt)
