@@ -12,7 +12,11 @@
    (:func:`identification.hysteresis.fit_hysteresis`, with the dynamic terms because such a
    sweep is not quasi-static above limp-home) gives the parameters, K held at the prior's value
    (only torques relative to K are identifiable from (u, θ)).
-3. Write ``params.json`` (ThrottleParams), ``calibration.json`` and the sweep log.
+3. **The limp-home return check** (:mod:`.return_check`) on the identified throttle: coasted from
+   above and from below its limp-home region, the plate must be back inside within 1 s.  A
+   throttle that fails it (friction above a spring preload: the safe state does not work) is
+   refused: :class:`CalibrationError` with the RETURN fault's reason, and no ``params.json``.
+4. Write ``params.json`` (ThrottleParams), ``calibration.json`` and the sweep log.
 """
 
 from __future__ import annotations
@@ -33,14 +37,22 @@ from mpc_throttle.model.static_map import triangle_sweep
 from mpc_throttle.model.timing import CONTROL_PERIOD_S
 
 from .loop import ControlLoop, LoopSettings, PiIO
+from .return_check import ReturnCheckSettings, return_check
 from .ring import LogDrain, LogRing
-from .safety import SafetyMonitor, SafetySettings
+from .safety import Fault, SafetyMonitor, SafetySettings
 
 __all__ = ["CalibrationSettings", "CalibrationError", "calibrate_sensors", "run_sweep", "calibrate", "SweepLaw"]
 
 
 class CalibrationError(RuntimeError):
-    """The rig did not behave as calibration needs (the message has the readings)."""
+    """The rig did not behave as calibration needs (the message has the readings).
+
+    ``fault`` is the safety fault it amounts to (``Fault.RETURN`` for a failed limp-home return
+    check), or ``Fault.NONE``."""
+
+    def __init__(self, message: str, fault: Fault = Fault.NONE):
+        super().__init__(message)
+        self.fault = fault
 
 
 @dataclass(frozen=True)
@@ -139,8 +151,10 @@ def run_sweep(io: PiIO, calibration: Calibration, prior: ThrottleParams, log_pat
 
 def calibrate(io: PiIO, prior: ThrottleParams, out_dir: str, s: CalibrationSettings = CalibrationSettings(),
               settings: LoopSettings = LoopSettings(), clock: Callable[[], float] = time.perf_counter,
-              sleep: Callable[[float], None] = time.sleep) -> dict[str, Any]:
-    """Sensors, sweep, fit; writes params.json, calibration.json and sweep.csv into ``out_dir``."""
+              sleep: Callable[[float], None] = time.sleep,
+              returns: ReturnCheckSettings = ReturnCheckSettings()) -> dict[str, Any]:
+    """Sensors, sweep, fit, the limp-home return check; writes params.json, calibration.json and
+    sweep.csv into ``out_dir`` (params.json only for a throttle that passes the check)."""
     from identification.hysteresis import fit_hysteresis
     from identification.logs import read_log
 
@@ -154,9 +168,24 @@ def calibrate(io: PiIO, prior: ThrottleParams, out_dir: str, s: CalibrationSetti
     stats = run_sweep(io, cal, prior, str(out / "sweep.csv"), s, settings, clock, sleep)
     result = fit_hysteresis(read_log(out / "sweep.csv"), prior, K=float(prior.K))
     params = result.params
-    params.to_json(out / "params.json")
+    io.start()
+    try:
+        check = return_check(io, cal, params, returns, settings.period_s, clock, sleep)
+    finally:
+        io.close()
+    if not check.passed:
+        raise CalibrationError(f"{Fault.RETURN.name} fault: {check.detail}; params.json not written", Fault.RETURN)
     report = {"calibration": asdict(cal), "readings": readings, "method": result.method,
               "identified": list(result.identified), "sweep_cycles": stats.cycles, "sweep_misses": stats.misses,
-              "theta_lh_deg": math.degrees(float(params.theta_lh)), "Tc_over_K_pct": float(params.T_c / params.K)}
-    (out / "calibration.json").write_text(json.dumps(report, indent=1) + "\n", encoding="utf-8")
+              "theta_lh_deg": math.degrees(float(params.theta_lh)), "Tc_over_K_pct": float(params.T_c / params.K),
+              "return_check": check.sides}
+    _write_text(out / "params.json", params.to_json())
+    _write_text(out / "calibration.json", json.dumps(report, indent=1) + "\n")
     return report
+
+
+def _write_text(path: Path, text: str) -> None:
+    """Write to a temporary file beside ``path`` and rename it into place (never half-written)."""
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(text, encoding="utf-8")
+    tmp.replace(path)

@@ -231,7 +231,9 @@ def _cmd_hil(a: argparse.Namespace) -> int:
 
 
 def _cmd_calibrate(a: argparse.Namespace) -> int:
-    from .calibrate import CalibrationSettings, calibrate
+    from mpc_throttle.model.presets import load_throttle
+
+    from .calibrate import CalibrationError, CalibrationSettings, calibrate
     from .loop import LoopSettings
 
     prior = _params(a.params, a.preset)
@@ -239,22 +241,25 @@ def _cmd_calibrate(a: argparse.Namespace) -> int:
     if a.sim:
         import time
 
-        from mpc_throttle.model.presets import preset
-
         from .rig import sim_rig
         from .sim import VirtualClock
 
         # a simulated calibration runs on virtual time (seconds, not the sweep's minute) unless --realtime
         clock: Any = time.perf_counter if a.realtime else VirtualClock()
         sleep = time.sleep if a.realtime else clock.sleep
-        io = sim_rig(preset(a.sim_preset), seed=a.seed, clock=clock).io
+        io = sim_rig(load_throttle(a.sim_preset), seed=a.seed, clock=clock).io
         settings = LoopSettings(realtime_priority=a.rt_priority) if a.realtime else LoopSettings(spin_s=0.0)
-        rep = calibrate(io, prior, a.out, s, settings, clock=clock, sleep=sleep)
+        run = lambda: calibrate(io, prior, a.out, s, settings, clock=clock, sleep=sleep)  # noqa: E731
     else:
         from .rig import pi_io
 
         io, _ = pi_io(pwm=a.pwm)
-        rep = calibrate(io, prior, a.out, s, LoopSettings(realtime_priority=a.rt_priority))
+        run = lambda: calibrate(io, prior, a.out, s, LoopSettings(realtime_priority=a.rt_priority))  # noqa: E731
+    try:
+        rep = run()
+    except CalibrationError as exc:
+        print(f"deploy-pi calibrate: {exc}", file=sys.stderr)
+        return 3
     print(json.dumps(rep, indent=1))
     print(f"deploy-pi calibrate: wrote {Path(a.out) / 'params.json'}")
     return 0
@@ -359,7 +364,8 @@ def parser() -> argparse.ArgumentParser:
 
     c = sub.add_parser("calibrate", help="sensor offsets/gains at the stops, identification sweep → params.json")
     c.add_argument("--sim", action="store_true")
-    c.add_argument("--sim-preset", default="aged_350k", help="the simulated throttle (default aged_350k)")
+    c.add_argument("--sim-preset", default="aged_350k",
+                   help="the simulated throttle: a preset name or a params .json file (default aged_350k)")
     c.add_argument("--params", help="prior params.json")
     c.add_argument("--preset", default=None, help="prior preset (default new)")
     c.add_argument("--out", default=".", help="output directory")

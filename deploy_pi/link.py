@@ -19,12 +19,13 @@ from typing import Any
 from . import protocol as P
 
 __all__ = ["FdPort", "PiLink", "open_serial", "open_pty_pair", "LinkError", "STATUS_ARMED", "STATUS_ONBOARD",
-           "STATUS_MISS"]
+           "STATUS_MISS", "STATUS_REFUSED"]
 
 STATUS_ARMED = 1 << 15  # telemetry status bit: the loop is driving the motor
 STATUS_ONBOARD = 1 << 14  # on-board control mode (clear: remote I/O)
 STATUS_MISS = 1 << 13  # the last cycle missed its deadline
-# bits 0…8: the latched Fault flags (deploy_pi.safety.Fault)
+STATUS_REFUSED = 1 << 12  # the latest reference was refused (outside the travel or not finite)
+# bits 0…11: the latched Fault flags (deploy_pi.safety.Fault)
 
 
 class LinkError(ValueError):
@@ -106,12 +107,19 @@ class PiLink:
     Attributes after :meth:`poll`: ``reference_pct`` and ``pwm_pct`` (latest, or None),
     ``commands`` (a deque of :class:`~.protocol.Command`), ``param_updates`` (deque of
     (field index, value)), ``last_rx`` (time of the last good frame).
+
+    A REFERENCE outside [0, 100] % of the travel (or not finite) is refused: ``reference_pct``
+    keeps the previous value, ``reference_refused`` counts it and ``reference_refused_latest`` is
+    True until an acceptable reference arrives.  (A PWM outside ±100 % is passed on: the monitor's
+    OUTPUT check faults on it at once.)
     """
 
     def __init__(self, port: FdPort):
         self.port = port
         self.decoder = P.FrameDecoder()
         self.reference_pct: float | None = None
+        self.reference_refused = 0
+        self.reference_refused_latest = False
         self.pwm_pct: float | None = None
         self.pwm_time = -math.inf  # when the latest PWM frame arrived
         self.commands: deque[int] = deque()
@@ -127,7 +135,12 @@ class PiLink:
             self.last_rx = now
             t = f.type
             if t == P.MsgType.REFERENCE:
-                self.reference_pct = P.decode_payload(f)[0]
+                pct = P.decode_payload(f)[0]
+                if 0.0 <= pct <= 100.0:  # False for NaN
+                    self.reference_pct, self.reference_refused_latest = pct, False
+                else:
+                    self.reference_refused += 1
+                    self.reference_refused_latest = True
             elif t == P.MsgType.PWM:
                 self.pwm_pct = P.decode_payload(f)[0]
                 self.pwm_time = now

@@ -37,7 +37,7 @@ from mpc_throttle.model.params import FIELD_UNITS, ParameterError, ThrottleParam
 from mpc_throttle.model.sensors import Calibration
 from mpc_throttle.model.timing import CONTROL_PERIOD_S
 
-from .link import STATUS_ARMED, STATUS_MISS, STATUS_ONBOARD, PiLink
+from .link import STATUS_ARMED, STATUS_MISS, STATUS_ONBOARD, STATUS_REFUSED, PiLink
 from .protocol import Command
 from .ring import LogRing, StatsRing
 from .safety import Fault, SafetyMonitor
@@ -127,12 +127,7 @@ def make_runner(law: Any, params: ThrottleParams, y0: float, r0: float) -> Any:
     step = getattr(law, "step_py", None)
     setp = getattr(law, "set_params_py", None)
     init_py = getattr(law, "init_py", None)
-    runner = ControllerRunner.__new__(ControllerRunner)
-    runner.law = law
-    runner.state = init_py(params, y0, r0) if init_py is not None else law.init(params, y0, r0)
-    runner._step = step or law.step
-    runner._set_params = setp or law.set_params
-    return runner
+    return ControllerRunner(law, params, y0, r0, step_fn=step, set_params_fn=setp, init_fn=init_py)
 
 
 @dataclass
@@ -149,6 +144,8 @@ class LoopStats:
     realtime: str = ""
     log_dropped: int = 0
     first_coast_cycle: int | None = None
+    adc_retries: int = 0
+    refused_references: int = 0
 
     def summary(self) -> dict[str, float]:
         import numpy as np
@@ -181,6 +178,16 @@ class ControlLoop:
         estimator: an online estimator (``identification.online.OnlineEstimator``) fed (u, θ) every
             cycle on the loop thread; the parameters it offers go to the controller's
             ``set_params`` at once, so the law needs a cheap one (``set_params_py``, e.g. the PID).
+
+    The rules the loop keeps (docs/pi.md, "Safety monitor"):
+
+    * only a sample the monitor calls good reaches the law; while a sample is suspect (bad, not yet
+      confirmed) the motor keeps the last good cycle's duty, or keeps coasting;
+    * a reference outside the travel [θ_min, θ_max] (or not finite) is refused — the previous one
+      stays — and counted (:attr:`refused_references`, the telemetry status bit 12, health.json);
+    * any exception on the loop path latches a fault with its reason (ADC for the sensor read,
+      after one retry in the same cycle; OUTPUT for the law; INTERNAL for everything else), the
+      motor coasts and the loop runs on, coasted, reporting it until the explicit restart.
     """
 
     def __init__(self, io: PiIO, calibration: Calibration, params: ThrottleParams, safety: SafetyMonitor,
@@ -214,6 +221,12 @@ class ControlLoop:
         self.theta = math.nan
         self.u = 0.0
         self.coasting = True
+        self.adc_retries = 0  # sensor reads that failed once and succeeded on the retry
+        self._local_refused = 0  # r(t) samples outside the travel
+        self._ref_refused = False  # the latest reference was refused (telemetry bit)
+        self._r_last: float | None = None  # the last accepted reference [rad]
+        self._u_good = 0.0  # the duty of the last cycle driven on a good sample [%]
+        self._arm_error: BaseException | None = None  # the re-arming thread's law failed to start
         self._stop = threading.Event()
         self._fault_sent = Fault.NONE
         span = params.theta_max - params.theta_min
@@ -246,13 +259,14 @@ class ControlLoop:
                 notes.append(f"mlockall not permitted (errno {ctypes.get_errno()})")
         return ", ".join(notes) or "SCHED_OTHER"
 
-    def _handle_commands(self, y: float, r: float | None) -> None:
+    def _handle_commands(self, y: float) -> None:
         link = self.link
         while link.commands:
             c = link.commands.popleft()
             if c == Command.CLEAR_FAULTS:
                 self.safety.clear()  # the next FAULT frame (bits 0) tells the host
-                self._arm(y, r)
+                self._u_good = 0.0
+                self._arm(y, self._r_last)
             elif c == Command.STOP:
                 self.armed = False
             elif c == Command.MODE_REMOTE_IO:
@@ -283,133 +297,64 @@ class ControlLoop:
         params = self.params
 
         def build() -> None:
-            self._new_runner = make_runner(self.law, params, y0, r0)
+            try:
+                self._new_runner = make_runner(self.law, params, y0, r0)
+            except Exception as exc:  # the law cannot start: latched by the next cycle
+                self._arm_error = exc
 
+        self._arm_error = None
         threading.Thread(target=build, name="throttle-arm", daemon=True).start()
 
     # ------------------------------------------------------------------ the loop
     def run(self, duration_s: float | None = None) -> LoopStats:
         """Run until ``duration_s`` [s] elapsed (None: until :meth:`stop`)."""
-        s, io, cal, safety, link, log = self.s, self.io, self.cal, self.safety, self.link, self.log
-        P = s.period_s
-        n_max = None if duration_s is None else int(round(duration_s / P))
-        pc, sleep = self._clock, self._sleep
-        timing, stats = self.timing, self.stats
-        stats.realtime = self._setup_realtime()
-        gc_was = gc.isenabled()
+        n_max = None if duration_s is None else int(round(duration_s / self.s.period_s))
+        restore = (gc.isenabled(), sys.getswitchinterval())
+        try:
+            self._enter()
+            self._cycles(n_max)
+        finally:
+            self._leave(restore)
+        return self._collect_stats()
+
+    def _enter(self) -> None:
+        """Real-time setup, the GC frozen, the hardware started and coasting, the law's first state."""
+        s = self.s
+        self.stats.realtime = self._setup_realtime()
         if s.freeze_gc:
             gc.collect()
             gc.freeze()
             gc.disable()
-        io.start()
-        io.coast()
+        self.io.start()
+        self.io.coast()
+        self.coasting = True
         if self.law is not None and self.runner is None:  # built before the first deadline
-            v1, v2 = io.read()
-            a1, a2 = _angles(cal, v1, v2)
-            y0 = 0.5 * (a1 + a2) if math.isfinite(a1 + a2) else float(self.params.theta_lh)
-            r0 = self.reference(0.0) if self.reference is not None else y0
-            self.runner = make_runner(self.law, self.params, y0, r0)
+            try:
+                v1, v2 = self.io.read()
+                a1, a2 = _angles(self.cal, float(v1), float(v2))
+                y0 = 0.5 * (a1 + a2)
+            except Exception:  # the first cycle's read reports it
+                y0 = math.nan
+            if not math.isfinite(y0):
+                y0 = float(self.params.theta_lh)
+            try:
+                r0 = self.reference(0.0) if self.reference is not None else y0
+                self.runner = make_runner(self.law, self.params, y0, r0 if self._reference_ok(r0) else y0)
+            except Exception as exc:  # latched and reported; the loop runs on, coasted
+                self.safety.trip(Fault.OUTPUT, 0, 0.0, f"controller could not start: {_exc_text(exc)}")
         # Other threads (log writer, arming) must hand the GIL back quickly: 200 µs, not 5 ms.
-        switch_was = sys.getswitchinterval()
         sys.setswitchinterval(200e-6)
-        t0 = pc() + 5 * P
-        k = 0
-        overran = 0.0
+
+    def _leave(self, restore: tuple[bool, float]) -> None:
+        """Coast and release the hardware, undo the real-time setup (every exit path)."""
+        s = self.s
+        gc_was, switch_was = restore
+        sys.setswitchinterval(switch_was)
         try:
-            while not self._stop.is_set() and (n_max is None or k < n_max):
-                release = t0 + k * P
-                wait = release - s.spin_s - pc()
-                if wait > 0:
-                    sleep(wait)
-                while pc() < release:
-                    pass
-                start = pc()
-                late = start - release
-                t = k * P
-                # --- sensors
-                try:
-                    v1, v2 = io.read()
-                except OSError as exc:
-                    safety.trip(Fault.ADC, k, t, f"I2C read failed: {exc}")
-                    v1 = v2 = math.nan
-                a1, a2 = _angles(cal, v1, v2)
-                y = 0.5 * (a1 + a2)
-                self.theta = y
-                ok = safety.check_sensors(k, t, v1, v2, a1, a2)
-                # --- link
-                r: float | None = None
-                if link is not None:
-                    link.poll(start)
-                    self._handle_commands(y, r)
-                # --- the law
-                u = 0.0
-                if self.mode == "onboard":
-                    if link is not None and link.reference_pct is not None:
-                        r = self._th0 + link.reference_pct / self._to_pct
-                    elif self.reference is not None:
-                        r = self.reference(t)
-                    else:
-                        r = y if math.isfinite(y) else self.params.theta_lh
-                    if self._new_runner is not None:
-                        self.runner, self._new_runner, self.armed = self._new_runner, None, True
-                    if ok and self.armed:
-                        try:
-                            u = self.runner.update(r, y)
-                        except (ArithmeticError, ValueError, RuntimeError) as exc:  # a failing law faults
-                            u = math.nan
-                            safety.trip(Fault.OUTPUT, k, t, f"controller raised {type(exc).__name__}: {exc}")
-                elif link.pwm_pct is not None and start - link.pwm_time <= s.command_timeout_s:
-                    u = float(link.pwm_pct)
-                age = link.link_age(start) if (link is not None and self.armed) else None
-                lateness = max(late, overran)  # this start, or the previous cycle's end, past its deadline
-                ok = safety.check_output(k, t, r if self.armed else None, y, u, lateness, age) and ok
-                if ok and self.armed:
-                    io.apply(u)
-                    self.coasting = False
-                else:
-                    if not self.coasting or k == 0:
-                        io.coast()
-                        self.coasting = True
-                        if stats.first_coast_cycle is None and not ok:
-                            stats.first_coast_cycle = k
-                    u = 0.0
-                self.u = u
-                if self.estimator is not None and self.armed and ok and math.isfinite(y):
-                    new = self.estimator.update(u, y)
-                    if new is not None and self.runner is not None:
-                        self.params = new
-                        self.runner.set_params(new)
-                        self.param_updates += 1
-                # --- report
-                if link is not None:
-                    if safety.latched != self._fault_sent:
-                        link.send_fault(int(safety.latched), k)
-                        self._fault_sent = safety.latched
-                    if k % 500 == 0:
-                        link.send_heartbeat(int(round(t * 1000.0)))
-                    if k % s.telemetry_every == 0:
-                        status = int(safety.latched) | (STATUS_ARMED if (ok and self.armed) else 0)
-                        status |= STATUS_ONBOARD if self.mode == "onboard" else 0
-                        angle_pct = (y - self._th0) * self._to_pct if math.isfinite(y) else math.nan
-                        link.send_telemetry(angle_pct, u, status | (STATUS_MISS if timing.last_miss else 0))
-                if log is not None:
-                    log.push(t, u, y)
-                if self.on_cycle is not None:
-                    self.on_cycle(self, k)
-                end = pc()
-                miss = end > release + P
-                overran = end - release - P
-                timing.push(late, end - start, miss)
-                k += 1
-                if end > release + 2 * P:  # whole periods lost: skip to the next release after now
-                    skip = math.ceil((end - release) / P) - 1
-                    k += skip
-                    stats.skipped += skip
-                    timing.misses += skip
+            self.io.coast()
         finally:
-            sys.setswitchinterval(switch_was)
-            io.coast()
-            io.close()
+            self.coasting = True
+            self.io.close()
             if s.freeze_gc:
                 gc.unfreeze()
                 if gc_was:
@@ -421,13 +366,223 @@ class ControlLoop:
                     os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
                 except OSError:
                     pass
+
+    def _collect_stats(self) -> LoopStats:
+        stats, timing = self.stats, self.timing
         stats.cycles = timing.count
         stats.misses = timing.misses
         stats.jitter_s, stats.compute_s = timing.jitter(), timing.compute()
-        stats.faults = int(safety.latched)
-        stats.fault_reports = list(safety.reports)
-        stats.log_dropped = log.dropped if log is not None else 0
+        stats.faults = int(self.safety.latched)
+        stats.fault_reports = list(self.safety.reports)
+        stats.log_dropped = self.log.dropped if self.log is not None else 0
+        stats.adc_retries = self.adc_retries
+        stats.refused_references = self.refused_references
         return stats
+
+    def _cycles(self, n_max: int | None) -> None:
+        """Release cycle k at t₀ + k·T (sleep, then spin), run it, account for its timing."""
+        s, pc, sleep, timing = self.s, self._clock, self._sleep, self.timing
+        P = s.period_s
+        t0 = pc() + 5 * P
+        k = 0
+        overran = 0.0
+        while not self._stop.is_set() and (n_max is None or k < n_max):
+            release = t0 + k * P
+            wait = release - s.spin_s - pc()
+            if wait > 0:
+                sleep(wait)
+            while pc() < release:
+                pass
+            start = pc()
+            late = start - release
+            try:
+                # this start, or the previous cycle's end, past its deadline
+                self._cycle(k, start, max(late, overran))
+            except Exception as exc:
+                self._internal_fault(k, exc)
+            end = pc()
+            miss = end > release + P
+            overran = end - release - P
+            timing.push(late, end - start, miss)
+            k += 1
+            if end > release + 2 * P:  # whole periods lost: skip to the next release after now
+                skip = math.ceil((end - release) / P) - 1
+                k += skip
+                self.stats.skipped += skip
+                timing.misses += skip
+
+    def _cycle(self, k: int, start: float, lateness_s: float) -> None:
+        """One period: sense → link → output → monitor → apply or coast → estimator → report."""
+        t = k * self.s.period_s
+        y, good = self._sense(k, t)
+        if self.link is not None:
+            self.link.poll(start)
+            self._handle_commands(y)
+        r, u = self._output(k, t, start, y, good)
+        link = self.link
+        age = link.link_age(start) if (link is not None and self.armed) else None
+        ok = self.safety.check_output(k, t, r if self.armed else None, y, u, lateness_s, age)
+        u = self._actuate(k, ok, good, u)
+        if self.estimator is not None and good and ok and self.armed:
+            new = self.estimator.update(u, y)
+            if new is not None and self.runner is not None:
+                self.params = new
+                self.runner.set_params(new)
+                self.param_updates += 1
+        self._report(k, t, y, u, ok)
+
+    def _sense(self, k: int, t: float) -> tuple[float, bool]:
+        """Both sensors → the angle [rad] and whether the sample is good (read, range, agreement)."""
+        try:
+            v1, v2 = self._read()
+        except Exception as exc:
+            self.safety.trip(Fault.ADC, k, t, f"sensor read failed twice in one cycle: {_exc_text(exc)}")
+            self.theta = math.nan
+            return math.nan, False
+        a1, a2 = _angles(self.cal, v1, v2)
+        y = 0.5 * (a1 + a2)
+        self.theta = y
+        return y, self.safety.check_sensors(k, t, v1, v2, a1, a2)
+
+    def _read(self) -> tuple[float, float]:
+        """Both voltages [V]; a failed read (an I2C NACK, a short transfer) is retried once — the
+        two 2-byte reads take ~0.2 ms of the 2 ms period, so one retry fits the cycle."""
+        try:
+            v1, v2 = self.io.read()
+            return float(v1), float(v2)
+        except Exception:
+            self.adc_retries += 1
+        v1, v2 = self.io.read()
+        return float(v1), float(v2)
+
+    def _reference_ok(self, r: Any) -> bool:
+        p = self.params
+        return isinstance(r, float) and p.theta_min <= r <= p.theta_max  # False for NaN too
+
+    @property
+    def refused_references(self) -> int:
+        """References refused so far: host frames outside [0, 100] % plus r(t) samples outside the travel."""
+        return self._local_refused + (self.link.reference_refused if self.link is not None else 0)
+
+    def _reference_at(self, t: float) -> float | None:
+        """r [rad]: the host's (range-checked by the link), else r(t) — a sample outside the travel
+        is refused and counted, the previous one stays — else None (no reference: the law holds
+        the angle and the monitor's tracking and stuck windows do not run)."""
+        link = self.link
+        if link is not None and link.reference_pct is not None:
+            self._ref_refused = link.reference_refused_latest
+            self._r_last = self._th0 + link.reference_pct / self._to_pct
+            return self._r_last
+        if self.reference is None:
+            return None
+        r = self.reference(t)
+        self._ref_refused = not self._reference_ok(r)
+        if self._ref_refused:
+            self._local_refused += 1
+            return self._r_last
+        self._r_last = r
+        return r
+
+    def _output(self, k: int, t: float, start: float, y: float, good: bool) -> tuple[float | None, float]:
+        """(r, u): the reference (on-board) and the duty [%] before the output check.  A suspect
+        sample gives the last good duty; the law never sees it."""
+        if self.mode == "onboard":
+            r = self._reference_at(t)
+            if self._new_runner is not None:
+                self.runner, self._new_runner, self.armed = self._new_runner, None, True
+            if self._arm_error is not None:
+                exc, self._arm_error = self._arm_error, None
+                self.safety.trip(Fault.OUTPUT, k, t, f"controller could not restart: {_exc_text(exc)}")
+            if not (self.armed and self.safety.ok):
+                return r, 0.0
+            if not good:
+                return r, self._u_good
+            try:
+                return r, self.runner.update(y if r is None else r, y)
+            except Exception as exc:  # a failing law faults
+                self.safety.trip(Fault.OUTPUT, k, t, f"controller raised {_exc_text(exc)}")
+                return r, math.nan
+        link = self.link
+        if not good:
+            return None, self._u_good
+        if link.pwm_pct is not None and start - link.pwm_time <= self.s.command_timeout_s:
+            return None, float(link.pwm_pct)
+        return None, 0.0
+
+    def _actuate(self, k: int, ok: bool, good: bool, u: float) -> float:
+        """Apply u when the monitor and the mode allow it; otherwise coast.  Returns the duty applied."""
+        if ok and self.armed and (good or not self.coasting):
+            self.io.apply(u)
+            self.coasting = False
+            if good:
+                self._u_good = u
+            self.u = u
+            return u
+        if not self.coasting or k == 0:
+            self.io.coast()
+            self.coasting = True
+            if self.stats.first_coast_cycle is None and not ok:
+                self.stats.first_coast_cycle = k
+        if not ok:
+            self._u_good = 0.0
+        self.u = 0.0
+        return 0.0
+
+    def _internal_fault(self, k: int, exc: BaseException) -> None:
+        """An exception escaped a cycle: latch INTERNAL, coast, and tell the host if the link works."""
+        self.safety.trip(Fault.INTERNAL, k, k * self.s.period_s,
+                         f"loop cycle raised {_exc_text(exc)} ({_where(exc)})")
+        self._u_good = 0.0
+        self.u = 0.0
+        try:
+            self.io.coast()
+        finally:
+            self.coasting = True
+            if self.stats.first_coast_cycle is None:
+                self.stats.first_coast_cycle = k
+        if self.link is not None and self.safety.latched != self._fault_sent:
+            try:
+                self.link.send_fault(int(self.safety.latched), k)
+                self._fault_sent = self.safety.latched
+            except Exception:  # the link itself failed: health.json and the summary still report it
+                pass
+
+    def _report(self, k: int, t: float, y: float, u: float, ok: bool) -> None:
+        """FAULT frame on a change, heartbeat, telemetry; (t, u, θ) into the log ring; the test hook."""
+        link, safety = self.link, self.safety
+        if link is not None:
+            if safety.latched != self._fault_sent:
+                link.send_fault(int(safety.latched), k)
+                self._fault_sent = safety.latched
+            if k % 500 == 0:
+                link.send_heartbeat(int(round(t * 1000.0)))
+            if k % self.s.telemetry_every == 0:
+                status = int(safety.latched) | (STATUS_ARMED if (ok and self.armed) else 0)
+                status |= STATUS_ONBOARD if self.mode == "onboard" else 0
+                status |= STATUS_REFUSED if self._ref_refused else 0
+                angle_pct = (y - self._th0) * self._to_pct if math.isfinite(y) else math.nan
+                link.send_telemetry(angle_pct, u, status | (STATUS_MISS if self.timing.last_miss else 0))
+        if self.log is not None:
+            self.log.push(t, u, y)
+        if self.on_cycle is not None:
+            self.on_cycle(self, k)
+
+
+def _exc_text(exc: BaseException, limit: int = 160) -> str:
+    """``Type: message`` of an exception, cut to ``limit`` characters (a report is one line)."""
+    text = f"{type(exc).__name__}: {exc}".replace("\n", " ")
+    return text if len(text) <= limit else text[: limit - 1] + "…"
+
+
+def _where(exc: BaseException) -> str:
+    """The innermost frame of an exception's traceback, as ``file:line in function``."""
+    tb = exc.__traceback__
+    if tb is None:
+        return "no traceback"
+    while tb.tb_next is not None:
+        tb = tb.tb_next
+    code = tb.tb_frame.f_code
+    return f"{os.path.basename(code.co_filename)}:{tb.tb_lineno} in {code.co_name}"
 
 
 def _angles(cal: Calibration, v1: float, v2: float) -> tuple[float, float]:

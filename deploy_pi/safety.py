@@ -3,29 +3,46 @@
 E-Gas (the German OEMs' standardised monitoring concept for electronic throttle control) splits
 the ECU into level 1 (the function: here the controller), level 2 (function monitoring: plausible
 inputs, plausible outputs, the plant answering as it should) and level 3 (processor monitoring).
-This monitor is level 2 plus the parts of level 3 a Linux process can see (its own overruns):
+This monitor is level 2 plus the parts of level 3 a Linux process can see (its own overruns and
+its own exceptions):
 
-=====================  ======================================================  ===============
-fault                  condition                                               confirmed after
-=====================  ======================================================  ===============
-SENSOR1/2_RANGE        sensor voltage outside [v_min, v_max] (open or short)   ``debounce`` samples
-SENSOR_DISAGREE        |θ₁ − θ₂| > disagree (the complementary pair)           ``debounce`` samples
-TRACKING               |r − θ| > track_error for track_time (on-board mode)    the window
-STUCK                  |u| ≥ stuck_u, |r − θ| > stuck_error, not at a stop in  the window
-                       the driven direction, and θ moved < stuck_move
-OUTPUT                 controller u non-finite or |u| > 100 %                  at once
-OVERRUN                a cycle started, or the previous one ended, more than    at once
-                       ``overrun`` after its deadline (whole periods lost)
-LINK                   no good frame from the host for ``link_timeout``        at once
-ADC                    the I2C read failed                                     at once
-=====================  ======================================================  ===============
+==================  =====  =====================================================  =================
+fault               code   condition                                              confirmed after
+==================  =====  =====================================================  =================
+SENSOR1/2_RANGE     1, 2   sensor voltage outside [v_min, v_max] (open or short)  ``debounce`` samples
+SENSOR_DISAGREE     4      |θ₁ − θ₂| > disagree (the complementary pair)          ``debounce`` samples
+TRACKING            8      |r − θ| > track_error for track_time (on-board mode)   the window
+STUCK               16     |u| ≥ stuck_u, |r − θ| > stuck_error, not at a stop    the window
+                           in the driven direction, and θ moved < stuck_move
+OUTPUT              32     controller u not a finite number in [−100, 100] %, or  at once
+                           the law raised
+OVERRUN             64     a cycle started, or the previous one ended, more than  at once
+                           ``overrun`` after its deadline (whole periods lost)
+LINK                128    no good frame from the host for ``link_timeout``       at once
+ADC                 256    the I2C read failed twice in one cycle (one retry)     at once
+INTERNAL            512    any other exception on the loop path                   at once
+RETURN              1024   the limp-home return check failed (power-up, or         at once
+                           ``deploy-pi calibrate``)
+SENSOR_DRIFT        2048   low-pass (τ = drift_time) of θ₁ − θ₂ beyond drift      the filter
+==================  =====  =====================================================  =================
+
+The codes are the bits of the FAULT frame and of the telemetry status (bits 0…11).
+
+**Suspect samples.**  A sensor sample that fails a range or agreement check but is not yet
+confirmed (fewer than ``debounce`` bad samples in a row) is *suspect*: :meth:`check_sensors`
+returns False and :attr:`SafetyMonitor.suspect` is True.  The loop then neither runs the law on it
+(its state does not integrate it) nor applies anything computed from it: the motor keeps the last
+good cycle's duty (or keeps coasting), and the tracking, stuck and drift windows are not fed.
 
 Any confirmed fault latches (:attr:`SafetyMonitor.latched`), the motor coasts on the same cycle
-(so a sensor fault that appears at cycle k coasts by cycle k + debounce − 1: within 2 cycles with
-the default debounce of 2), the springs return the plate to limp-home, and nothing drives again
-until :meth:`SafetyMonitor.clear` — the explicit restart (``Command.CLEAR_FAULTS`` on the link).
+(a sensor fault present from cycle k coasts at k + debounce − 1, and in between the last good duty
+is held), the springs return the plate to limp-home, and nothing drives again until
+:meth:`SafetyMonitor.clear` — the explicit restart (``Command.CLEAR_FAULTS`` on the link).  While a
+fault is latched the tracking and stuck windows are not run (a coasting plate is far from its
+reference by design), so the report names the primary fault and not its consequences.
 
 Times are the loop's nominal cycle times (k·period), so the monitor is deterministic in tests.
+docs/pi.md lists what the monitor cannot see.
 """
 
 from __future__ import annotations
@@ -52,6 +69,9 @@ class Fault(IntFlag):
     OVERRUN = 1 << 6
     LINK = 1 << 7
     ADC = 1 << 8
+    INTERNAL = 1 << 9
+    RETURN = 1 << 10
+    SENSOR_DRIFT = 1 << 11
 
 
 @dataclass(frozen=True)
@@ -62,6 +82,15 @@ class SafetySettings:
         v_min_V, v_max_V: valid potentiometer voltage (the typical pair spans 0.5…4.6 V; an open
             wiper is pulled to 0 V or 5 V).
         disagree_rad: allowed |θ₁ − θ₂| (default 3°: calibration error plus noise is < 0.3°).
+        drift_rad, drift_time_s: the slow agreement check — a first-order low-pass with time
+            constant ``drift_time_s`` of θ₁ − θ₂ must stay within ±``drift_rad`` (default 1.5° and
+            0.5 s).  1.5° is half the fast threshold and above what a healthy pair can show for
+            long: the calibration budget (0.3°) plus the linearity of a production potentiometer
+            pair (±0.5 % of 85° each, ≈ 0.85° together).  0.5 s averages out the disagreement that
+            the two converters' sampling skew (≤ 1/860 s) makes during a fast move (≤ 1.2° for the
+            ≤ 0.1 s of a full-travel step: ≤ 0.25° after the filter).  A drift of one potentiometer
+            at v [rad/s] trips after ≈ drift_rad/v + drift_time_s, with the plate then ≈ drift_rad/2
+            off (the loop uses the mean of the two angles).
         debounce: consecutive bad samples that confirm a sensor fault (≥ 1).
         track_error_rad, track_time_s: tracking window (default 10° for 0.5 s; a full-travel step
             takes ~0.1 s, so only a plate that cannot follow trips it).
@@ -77,6 +106,8 @@ class SafetySettings:
     v_min_V: float = 0.25
     v_max_V: float = 4.85
     disagree_rad: float = math.radians(3.0)
+    drift_rad: float = math.radians(1.5)
+    drift_time_s: float = 0.5
     debounce: int = 2
     track_error_rad: float = math.radians(10.0)
     track_time_s: float = 0.5
@@ -93,11 +124,14 @@ class SafetySettings:
             raise SafetyError(f"need v_min_V < v_max_V, got {self.v_min_V} and {self.v_max_V}")
         if not (isinstance(self.debounce, int) and self.debounce >= 1):
             raise SafetyError(f"debounce must be an int ≥ 1 sample, got {self.debounce!r}")
-        for name in ("disagree_rad", "track_error_rad", "track_time_s", "stuck_u_pct", "stuck_error_rad",
-                     "stuck_move_rad", "stuck_time_s", "overrun_s"):
+        for name in ("disagree_rad", "drift_rad", "drift_time_s", "track_error_rad", "track_time_s",
+                     "stuck_u_pct", "stuck_error_rad", "stuck_move_rad", "stuck_time_s", "overrun_s"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
                 raise SafetyError(f"{name} must be finite and > 0, got {v!r}")
+        if not self.drift_rad < self.disagree_rad:
+            raise SafetyError(f"drift_rad ({self.drift_rad!r}) must be below disagree_rad ({self.disagree_rad!r}): "
+                              "the slow check catches what the fast one cannot")
         if self.link_timeout_s is not None and not self.link_timeout_s > 0:
             raise SafetyError(f"link_timeout_s must be > 0 s or None, got {self.link_timeout_s!r}")
 
@@ -129,6 +163,9 @@ class SafetyMonitor:
 
     def _reset_windows(self) -> None:
         self._bad = {Fault.SENSOR1_RANGE: 0, Fault.SENSOR2_RANGE: 0, Fault.SENSOR_DISAGREE: 0}
+        self.suspect = False
+        self._drift = 0.0
+        self._drift_t: float | None = None
         self._track_t0: float | None = None
         self._stuck_t0: float | None = None
         self._stuck_lo = self._stuck_hi = 0.0
@@ -157,49 +194,90 @@ class SafetyMonitor:
             self.trip(fault, cycle, t, detail)
 
     def check_sensors(self, cycle: int, t: float, v1: float, v2: float, a1: float, a2: float) -> bool:
-        """Range and agreement of both potentiometers; True when driving may go on."""
+        """Range and agreement of both potentiometers.
+
+        Returns True when this sample is good and nothing is latched: only then may a law see it
+        and its output reach the motor.  A bad sample that is not yet confirmed leaves
+        :attr:`suspect` True (the loop holds the last good duty); a confirmed one latches.
+        """
         s = self.s
         bad1 = not (s.v_min_V <= v1 <= s.v_max_V)
         bad2 = not (s.v_min_V <= v2 <= s.v_max_V)
         self._debounced(Fault.SENSOR1_RANGE, bad1, cycle, t, f"sensor 1 at {v1:.3f} V")
         self._debounced(Fault.SENSOR2_RANGE, bad2, cycle, t, f"sensor 2 at {v2:.3f} V")
-        d = abs(a1 - a2)
-        self._debounced(Fault.SENSOR_DISAGREE, not d <= s.disagree_rad, cycle, t,
-                        f"sensors disagree by {math.degrees(d):.2f}°")
-        return self.ok
+        d = a1 - a2
+        disagree = not abs(d) <= s.disagree_rad
+        if bad1 or bad2:
+            disagree = False  # an out-of-range sensor is reported as such, not as a disagreement
+            self._bad[Fault.SENSOR_DISAGREE] = 0
+        else:
+            self._debounced(Fault.SENSOR_DISAGREE, disagree, cycle, t,
+                            f"sensors disagree by {math.degrees(abs(d)):.2f}°")
+        bad = bad1 or bad2 or disagree
+        if not bad:
+            self._drift_update(cycle, t, d)
+        self.suspect = bad and self.ok
+        return not bad and self.ok
+
+    def _drift_update(self, cycle: int, t: float, d: float) -> None:
+        """First-order low-pass of θ₁ − θ₂ on good samples (exact discretisation for any step)."""
+        dt = 0.0 if self._drift_t is None else t - self._drift_t
+        self._drift_t = t
+        self._drift += (d - self._drift) * (-math.expm1(-max(dt, 0.0) / self.s.drift_time_s))
+        if abs(self._drift) > self.s.drift_rad:
+            self.trip(Fault.SENSOR_DRIFT, cycle, t, f"sensors drift apart: low-pass of θ1 − θ2 at "
+                      f"{math.degrees(self._drift):.2f}° (limit ±{math.degrees(self.s.drift_rad):.2f}°)")
 
     def check_output(self, cycle: int, t: float, r: float | None, y: float, u: float,
                      lateness_s: float, link_age_s: float | None) -> bool:
-        """Controller output, tracking, stuck plate, overrun and link; True when u may be applied."""
+        """Controller output, tracking, stuck plate, overrun and link; True when u may be applied.
+
+        ``r`` is None when the loop is not driving to a reference (coasting, remote I/O, not
+        armed); the tracking and stuck windows then restart, and they are not fed while the sample
+        is suspect or a fault is latched.
+        """
         s = self.s
-        if not (math.isfinite(u) and abs(u) <= 100.0 + 1e-9):
-            self.trip(Fault.OUTPUT, cycle, t, f"controller output u = {u!r} %")
+        if not (isinstance(u, float) and math.isfinite(u) and abs(u) <= 100.0 + 1e-9):
+            self.trip(Fault.OUTPUT, cycle, t, f"controller output u = {_show(u)} % (need a finite "
+                      "float in [−100, 100])")
         if lateness_s > s.overrun_s:
             self.trip(Fault.OVERRUN, cycle, t, f"cycle started {lateness_s * 1e3:.2f} ms late")
         if s.link_timeout_s is not None and link_age_s is not None and link_age_s > s.link_timeout_s:
             self.trip(Fault.LINK, cycle, t, f"no frame from the host for {link_age_s * 1e3:.0f} ms")
-        if r is not None and math.isfinite(u):
-            e = r - y
-            if abs(e) > s.track_error_rad:
-                if self._track_t0 is None:
-                    self._track_t0 = t
-                elif t - self._track_t0 >= s.track_time_s:
-                    self.trip(Fault.TRACKING, cycle, t, f"tracking error {math.degrees(e):.1f}° for "
-                              f"{t - self._track_t0:.2f} s")
+        if self.suspect:
+            return self.ok
+        if r is None or not self.ok or not math.isfinite(u):
+            self._track_t0 = self._stuck_t0 = None
+            return self.ok
+        e = r - y
+        if abs(e) > s.track_error_rad:
+            if self._track_t0 is None:
+                self._track_t0 = t
+            elif t - self._track_t0 >= s.track_time_s:
+                self.trip(Fault.TRACKING, cycle, t, f"tracking error {math.degrees(e):.1f}° for "
+                          f"{t - self._track_t0:.2f} s")
+        else:
+            self._track_t0 = None
+        at_stop = (u > 0 and y >= self.theta_max - s.stop_margin_rad) or (
+            u < 0 and y <= self.theta_min + s.stop_margin_rad)
+        if abs(u) >= s.stuck_u_pct and abs(e) > s.stuck_error_rad and not at_stop:
+            if self._stuck_t0 is None:
+                self._stuck_t0, self._stuck_lo, self._stuck_hi = t, y, y
             else:
-                self._track_t0 = None
-            at_stop = (u > 0 and y >= self.theta_max - s.stop_margin_rad) or (
-                u < 0 and y <= self.theta_min + s.stop_margin_rad)
-            if abs(u) >= s.stuck_u_pct and abs(e) > s.stuck_error_rad and not at_stop:
-                if self._stuck_t0 is None:
-                    self._stuck_t0, self._stuck_lo, self._stuck_hi = t, y, y
-                else:
-                    self._stuck_lo, self._stuck_hi = min(self._stuck_lo, y), max(self._stuck_hi, y)
-                    if self._stuck_hi - self._stuck_lo > s.stuck_move_rad:
-                        self._stuck_t0, self._stuck_lo, self._stuck_hi = t, y, y  # it moves: restart
-                    elif t - self._stuck_t0 >= s.stuck_time_s:
-                        self.trip(Fault.STUCK, cycle, t, f"plate held at {math.degrees(y):.1f}° with "
-                                  f"u = {u:.0f} % for {t - self._stuck_t0:.2f} s")
-            else:
-                self._stuck_t0 = None
+                self._stuck_lo, self._stuck_hi = min(self._stuck_lo, y), max(self._stuck_hi, y)
+                if self._stuck_hi - self._stuck_lo > s.stuck_move_rad:
+                    self._stuck_t0, self._stuck_lo, self._stuck_hi = t, y, y  # it moves: restart
+                elif t - self._stuck_t0 >= s.stuck_time_s:
+                    self.trip(Fault.STUCK, cycle, t, f"plate held at {math.degrees(y):.1f}° with "
+                              f"u = {u:.0f} % for {t - self._stuck_t0:.2f} s")
+        else:
+            self._stuck_t0 = None
         return self.ok
+
+
+def _show(value: object, limit: int = 60) -> str:
+    """A short, plain rendering of a value for a fault report (floats as floats, long text cut)."""
+    if isinstance(value, float):
+        return f"{value:g}"
+    text = repr(value)
+    return text if len(text) <= limit else text[: limit - 1] + "…"

@@ -261,3 +261,295 @@ def test_a_controller_that_raises_faults_instead_of_killing_the_loop():
     h.run(0.8)
     rep = _check_coast_and_latch(h, Fault.OUTPUT, K0)
     assert "FloatingPointError" in rep.detail and h.trace[-1][0] > K0 + 100  # the loop ran on
+
+
+# ---------------------------------------------------------------- suspect samples (issue 13, point 1)
+def _glitch(kind, k0, cycles=1):
+    """An injection: sensor 1 open (0 V), sensor 1 at the 5 V rail, or sensor 2 reading 6° more,
+    for the reads of cycles k0 … k0+cycles−1 (None: from k0 on, never cleared)."""
+    def inject(h, k):
+        sim = h.rig.sim
+        if k == k0 - 1 or (cycles is None and k >= k0 - 1):
+            if kind == "open":
+                sim.sensor_override[0] = 0.0
+            elif kind == "rail":
+                sim.sensor_override[0] = 5.0
+            else:
+                sim.sensor_override[1] = sim.sensors.second.volts(sim.theta + 6 * DEG)
+        elif cycles is not None and k == k0 - 1 + cycles:
+            sim.sensor_override.clear()
+    return inject
+
+
+GLITCHES = ["open", "rail", "disagree"]
+
+
+class HoldAt:
+    """The PID, but at the given cycles it returns its previous output and keeps its state: the
+    reference behaviour for a glitch ("hold the last good duty for the glitch's cycles")."""
+    name = "pid-hold"
+
+    def __init__(self, cycles):
+        self.pid, self.cycles = PID(), set(cycles)
+
+    def init(self, params, y0, r0):
+        return (0, 0.0, self.pid.init_py(params, y0, r0))
+
+    def step(self, state, r, y):
+        n, u_last, s = state
+        if n in self.cycles:
+            return (n + 1, u_last, s), u_last
+        s, u = self.pid.step_py(s, r, y)
+        return (n + 1, u, s), u
+
+    def set_params(self, state, params):
+        return state
+
+
+def _duties(h):
+    return {k: u for k, _, _, u, *_ in h.trace}
+
+
+@pytest.mark.parametrize("kind", GLITCHES)
+def test_a_sensor_fault_never_puts_more_than_the_last_good_duty_on_the_motor(kind):
+    h = Harness(inject=_glitch(kind, K0, cycles=None), ref_deg=lambda t: 30.0 if t < 0.3 else 60.0)
+    h.run(0.7)
+    u = _duties(h)
+    last_good = u[K0 - 1]
+    assert abs(last_good) > 5.0  # the plate is moving to 60°: a real duty to hold
+    assert all(abs(u[k]) <= abs(last_good) + 1e-9 for k in range(K0, K0 + 100)), \
+        [u[k] for k in range(K0, K0 + 4)]
+    assert all(u[k] == 0.0 for k in range(K0 + 1, K0 + 100))  # confirmed at the 2nd sample: coast
+
+
+@pytest.mark.parametrize("kind", GLITCHES)
+def test_a_one_cycle_glitch_at_rest_moves_the_plate_less_than_a_tenth_of_a_degree(kind):
+    free = Harness()
+    free.run(0.7)
+    h = Harness(inject=_glitch(kind, K0))
+    h.run(0.7)
+    assert h.monitor.ok  # one sample is not a fault
+    u = _duties(h)
+    assert u[K0] == pytest.approx(u[K0 - 1])  # the last good duty, held
+    assert abs(h.rig.sim.plant.theta - free.rig.sim.plant.theta) < 0.1 * DEG
+
+
+def _theta_trace(h):
+    return [th for _, th in h.angles]
+
+
+@pytest.mark.parametrize("kind", GLITCHES)
+def test_a_one_cycle_glitch_during_a_move_departs_no_more_than_holding_the_last_duty(kind):
+    """During a step, the trajectory with a one-cycle glitch departs from the glitch-free run by no
+    more than the run that holds the last good duty for that cycle."""
+    def ref(t):
+        return 30.0 if t < 0.39 else 55.0
+
+    def run(law=None, inject=None):
+        h = Harness(law=law, ref_deg=ref, inject=inject)
+        h.angles = []
+        inner = h._on_cycle
+
+        def on_cycle(loop, k):
+            inner(loop, k)
+            h.angles.append((k, h.rig.sim.plant.theta))
+        h.loop.on_cycle = on_cycle
+        h.run(0.8)
+        return h
+
+    free, hold = run(), run(law=HoldAt([K0]))
+    glitch = run(inject=_glitch(kind, K0))
+    assert glitch.monitor.ok
+    dev_hold = max(abs(a - b) for a, b in zip(_theta_trace(hold), _theta_trace(free)))
+    dev_glitch = max(abs(a - b) for a, b in zip(_theta_trace(glitch), _theta_trace(free)))
+    assert dev_glitch <= dev_hold + 1e-4 * DEG, (math.degrees(dev_glitch), math.degrees(dev_hold))
+    u = _duties(glitch)
+    assert u[K0] == pytest.approx(u[K0 - 1])  # the last good duty, held
+
+
+def test_clear_faults_while_a_sensor_is_still_bad_never_drives():
+    def inject(h, k):
+        _glitch("open", K0, cycles=None)(h, k)
+        if k in (K0 + 50, K0 + 100, K0 + 150):
+            h.host.write(P.encode_command(k, P.Command.CLEAR_FAULTS))
+        h.host.write(P.encode_reference(k, 100 * 30.0 / 85.0))
+    h = Harness(link=True, inject=inject, safety=SafetySettings(link_timeout_s=0.1))
+    h.loop.armed = False
+    h.host.write(P.encode_command(0, P.Command.CLEAR_FAULTS))
+    h.run(0.9)
+    u = _duties(h)
+    assert abs(u[K0 - 1]) < 100.0 and any(u[k] != 0.0 for k in range(K0 - 50, K0))
+    assert all(u[k] == 0.0 for k in range(K0 + 1, max(u) + 1)), [k for k in u if k > K0 and u[k]]
+    assert h.monitor.latched & Fault.SENSOR1_RANGE
+
+
+# ---------------------------------------------------------------- reference range (point 2)
+@pytest.mark.parametrize("pct", [150.0, 1e6, -1e6, -20.0, math.nan, math.inf])
+def test_a_reference_outside_the_travel_is_refused_counted_and_reported(pct):
+    def inject(h, k):
+        if k == 1:
+            h.host.write(P.encode_command(0, P.Command.CLEAR_FAULTS))
+        bad = K0 <= k < K0 + 300
+        h.host.write(P.encode_reference(k, pct if bad else 100 * 30.0 / 85.0))
+    h = Harness(link=True, inject=inject, safety=SafetySettings(link_timeout_s=0.1))
+    h.loop.armed = False
+    h.run(1.2)
+    assert h.monitor.ok and h.loop.refused_references == 300  # one per frame
+    telem = [P.decode_payload(f) for f in h.received if f.type == P.MsgType.TELEMETRY]
+    refused = [st & (1 << 12) != 0 for _, _, st in telem]
+    assert sum(refused) >= 290 and not refused[-1]  # reported while refused, cleared after
+    angles = [a * 85.0 / 100 for a, _, _ in telem[K0 // 2:]]  # degrees
+    assert max(abs(a - 30.0) for a in angles) < 1.0  # the previous reference stays: far from a stop
+    assert all(abs(u) < 100.0 for k, _c, _l, u, *_ in h.trace if k > K0)
+
+
+def test_an_out_of_range_local_reference_is_refused():
+    h = Harness(ref_deg=lambda t: 30.0 if t < 0.4 else 300.0)
+    h.run(1.0)
+    assert h.monitor.ok and abs(h.rig.sim.theta / DEG - 30.0) < 1.0
+    assert h.loop.refused_references == 300
+
+
+# ---------------------------------------------------------------- every exception faults (point 3)
+class Misbehaves(NaNAfter):
+    def __init__(self, k0, what):
+        super().__init__(k0)
+        self.what = what
+
+    def step(self, state, r, y):
+        n, s = state
+        if n >= self.k0:
+            if self.what is None:
+                return (n + 1, s), None
+            raise self.what("law broke")
+        s, u = self.pid.step_py(s, r, y)
+        return (n + 1, s), u
+
+
+@pytest.mark.parametrize("what", [TypeError, IndexError, KeyError, AttributeError, ZeroDivisionError, None])
+def test_any_law_exception_or_a_none_output_latches_an_output_fault(what):
+    h = Harness(law=Misbehaves(K0, what), link=True, safety=SafetySettings(link_timeout_s=None))
+    stats = h.run(0.8)
+    rep = _check_coast_and_latch(h, Fault.OUTPUT, K0)
+    assert (what.__name__ if what else "None") in rep.detail
+    assert stats.cycles == 400 and stats.faults & Fault.OUTPUT  # the loop ran on and says so
+    faults = [P.decode_payload(f) for f in h.received if f.type == P.MsgType.FAULT]
+    assert any(bits & Fault.OUTPUT for bits, _ in faults)
+
+
+def test_a_short_i2c_read_is_an_adc_fault():
+    def inject(h, k):
+        if k == K0 - 1:
+            h.rig.bus.read_i2c_block_data = lambda *a, **kw: [0x12]  # 1 byte instead of 2
+    h = Harness(inject=inject)
+    stats = h.run(0.6)
+    rep = _check_coast_and_latch(h, Fault.ADC, K0)
+    assert "ValueError" in rep.detail and stats.cycles == 300
+
+
+def test_an_exception_elsewhere_in_the_cycle_latches_internal():
+    class BrokenRing:
+        dropped = 0
+
+        def __init__(self, gpio):
+            self.gpio, self.duty = gpio, {}
+
+        def push(self, t, u, y):
+            k = int(round(t / 0.002))
+            self.duty[k] = self.gpio.u  # what the motor has after the cycle's output stage
+            if k >= K0:
+                raise AttributeError("ring gone")
+
+    h = Harness(link=True, safety=SafetySettings(link_timeout_s=None))
+    ring = h.loop.log = BrokenRing(h.rig.gpio)
+    stats = h.run(0.8)
+    rep = [r for r in h.monitor.reports if r.fault & Fault.INTERNAL][0]
+    assert rep.cycle == K0 and "AttributeError: ring gone" in rep.detail and "push" in rep.detail
+    assert ring.duty[K0 - 1] != 0.0 and all(ring.duty[k] == 0.0 for k in range(K0 + 1, 400))
+    assert h.rig.gpio.u == 0.0 and h.loop.coasting
+    assert stats.cycles == 400 and stats.faults & Fault.INTERNAL
+    assert stats.first_coast_cycle == K0
+    h.received += h.host_decoder.feed(h.host.read())
+    faults = [P.decode_payload(f) for f in h.received if f.type == P.MsgType.FAULT]
+    assert any(bits & Fault.INTERNAL for bits, _ in faults)
+
+
+# ---------------------------------------------------------------- fault reports (point 4)
+def test_a_nan_sensor_is_reported_as_a_sensor_fault():
+    def inject(h, k):
+        if k == K0 - 1:
+            read = h.rig.io.read
+            h.rig.io.read = lambda: (math.nan, read()[1])  # a driver that returns NaN for sensor 1
+    h = Harness(inject=inject)
+    h.run(0.6)
+    assert h.monitor.reports[0].fault == Fault.SENSOR1_RANGE and "nan V" in h.monitor.reports[0].detail
+    assert len(h.monitor.reports) == 1
+
+
+def test_only_the_primary_fault_latches_while_coasting():
+    """An open sensor during a hold at 70°: the plate coasts back to limp-home, 60° from its
+    reference, for longer than the tracking window — that is the consequence, not a new fault."""
+    def inject(h, k):
+        if k == K0 - 1:
+            h.ref_deg = 70.0
+        if k == K0 + 200:
+            h.rig.sim.sensor_override[0] = 0.0
+    h = Harness(inject=inject)
+    h.run(2.0)
+    assert [r.fault for r in h.monitor.reports] == [Fault.SENSOR1_RANGE]
+    assert abs(h.rig.sim.theta / DEG - math.degrees(P_NEW.theta_lh)) < 2.5
+
+
+def test_one_i2c_nack_is_retried_in_the_cycle_two_latch():
+    def nack(times):
+        def inject(h, k):
+            if k == K0 - 1:
+                real = h.rig.bus.read_i2c_block_data
+                left = [times]
+
+                def flaky(*a, **kw):
+                    if left[0] > 0:
+                        left[0] -= 1
+                        raise OSError(121, "Remote I/O error")
+                    return real(*a, **kw)
+                h.rig.bus.read_i2c_block_data = flaky
+        return inject
+
+    h = Harness(inject=nack(1))
+    stats = h.run(0.6)
+    assert h.monitor.ok and stats.adc_retries == 1
+    h = Harness(inject=nack(2))
+    h.run(0.6)
+    _check_coast_and_latch(h, Fault.ADC, K0)
+
+
+# ---------------------------------------------------------------- slow drift (point 6)
+def test_slow_drift_of_one_potentiometer_is_caught_by_the_low_pass_check():
+    """Sensor 2 drifts at 0.1 °/s.  The low-pass (τ) of θ1 − θ2 lags a ramp by v·τ, so it crosses
+    drift_rad at t = drift_rad/v + τ after the drift starts, with the plate (the mean) half the
+    disagreement off — long before the 3° fast threshold (30 s, 1.5°)."""
+    v = 0.1 * DEG
+    s = SafetySettings(link_timeout_s=None)
+    t_start = 0.4
+
+    def inject(h, k):
+        t = (k + 1) * 0.002
+        if t >= t_start:
+            sim = h.rig.sim
+            sim.sensor_override[1] = sim.sensors.second.volts(sim.theta + v * (t - t_start))
+    h = Harness(inject=inject, safety=s)
+    h.run(t_start + 20.0)
+    rep = h.monitor.reports[0]
+    assert rep.fault == Fault.SENSOR_DRIFT
+    expected = t_start + s.drift_rad / v + s.drift_time_s
+    assert rep.time_s == pytest.approx(expected, abs=0.3)
+    offset = v * (rep.time_s - t_start) / 2
+    assert offset < s.disagree_rad / 2 and math.degrees(offset) < 0.85
+
+
+def test_the_drift_check_does_not_trip_on_fast_full_travel_steps():
+    levels = [5.0, 80.0, 10.0, 75.0, 20.0, 60.0]
+    h = Harness(ref_deg=lambda t: levels[int(t / 0.5) % len(levels)])
+    h.run(6.0)
+    assert h.monitor.ok, h.monitor.reports
+    assert abs(h.monitor._drift) < SafetySettings().drift_rad / 3

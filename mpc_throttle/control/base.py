@@ -47,13 +47,14 @@ class ControllerLaw(Protocol):
 class ControllerRunner:
     """A thin stateful wrapper for a loop: ``u = runner.update(r, y)``.
 
-    ``step_fn`` may be the law's own ``step`` or a faster plain-Python form of the same law.
+    ``step_fn``, ``set_params_fn`` and ``init_fn`` may be the law's own ``step``/``set_params``/
+    ``init`` or faster plain-Python forms of the same law.
     """
 
     def __init__(self, law: ControllerLaw, params: ThrottleParams, y0: float, r0: float | None = None,
-                 step_fn: Any = None, set_params_fn: Any = None):
+                 step_fn: Any = None, set_params_fn: Any = None, init_fn: Any = None):
         self.law = law
-        self.state = law.init(params, y0, y0 if r0 is None else r0)
+        self.state = (init_fn or law.init)(params, y0, y0 if r0 is None else r0)
         self._step = step_fn or law.step
         self._set_params = set_params_fn or law.set_params
 
