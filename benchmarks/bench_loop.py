@@ -88,11 +88,8 @@ def _pct(a, q):
 
 
 def run_one(name: str, duration: float, priority: int | None, seed: int = 0) -> dict:
-    from deploy_pi.cli import make_law, reference_profile
-    from deploy_pi.loop import ControlLoop, LoopSettings
-    from deploy_pi.rig import sim_rig
-    from deploy_pi.ring import LogRing
-    from deploy_pi.safety import SafetyMonitor, SafetySettings
+    from deploy_pi.cli import make_law
+    from deploy_pi.runtime import LoopConfig, build_loop
     from mpc_throttle.model.presets import preset
 
     p = preset("new")
@@ -103,14 +100,14 @@ def run_one(name: str, duration: float, priority: int | None, seed: int = 0) -> 
         from deploy_pi.compiled import build_generated_mpc
 
         c_lib = build_generated_mpc(p, tempfile.mkdtemp(prefix="bench_loop_osqp_"))
-    rig = sim_rig(p, seed=seed)
-    timed_sim = TimedSim(rig.sim)
     n = int(duration / CONTROL_PERIOD_S) + 10
     law = TimedLaw(make_law("mpc" if name == "mpc-c" else name, c_lib), n)
     # overrun relaxed: the benchmark measures misses, it must not stop at the first one
-    monitor = SafetyMonitor(SafetySettings(link_timeout_s=None, overrun_s=1.0), p.theta_min, p.theta_max)
-    loop = ControlLoop(rig.io, rig.calibration, p, monitor, LoopSettings(realtime_priority=priority, lock_memory=True),
-                       law=law, reference=reference_profile("steps"), log=LogRing(1 << 15))
+    cfg = LoopConfig(controller="mpc" if name == "mpc-c" else name, rt_priority=priority, lock_memory=True,
+                     overrun_ms=1000.0, reference="steps")
+    rt = build_loop(cfg, sim=True, seed=seed, params=p, law=law)
+    rig, monitor, loop = rt.rig, rt.monitor, rt.loop
+    timed_sim = TimedSim(rig.sim)
     stats = loop.run(duration)
     j = np.asarray(stats.jitter_s) * 1e6
     starts = np.asarray(stats.jitter_s)

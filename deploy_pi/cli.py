@@ -46,20 +46,10 @@ def make_law(name: str, c_library: str | None = None) -> Any:
 
 
 def reference_profile(spec: str) -> Any:
-    """r(t) [rad] from ``steps`` (20/45/75/30/10.5° every 2 s, repeating), ``sine`` (40 ± 25° at
-    0.5 Hz) or ``hold:DEG``."""
-    if spec == "steps":
-        levels = (20.0, 45.0, 75.0, 30.0, 10.5)
-        return lambda t: levels[int(t / 2.0) % len(levels)] * _DEG
-    if spec == "sine":
-        return lambda t: (40.0 + 25.0 * math.sin(2 * math.pi * 0.5 * t)) * _DEG
-    if spec.startswith("hold:"):
-        try:
-            v = float(spec[5:]) * _DEG
-        except ValueError:
-            raise SystemExit(f"deploy-pi: --reference hold:DEG needs a number, got {spec!r}") from None
-        return lambda t: v
-    raise SystemExit(f"deploy-pi: --reference must be steps, sine or hold:DEG, got {spec!r}")
+    """r(t) [rad] from ``steps``, ``sine`` or ``hold:DEG`` (:func:`deploy_pi.runtime.reference_profile`)."""
+    from .runtime import reference_profile as profile
+
+    return profile(spec)
 
 
 def _params(path: str | None, preset_name: str | None, base: Path | None = None) -> Any:
@@ -74,106 +64,56 @@ def _params(path: str | None, preset_name: str | None, base: Path | None = None)
     return preset(preset_name or "new")
 
 
+def _abs(path: str | None) -> str | None:
+    """A path given on the command line is relative to the working directory (loop.json's are
+    relative to its own directory)."""
+    return None if path is None else os.path.abspath(path)
+
+
 def _cmd_run(a: argparse.Namespace) -> int:
-    from .link import PiLink, open_pty_pair, open_serial
-    from .loop import ControlLoop, LoopSettings
-    from .ring import LogDrain, LogRing
-    from .safety import SafetyMonitor, SafetySettings
+    import dataclasses
 
-    cfg: dict[str, Any] = {}
-    base = None
+    from .link import PiLink, open_pty_pair
+    from .runtime import LoopConfig, build_loop
+
+    cfg, base = LoopConfig(), None
     if a.config:
-        base = Path(a.config).resolve().parent
-        cfg = json.loads(Path(a.config).read_text(encoding="utf-8"))
-
-    def opt(name: str, default: Any) -> Any:
-        v = getattr(a, name)
-        return v if v is not None else cfg.get(name, default)
-
-    params = _params(opt("params", None), a.preset, base)
-    controller = opt("controller", "pid")
-    mode = opt("mode", "onboard")
-    link = None
-    pty_host = None
+        cfg, base = LoopConfig.from_json(a.config), Path(a.config).resolve().parent
+    cfg = cfg.replace(controller=a.controller, params=_abs(a.params), preset=a.preset, mode=a.mode, port=a.port,
+                      baudrate=a.baudrate, rt_priority=a.rt_priority, cpu=a.cpu, lock_memory=a.lock_memory,
+                      pwm=a.pwm, rate_sps=a.rate_sps, telemetry_every=a.telemetry_every, log=_abs(a.log),
+                      health=_abs(a.health), calibration=_abs(a.calibration), estimator=a.estimator,
+                      c_library=_abs(a.c_library), reference=a.reference, overrun_ms=a.overrun_ms,
+                      link_timeout_ms=a.link_timeout_ms, return_check=a.return_check)
+    if a.preset and not a.params:
+        cfg = dataclasses.replace(cfg, params=None)  # --preset on the command line wins over loop.json's file
+    if a.no_link or (a.sim and not a.port) or a.pty:
+        cfg = dataclasses.replace(cfg, port=None)
+    link = pty_host = None
     if a.pty:
         # The loop takes the master end; the host opens the slave by name (like a USB-UART).
         master, pty_host, name = open_pty_pair()
         print(f"deploy-pi: serving the simulated UART on {name}", flush=True)
         link = PiLink(master)
-    elif (a.port or (cfg.get("port") and not a.sim)) and not a.no_link:
-        link = PiLink(open_serial(opt("port", "/dev/serial0"), int(opt("baudrate", 115200))))
-    if a.sim:
-        from .rig import sim_rig
-
-        rig = sim_rig(params, seed=a.seed)
-        io, cal = rig.io, rig.calibration
-    else:
-        from mpc_throttle.model.sensors import Calibration
-
-        from .rig import pi_io
-
-        io, _ = pi_io(pwm=opt("pwm", "hardware"), rate_sps=int(opt("rate_sps", 860)))
-        cal_path = Path(opt("calibration", "calibration.json"))
-        if base is not None and not cal_path.is_absolute():
-            cal_path = base / cal_path
-        if not cal_path.exists():
-            raise SystemExit(f"deploy-pi: no sensor calibration at {cal_path}; run deploy-pi calibrate first")
-        cal = Calibration(**json.loads(cal_path.read_text(encoding="utf-8"))["calibration"])
-    settings = LoopSettings(realtime_priority=opt("rt_priority", None), cpu=opt("cpu", None),
-                            lock_memory=bool(opt("lock_memory", False)), mode=mode,
-                            telemetry_every=int(opt("telemetry_every", 1)), armed=link is None)
-    safety = SafetyMonitor(SafetySettings(link_timeout_s=a.link_timeout_ms * 1e-3 if link is not None else None,
-                                          overrun_s=a.overrun_ms * 1e-3), params.theta_min, params.theta_max)
-    ring = LogRing(1 << 15)
-    c_lib = opt("c_library", None)
-    if c_lib and base is not None and not os.path.isabs(c_lib):
-        c_lib = str(base / c_lib)
-    if c_lib and not os.path.exists(c_lib):
-        c_lib = None  # not compiled (no gcc on the target): the Python OSQP
-    estimator = None
-    if opt("estimator", False):
-        from identification.online import OnlineEstimator
-
-        estimator = OnlineEstimator(params)
-    loop = ControlLoop(io, cal, params, safety, settings,
-                       law=make_law(controller, c_lib) if mode == "onboard" else None,
-                       reference=None if link is not None else reference_profile(a.reference),
-                       link=link, log=ring, estimator=estimator)
-
-    def health() -> dict[str, Any]:
-        t = loop.timing
-        return {"cycles": t.count, "misses": t.misses, "max_jitter_us": round(t.max_jitter * 1e6, 1),
-                "faults": int(safety.latched), "fault_reports": [r.detail for r in safety.reports],
-                "armed": loop.armed, "mode": loop.mode, "theta_deg": round(loop.theta / _DEG, 3)
-                if math.isfinite(loop.theta) else None, "u_pct": round(loop.u, 3), "controller": controller,
-                "law": getattr(loop.law, "name", None),
-                "realtime": loop.stats.realtime}
-
-    log_path = opt("log", None)
-    health_path = opt("health", None)
-    if base is not None:
-        log_path = str(base / log_path) if log_path and not os.path.isabs(log_path) else log_path
-        health_path = str(base / health_path) if health_path and not os.path.isabs(health_path) else health_path
-    drain = LogDrain(ring, log_path, comments=(f"controller {controller}", f"mode {mode}"), health=health,
-                     health_path=health_path)
-    drain.start()
+    rt = build_loop(cfg, base_dir=base, sim=a.sim, seed=a.seed, link=link)
+    loop, safety = rt.loop, rt.monitor
     signal.signal(signal.SIGTERM, lambda *_: loop.stop())
     try:
-        stats = loop.run(a.duration)
+        stats = rt.run(a.duration)
     except KeyboardInterrupt:
         loop.stop()
         stats = loop.stats
     finally:
-        drain.close()
         if pty_host is not None:
             pty_host.close()
     s = stats.summary()
     print(f"deploy-pi run: {stats.cycles} cycles [{stats.realtime}], misses {stats.misses}, jitter median "
           f"{s['jitter_median_us']:.1f} µs p99 {s['jitter_p99_us']:.1f} µs max {s['jitter_max_us']:.1f} µs, "
           f"compute median {s['compute_median_us']:.1f} µs p99 {s['compute_p99_us']:.1f} µs")
-    if safety.reports:
-        for r in safety.reports:
-            print(f"  fault {r.fault.name} at cycle {r.cycle} ({r.time_s:.3f} s): {r.detail}")
+    if loop.refused_references or loop.adc_retries:
+        print(f"  references refused {loop.refused_references}, sensor reads retried {loop.adc_retries}")
+    for r in safety.reports:
+        print(f"  fault {r.fault.name} at cycle {r.cycle} ({r.time_s:.3f} s): {r.detail}")
     if math.isfinite(loop.theta):
         print(f"  final angle {loop.theta / _DEG:.2f}°")
     return 0 if safety.ok else 3
@@ -327,7 +267,7 @@ def parser() -> argparse.ArgumentParser:
     r.add_argument("--no-link", action="store_true", help="ignore the port in --config")
     r.add_argument("--pty", action="store_true", help="serve a pseudo-terminal as the UART (prints its name)")
     r.add_argument("--duration", type=float, default=None, help="seconds (default: until Ctrl-C / SIGTERM)")
-    r.add_argument("--reference", default="steps", help="without a link: steps, sine or hold:DEG")
+    r.add_argument("--reference", default=None, help="without a link: steps (default), sine or hold:DEG")
     r.add_argument("--log", help="CSV log time_s,u_pct,theta_deg")
     r.add_argument("--health", help="health JSON written every second")
     r.add_argument("--rt-priority", dest="rt_priority", type=int, help="SCHED_FIFO priority (1…99)")
@@ -336,9 +276,11 @@ def parser() -> argparse.ArgumentParser:
     r.add_argument("--pwm", choices=["hardware", "software"])
     r.add_argument("--rate-sps", dest="rate_sps", type=int, choices=[475, 860])
     r.add_argument("--telemetry-every", dest="telemetry_every", type=int)
-    r.add_argument("--overrun-ms", type=float, default=4.0, help="overrun fault threshold [ms]")
-    r.add_argument("--link-timeout-ms", type=float, default=100.0,
-                   help="host silence that latches a LINK fault while armed [ms]")
+    r.add_argument("--overrun-ms", type=float, default=None, help="overrun fault threshold [ms] (default 4)")
+    r.add_argument("--link-timeout-ms", type=float, default=None,
+                   help="host silence that latches a LINK fault while armed [ms] (default 100)")
+    r.add_argument("--return-check", dest="return_check", action="store_true", default=None,
+                   help="run the limp-home return check before arming (a failure latches RETURN)")
     r.add_argument("--seed", type=int, default=0)
     r.add_argument("--calibration", help="calibration.json (hardware)")
     r.add_argument("--estimator", action="store_true", default=None,
@@ -398,9 +340,34 @@ def parser() -> argparse.ArgumentParser:
     return ap
 
 
+def _input_errors() -> tuple[type[BaseException], ...]:
+    """Errors that mean bad input (a file, an argument, the hardware not there): one line, exit 2."""
+    from mpc_throttle.control.catalog import UnknownControllerError
+    from mpc_throttle.model.params import ParameterError
+
+    from .ads1115 import ADCConfigError, HardwareUnavailable
+    from .deploy import DeployError
+    from .hbridge import BridgeError
+    from .host import HILError
+    from .link import LinkError
+    from .loop import LoopError
+    from .runtime import LoopConfigError
+    from .safety import SafetyError
+
+    return (ParameterError, LoopConfigError, LoopError, SafetyError, LinkError, DeployError, HILError,
+            UnknownControllerError, ADCConfigError, HardwareUnavailable, BridgeError, OSError)
+
+
 def main(argv: list[str] | None = None) -> int:
     a = parser().parse_args(argv)
-    return int(a.fn(a) or 0)
+    try:
+        return int(a.fn(a) or 0)
+    except _input_errors() as exc:
+        text = " ".join(str(exc).split()) or type(exc).__name__
+        if len(text) > 400:
+            text = text[:399] + "…"
+        print(f"deploy-pi {a.cmd}: {text}", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":

@@ -181,9 +181,12 @@ class SafetyMonitor:
         self.latched |= fault
 
     def clear(self) -> Fault:
-        """The explicit restart: clear the latch and all windows; returns what was latched."""
+        """The explicit restart: clear the latch and all windows; returns what was latched.
+
+        RETURN stays latched: a throttle whose springs do not bring it back has no safe state, and
+        only a new check (a restart of the loop with ``return_check``) can show that they do."""
         was = self.latched
-        self.latched = Fault.NONE
+        self.latched = was & Fault.RETURN
         self._reset_windows()
         return was
 

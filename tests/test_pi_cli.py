@@ -30,9 +30,13 @@ def test_build_writes_a_bundle(tmp_path, capsys):
     assert "app/mpc_throttle/control/pid.py" in names and not any("__pycache__" in n for n in names)
 
 
-def test_errors_say_what_to_do():
-    with pytest.raises(SystemExit, match="steps, sine or hold:DEG"):
+def test_errors_say_what_to_do(capsys):
+    from deploy_pi.runtime import LoopConfigError
+
+    with pytest.raises(LoopConfigError, match="steps, sine or hold:DEG"):
         reference_profile("zigzag")
+    assert main(["run", "--sim", "--reference", "zigzag"]) == 2
+    assert "reference must be 'steps', 'sine' or 'hold:DEG'" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         main(["run", "--sim", "--controller", "lqr"])
 

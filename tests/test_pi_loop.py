@@ -9,13 +9,12 @@ import math
 
 import numpy as np
 
-from deploy_pi.loop import ControlLoop, LoopSettings
+from deploy_pi.loop import ControlLoop
 from deploy_pi.rig import sim_rig
-from deploy_pi.ring import LogDrain, LogRing
+from deploy_pi.runtime import LoopConfig, build_loop
 from deploy_pi.safety import SafetyMonitor, SafetySettings
 from deploy_pi.sim import VirtualClock
 from identification.logs import read_log
-from mpc_throttle import PID
 from mpc_throttle.model.presets import preset
 
 STEPS_DEG = [(0.0, 20.0), (2.0, 45.0), (4.0, 75.0), (6.0, 30.0), (8.0, 10.5)]
@@ -31,16 +30,11 @@ def reference(t):
 
 def test_ten_seconds_at_500_hz_holding_references(tmp_path):
     p = preset("new")
-    rig = sim_rig(p, seed=11)
     # overrun relaxed for a shared machine (a stall there must not stop the test's controller)
-    monitor = SafetyMonitor(SafetySettings(link_timeout_s=None, overrun_s=0.5), p.theta_min, p.theta_max)
-    ring = LogRing(1 << 14)
-    drain = LogDrain(ring, str(tmp_path / "run.csv"), comments=("controller PID", "preset new"))
-    drain.start()
-    loop = ControlLoop(rig.io, rig.calibration, p, monitor,
-                       LoopSettings(realtime_priority=40), law=PID(), reference=reference, log=ring)
-    stats = loop.run(10.0)
-    drain.close()
+    cfg = LoopConfig(controller="pid", rt_priority=40, overrun_ms=500.0, log=str(tmp_path / "run.csv"))
+    rt = build_loop(cfg, sim=True, seed=11, params=p, reference=reference)
+    rig, monitor, ring = rt.rig, rt.monitor, rt.ring
+    stats = rt.run(10.0, comments=("preset new",))
     s = stats.summary()
     print(f"\n[{stats.realtime}] cycles {stats.cycles} + skipped {stats.skipped}, misses {stats.misses}, "
           f"jitter p99 {s['jitter_p99_us']:.0f} µs, compute median {s['compute_median_us']:.0f} µs")
@@ -68,13 +62,12 @@ def test_online_estimator_in_the_loop_moves_the_pid_towards_the_aged_throttle():
 
     true, prior = preset("aged_350k"), preset("new")
     clock = VirtualClock()
-    rig = sim_rig(true, seed=3, clock=clock)
     ref = wltc_like_reference(30.0, seed=1)
-    monitor = SafetyMonitor(SafetySettings(link_timeout_s=None), prior.theta_min, prior.theta_max)
-    est = OnlineEstimator(prior)
-    loop = ControlLoop(rig.io, rig.calibration, prior, monitor, LoopSettings(spin_s=0.0, freeze_gc=False),
-                       law=PID(), reference=lambda t: float(ref[min(int(round(t / 0.002)), ref.size - 1)]),
-                       clock=clock, sleep=clock.sleep, estimator=est)
+    rt = build_loop(LoopConfig(controller="pid", estimator=True), sim=True, seed=3, params=prior, sim_params=true,
+                    reference=lambda t: float(ref[min(int(round(t / 0.002)), ref.size - 1)]),
+                    spin_s=0.0, freeze_gc=False, clock=clock, sleep=clock.sleep)
+    monitor, loop = rt.monitor, rt.loop
+    assert isinstance(loop.estimator, OnlineEstimator)
     loop.run(30.0)
     assert monitor.ok and loop.param_updates > 5
     tc = lambda p: float(p.T_c / p.K)

@@ -8,8 +8,8 @@ import pytest
 from deploy_pi import protocol as P
 from deploy_pi.link import PiLink, open_pty_pair
 from deploy_pi.loop import ControlLoop, LoopError, LoopSettings
-from deploy_pi.rig import sim_rig
-from deploy_pi.safety import Fault, SafetyError, SafetyMonitor, SafetySettings
+from deploy_pi.runtime import LoopConfig, build_loop
+from deploy_pi.safety import Fault, SafetyError, SafetySettings
 from deploy_pi.sim import VirtualClock
 from mpc_throttle import PID
 from mpc_throttle.model.presets import preset
@@ -24,8 +24,6 @@ class Harness:
     def __init__(self, law=None, ref_deg=30.0, safety=SafetySettings(link_timeout_s=None), link=False,
                  inject=None, mode="onboard"):
         self.clock = VirtualClock()
-        self.rig = sim_rig(P_NEW, seed=5, clock=self.clock)
-        self.monitor = SafetyMonitor(safety, P_NEW.theta_min, P_NEW.theta_max)
         self.host = None
         self.host_decoder, self.received = P.FrameDecoder(), []
         pi_link = None
@@ -35,11 +33,12 @@ class Harness:
         self.ref_deg = ref_deg
         self.inject = inject
         self.trace = []
-        self.loop = ControlLoop(
-            self.rig.io, self.rig.calibration, P_NEW, self.monitor,
-            LoopSettings(spin_s=0.0, freeze_gc=False, mode=mode), law=PID() if law is None else law,
+        self.rt = build_loop(
+            LoopConfig(mode=mode), sim=True, seed=5, params=P_NEW, law=PID() if law is None else law,
             reference=lambda t: self.ref_deg(t) * DEG if callable(self.ref_deg) else self.ref_deg * DEG,
-            link=pi_link, on_cycle=self._on_cycle, clock=self.clock, sleep=self.clock.sleep)
+            link=pi_link, safety=safety, spin_s=0.0, freeze_gc=False, armed=True, clock=self.clock,
+            sleep=self.clock.sleep, on_cycle=self._on_cycle)
+        self.rig, self.monitor, self.loop = self.rt.rig, self.rt.monitor, self.rt.loop
 
     def _on_cycle(self, loop, k):
         g = self.rig.gpio
