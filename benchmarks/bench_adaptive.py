@@ -4,7 +4,7 @@
     python -m benchmarks.bench_adaptive --seconds 60 --controllers pid,mrac
     python -m benchmarks.bench_adaptive --coupled ece15          # also the driveability chain
 
-With the online estimator in the loop (``--adaptive on``), :func:`benchmarks.closed_loop.run_loops`
+With the online estimator in the loop (``--adaptive on``), :func:`benchmarks.loop.closed_loop.run_loops`
 used to run the estimator's ``step`` and a ``lax.cond`` around ``law.set_params`` at every control
 period; under ``vmap`` the cond is a select, so the law re-tuned itself and the estimator
 factorised its 7×7 information matrix (and inverted it for the offer) every period.  The block
@@ -34,13 +34,12 @@ _IDEAL: dict = {}
 
 
 def _closed_loop(name: str, seconds: float, seed: int, per_step: bool):
+    from benchmarks.loop.closed_loop import LoopInputs, LoopSettings, run_loops
+    from benchmarks.vehicle.reference import reference_trace
     from identification.online_jax import jax_adaptation
     from mpc_throttle.control.catalog import jax_law
     from mpc_throttle.model.params import ThrottleParams
     from mpc_throttle.model.presets import preset
-
-    from .closed_loop import LoopInputs, LoopSettings, run_loops
-    from .reference import reference_trace
 
     dt = CONTROL_PERIOD_S
     s = LoopSettings(dt=dt)
@@ -66,14 +65,13 @@ def _closed_loop(name: str, seconds: float, seed: int, per_step: bool):
 
 
 def _coupled(name: str, cycle_name: str, seed: int, per_step: bool):
+    from benchmarks.loop.coupled import _lane_inputs, _run_lanes, coupled_runs
+    from benchmarks.vehicle.cycles import cycle
+    from benchmarks.vehicle.drive_sim import ChainSettings, ideal_throttle
     from identification.online_jax import jax_adaptation
     from mpc_throttle._jax import jnp
     from mpc_throttle.control.catalog import jax_law
     from mpc_throttle.model.presets import preset
-
-    from .coupled import _lane_inputs, _run_lanes, coupled_runs
-    from .cycles import cycle
-    from .drive_sim import ChainSettings, ideal_throttle
 
     new, aged = preset("new"), preset("aged_350k")
     s = ChainSettings.for_throttle(new)

@@ -25,7 +25,7 @@ from typing import Any
 
 import numpy as np
 
-from benchmarks.steps import STEP_SUITE, StepMetrics, StepSuiteResult, run_step_suite
+from benchmarks.loop.steps import STEP_SUITE, StepMetrics, StepSuiteResult, run_step_suite
 from mpc_throttle.model.presets import preset
 from mpc_throttle.model.timing import CONTROL_PERIOD_S
 

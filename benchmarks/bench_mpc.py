@@ -22,6 +22,7 @@ import time
 
 import numpy as np
 
+from benchmarks.vehicle.reference import reference_trace
 from mpc_throttle.codegen.casadi_c import CasadiPrep, build_prep
 from mpc_throttle.codegen.explicit_c import ExplicitC, build_explicit_c
 from mpc_throttle.codegen.loop import explicit_c_step, full_c_step, with_generated_osqp
@@ -41,8 +42,6 @@ from mpc_throttle.control.mpc import (
 from mpc_throttle.model.plant_py import step_py
 from mpc_throttle.model.presets import preset
 from mpc_throttle.model.timing import CONTROL_PERIOD_S, CONTROL_RATE_HZ
-
-from .reference import reference_trace
 
 
 def _stats(ns: list[int]) -> str:

@@ -14,8 +14,8 @@ from __future__ import annotations
 import argparse
 import time
 
-from benchmarks.cycles import cycle, list_cycles
-from benchmarks.drive_sim import ChainSettings, simulate
+from benchmarks.vehicle.cycles import cycle, list_cycles
+from benchmarks.vehicle.drive_sim import ChainSettings, simulate
 from mpc_throttle.model.presets import preset
 
 

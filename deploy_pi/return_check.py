@@ -41,6 +41,7 @@ from typing import Any
 
 from mpc_throttle.model.params import ThrottleParams
 from mpc_throttle.model.sensors import Calibration
+from mpc_throttle.model.timing import CONTROL_PERIOD_S
 
 __all__ = ["ReturnCheckSettings", "ReturnCheckResult", "return_check"]
 
@@ -85,7 +86,7 @@ class ReturnCheckResult:
 
 
 def return_check(io: Any, calibration: Calibration, params: ThrottleParams,
-                 settings: ReturnCheckSettings = ReturnCheckSettings(), period_s: float = 0.002,
+                 settings: ReturnCheckSettings = ReturnCheckSettings(), period_s: float = CONTROL_PERIOD_S,
                  clock: Callable[[], float] = time.perf_counter,
                  sleep: Callable[[float], None] = time.sleep) -> ReturnCheckResult:
     """Run the check on started hardware (``io`` as :class:`~.loop.PiIO`); the plate ends coasted."""

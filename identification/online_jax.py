@@ -4,7 +4,7 @@ A twin of :class:`identification.online.OnlineEstimator` (which stays plain NumP
 on the Pi): the same algorithm, sample for sample, written as an ``init`` state (a NamedTuple of
 arrays) and a pure ``step(est, u, theta) -> (est, params, publish)`` without Python branching on
 data, so it can be jitted, scanned over a whole drive cycle and vmapped over lanes.  The benchmark
-loop (:mod:`benchmarks.closed_loop`) takes any object with ``.init`` and ``.step``.
+loop (:mod:`benchmarks.loop.closed_loop`) takes any object with ``.init`` and ``.step``.
 
 Per sample (u_k, θ_k), exactly as :meth:`OnlineEstimator.update`:
 
@@ -100,7 +100,7 @@ class BlockRows(NamedTuple):
 class JaxEstimator(NamedTuple):
     """``init``: an :class:`EstimatorState`; ``step(est, u, theta) -> (est, ThrottleParams, publish)``.
 
-    Same fields as ``benchmarks.closed_loop.Adaptation`` (identification does not import the
+    Same fields as ``benchmarks.loop.closed_loop.Adaptation`` (identification does not import the
     benchmarks).  ``params`` is the parameter set published so far (the new one when ``publish``).
 
     **Block form** (for loops that scan many samples).  Offers fall on the last sample of every

@@ -2,16 +2,16 @@
 
 The online estimator publishes only at the last sample of every ``period``-sample block, so the
 benchmark loops run a block of law + estimator sample + plant, then the estimator's RLS and offer
-and one ``law.set_params`` (benchmarks.closed_loop._block_step, benchmarks.coupled._close_block).
+and one ``law.set_params`` (benchmarks.loop.closed_loop._block_step, benchmarks.loop.coupled._close_block).
 Reference: the per-step form (the estimator's ``step`` and a ``set_params`` cond every period).
 """
 
 import numpy as np
 import pytest
 
-import benchmarks.closed_loop as cl
-from benchmarks.closed_loop import Adaptation, LoopInputs, LoopSettings, run_loops
-from benchmarks.coupled import _close_block, _loop_step
+import benchmarks.loop.closed_loop as cl
+from benchmarks.loop.closed_loop import Adaptation, LoopInputs, LoopSettings, run_loops
+from benchmarks.loop.coupled import _close_block, _loop_step
 from identification.experiment import simulate_closed_loop, wltc_like_reference
 from identification.online_jax import jax_adaptation
 from mpc_throttle._jax import jax, jnp

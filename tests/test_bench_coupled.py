@@ -3,10 +3,10 @@
 import numpy as np
 import pytest
 
-from benchmarks.closed_loop import LoopSettings
-from benchmarks.coupled import coupled_runs
-from benchmarks.cycles import cycle
-from benchmarks.drive_sim import ChainSettings, controller_loop, driveability, idle_point, simulate
+from benchmarks.loop.closed_loop import LoopSettings
+from benchmarks.loop.coupled import coupled_runs
+from benchmarks.vehicle.cycles import cycle
+from benchmarks.vehicle.drive_sim import ChainSettings, controller_loop, driveability, idle_point, simulate
 from mpc_throttle.control.catalog import jax_law as make_law
 from mpc_throttle.model import preset
 
@@ -33,11 +33,11 @@ def test_vmapped_coupled_runs_match_drive_sim_with_an_ideal_sensor():
 
 def test_setpoint_limit_in_the_chain_is_the_benchmark_shaping():
     """The drive chain's throttle task with ``ref_rate_deg_s`` gives exactly the angles of the same
-    loop fed with :func:`benchmarks.reference.shape_reference` of the raw α_ref."""
+    loop fed with :func:`benchmarks.vehicle.reference.shape_reference` of the raw α_ref."""
     import jax
     import jax.numpy as jnp
 
-    from benchmarks.coupled import _loop_step
+    from benchmarks.loop.coupled import _loop_step
     from mpc_throttle.control.setpoint import shape_reference
     from mpc_throttle.model.plant import PlantState, pack
 

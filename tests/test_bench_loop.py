@@ -6,9 +6,9 @@ from typing import NamedTuple
 import numpy as np
 import pytest
 
-from benchmarks.closed_loop import LoopInputs, LoopSettings, interpolate_params, run_loops
-from benchmarks.metrics import settled_mask, tracking_metrics
-from benchmarks.registry import BenchInputError, scenario_target, scenario_weights
+from benchmarks.loop.closed_loop import LoopInputs, LoopSettings, interpolate_params, run_loops
+from benchmarks.loop.metrics import settled_mask, tracking_metrics
+from benchmarks.loop.scenarios import BenchInputError, scenario_target, scenario_weights
 from mpc_throttle._jax import jnp
 from mpc_throttle.control.catalog import UnknownControllerError, parse_controllers
 from mpc_throttle.model import ThrottleParams, preset

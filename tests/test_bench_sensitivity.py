@@ -4,7 +4,7 @@ import math
 
 import numpy as np
 
-from benchmarks.sensitivity import SWEPT, run_sensitivity, sweep_ranges
+from benchmarks.loop.sensitivity import SWEPT, run_sensitivity, sweep_ranges
 from mpc_throttle.model import preset
 
 NEW = preset("new")

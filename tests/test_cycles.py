@@ -9,7 +9,7 @@ import pytest
 from hypothesis import Phase, given, settings
 from hypothesis import strategies as st
 
-from benchmarks.cycles import KMH, CycleFileError, DriveCycle, cycle, list_cycles, load_csv, tolerance_band
+from benchmarks.vehicle.cycles import KMH, CycleFileError, DriveCycle, cycle, list_cycles, load_csv, tolerance_band
 
 # (name, duration [s] or None, distance [km], max speed [km/h] or None): UNECE R83/R101, GTR 15,
 # 40 CFR 86 App. I and 600 (via the issue and the data README)

@@ -168,7 +168,7 @@ def test_bad_settings_say_what_to_fix(kw, match):
 
 @pytest.mark.parametrize("name", ["new", "aged_350k"])
 def test_step_suite_meets_the_issue_targets(name):
-    from benchmarks.steps import run_step_suite
+    from benchmarks.loop.steps import run_step_suite
 
     res = run_step_suite(MPC(), preset(name), backend="python", plant_name=name)
     for m in res.metrics:

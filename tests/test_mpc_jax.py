@@ -126,7 +126,7 @@ def test_set_params_outside_jit_rebuilds_once_when_the_linear_part_drifts():
 
 
 def test_jax_law_meets_the_step_targets_inside_the_jax_step_suite(table):
-    from benchmarks.steps import STEP_SUITE, run_step_suite
+    from benchmarks.loop.steps import STEP_SUITE, run_step_suite
 
     large = tuple(c for c in STEP_SUITE if c.large)
     res = run_step_suite(ExplicitMPCJax(table), preset("new"), cases=large, backend="jax", plant_name="new")

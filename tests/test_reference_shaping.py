@@ -5,7 +5,7 @@ import math
 import numpy as np
 import pytest
 
-from benchmarks.reference import reference_trace
+from benchmarks.vehicle.reference import reference_trace
 from mpc_throttle.control.setpoint import DEFAULT_REF_RATE_DEG_S, shape_reference
 
 DT = 0.002

@@ -6,7 +6,7 @@ import math
 import numpy as np
 import pytest
 
-from benchmarks.steps import STEP_SUITE, StepCase, StepSuiteError, _metrics, run_step_suite, time_optimal_move
+from benchmarks.loop.steps import STEP_SUITE, StepCase, StepSuiteError, _metrics, run_step_suite, time_optimal_move
 from mpc_throttle import MRAC, PID, STR
 from mpc_throttle.model.plant_py import substep_py
 from mpc_throttle.model.presets import preset

@@ -10,10 +10,10 @@ import pytest
 from scipy.integrate import solve_ivp
 from scipy.optimize import brentq
 
-from benchmarks import reference as ref
 from benchmarks.cli import main as bench_main
-from benchmarks.cycles import cycle, list_cycles
-from benchmarks.drive_sim import (
+from benchmarks.vehicle import reference as ref
+from benchmarks.vehicle.cycles import cycle, list_cycles
+from benchmarks.vehicle.drive_sim import (
     ChainSettings,
     ThrottleLoop,
     controller_loop,
@@ -22,8 +22,8 @@ from benchmarks.drive_sim import (
     p_spring_loop,
     simulate,
 )
-from benchmarks.ecu import ECUParams, feedforward_area, pressure_demand
-from benchmarks.engine import (
+from benchmarks.vehicle.ecu import ECUParams, feedforward_area, pressure_demand
+from benchmarks.vehicle.engine import (
     RPM,
     EngineParams,
     brake_torque,
@@ -37,7 +37,7 @@ from benchmarks.engine import (
     throttle_area_inverse,
     throttle_flow,
 )
-from benchmarks.vehicle import DrivelineState, G, VehicleParams, driveline_step, total_ratio
+from benchmarks.vehicle.vehicle import DrivelineState, G, VehicleParams, driveline_step, total_ratio
 from mpc_throttle._jax import jax, jnp
 from mpc_throttle.model.presets import preset
 
@@ -277,7 +277,7 @@ def test_reference_trace_is_cached_by_its_inputs(tmp_path, monkeypatch):
     def no_sim(*args, **kwargs):
         raise AssertionError("recomputed although cached")
 
-    monkeypatch.setattr("benchmarks.drive_sim.simulate", no_sim)
+    monkeypatch.setattr("benchmarks.vehicle.drive_sim.simulate", no_sim)
     again = ref.reference_trace("ece15", 500.0, s)
     np.testing.assert_array_equal(again.alpha_ref, tr.alpha_ref)
     k = ref.cache_key(cycle("ece15"), s, 500.0)

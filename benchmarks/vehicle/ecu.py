@@ -28,9 +28,7 @@ import math
 from dataclasses import dataclass
 from typing import NamedTuple
 
-from mpc_throttle._jax import jax, jnp
-
-from .engine import (
+from benchmarks.vehicle.engine import (
     RPM,
     EngineParams,
     cylinder_flow,
@@ -40,6 +38,7 @@ from .engine import (
     throttle_area_inverse,
     torque_parts,
 )
+from mpc_throttle._jax import jax, jnp
 
 __all__ = ["ECUParams", "ECUState", "ecu_init", "ecu_step", "pressure_demand", "feedforward_area"]
 

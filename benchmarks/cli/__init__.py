@@ -26,7 +26,7 @@ def _add_list_cycles(sub: argparse._SubParsersAction) -> None:
 
 
 def _cmd_list_cycles(args: argparse.Namespace) -> int:
-    from .cycles import cycle, list_cycles
+    from benchmarks.vehicle.cycles import cycle, list_cycles
 
     print(f"{'name':8s} {'duration_s':>10s} {'distance_km':>11s} {'max_kmh':>8s}  gears")
     for name in list_cycles():
@@ -47,11 +47,10 @@ def _add_plot_cycle(sub: argparse._SubParsersAction) -> None:
 
 
 def _cmd_plot_cycle(args: argparse.Namespace) -> int:
+    from benchmarks.vehicle.cycle_plot import plot_run
+    from benchmarks.vehicle.cycles import cycle
+    from benchmarks.vehicle.drive_sim import ChainSettings, simulate
     from mpc_throttle.model.presets import preset
-
-    from .cycle_plot import plot_run
-    from .cycles import cycle
-    from .drive_sim import ChainSettings, simulate
 
     c = cycle(args.cycle)
     throttle = preset(args.throttle)
@@ -80,7 +79,7 @@ def _cmd_reference(args: argparse.Namespace) -> int:
 
     import numpy as np
 
-    from .reference import reference_trace
+    from benchmarks.vehicle.reference import reference_trace
 
     out = Path(args.out)
     if out.is_dir() or not out.parent.is_dir():
@@ -104,7 +103,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="throttle-bench", description=__doc__.splitlines()[0],
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
-    from .commands import add_list, add_run, add_sensitivity
+    from benchmarks.cli.commands import add_list, add_run, add_sensitivity
 
     add_run(sub)
     add_list(sub)
@@ -121,7 +120,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     if getattr(args, "func", None) is None:
         parser.print_help()
         return 2
-    from .cycles import CycleFileError
+    from benchmarks.vehicle.cycles import CycleFileError
 
     try:
         return int(args.func(args))

@@ -10,19 +10,17 @@ from typing import Any
 
 import numpy as np
 
+from benchmarks.loop.scenarios import SCENARIOS, BenchInputError
 from mpc_throttle.control.catalog import CATALOG, jax_law, loop_names, parse_controllers
 from mpc_throttle.model.timing import CONTROL_PERIOD_S
-
-from .registry import SCENARIOS, BenchInputError
 
 __all__ = ["add_run", "add_list", "add_sensitivity", "cmd_run", "cmd_list", "cmd_sensitivity", "findings",
            "deploy_compute_times", "driveability_matrix"]
 
 
 def add_run(sub: argparse._SubParsersAction) -> None:
+    from benchmarks.loop.runner import DEFAULT_CYCLES
     from mpc_throttle.control.setpoint import DEFAULT_REF_RATE_DEG_S
-
-    from .runner import DEFAULT_CYCLES
 
     p = sub.add_parser("run", help="every controller over drive cycles on new and aged throttles",
                        description="Run the benchmark matrix (JAX closed loop, vmapped lanes) and write "
@@ -57,9 +55,8 @@ def add_list(sub: argparse._SubParsersAction) -> None:
 
 
 def cmd_list(args: argparse.Namespace) -> int:
+    from benchmarks.vehicle.cycles import cycle, list_cycles
     from mpc_throttle.model.presets import PRESETS
-
-    from .cycles import cycle, list_cycles
 
     print("cycles (or any CSV time_s,speed_kmh[,gear]):")
     for name in list_cycles():
@@ -125,9 +122,9 @@ def driveability_matrix(cycles: list[str], controllers: list[str], throttles: di
     """Coupled runs (vehicle driven through controller + exact plant + sensors) against the ideal."""
     from tqdm.auto import tqdm
 
-    from .coupled import coupled_runs
-    from .cycles import cycle
-    from .drive_sim import ChainSettings
+    from benchmarks.loop.coupled import coupled_runs
+    from benchmarks.vehicle.cycles import cycle
+    from benchmarks.vehicle.drive_sim import ChainSettings
     s = ChainSettings.for_throttle(p_ctrl)
     cyc = [cycle(c) for c in cycles]
     keys = loop_names(controllers)
@@ -201,11 +198,10 @@ def findings(summary: dict[str, dict[tuple[str, str], float]], throttles: list[s
 
 
 def cmd_run(args: argparse.Namespace) -> int:
+    from benchmarks.cli.report import plot_identified, summary_table, write_csv, write_json, write_plots, write_report
+    from benchmarks.loop.runner import DEFAULT_CYCLES, BenchConfig, run_matrix
+    from benchmarks.vehicle.cycles import cycle
     from mpc_throttle.model.presets import load_throttle
-
-    from .cycles import cycle
-    from .report import plot_identified, summary_table, write_csv, write_json, write_plots, write_report
-    from .runner import DEFAULT_CYCLES, BenchConfig, run_matrix
 
     t_start = time.perf_counter()
     controllers = parse_controllers(args.controllers)
@@ -277,7 +273,7 @@ def cmd_run(args: argparse.Namespace) -> int:
 
 
 def _step_suite_text(controllers: list[str], calib, throttles: dict[str, Any]) -> str:
-    from .steps import run_step_suite
+    from benchmarks.loop.steps import run_step_suite
 
     parts = []
     for key in loop_names(controllers):
@@ -310,12 +306,11 @@ def add_sensitivity(sub: argparse._SubParsersAction) -> None:
 def cmd_sensitivity(args: argparse.Namespace) -> int:
     import json
 
+    from benchmarks.loop.metrics import busiest_window
+    from benchmarks.loop.sensitivity import plot_sensitivity, run_sensitivity
+    from benchmarks.vehicle.reference import reference_trace
     from mpc_throttle.control.setpoint import shape_reference
     from mpc_throttle.model.presets import load_throttle
-
-    from .metrics import busiest_window
-    from .reference import reference_trace
-    from .sensitivity import plot_sensitivity, run_sensitivity
 
     controllers = parse_controllers(args.controllers)
     if not (args.points >= 2 and args.seconds > 1.0):

@@ -13,8 +13,8 @@ from typing import Any
 
 import numpy as np
 
-from .metrics import METRIC_UNITS, busiest_window
-from .runner import LaneResult
+from benchmarks.loop.metrics import METRIC_UNITS, busiest_window
+from benchmarks.loop.runner import LaneResult
 
 __all__ = ["versions", "write_json", "write_csv", "summary_table", "write_plots", "write_report", "plot_identified"]
 

@@ -28,14 +28,11 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
-from mpc_throttle._jax import jax, jnp
-from mpc_throttle.model.timing import CONTROL_PERIOD_S, CONTROL_RATE_HZ
-
-from .cycles import DriveCycle, tolerance_band
-from .driver import DriverParams, DriverState, driver_init, driver_step
-from .ecu import ECUParams, ECUState, ecu_init, ecu_step, feedforward_area, pressure_demand
-from .engine import EngineParams, brake_torque, manifold_step, max_brake_torque, throttle_area_inverse
-from .vehicle import (
+from benchmarks.vehicle.cycles import DriveCycle, tolerance_band
+from benchmarks.vehicle.driver import DriverParams, DriverState, driver_init, driver_step
+from benchmarks.vehicle.ecu import ECUParams, ECUState, ecu_init, ecu_step, feedforward_area, pressure_demand
+from benchmarks.vehicle.engine import EngineParams, brake_torque, manifold_step, max_brake_torque, throttle_area_inverse
+from benchmarks.vehicle.vehicle import (
     DrivelineState,
     ShiftParams,
     ShiftState,
@@ -45,6 +42,8 @@ from .vehicle import (
     shift_logic,
     total_ratio,
 )
+from mpc_throttle._jax import jax, jnp
+from mpc_throttle.model.timing import CONTROL_PERIOD_S, CONTROL_RATE_HZ
 
 __all__ = ["ChainSettings", "ThrottleLoop", "ideal_throttle", "p_spring_loop", "controller_loop", "DriveResult",
            "simulate", "idle_point", "driveability"]
@@ -269,7 +268,8 @@ def simulate(c: DriveCycle, settings: ChainSettings | None = None, loop: Throttl
     s = settings if settings is not None else ChainSettings()
     loop = loop if loop is not None else ideal_throttle()
     if not isinstance(c, DriveCycle):
-        raise TypeError(f"simulate expects a DriveCycle (benchmarks.cycles.cycle('nedc')), got {type(c).__name__}")
+        raise TypeError("simulate expects a DriveCycle (benchmarks.vehicle.cycles.cycle('nedc')), "
+                        f"got {type(c).__name__}")
     t, inputs = _inputs(c, s)
     n_total = len(t)
     L = int(round(_CHUNK_S * s.rate_hz))

@@ -5,9 +5,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from .cycles import tolerance_band
-from .drive_sim import DriveResult
-from .engine import RPM
+from benchmarks.vehicle.cycles import tolerance_band
+from benchmarks.vehicle.drive_sim import DriveResult
+from benchmarks.vehicle.engine import RPM
 
 __all__ = ["plot_run"]
 

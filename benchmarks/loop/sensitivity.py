@@ -16,12 +16,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from benchmarks.loop.closed_loop import LoopInputs, LoopSettings, run_loops
+from benchmarks.loop.metrics import tracking_metrics
 from mpc_throttle.control.catalog import jax_law
 from mpc_throttle.model.params import ThrottleParams
 from mpc_throttle.model.presets import preset
-
-from .closed_loop import LoopInputs, LoopSettings, run_loops
-from .metrics import tracking_metrics
 
 __all__ = ["SWEPT", "sweep_ranges", "SensitivityResult", "run_sensitivity", "plot_sensitivity"]
 

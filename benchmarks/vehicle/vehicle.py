@@ -31,9 +31,8 @@ import math
 from dataclasses import dataclass
 from typing import NamedTuple
 
+from benchmarks.vehicle.engine import RPM
 from mpc_throttle._jax import jax, jnp
-
-from .engine import RPM
 
 __all__ = ["VehicleParams", "ShiftParams", "DrivelineState", "ShiftState", "road_load", "driveline_step",
            "shift_init", "shift_logic", "total_ratio", "G"]

@@ -16,15 +16,14 @@ from typing import Any
 
 import numpy as np
 
+from benchmarks.loop.closed_loop import LoopInputs, LoopSettings, run_loops
+from benchmarks.loop.metrics import tracking_metrics
+from benchmarks.loop.scenarios import scenario_target, scenario_weights
 from mpc_throttle.control.catalog import CATALOG, jax_law, loop_names
 from mpc_throttle.control.setpoint import DEFAULT_REF_RATE_DEG_S
 from mpc_throttle.model.params import ThrottleParams
 from mpc_throttle.model.presets import load_throttle
 from mpc_throttle.model.timing import CONTROL_RATE_HZ
-
-from .closed_loop import LoopInputs, LoopSettings, run_loops
-from .metrics import tracking_metrics
-from .registry import scenario_target, scenario_weights
 
 __all__ = ["BenchConfig", "LaneResult", "run_matrix", "DEFAULT_CYCLES"]
 
@@ -60,9 +59,8 @@ class LaneResult:
 
 def _references(cfg: BenchConfig) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
     """(shaped, raw): the throttle task's reference per cycle, and the ECU's α_ref it came from."""
+    from benchmarks.vehicle.reference import reference_trace
     from mpc_throttle.control.setpoint import shape_reference
-
-    from .reference import reference_trace
 
     refs, raw = {}, {}
     for name in cfg.cycles:

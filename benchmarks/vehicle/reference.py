@@ -30,9 +30,8 @@ from typing import NamedTuple
 
 import numpy as np
 
+from benchmarks.vehicle.cycles import DriveCycle, cycle
 from mpc_throttle.model.timing import CONTROL_RATE_HZ
-
-from .cycles import DriveCycle, cycle
 
 __all__ = ["ReferenceTrace", "reference_trace", "cache_dir", "cache_key", "resample_reference", "MODEL_REVISION"]
 
@@ -107,7 +106,7 @@ def _write_atomic(path: Path, **arrays: np.ndarray) -> None:
 def reference_trace(c: DriveCycle | str, rate_hz: float = CONTROL_RATE_HZ, settings=None, method: str = "hold",
                     use_cache: bool = True) -> ReferenceTrace:
     """α_ref(t) [rad] of cycle c with an ideal throttle, at rate_hz, from the cache when present."""
-    from .drive_sim import ChainSettings, simulate
+    from benchmarks.vehicle.drive_sim import ChainSettings, simulate
 
     _check_rate(rate_hz, method)
     c = cycle(c) if not isinstance(c, DriveCycle) else c

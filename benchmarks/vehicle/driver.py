@@ -18,9 +18,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import NamedTuple
 
+from benchmarks.vehicle.vehicle import VehicleParams, road_load
 from mpc_throttle._jax import jax, jnp
-
-from .vehicle import VehicleParams, road_load
 
 __all__ = ["DriverParams", "DriverState", "driver_init", "driver_step"]
 

@@ -1,6 +1,6 @@
 """Driveability: the vehicle chain driven through a real throttle loop, many lanes under ``vmap``.
 
-:func:`benchmarks.drive_sim.simulate` runs one cycle with one throttle loop; the benchmark needs
+:func:`benchmarks.vehicle.drive_sim.simulate` runs one cycle with one throttle loop; the benchmark needs
 every (cycle × throttle) for every controller.  Here the chain step of :mod:`.drive_sim` runs
 vmapped over lanes, with the plant's parameters in the loop's carry (not closed over), so one
 compiled chunk serves all lanes and all cycles of a controller.  The throttle loop is the same as
@@ -20,15 +20,22 @@ from typing import Any
 
 import numpy as np
 
+from benchmarks.loop.closed_loop import LoopSettings, _has_block_form
+from benchmarks.vehicle.cycles import DriveCycle, tolerance_band
+from benchmarks.vehicle.drive_sim import (
+    ChainSettings,
+    ThrottleLoop,
+    _chain_step,
+    _initial_state,
+    _inputs,
+    ideal_throttle,
+    idle_point,
+)
 from mpc_throttle._jax import jax, jnp
 from mpc_throttle.control.setpoint import shape_step
 from mpc_throttle.model.params import ThrottleParams
 from mpc_throttle.model.plant import PlantState, pack, step_packed
 from mpc_throttle.model.sensors import measure_angle
-
-from .closed_loop import LoopSettings, _has_block_form
-from .cycles import DriveCycle, tolerance_band
-from .drive_sim import ChainSettings, ThrottleLoop, _chain_step, _initial_state, _inputs, ideal_throttle, idle_point
 
 __all__ = ["coupled_runs", "drive_figures"]
 
