@@ -122,11 +122,13 @@ def _cmd_run(a: argparse.Namespace) -> int:
 def _cmd_hil(a: argparse.Namespace) -> int:
     import numpy as np
 
+    from mpc_throttle.model.files import atomic_output, check_output_paths
     from mpc_throttle.model.timing import CONTROL_PERIOD_S
 
     from .host import HILClient
     from .link import open_serial
 
+    check_output_paths(out=a.out, plot=a.plot)  # before the session, not after it
     params = _params(a.params, a.preset)
     data = np.loadtxt(a.reference_csv, delimiter=",", skiprows=1, ndmin=2)
     if data.shape[1] < 2:
@@ -153,8 +155,10 @@ def _cmd_hil(a: argparse.Namespace) -> int:
     fig = res.figures()
     print("deploy-pi hil: " + ", ".join(f"{k} {v:.3f}" if isinstance(v, float) else f"{k} {v}" for k, v in fig.items()))
     if a.out:
-        np.savetxt(a.out, np.column_stack([res.t, np.degrees(res.alpha_ref), np.degrees(res.theta), res.u, res.status]),
-                   delimiter=",", header="time_s,alpha_ref_deg,theta_deg,u_pct,status", comments="", fmt="%.6g")
+        with atomic_output(a.out) as tmp:
+            cols = [res.t, np.degrees(res.alpha_ref), np.degrees(res.theta), res.u, res.status]
+            np.savetxt(tmp, np.column_stack(cols), delimiter=",", comments="", fmt="%.6g",
+                       header="time_s,alpha_ref_deg,theta_deg,u_pct,status")
     if a.plot:
         import matplotlib.pyplot as plt
 
@@ -166,7 +170,8 @@ def _cmd_hil(a: argparse.Namespace) -> int:
         ax[1].plot(res.t, res.u)
         ax[1].set_ylabel("u [%]")
         ax[1].set_xlabel("t [s]")
-        fig_.savefig(a.plot, dpi=120)
+        with atomic_output(a.plot) as tmp:
+            fig_.savefig(tmp, dpi=120)
     return 0
 
 

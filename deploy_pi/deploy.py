@@ -19,6 +19,7 @@ far shell is built with :func:`shlex.join`, and host, user and directory are val
 
 from __future__ import annotations
 
+import contextlib
 import datetime
 import hashlib
 import json
@@ -44,9 +45,11 @@ _USER_RE = re.compile(r"^[a-z_][a-z0-9_.-]*$", re.IGNORECASE)
 
 _UNPACK = (
     "import io,os,sys,tarfile\n"
+    "hasattr(tarfile, 'data_filter') or sys.exit('deploy-pi: this Python (%d.%d) has no tarfile extraction filter; '"
+    "'use Python >= 3.12, or a 3.8-3.11 with the 2023 security update, as --remote-python' % sys.version_info[:2])\n"
     "d=sys.argv[1]; os.makedirs(d, exist_ok=True)\n"
     "t=tarfile.open(fileobj=io.BytesIO(sys.stdin.buffer.read()), mode='r:gz')\n"
-    "t.extractall(d, filter='data') if hasattr(tarfile, 'data_filter') else t.extractall(d)\n"
+    "t.extractall(d, filter='data')\n"
     "print('unpacked', len(t.getnames()), 'files')\n"
 )
 
@@ -136,40 +139,142 @@ def _generate_c(controller: str, params: ThrottleParams, csrc: Path) -> list[str
     return []
 
 
+#: manifest.json's marker of a bundle made by ``deploy-pi build`` (only such a directory is replaced).
+BUNDLE_MARKER = "mpc-throttle deploy-pi bundle"
+
+
+def _is_our_bundle(path: Path) -> bool:
+    """True when ``path`` is a directory holding a manifest.json written by ``deploy-pi build``."""
+    try:
+        m = json.loads((path / "manifest.json").read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return False
+    return isinstance(m, dict) and m.get("made_by") == BUNDLE_MARKER and isinstance(m.get("files"), dict)
+
+
+def _is_our_tarball(path: Path) -> bool:
+    try:
+        with tarfile.open(path, "r:gz") as t:
+            fh = t.extractfile("manifest.json")
+            m = json.loads(fh.read().decode("utf-8")) if fh is not None else None
+    except (OSError, KeyError, ValueError, tarfile.TarError, EOFError):
+        return False
+    return isinstance(m, dict) and m.get("made_by") == BUNDLE_MARKER
+
+
+def _check_bundle_outputs(out: Path, tar_path: Path) -> None:
+    """Refuse, before anything is written, outputs that are not ours to replace."""
+    if not out.parent.is_dir():
+        raise DeployError(f"--out {out}: its directory {out.parent} does not exist (create it first)")
+    if out.is_symlink() or (out.exists() and not out.is_dir()):
+        raise DeployError(f"--out {out} exists and is not a directory; choose another --out")
+    if out.is_dir() and any(out.iterdir()) and not _is_our_bundle(out):
+        raise DeployError(f"--out {out} is a directory that deploy-pi build did not make (no bundle manifest); "
+                          "it is left as it is: choose another --out, or empty it yourself")
+    if tar_path.is_symlink() or tar_path.is_dir():
+        raise DeployError(f"the tarball path {tar_path} is a directory or a link; choose another --out")
+    if tar_path.exists() and not _is_our_tarball(tar_path):
+        raise DeployError(f"{tar_path} exists and is not a bundle tarball made by deploy-pi build; "
+                          "it is left as it is: choose another --out, or move it away")
+
+
+def _remove_bundle(path: Path) -> list[str]:
+    """Delete what a bundle's manifest lists (and the manifest), then its directories if empty.
+    Returns what is left (files someone added to the bundle directory: kept)."""
+    m = json.loads((path / "manifest.json").read_text(encoding="utf-8"))
+    for rel in list(m["files"]) + ["manifest.json"]:
+        f = (path / rel)
+        if f.resolve().is_relative_to(path.resolve()) and f.is_file() and not f.is_symlink():
+            f.unlink()
+    for d in sorted((p for p in path.rglob("*") if p.is_dir() and not p.is_symlink()),
+                    key=lambda p: len(p.parts), reverse=True):
+        if not any(d.iterdir()):
+            d.rmdir()
+    left = [str(p.relative_to(path)) for p in path.rglob("*")]
+    if not left:
+        path.rmdir()
+    return left
+
+
 def build_bundle(out_dir: str | os.PathLike[str], params: ThrottleParams, controller: str = "pid",
                  loop_config: dict[str, Any] | None = None) -> Path:
-    """Write the bundle directory and ``<out_dir>.tar.gz``; returns the tarball path."""
+    """Write the bundle directory and ``<out_dir>.tar.gz``; returns the tarball path.
+
+    Only an empty directory or a bundle made by ``deploy-pi build`` (its manifest) may be at
+    ``out_dir``, and only such a tarball beside it; anything else is refused before the first
+    write.  The new bundle is made in a temporary directory beside ``out_dir`` and renamed into
+    place, so a failed build leaves the previous bundle and tarball as they were.
+    """
+    import tempfile
+
     if controller not in CONTROLLERS:
         raise DeployError(f"controller must be one of {CONTROLLERS}, got {controller!r}")
     out = Path(out_dir)
-    if out.exists():
-        shutil.rmtree(out)
-    (out / "app").mkdir(parents=True)
-    for pkg in _PACKAGES:
-        _copy_package(pkg, out / "app")
-    params.to_json(out / "params.json")
+    tar_path = out.with_name(out.name + ".tar.gz")
+    _check_bundle_outputs(out, tar_path)
+    from .runtime import LoopConfig, LoopConfigError
+
     cfg = {"controller": controller, "params": "params.json", "mode": "onboard", "port": "/dev/serial0",
            "baudrate": 115200, "rt_priority": 50, "cpu": 3, "lock_memory": True, "pwm": "hardware",
            "rate_sps": 860, "log": "run.csv", "health": "health.json"}
     if controller == "mpc":
         cfg["c_library"] = "lib/libthr_mpc.so"  # compiled on the target by remote.py install
     cfg.update(loop_config or {})
-    (out / "loop.json").write_text(json.dumps(cfg, indent=1) + "\n", encoding="utf-8")
-    generated = _generate_c(controller, params, out / "csrc")
-    from mpc_throttle import __version__
+    try:
+        LoopConfig.from_dict(cfg, source="loop.json")  # the service must be able to read what we ship
+    except LoopConfigError as exc:
+        raise DeployError(str(exc)) from None
+    stage = Path(tempfile.mkdtemp(dir=out.parent, prefix=f".{out.name}.build-"))
+    fd, tmp_tar = tempfile.mkstemp(dir=out.parent, prefix=f".{out.name}.", suffix=".tar.gz.tmp")
+    os.close(fd)
+    try:
+        new = stage / "bundle"
+        (new / "app").mkdir(parents=True)
+        for pkg in _PACKAGES:
+            _copy_package(pkg, new / "app")
+        (new / "params.json").write_text(params.to_json(), encoding="utf-8")
+        (new / "loop.json").write_text(json.dumps(cfg, indent=1) + "\n", encoding="utf-8")
+        generated = _generate_c(controller, params, new / "csrc")
+        from mpc_throttle import __version__
 
-    files = {str(p.relative_to(out)): hashlib.sha256(p.read_bytes()).hexdigest()
-             for p in sorted(out.rglob("*")) if p.is_file()}
-    manifest = {"controller": controller, "mode": cfg["mode"], "version": __version__,
-                "created_utc": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
-                "generated_c": generated, "files": files}
-    (out / "manifest.json").write_text(json.dumps(manifest, indent=1) + "\n", encoding="utf-8")
-    tar_path = out.with_name(out.name + ".tar.gz")
-    with tarfile.open(tar_path, "w:gz") as tar:
-        for p in sorted(out.rglob("*")):
-            if p.is_file():
-                tar.add(p, arcname=str(p.relative_to(out)))
+        files = {str(p.relative_to(new)): hashlib.sha256(p.read_bytes()).hexdigest()
+                 for p in sorted(new.rglob("*")) if p.is_file()}
+        manifest = {"made_by": BUNDLE_MARKER, "controller": controller, "mode": cfg["mode"], "version": __version__,
+                    "created_utc": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+                    "generated_c": generated, "files": files}
+        (new / "manifest.json").write_text(json.dumps(manifest, indent=1) + "\n", encoding="utf-8")
+        with tarfile.open(tmp_tar, "w:gz") as tar:
+            for p in sorted(new.rglob("*")):
+                if p.is_file():
+                    tar.add(p, arcname=str(p.relative_to(new)))
+        # into place: the old bundle (ours, checked above) moves aside, the new one takes its name
+        old = None
+        if out.is_dir():
+            old = stage / "previous"
+            out.rename(old)
+        new.rename(out)
+        os.replace(tmp_tar, tar_path)
+    except BaseException:
+        if not out.exists() and (stage / "previous").is_dir():
+            (stage / "previous").rename(out)  # put the previous bundle back
+        with contextlib.suppress(OSError):
+            os.unlink(tmp_tar)
+        _remove_stage(stage)
+        raise
+    if old is not None:
+        left = _remove_bundle(old) if _is_our_bundle(old) else [p.name for p in old.iterdir()]
+        if left:  # files someone added inside the old bundle: kept where they are
+            keep = out.with_name(f"{out.name}.previous-{os.getpid()}")
+            old.rename(keep)
+            print(f"deploy-pi build: the previous bundle held files it did not make; they are kept in {keep}")
+    _remove_stage(stage)
     return tar_path
+
+
+def _remove_stage(stage: Path) -> None:
+    """Remove the build's own temporary directory (made by mkdtemp above, never a user path)."""
+    if stage.exists() and stage.name.startswith(".") and ".build-" in stage.name:
+        shutil.rmtree(stage, ignore_errors=True)
 
 
 def _run(argv: list[str], step: str, stdin: bytes | None = None, timeout: float = 300.0) -> str:

@@ -73,8 +73,11 @@ def _load_params(spec: str):
 
 
 def _fit(args) -> int:
+    from mpc_throttle.model.files import check_output_paths
+
     from .logs import read_log
 
+    check_output_paths(out=args.out, report=args.report, plot=args.plot)  # before anything is written
     log = read_log(args.log)
     prior = _load_params(args.prior)
     if args.K is not None and not (args.K > 0 and math.isfinite(args.K)):
@@ -99,21 +102,41 @@ def _fit(args) -> int:
         res = (fit_ekf if m == "ekf" else fit_ukf)(log, prior, K=args.K)
     print(f"log: {args.log}  ({len(log)} samples, {log.duration:.2f} s at {1.0 / log.dt:.0f} Hz)")
     print(res.describe())
-    if args.out:
-        res.params.to_json(args.out)
-        print(f"parameters written to {args.out}")
-    if args.report:
-        res.write_report(args.report)
-        print(f"report written to {args.report}")
-    if args.plot:
-        from .hysteresis import plot_hysteresis
+    import contextlib
 
-        plot_hysteresis(log, res, args.plot)
-        print(f"plot written to {args.plot}")
+    from mpc_throttle.model.files import atomic_output
+
+    # every output is made in a temporary file first; they are renamed into place only when all
+    # of them were written (a failure in any leaves every previous output as it was)
+    with contextlib.ExitStack() as stack:
+        if args.out:
+            with open(stack.enter_context(atomic_output(args.out)), "w", encoding="utf-8") as fh:
+                fh.write(res.params.to_json())
+        if args.report:
+            res.write_report(stack.enter_context(atomic_output(args.report)))
+        if args.plot:
+            from .hysteresis import plot_hysteresis
+
+            plot_hysteresis(log, res, stack.enter_context(atomic_output(args.plot)))
+    for what, path in (("parameters", args.out), ("report", args.report), ("plot", args.plot)):
+        if path:
+            print(f"{what} written to {path}")
     return 0
 
 
 def _experiment(args) -> int:
+    from mpc_throttle.model.files import atomic_output, check_output_path
+
+    from .logs import write_log
+
+    check_output_path(args.out, "--out")
+    with atomic_output(args.out) as tmp:
+        _write_experiment(args, tmp, write_log)
+    print(f"{args.kind} written to {args.out}")
+    return 0
+
+
+def _write_experiment(args, out, write_log) -> None:
     from .experiment import (
         random_steps_reference,
         simulate_closed_loop,
@@ -121,7 +144,6 @@ def _experiment(args) -> int:
         triangle_sweep,
         wltc_like_reference,
     )
-    from .logs import write_log
 
     dt = args.dt
     if not (dt > 0 and math.isfinite(dt)):
@@ -130,9 +152,9 @@ def _experiment(args) -> int:
         u = triangle_sweep(args.amplitude, args.period, args.periods, dt)
         t = np.arange(u.size) * dt
         if args.simulate:
-            simulate_open_loop(_load_params(args.simulate), u, dt, seed=args.seed).write(args.out)
+            simulate_open_loop(_load_params(args.simulate), u, dt, seed=args.seed).write(out)
         else:
-            _write_columns(args.out, ("time_s", "u_pct"), (t, u),
+            _write_columns(out, ("time_s", "u_pct"), (t, u),
                            f"open-loop triangular sweep ±{args.amplitude:g} %, {args.period:g} s period")
     else:
         dur = args.duration or (20.0 if args.kind == "steps" else 60.0)
@@ -140,13 +162,11 @@ def _experiment(args) -> int:
         r = make(dur, dt, seed=args.seed)
         if args.simulate:
             log = simulate_closed_loop(_load_params(args.simulate), r, dt, seed=args.seed)
-            write_log(args.out, time_s=log.time_s, u_pct=log.u_pct, theta_rad=log.theta_rad,
+            write_log(out, time_s=log.time_s, u_pct=log.u_pct, theta_rad=log.theta_rad,
                       extra={"theta_ref_deg": np.degrees(r)}, comments=log.comments)
         else:
-            _write_columns(args.out, ("time_s", "theta_ref_deg"), (np.arange(r.size) * dt, np.degrees(r)),
+            _write_columns(out, ("time_s", "theta_ref_deg"), (np.arange(r.size) * dt, np.degrees(r)),
                            f"closed-loop {args.kind} reference, {dur:g} s")
-    print(f"{args.kind} written to {args.out}")
-    return 0
 
 
 def _write_columns(path, names, cols, comment) -> None:

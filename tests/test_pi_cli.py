@@ -17,7 +17,9 @@ def test_run_sim_holds_a_reference_and_writes_log_and_health(tmp_path, capsys):
     assert rc == 0, out
     assert "cycles" in out and "final angle" in out
     lg = read_log(log)
-    assert len(lg) >= 700 and abs(lg.theta_deg[-1] - 35.0) < 1.0
+    cycles = int(out.split("deploy-pi run: ")[1].split(" cycles")[0])
+    # every cycle run is logged; on a loaded machine stalls skip releases (counted, not run)
+    assert len(lg) == cycles and cycles >= 375 and abs(lg.theta_deg[-1] - 35.0) < 1.0
     h = json.loads(health.read_text())
     assert h["faults"] == 0 and h["controller"] == "pid" and abs(h["theta_deg"] - 35.0) < 1.0
 
