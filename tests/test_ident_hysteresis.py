@@ -16,6 +16,7 @@ from identification.logs import Log
 from identification.regressors import RegressionError
 from identification.result import relative_errors
 from mpc_throttle.model import preset
+from mpc_throttle.model.fleet import sample_fleet
 
 CASES = {"new": preset("new"), "aged_350k": preset("aged_350k"), "random": random_params(7)}
 RELATIVE = ("T_c_K", "m_lh_minus_K", "m_lh_plus_K", "k_minus_K", "k_plus_K")
@@ -101,7 +102,8 @@ def test_a_slow_sweep_works_too():
 # 0.02°, 0.05°.  k-/K is held to twice that: below limp-home a sweep gives only ≈ 0.1 s transients
 # per crossing, whose lines depend on J/K, which a sweep hardly determines (docs/identification.md).
 NOISY = {0.01: (0.1, 0.02), 0.02: (0.15, 0.03), 0.05: (0.3, 0.05)}
-NOISY_CASES = {"aged_350k": preset("aged_350k"), "random_3": random_params(3), "random_11": random_params(11)}
+NOISY_CASES = {"aged_350k": preset("aged_350k"),
+               **{f"fleet_{i}": p for i, p in enumerate(sample_fleet(2, seed=12).members)}}
 
 
 @pytest.mark.parametrize("sigma_deg", list(NOISY))
