@@ -31,8 +31,9 @@ from mpc_throttle.model.presets import preset
 
 from .logs import Log
 from .online import prior_vector
-from .regressors import NAMES, Regression, RegressionError, build_regression
+from .regressors import NAMES, Regression, RegressionError, build_regression_pieces
 from .result import IdentResult, normalised_from
+from .screen import pieces, usable_segments
 
 __all__ = ["BatchSettings", "fit_batch_ls", "solve_regression"]
 
@@ -98,12 +99,12 @@ def solve_regression(reg: Regression, p0: np.ndarray, s0: np.ndarray, huber: flo
     return p, cov, w, math.sqrt(s2)
 
 
-def _regression(log: Log, prior: ThrottleParams, lh: tuple[float, float], s: BatchSettings,
+def _regression(segs: list[Log], prior: ThrottleParams, lh: tuple[float, float], s: BatchSettings,
                 exclude_band: bool = False) -> Regression:
-    dt = log.require_uniform()
     band = (lh[0] - s.band_margin, lh[1] + s.band_margin) if exclude_band else None
-    return build_regression(log.theta_rad, log.u_pct, dt, lh[0], lh[1], M=s.M, omega_min=s.omega_min,
-                            theta_limits=(float(prior.theta_min), float(prior.theta_max)), exclude_band=band)
+    return build_regression_pieces(pieces(segs), segs[0].dt, lh[0], lh[1], M=s.M, omega_min=s.omega_min,
+                                   theta_limits=(float(prior.theta_min), float(prior.theta_max)),
+                                   exclude_band=band)
 
 
 def fit_batch_ls(log: Log, prior: ThrottleParams | None = None, *, K: float | None = None,
@@ -120,17 +121,18 @@ def fit_batch_ls(log: Log, prior: ThrottleParams | None = None, *, K: float | No
     p0 = prior_vector(pr)
     s0 = np.maximum(np.abs(p0), 1e-3) * s.prior_rel_std
     lh0 = (float(pr.theta_lh_minus), float(pr.theta_lh_plus))
-    reg = _regression(log, pr, lh0, s)
+    segs, screening = usable_segments(log, pr, 2 * s.M + 5, "batch least squares")
+    reg = _regression(segs, pr, lh0, s)
     fit_lh = s.fit_limp_home
     if fit_lh is None:
         in_band = np.sum((reg.theta > lh0[0]) & (reg.theta < lh0[1]))
         fit_lh = bool(in_band >= s.min_band_rows)
     lh = lh0
     if fit_lh:
-        lh = _fit_limp_home(log, pr, lh0, p0, s0, s)
-        reg = _regression(log, pr, lh, s)
+        lh = _fit_limp_home(segs, pr, lh0, p0, s0, s)
+        reg = _regression(segs, pr, lh, s)
     else:
-        reg = _regression(log, pr, lh, s, exclude_band=True)
+        reg = _regression(segs, pr, lh, s, exclude_band=True)
     p, cov, w, sigma = solve_regression(reg, p0, s0, s.huber, s.iterations)
     std = np.sqrt(np.diag(cov))
     identified = [n for n, sd, s0i in zip(NAMES, std, s0) if sd < s.identified_ratio * s0i]
@@ -138,50 +140,58 @@ def fit_batch_ls(log: Log, prior: ThrottleParams | None = None, *, K: float | No
     stds = {n: float(sd) for n, sd in zip(NAMES, std) if n in identified}
     if fit_lh:
         values["theta_lh_minus"], values["theta_lh_plus"] = lh
-        sd_lh = _limp_home_std(log, pr, lh, p0, s0, s, sigma)
+        sd_lh = _limp_home_std(segs, pr, lh, p0, s0, s, sigma)
         stds["theta_lh_minus"], stds["theta_lh_plus"] = sd_lh
         identified += ["theta_lh_minus", "theta_lh_plus"]
     keep = {k: v for k, v in values.items() if k in identified}
     n = normalised_from(pr, **keep)
     diag = {"rows": int(len(reg.y)), "residual_rms_pct": sigma, "sigma_theta_deg": math.degrees(reg.sigma_theta),
-            "downweighted_rows": int(np.sum(w < 1.0)), "fit_limp_home": bool(fit_lh), "kernel_M": s.M}
+            "downweighted_rows": int(np.sum(w < 1.0)), "fit_limp_home": bool(fit_lh), "kernel_M": s.M,
+            "segments": len(segs), **screening.summary(),
+            "estimated": tuple(NAMES) + (("theta_lh_minus", "theta_lh_plus") if fit_lh else ())}
+    missing = [k for k in NAMES if k not in identified]
+    if missing:
+        diag["not_identified"] = (
+            f"{', '.join(missing)}: not identifiable from this log (the data leave their std above "
+            f"{s.identified_ratio:g} × the prior's; e.g. k-/K needs sliding below limp-home); "
+            "the prior's value is kept")
     return IdentResult("batch-ls", n, stds, tuple(identified), float(pr.K if K is None else K), diag)
 
 
-def _robust_cost(log, pr, lh, p0, s0, s) -> float:
+def _robust_cost(segs, pr, lh, p0, s0, s) -> float:
     if not lh[1] - lh[0] > math.radians(0.2):
         return math.inf
-    reg = _regression(log, pr, lh, s)
+    reg = _regression(segs, pr, lh, s)
     p, _, w, sigma = solve_regression(reg, p0, s0, s.huber, 2)
     r = (reg.y - reg.Phi @ p) / sigma
     c = s.huber or 1e9
     return float(np.sum(np.where(np.abs(r) <= c, 0.5 * r**2, c * np.abs(r) - 0.5 * c**2))) * sigma**2
 
 
-def _fit_limp_home(log, pr, lh0, p0, s0, s) -> tuple[float, float]:
+def _fit_limp_home(segs, pr, lh0, p0, s0, s) -> tuple[float, float]:
     from scipy.optimize import minimize
 
     scale = math.radians(1.0)
 
     def f(z):
-        return _robust_cost(log, pr, (lh0[0] + z[0] * scale, lh0[1] + z[1] * scale), p0, s0, s)
+        return _robust_cost(segs, pr, (lh0[0] + z[0] * scale, lh0[1] + z[1] * scale), p0, s0, s)
 
     res = minimize(f, np.zeros(2), method="Nelder-Mead",
                    options={"xatol": 1e-3, "fatol": 1e-9, "initial_simplex": [[0, 0], [0.5, 0], [0, 0.5]]})
     return lh0[0] + res.x[0] * scale, lh0[1] + res.x[1] * scale
 
 
-def _limp_home_std(log, pr, lh, p0, s0, s, sigma) -> tuple[float, float]:
+def _limp_home_std(segs, pr, lh, p0, s0, s, sigma) -> tuple[float, float]:
     """Std of θ_lh± from the curvature of the cost (Gauss–Newton: var ≈ σ²·2/∂²C)."""
     h = math.radians(0.02)
     out = []
-    c0 = _robust_cost(log, pr, lh, p0, s0, s)
+    c0 = _robust_cost(segs, pr, lh, p0, s0, s)
     for i in range(2):
         e = [0.0, 0.0]
         e[i] = h
-        cp = _robust_cost(log, pr, (lh[0] + e[0], lh[1] + e[1]), p0, s0, s)
-        cm = _robust_cost(log, pr, (lh[0] - e[0], lh[1] - e[1]), p0, s0, s)
+        cp = _robust_cost(segs, pr, (lh[0] + e[0], lh[1] + e[1]), p0, s0, s)
+        cm = _robust_cost(segs, pr, (lh[0] - e[0], lh[1] - e[1]), p0, s0, s)
         curv = (cp - 2 * c0 + cm) / h**2
-        corr = 1.0 / float(np.sum(_regression(log, pr, lh, s).kernel.w0**2))
+        corr = 1.0 / float(np.sum(_regression(segs, pr, lh, s).kernel.w0**2))
         out.append(math.sqrt(2.0 * sigma**2 * corr / curv) if curv > 0 else math.inf)
     return out[0], out[1]

@@ -50,8 +50,16 @@ from mpc_throttle.model.params import ThrottleParams
 from mpc_throttle.model.presets import preset
 
 from .logs import Log
-from .regressors import Regression, RegressionError, build_regression, noise_sigma, slope_noise, spring_columns
+from .regressors import (
+    Regression,
+    RegressionError,
+    build_regression_pieces,
+    noise_sigma,
+    slope_noise,
+    spring_columns,
+)
 from .result import IdentResult, normalised_from
+from .screen import pieces, usable_segments
 
 __all__ = ["HysteresisSettings", "HysteresisFit", "fit_hysteresis", "REGIONS", "plot_hysteresis"]
 
@@ -307,12 +315,13 @@ def fit_hysteresis(log: Log, prior: ThrottleParams | None = None, *, K: float | 
     """
     pr = preset("new") if prior is None else prior
     s = settings
-    dt = log.require_uniform()
+    segs, screening = usable_segments(log, pr, 2 * s.M + 5, "the hysteresis method")
+    dt = segs[0].dt
     limits = (float(pr.theta_min), float(pr.theta_max))
-    plan = _detector_plan(log, pr, s, dt)
-    reg = build_regression(log.theta_rad, log.u_pct, dt, float(pr.theta_lh_minus), float(pr.theta_lh_plus),
-                           M=s.M, theta_limits=limits, span=plan.span, detector="slope",
-                           omega_min=plan.omega_min, settle=plan.span)
+    plan = _detector_plan(screening.log, pr, s, dt)
+    reg = build_regression_pieces(pieces(segs), dt, float(pr.theta_lh_minus), float(pr.theta_lh_plus),
+                                  M=s.M, theta_limits=limits, span=plan.span, detector="slope",
+                                  omega_min=plan.omega_min, settle=plan.span)
     if len(reg.y) < 6 * s.min_rows:
         raise RegressionError(
             f"only {len(reg.y)} moving samples in the log; the hysteresis method needs a sweep that moves "
@@ -353,9 +362,21 @@ def fit_hysteresis(log: Log, prior: ThrottleParams | None = None, *, K: float | 
     A2, B2, A3, B3 = pts
     hfit = HysteresisFit(lines, n.theta_lh_minus, n.theta_lh_plus, A2, B2, A3, B3,
                          values.get("K_fv_K", math.nan), values.get("J_K", math.nan), rows)
+    estimated = ("theta_lh_minus", "theta_lh_plus", "m_lh_minus_K", "m_lh_plus_K", "k_minus_K", "k_plus_K",
+                 "T_c_K", "K_fv_K", "J_K")
+    missing = [k for k in estimated if k not in values]
+    note = ""
+    if missing:
+        why = []
+        if "k_minus_K" in missing:
+            why.append("the plate did not slide below limp-home in both directions (θ_lh-, m_lh-/K, k-/K)")
+        if "J_K" in missing or "K_fv_K" in missing:
+            why.append("a slow sweep carries too little acceleration/speed for J/K or K_fv/K (std ≥ 5 %)")
+        note = f"{', '.join(missing)}: not identifiable from this log: " + "; ".join(why)
     diag = {"fit": hfit, "residual_rms_pct": sigma, "rows": int(sum(rows.values())), "kernel_M": s.M,
             "dynamic": s.dynamic, "angle_noise_deg": math.degrees(plan.sigma),
-            "detector_window_s": 2 * plan.span * dt,
+            "detector_window_s": 2 * plan.span * dt, "segments": len(segs), **screening.summary(),
+            "estimated": estimated, "not_identified": note,
             "theta_lh_deg": math.degrees(0.5 * (n.theta_lh_minus + n.theta_lh_plus))}
     return IdentResult("hysteresis", n, stds, tuple(names),
                        float(pr.K if K is None else K), diag)

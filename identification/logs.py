@@ -9,10 +9,16 @@ Format (stable; the Pi runtime writes it and users bring it from their own rigs)
   Extra columns are allowed and ignored by the estimators (they are read as floats when they
   parse, otherwise dropped).
 * Degrees only at this edge: :class:`Log` holds the angle in radians (``theta_rad``).
+* **Gaps**: a ``nan`` (or empty) ``u_pct`` or ``theta_deg`` marks a sample without a usable
+  reading — the Pi loop writes such rows after an ADC fault.  They are kept in the :class:`Log`
+  (``Log.gaps``), and :meth:`Log.segments` splits the log at them (and at pauses in ``time_s``)
+  into the uniformly sampled pieces the estimators run on.  ``time_s`` must always be finite.
 
 Errors are :class:`LogError` (a ``ValueError``) naming the file, the line and the column.
 
     log = read_log("rig.csv")                 # -> Log(time_s, u_pct, theta_rad, extra, comments)
+    for seg in log.segments(min_samples=50):  # the gap-free, uniformly sampled pieces
+        ...
     write_log("sim.csv", time_s=t, u_pct=u, theta_rad=theta)
     with LogWriter("run.csv") as w:           # streaming, for a loop (buffered, flushed in blocks)
         w.write(t, u, theta_rad)
@@ -28,7 +34,7 @@ from typing import IO
 
 import numpy as np
 
-__all__ = ["Log", "LogError", "LogWriter", "read_log", "write_log", "REQUIRED_COLUMNS"]
+__all__ = ["Log", "LogError", "LogWriter", "read_log", "write_log", "REQUIRED_COLUMNS", "describe_samples"]
 
 #: The columns every log must have (any order; extra columns are ignored).
 REQUIRED_COLUMNS = ("time_s", "u_pct", "theta_deg")
@@ -45,8 +51,9 @@ class Log:
 
     Attributes:
         time_s: sample times [s], strictly increasing, shape (n,).
-        u_pct: applied duty [%] in [−100, 100], held from each sample to the next (ZOH).
-        theta_rad: measured plate angle [rad].
+        u_pct: applied duty [%] in [−100, 100], held from each sample to the next (ZOH); NaN
+            marks a gap.
+        theta_rad: measured plate angle [rad]; NaN marks a gap.
         extra: further numeric columns by name (ignored by the estimators).
         comments: the ``#`` lines of the file, without the ``#``.
     """
@@ -68,9 +75,11 @@ class Log:
         for name, a in arrays.items():
             if a.size != n:
                 raise LogError(f"{name} has {a.size} samples but time_s has {n}; all columns need one value per sample")
-            bad = np.flatnonzero(~np.isfinite(a))
+            # NaN marks a gap in u or θ (kept, see Log.segments); infinities and a NaN time are errors.
+            bad = np.flatnonzero(np.isinf(a) if name != "time_s" else ~np.isfinite(a))
             if bad.size:
-                raise LogError(f"{name} is not finite at sample {int(bad[0])} (value {a[bad[0]]!r})")
+                raise LogError(f"{name} is not finite at sample {int(bad[0])} (value {a[bad[0]]!r})"
+                               + ("; mark a missing reading with nan" if name != "time_s" else ""))
         if n < 3:
             raise LogError(f"a log needs at least 3 samples, got {n}")
         dt = np.diff(arrays["time_s"])
@@ -81,7 +90,7 @@ class Log:
                 f"time_s must increase strictly: sample {i + 1} ({arrays['time_s'][i + 1]!r} s) is not after "
                 f"sample {i} ({arrays['time_s'][i]!r} s)"
             )
-        bad = np.flatnonzero(np.abs(arrays["u_pct"]) > _U_LIMIT)
+        bad = np.flatnonzero(np.abs(np.nan_to_num(arrays["u_pct"])) > _U_LIMIT)
         if bad.size:
             i = int(bad[0])
             raise LogError(
@@ -111,6 +120,63 @@ class Log:
     def duration(self) -> float:
         """Time from the first to the last sample [s]."""
         return float(self.time_s[-1] - self.time_s[0])
+
+    @property
+    def gaps(self) -> np.ndarray:
+        """True for the samples without a usable reading (NaN u or θ)."""
+        return ~(np.isfinite(self.u_pct) & np.isfinite(self.theta_rad))
+
+    def with_gaps(self, mask: np.ndarray) -> Log:
+        """The same log with the samples where ``mask`` is True marked as gaps (θ and u set to NaN)."""
+        m = np.asarray(mask, dtype=bool)
+        if m.shape != self.time_s.shape:
+            raise LogError(f"the gap mask has shape {m.shape}, the log has {len(self)} samples")
+        return Log(self.time_s, np.where(m, np.nan, self.u_pct), np.where(m, np.nan, self.theta_rad),
+                   self.extra, self.comments)
+
+    def segments(self, min_samples: int = 3, rtol: float = 0.05) -> list[Log]:
+        """The gap-free, uniformly sampled pieces of the log, each with ≥ ``min_samples`` samples.
+
+        The log is cut at every gap sample (NaN u or θ) and wherever the sample period differs from
+        the median by more than ``rtol`` (a pause or dropped rows).  Each piece keeps the original
+        sample numbers in ``extra["sample"]`` so that a result can name samples of the file.
+        """
+        n = len(self)
+        ok = ~self.gaps
+        d = np.diff(self.time_s)
+        if ok.sum() >= 2:
+            both = ok[1:] & ok[:-1]
+            med = float(np.median(d[both])) if both.any() else float(np.median(d))
+        else:
+            med = float(np.median(d))
+        brk = np.zeros(n, dtype=bool)  # a new piece starts at sample i
+        brk[1:] = np.abs(d - med) > rtol * med
+        out = []
+        start = None
+        for i in range(n + 1):
+            end_here = i == n or not ok[i] or (brk[i] and start is not None)
+            if end_here and start is not None:
+                if i - start >= max(int(min_samples), 3):
+                    sl = slice(start, i)
+                    extra = {k: v[sl] for k, v in self.extra.items()}
+                    if "sample" not in self.extra:
+                        extra["sample"] = np.arange(start, i, dtype=float)
+                    out.append(Log(self.time_s[sl], self.u_pct[sl], self.theta_rad[sl], extra, self.comments))
+                start = None
+            if i < n and ok[i] and start is None:
+                start = i
+        return out
+
+    def require_segments(self, min_samples: int, what: str) -> list[Log]:
+        """:meth:`segments` with at least one piece, or a :class:`LogError` that says why not."""
+        segs = self.segments(min_samples)
+        if not segs:
+            ng = int(self.gaps.sum())
+            longest = max((len(s) for s in self.segments(3)), default=0)
+            raise LogError(
+                f"{what} needs a gap-free, uniformly sampled stretch of at least {min_samples} samples; this log "
+                f"has {ng} gap sample(s) of {len(self)} and its longest clean stretch is {longest} samples")
+        return segs
 
     def is_uniform(self, rtol: float = 0.05) -> bool:
         """True when every sample period is within ``rtol`` of the median."""
@@ -146,12 +212,17 @@ class Log:
 
 
 def _parse_float(text: str, *, path: str, line: int, column: str) -> float:
+    if column != "time_s" and text.strip() == "":
+        return math.nan  # an empty reading is a gap
     try:
         v = float(text)
     except ValueError:
         raise LogError(f"{path}, line {line}, column {column!r}: {text.strip()!r} is not a number") from None
+    if math.isnan(v) and column != "time_s":
+        return v  # a gap (the Pi loop writes nan after an ADC fault); see Log.segments
     if not math.isfinite(v):
-        raise LogError(f"{path}, line {line}, column {column!r}: {text.strip()!r} is not a finite number")
+        raise LogError(f"{path}, line {line}, column {column!r}: {text.strip()!r} is not a finite number"
+                       + ("" if column == "time_s" else "; mark a missing reading with nan"))
     return v
 
 
@@ -214,6 +285,8 @@ def read_log(path: str | os.PathLike[str]) -> Log:
         raise LogError(f"{spath} has no header line; the first line must be {','.join(REQUIRED_COLUMNS)}")
     if len(rows) < 3:
         raise LogError(f"{spath} has {len(rows)} data line(s); a log needs at least 3 samples")
+    if not any(math.isfinite(r[1]) and math.isfinite(r[2]) for r in rows):
+        raise LogError(f"{spath}: every one of its {len(rows)} data lines is a gap (nan u_pct or theta_deg)")
     data = np.asarray(rows, dtype=float)
     bad = np.flatnonzero(np.diff(data[:, 0]) <= 0)
     if bad.size:
@@ -222,7 +295,7 @@ def read_log(path: str | os.PathLike[str]) -> Log:
             f"{spath}, line {lines[i]}, column 'time_s': {data[i, 0]!r} s is not after the previous sample's "
             f"{data[i - 1, 0]!r} s; time must increase strictly (sort the log or remove duplicated rows)"
         )
-    bad = np.flatnonzero(np.abs(data[:, 1]) > _U_LIMIT)
+    bad = np.flatnonzero(np.abs(np.nan_to_num(data[:, 1])) > _U_LIMIT)
     if bad.size:
         i = int(bad[0])
         raise LogError(
@@ -231,6 +304,23 @@ def read_log(path: str | os.PathLike[str]) -> Log:
         )
     return Log(data[:, 0], data[:, 1], np.radians(data[:, 2]),
                {c: np.asarray(v) for c, v in extra_cols.items()}, tuple(comments))
+
+
+def describe_samples(index: np.ndarray, time_s: np.ndarray | None = None, limit: int = 6) -> str:
+    """'samples 10–19 (t = 0.020–0.038 s), 500' — runs of sample numbers, for messages."""
+    idx = np.unique(np.asarray(index, dtype=int))
+    if idx.size == 0:
+        return "no samples"
+    runs = np.split(idx, np.flatnonzero(np.diff(idx) > 1) + 1)
+    parts = []
+    for r in runs[:limit]:
+        a, b = int(r[0]), int(r[-1])
+        txt = f"{a}" if a == b else f"{a}–{b}"
+        if time_s is not None:
+            txt += f" (t = {time_s[a]:.3f} s)" if a == b else f" (t = {time_s[a]:.3f}–{time_s[b]:.3f} s)"
+        parts.append(txt)
+    more = f" and {len(runs) - limit} more run(s)" if len(runs) > limit else ""
+    return f"{idx.size} sample(s): " + ", ".join(parts) + more
 
 
 def write_log(

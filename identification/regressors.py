@@ -34,7 +34,7 @@ from dataclasses import dataclass
 import numpy as np
 
 __all__ = ["NAMES", "Kernel", "spring_columns", "noise_sigma", "Regression", "build_regression",
-           "moving_direction", "slope_noise"]
+           "moving_direction", "slope_noise", "stack_regressions", "build_regression_pieces"]
 
 #: Order of the normalised parameter vector p of (R1) [units: %·s²/rad, %·s/rad, %, %, %, %/rad, %/rad].
 NAMES = ("J_K", "K_fv_K", "T_c_K", "m_lh_minus_K", "m_lh_plus_K", "k_minus_K", "k_plus_K")
@@ -140,6 +140,7 @@ def spring_columns(theta: np.ndarray, theta_lh_minus: float, theta_lh_plus: floa
 def noise_sigma(theta: np.ndarray) -> float:
     """Robust estimate of the white measurement noise of θ [rad] from third differences (MAD)."""
     d3 = np.diff(np.asarray(theta, dtype=float), 3)
+    d3 = d3[np.isfinite(d3)]  # differences that touch a gap (NaN) are left out
     if d3.size < 10:
         return 0.0
     # var(Δ³v) = 20·σ² for white noise v; the smooth part of θ is negligible in Δ³ at 500 Hz.
@@ -285,3 +286,39 @@ def build_regression(
     Phi = np.column_stack([a, om, direc[centre], np.einsum("nwc,w->nc", cols, ker.w0)])
     y = uw @ ker.wu
     return Regression(Phi, y, centre, direc[centre], tw @ ker.w0, om, a, tw.min(axis=1), tw.max(axis=1), ker, sig)
+
+
+def stack_regressions(regs: list[Regression], offsets: list[int]) -> Regression:
+    """One regression from the rows of several log pieces (``offsets``: each piece's first sample
+    number, so that ``index`` names samples of the whole log).  σ_θ is the pieces' RMS, by rows."""
+    if not regs:
+        raise RegressionError("no log piece was long enough for the regression kernel")
+    if len(regs) == 1 and offsets[0] == 0:
+        return regs[0]
+    n = np.array([len(r.y) for r in regs], dtype=float)
+    sig = float(np.sqrt(np.sum(n * np.array([r.sigma_theta for r in regs]) ** 2) / max(n.sum(), 1.0)))
+    cat = np.concatenate
+    return Regression(cat([r.Phi for r in regs]), cat([r.y for r in regs]),
+                      cat([r.index + o for r, o in zip(regs, offsets)]), cat([r.direction for r in regs]),
+                      cat([r.theta for r in regs]), cat([r.omega for r in regs]), cat([r.accel for r in regs]),
+                      cat([r.theta_lo for r in regs]), cat([r.theta_hi for r in regs]), regs[0].kernel, sig)
+
+
+def build_regression_pieces(pieces: list[tuple[np.ndarray, np.ndarray, int]], dt: float,
+                            theta_lh_minus: float, theta_lh_plus: float, **kwargs) -> Regression:
+    """:func:`build_regression` on each gap-free piece (θ [rad], u [%], first sample number), stacked.
+
+    Pieces too short for the kernel are skipped; the rows never span a gap.
+    """
+    regs, offs = [], []
+    width = 2 * int(kwargs.get("M", 8)) + 1
+    for th, u, off in pieces:
+        if np.asarray(th).size < width + 4:
+            continue
+        regs.append(build_regression(th, u, dt, theta_lh_minus, theta_lh_plus, **kwargs))
+        offs.append(int(off))
+    if not regs:
+        longest = max((np.asarray(p[0]).size for p in pieces), default=0)
+        raise RegressionError(f"no gap-free stretch of the log is long enough for the {width}-sample kernel "
+                              f"(longest: {longest} samples)")
+    return stack_regressions(regs, offs)

@@ -71,14 +71,24 @@ class IdentResult:
     def figure(self, name: str) -> float:
         return float(getattr(self.normalised, name))
 
+    @property
+    def not_identifiable(self) -> tuple[str, ...]:
+        """Figures the method tried to estimate that the log did not determine (the prior's kept)."""
+        tried = self.diagnostics.get("estimated", ())
+        return tuple(n for n in tried if n not in self.identified)
+
     def describe(self) -> str:
-        """A table of the figures, with ±1σ, in degrees for angles."""
+        """A table of the figures, with ±1σ, in degrees for angles, then what the log could not give
+        and which samples were rejected."""
         lines = [f"method: {self.method}   (torques over K, K held at {self.K:.5g} N·m/%)"]
+        unident = set(self.not_identifiable)
         for f in fields(NormalisedParams):
             name = f.name
             v = self.figure(name)
             unit = NORMALISED_UNITS[name]
-            src = "" if name in self.identified else "   (prior, not identified)"
+            src = ("" if name in self.identified else
+                   "   (NOT IDENTIFIABLE from this log: prior's value)" if name in unident else
+                   "   (prior, not estimated)")
             s = self.std.get(name)
             if unit == "rad":
                 sd = f" ± {math.degrees(s):.4f}" if s is not None else ""
@@ -86,6 +96,10 @@ class IdentResult:
             else:
                 sd = f" ± {s:.3g} ({100 * s / abs(v):.1f} %)" if s is not None and v != 0 else ""
                 lines.append(f"{name:>15} = {v:10.5g}{sd} {unit}{src}")
+        for key in ("not_identified", "screen"):
+            text = self.diagnostics.get(key)
+            if isinstance(text, str) and text:
+                lines += text.splitlines()
         return "\n".join(lines)
 
     def to_dict(self) -> dict[str, Any]:

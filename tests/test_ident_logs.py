@@ -63,7 +63,9 @@ def test_streaming_writer_matches_batch_writer(tmp_path):
         ("time_s,u_pct,theta_deg\n0,1,2\n0.002,150,2\n0.004,1,2\n", "line 3, column 'u_pct'"),
         ("time_s,u_pct,theta_deg\n0,1,2\n", "at least 3 samples"),
         ("# only a comment\n", "no header"),
-        ("time_s,u_pct,theta_deg\n0,1,nan\n0.002,1,2\n0.004,1,2\n", "not a finite number"),
+        ("time_s,u_pct,theta_deg\n0,1,inf\n0.002,1,2\n0.004,1,2\n", "not a finite number"),
+        ("time_s,u_pct,theta_deg\nnan,1,2\n0.002,1,2\n0.004,1,2\n", "column 'time_s'"),
+        ("time_s,u_pct,theta_deg\n0,1,nan\n0.002,nan,2\n0.004,1,\n", "every one of its 3 data lines is a gap"),
     ],
 )
 def test_broken_files_fail_clearly(tmp_path, content, fragment):
@@ -97,3 +99,42 @@ def test_log_validation_and_uniformity():
     assert len(log.slice(0.0, t2[10])) == 10
     with pytest.raises(LogError, match="exactly one"):
         write_log("x.csv", time_s=t, u_pct=u)
+
+
+def test_nan_rows_are_gaps_and_split_the_log_into_segments(tmp_path):
+    """The Pi's run.csv after an ADC fault: nan rows (and an empty field) are kept as gaps."""
+    t, u, th = _arrays(n=40)
+    rows = ["time_s,u_pct,theta_deg"]
+    for k in range(40):
+        theta = "nan" if 10 <= k < 13 else ("" if k == 25 else f"{np.degrees(th[k]):.9g}")
+        rows.append(f"{t[k]:.9g},{u[k]:.9g},{theta}")
+    p = tmp_path / "run.csv"
+    p.write_text("\n".join(rows) + "\n")
+    log = read_log(p)
+    assert len(log) == 40 and int(log.gaps.sum()) == 4
+    segs = log.segments()
+    assert [len(s) for s in segs] == [10, 12, 14]
+    assert [int(s.extra["sample"][0]) for s in segs] == [0, 13, 26]
+    np.testing.assert_allclose(segs[1].theta_rad, th[13:25], rtol=1e-8)
+    assert all(s.is_uniform() for s in segs)
+    assert [len(s) for s in log.segments(min_samples=12)] == [12, 14]
+    with pytest.raises(LogError, match="longest clean stretch is 14 samples"):
+        log.require_segments(20, "this method")
+
+
+def test_a_pause_in_time_also_splits_the_log():
+    t, u, th = _arrays(n=30)
+    t = t.copy()
+    t[20:] += 0.1  # the loop paused for 100 ms
+    segs = Log(t, u, th).segments()
+    assert [len(s) for s in segs] == [20, 10]
+
+
+def test_with_gaps_and_bad_masks():
+    t, u, th = _arrays(n=20)
+    log = Log(t, u, th).with_gaps(np.arange(20) == 5)
+    assert np.isnan(log.theta_rad[5]) and np.isnan(log.u_pct[5]) and int(log.gaps.sum()) == 1
+    with pytest.raises(LogError, match="mask"):
+        log.with_gaps(np.zeros(3, dtype=bool))
+    with pytest.raises(LogError, match="nan"):
+        Log(t, u, np.where(np.arange(20) == 3, np.inf, th))
