@@ -1,0 +1,529 @@
+"""The C runtime of the 500 Hz loop: sources, code generation, gcc build, the shared block.
+
+The loop's C (this folder, shipped as package data) is one small program, ``throttle-rt``:
+
+* ``rt.h`` — the shared block between the loop and its Python supervisor (configuration,
+  heartbeats, status, log and command rings, the double-buffered parameter block);
+* ``hal.h`` — the hardware seam, with ``hal_sim.c`` (the exact plant, ADS1115 codes, bridge pins)
+  and ``hal_linux.c`` (i2c-dev ``I2C_RDWR``, sysfs PWM on GPIO18, GPIO17/27 by the uAPI v2);
+* ``safety.c`` — deploy_pi/safety.py's monitor; ``rt_core.c`` — one cycle of deploy_pi/loop.py;
+  ``loop.c`` — absolute deadlines; ``main.c`` — the program, signals, SCHED_FIFO, mlockall;
+* ``ctrl_pid.c`` / ``ctrl_mpc.c`` — the law around its generated C; ``daqp/`` — DAQP 0.11.0's C
+  (MIT licence, ``daqp/LICENSE``), the second online QP back-end.
+
+:func:`generate_sources` writes the controller's generated C for one parameter set (the PID and
+the MPC's observer/compensation/QP parameter traced from the Python laws with CasADi, embedded
+OSQP from :func:`mpc_throttle.codegen.osqp_c.generate_osqp`, the explicit table from
+:func:`mpc_throttle.codegen.explicit_c.emit_explicit`); :func:`build` runs gcc (or a cross gcc)
+into the program and, for the supervisor and the tests, a shared library of the same sources.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures
+import ctypes
+import math
+import os
+import shutil
+import subprocess
+import tempfile
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from mpc_throttle.model.params import FIELD_UNITS, ThrottleParams
+
+__all__ = ["SOURCE_DIR", "CONTROLLERS", "RuntimeError_", "RtConfig", "RtSample", "RtInject", "generate_sources",
+           "build", "pack_params", "make_config", "load_library", "controller_of", "supports", "INJECT",
+           "CMD", "FAULT_SUPERVISOR", "reference_schedule", "SharedBlock", "STATUS_FIELDS", "STATE"]
+
+SOURCE_DIR = Path(__file__).resolve().parent
+
+#: Controller names of the C runtime → the RT_CTRL_* codes of rt.h.
+CONTROLLERS = {"pid": 1, "mpc": 2, "mpc-daqp": 3, "empc": 4}
+#: RT_INJ_* of rt.h (fault injection on the simulated back-end).
+INJECT = {"sensor_volts": 1, "sensor_offset": 2, "stuck": 3, "i2c_fail": 4, "clock_jump": 5, "nan_output": 6,
+          "ctrl_error": 7, "reference": 8, "link_silent": 9, "clear": 10, "link_resume": 11}
+#: RT_CMD_* of rt.h.
+CMD = {"ref": 1, "clear": 2, "stop": 3, "quit": 4, "ref_schedule": 5}
+FAULT_SUPERVISOR = 1 << 15
+
+RT_REF_N = 64
+RT_NINJECT = 16
+RT_PARAM_N = 1024
+
+_CORE = ("rt_core.c", "safety.c", "loop.c")
+_CFLAGS = ("-O2", "-std=c11", "-Wall", "-Wextra", "-Werror")
+
+
+class RuntimeError_(RuntimeError):
+    """Generating or building the C runtime failed (the message has the compiler output)."""
+
+
+def supports(controller: str) -> bool:
+    """True when the C runtime has this controller (STR and MRAC run in the Python loop)."""
+    return controller in CONTROLLERS
+
+
+def controller_of(controller: str) -> int:
+    if controller not in CONTROLLERS:
+        raise RuntimeError_(f"the C runtime runs {sorted(CONTROLLERS)}, not {controller!r}; "
+                            "use the Python loop (--runtime python) for it")
+    return CONTROLLERS[controller]
+
+
+# --------------------------------------------------------------------------- the shared block (ctypes)
+class RtInject(ctypes.Structure):
+    _fields_ = [("cycle", ctypes.c_int64), ("kind", ctypes.c_int32), ("arg", ctypes.c_int32),
+                ("value", ctypes.c_double)]
+
+
+class RtConfig(ctypes.Structure):
+    """rt_config of rt.h (checked against the C's sizeof by :func:`load_library`)."""
+
+    _fields_ = [(n, ctypes.c_double) for n in (
+        "period_s", "v_min_V", "v_max_V", "disagree_rad", "track_error_rad", "track_time_s", "stuck_u_pct",
+        "stuck_error_rad", "stuck_move_rad", "stuck_time_s", "stop_margin_rad", "overrun_s", "link_timeout_s",
+        "sup_timeout_s")] + [
+        ("cal", ctypes.c_double * 4), ("theta_min", ctypes.c_double), ("theta_max", ctypes.c_double),
+        ("theta_lh", ctypes.c_double), ("ref_period_s", ctypes.c_double),
+        ("ref_t", ctypes.c_double * RT_REF_N), ("ref_r", ctypes.c_double * RT_REF_N),
+        ("sim_params", ctypes.c_double * 12), ("sim_pot", ctypes.c_double * 4), ("sim_theta0", ctypes.c_double),
+        ("sim_substep", ctypes.c_double)] + [(n, ctypes.c_int32) for n in (
+            "debounce", "n_ref", "controller", "armed", "realtime_priority", "cpu", "lock_memory", "sim_seed",
+            "sim_virtual", "n_inject")] + [
+        ("n_cycles", ctypes.c_int64), ("inject", RtInject * RT_NINJECT)]
+
+
+class RtSample(ctypes.Structure):
+    _fields_ = [(n, ctypes.c_double) for n in ("t", "u", "theta", "r", "late_s", "compute_s")] + [
+        ("fault", ctypes.c_uint32), ("flags", ctypes.c_uint32)]
+
+
+def reference_schedule(spec: str | None) -> tuple[list[float], list[float], float]:
+    """(times [s], references [rad], repeat period [s]) of deploy_pi.cli's reference profiles:
+    ``steps`` exactly, ``hold:DEG`` exactly, ``sine`` as 64 steps per period (the supervisor can
+    stream any other reference with REF commands)."""
+    deg = math.pi / 180.0
+    if spec is None:
+        return [], [], 0.0
+    if spec == "steps":
+        return [0.0, 2.0, 4.0, 6.0, 8.0], [v * deg for v in (20.0, 45.0, 75.0, 30.0, 10.5)], 10.0
+    if spec == "sine":
+        ts = [2.0 * i / RT_REF_N for i in range(RT_REF_N)]
+        return ts, [(40.0 + 25.0 * math.sin(2 * math.pi * 0.5 * t)) * deg for t in ts], 2.0
+    if spec.startswith("hold:"):
+        try:
+            return [0.0], [float(spec[5:]) * deg], 0.0
+        except ValueError:
+            raise RuntimeError_(f"--reference hold:DEG needs a number, got {spec!r}") from None
+    raise RuntimeError_(f"the reference must be steps, sine or hold:DEG, got {spec!r}")
+
+
+def make_config(controller: str, params: ThrottleParams, calibration: Any, safety: Any = None, *,
+                period_s: float = 0.002, reference: tuple[Sequence[float], Sequence[float], float] | None = None,
+                armed: bool = True, n_cycles: int = 0, sup_timeout_s: float = 0.0,
+                realtime_priority: int | None = None, cpu: int | None = None, lock_memory: bool = False,
+                sim_params: ThrottleParams | None = None, sensors: Any = None, sim_seed: int = 0,
+                sim_virtual: bool = False, sim_theta0: float | None = None,
+                inject: Sequence[tuple[int, str, int, float]] = ()) -> RtConfig:
+    """The configuration block: controller, safety thresholds (a deploy_pi.safety.SafetySettings),
+    calibration (mpc_throttle.model.sensors.Calibration), reference schedule, real-time settings,
+    the simulated rig (parameters, potentiometers, noise seed, virtual time) and injections
+    ``(after cycle, kind, arg, value)`` with kind one of :data:`INJECT`."""
+    from deploy_pi.safety import SafetySettings
+    from mpc_throttle.model.sensors import DEFAULT_SENSORS
+
+    s = SafetySettings() if safety is None else safety
+    c = RtConfig()
+    c.period_s = period_s
+    for name in ("v_min_V", "v_max_V", "disagree_rad", "track_error_rad", "track_time_s", "stuck_u_pct",
+                 "stuck_error_rad", "stuck_move_rad", "stuck_time_s", "stop_margin_rad", "overrun_s"):
+        setattr(c, name, float(getattr(s, name)))
+    c.debounce = int(s.debounce)
+    c.link_timeout_s = -1.0 if s.link_timeout_s is None else float(s.link_timeout_s)
+    c.sup_timeout_s = float(sup_timeout_s)
+    c.cal[:] = [calibration.offset1_V, calibration.gain1_V_per_rad, calibration.offset2_V,
+                calibration.gain2_V_per_rad]
+    c.theta_min, c.theta_max, c.theta_lh = float(params.theta_min), float(params.theta_max), float(params.theta_lh)
+    ts, rs, per = reference if reference is not None else ([], [], 0.0)
+    if len(ts) != len(rs) or len(ts) > RT_REF_N:
+        raise RuntimeError_(f"the reference schedule needs equal lengths ≤ {RT_REF_N}, got {len(ts)} and {len(rs)}")
+    c.n_ref = len(ts)
+    for i, (t, r) in enumerate(zip(ts, rs)):
+        c.ref_t[i], c.ref_r[i] = float(t), float(r)
+    c.ref_period_s = float(per)
+    c.controller = controller_of(controller)
+    c.armed = int(bool(armed))
+    c.realtime_priority = int(realtime_priority or 0)
+    c.cpu = -1 if cpu is None else int(cpu)
+    c.lock_memory = int(bool(lock_memory))
+    sp = params if sim_params is None else sim_params
+    c.sim_params[:] = [float(getattr(sp, n)) for n in FIELD_UNITS]
+    pots = DEFAULT_SENSORS if sensors is None else sensors
+    c.sim_pot[:] = [pots.first.offset_V, pots.first.gain_V_per_rad, pots.second.offset_V,
+                    pots.second.gain_V_per_rad]
+    c.sim_theta0 = float(sp.theta_lh if sim_theta0 is None else sim_theta0)
+    c.sim_substep = 2e-4
+    c.sim_seed = int(sim_seed)
+    c.sim_virtual = int(bool(sim_virtual))
+    if len(inject) > RT_NINJECT:
+        raise RuntimeError_(f"at most {RT_NINJECT} injections, got {len(inject)}")
+    c.n_inject = len(inject)
+    for i, (k, kind, arg, value) in enumerate(inject):
+        if kind not in INJECT:
+            raise RuntimeError_(f"injection kind must be one of {sorted(INJECT)}, got {kind!r}")
+        c.inject[i] = RtInject(int(k), INJECT[kind], int(arg), float(value))
+    c.n_cycles = int(n_cycles)
+    return c
+
+
+# --------------------------------------------------------------------------- parameters
+def _pid_law(law: Any) -> Any:
+    from mpc_throttle.control.pid import PID
+
+    return PID() if law is None else law
+
+
+def _mpc_settings(controller: str, law: Any) -> Any:
+    from mpc_throttle.control.mpc import MPCSettings
+
+    if law is None:
+        return MPCSettings()
+    s = getattr(law, "settings", None)
+    return getattr(s, "mpc", s) or MPCSettings()
+
+
+def pack_params(controller: str, params: ThrottleParams, law: Any = None) -> np.ndarray:
+    """The parameter set the C law reads (layout in ctrl.h) for these throttle parameters."""
+    theta = [float(getattr(params, n)) for n in FIELD_UNITS]
+    if controller_of(controller) == CONTROLLERS["pid"]:
+        from mpc_throttle.control.compensation import PY
+
+        g = _pid_law(law).gains(params, PY)
+        return np.array(theta + [float(x) for row in g for x in row])
+    from mpc_throttle.codegen.casadi_c import pack_observer
+    from mpc_throttle.control.mpc import build_observer, build_qp
+
+    s = _mpc_settings(controller, law)
+    obs = build_observer(params, s)
+    form = build_qp(params, s)
+    parts = [np.array(theta), pack_observer(obs), np.asarray(form.K_lqr, dtype=float).ravel()]
+    if controller != "empc":
+        px = np.concatenate([form.H[: j + 1, j] for j in range(form.nz)])
+        parts += [px, form.G.T.ravel(), np.asarray(form.F).ravel(), form.f, form.W, np.asarray(form.S).ravel()]
+    return np.concatenate(parts).astype(float)
+
+
+# --------------------------------------------------------------------------- code generation
+def _casadi_math() -> Any:
+    import casadi as ca
+
+    from mpc_throttle.codegen.casadi_c import prep_function  # noqa: F401  (CasADi is the codegen's)
+
+    class _XM:
+        where = staticmethod(lambda c, a, b: ca.if_else(c, a, b))
+        abs = staticmethod(ca.fabs)
+        sign = staticmethod(ca.sign)
+        clip = staticmethod(lambda x, lo, hi: ca.fmin(ca.fmax(x, lo), hi))
+        minimum = staticmethod(ca.fmin)
+        maximum = staticmethod(ca.fmax)
+        logical_and = staticmethod(ca.logic_and)
+        logical_or = staticmethod(ca.logic_or)
+        logical_not = staticmethod(ca.logic_not)
+        sqrt = staticmethod(ca.sqrt)
+        exp = staticmethod(ca.exp)
+        pi = math.pi
+
+        @staticmethod
+        def asarray(x: Any, dtype: Any = None) -> Any:
+            return x
+
+    return _XM()
+
+
+def _symbolic_params(theta: Any) -> ThrottleParams:
+    obj = object.__new__(ThrottleParams)  # symbolic leaves: no numeric validation
+    for i, name in enumerate(FIELD_UNITS):
+        object.__setattr__(obj, name, theta[i])
+    return obj
+
+
+def _pid_functions(law: Any) -> list[Any]:
+    """CasADi Functions of PID.init / PID.step / the compensation, traced from the Python law."""
+    import casadi as ca
+
+    from mpc_throttle.control.compensation import compensation
+    from mpc_throttle.control.pid import PIDState
+
+    xm = _casadi_math()
+    th, g, st = ca.SX.sym("theta", 12), ca.SX.sym("gains", 9), ca.SX.sym("st", 8)
+    r, y = ca.SX.sym("r"), ca.SX.sym("y")
+    p = _symbolic_params(th)
+    gains = tuple(tuple(g[3 * i + j] for j in range(3)) for i in range(3))
+    state = PIDState(p, gains, *[st[i] for i in range(8)])
+    new, u = law.step(state, r, y, xp=xm)
+    pack = lambda s: ca.vertcat(s.kp, s.ki, s.kd, s.integ, s.y_prev, s.yd, s.r_prev, s.u_prev)
+    s0 = law.init(p, y, r, xp=xm)
+    return [ca.Function("thr_pid_step", [th, g, st, r, y], [pack(new), u]),
+            ca.Function("thr_pid_init", [th, g, y, r], [pack(s0)]),
+            ca.Function("thr_pid_comp", [th, r, y], [compensation(p, r, y, law.comp, xm)])]
+
+
+def _casadi_file(functions: list[Any], name: str, folder: Path) -> None:
+    import casadi as ca
+
+    cg = ca.CodeGenerator(f"{name}.c", {"with_header": True, "casadi_int": "int"})
+    for f in functions:
+        cg.add(f)
+    cg.generate(str(folder) + os.sep)
+
+
+def generate_sources(controller: str, params: ThrottleParams, folder: str | os.PathLike[str], law: Any = None) -> Path:
+    """Write the controller's generated C into ``folder`` (created); returns it.
+
+    ``law`` is the Python law whose settings the C must match (default: the package's default
+    PID / MPCSettings).  Files: ``thr_gen.h`` (which controller, QP sizes) and
+    ``thr_pid.c`` / ``thr_prep.c`` + ``osqp/`` or ``thr_empc.c`` or ``thr_qp`` sizes for DAQP."""
+    kind = controller_of(controller)
+    out = Path(folder)
+    out.mkdir(parents=True, exist_ok=True)
+    defs = [f"#define RT_CTRL_KIND {kind}"]
+    if controller == "pid":
+        _casadi_file(_pid_functions(_pid_law(law)), "thr_pid", out)
+    else:
+        from mpc_throttle.codegen.casadi_c import prep_function
+        from mpc_throttle.control.mpc import build_qp
+
+        s = _mpc_settings(controller, law)
+        _casadi_file([prep_function(s)], "thr_prep", out)
+        form = build_qp(params, s)
+        defs += [f"#define NZ {form.nz}", f"#define NC {form.m}"]
+        if controller == "mpc":
+            from mpc_throttle.codegen.osqp_c import generate_osqp
+
+            generate_osqp(form, out / "osqp", settings=s)
+        elif controller == "empc":
+            from mpc_throttle.codegen.explicit_c import emit_explicit
+            from mpc_throttle.control.empc import ExplicitSettings, cached_explicit
+
+            es = getattr(law, "settings", None) or ExplicitSettings(mpc=s)
+            emit_explicit(cached_explicit(params, es), out / "thr_empc.c")
+    text = "/* Generated by deploy_pi.runtime_c.generate_sources. */\n#ifndef THR_GEN_H\n#define THR_GEN_H\n"
+    text += "\n".join(defs) + "\n#endif\n"
+    (out / "thr_gen.h").write_text(text, encoding="utf-8")
+    (out / "controller.txt").write_text(controller + "\n", encoding="utf-8")
+    return out
+
+
+def _controller_sources(gen: Path, controller: str) -> tuple[list[Path], list[Path]]:
+    """(sources, include dirs) of the controller part."""
+    if controller == "pid":
+        return [SOURCE_DIR / "ctrl_pid.c", gen / "thr_pid.c"], []
+    srcs = [SOURCE_DIR / "ctrl_mpc.c", gen / "thr_prep.c"]
+    incs: list[Path] = []
+    if controller == "mpc":
+        o = gen / "osqp"
+        srcs += sorted((o / "src").glob("*.c")) + [o / "thr_workspace.c", o / "thr_mpc.c"]
+        incs += [o / "inc" / "public", o / "inc" / "private", o]
+    elif controller == "empc":
+        srcs.append(gen / "thr_empc.c")
+    else:
+        d = SOURCE_DIR / "daqp"
+        srcs += sorted((d / "src").glob("*.c"))
+        incs.append(d / "include")
+    return srcs, incs
+
+
+def _strict(src: Path) -> bool:
+    """Our own sources get -Werror; generated and vendored C is compiled with warnings off."""
+    return src.parent == SOURCE_DIR
+
+
+def build(gen: str | os.PathLike[str], out_dir: str | os.PathLike[str], *, hal: str = "sim",
+          shared: bool = False, cc: str = "gcc", cflags: Sequence[str] = (), strict_all: bool = False) -> Path:
+    """gcc the runtime for the controller generated in ``gen``: the program ``throttle-rt``
+    (``hal="linux"``) or ``throttle-rt-sim`` (``hal="sim"``), or with ``shared`` the library
+    ``libthrrt-<hal>.so`` (supervisor helpers, the core, and ``rt_run`` for in-process runs).
+
+    Our sources build with ``-Wall -Wextra -Werror``; with ``strict_all`` (the cross-build check)
+    the generated and vendored C does too.  Objects go to a temporary folder; the output is
+    renamed into place.  Returns the output path."""
+    if hal not in ("sim", "linux"):
+        raise RuntimeError_(f"hal must be 'sim' or 'linux', got {hal!r}")
+    if shutil.which(cc) is None:
+        raise RuntimeError_(f"the C compiler {cc!r} is not on PATH; install it (apt-get install gcc, or "
+                            "gcc-aarch64-linux-gnu for the cross build)")
+    gen = Path(gen)
+    controller = (gen / "controller.txt").read_text(encoding="utf-8").strip()
+    csrcs, cincs = _controller_sources(gen, controller)
+    srcs = [SOURCE_DIR / n for n in _CORE] + [SOURCE_DIR / f"hal_{hal}.c"] + csrcs
+    if not shared:
+        srcs.append(SOURCE_DIR / "main.c")
+    incs = [SOURCE_DIR, gen] + cincs
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    name = (f"libthrrt-{hal}.so" if shared else ("throttle-rt" if hal == "linux" else "throttle-rt-sim"))
+    target = out / name
+    pic = ["-fPIC"] if shared else []
+    base = ["-O2", "-std=c11", *pic, *cflags, *[f"-I{d}" for d in incs]]
+    with tempfile.TemporaryDirectory(prefix="thrrt-build-") as tmp:
+        jobs = []
+        for i, s in enumerate(srcs):
+            o = Path(tmp) / f"{i:03d}_{s.stem}.o"
+            warn = ["-Wall", "-Wextra", "-Werror"] if (strict_all or _strict(s)) else ["-w"]
+            jobs.append([cc, *base, *warn, "-c", str(s), "-o", str(o)])
+        with concurrent.futures.ThreadPoolExecutor(max_workers=max(os.cpu_count() or 1, 1)) as pool:
+            list(pool.map(_run, jobs))
+        objs = [j[-1] for j in jobs]
+        tmp_out = Path(tmp) / name
+        _run([cc, *pic, *(["-shared"] if shared else []), *objs, "-o", str(tmp_out), "-lm"])
+        os.replace(tmp_out, target) if _same_fs(tmp_out, target) else shutil.move(str(tmp_out), str(target))
+    return target
+
+
+def _same_fs(a: Path, b: Path) -> bool:
+    try:
+        return os.stat(a.parent).st_dev == os.stat(b.parent).st_dev
+    except OSError:
+        return False
+
+
+def _run(cmd: list[str]) -> None:
+    proc = subprocess.run(cmd, capture_output=True, text=True, check=False)
+    if proc.returncode != 0:
+        raise RuntimeError_(f"{cmd[0]} failed ({proc.returncode}):\n{' '.join(cmd)}\n{proc.stderr[-4000:]}")
+
+
+def load_library(path: str | os.PathLike[str]) -> ctypes.CDLL:
+    """Load ``libthrrt-*.so`` and check that this module's mirror of the shared block matches it."""
+    lib = ctypes.CDLL(os.path.abspath(os.fspath(path)))
+    lib.rt_sizeof.restype = ctypes.c_int64
+    lib.rt_sizeof.argtypes = [ctypes.c_int]
+    for what, py in ((1, ctypes.sizeof(RtConfig)), (2, ctypes.sizeof(RtSample)), (3, ctypes.sizeof(RtInject))):
+        if lib.rt_sizeof(what) != py:
+            raise RuntimeError_(f"the C runtime's structure {what} has {lib.rt_sizeof(what)} bytes, the Python "
+                                f"mirror {py}: rebuild the runtime from this package's sources")
+    vp, dp = ctypes.c_void_p, ctypes.POINTER(ctypes.c_double)
+    sigs = {"rt_shm_init": (ctypes.c_int, [vp, ctypes.POINTER(RtConfig), dp, ctypes.c_int]),
+            "rt_push_cmd": (ctypes.c_int, [vp, ctypes.c_uint32, ctypes.c_uint32, ctypes.c_double]),
+            "rt_pop_log": (ctypes.c_int, [vp, ctypes.POINTER(RtSample), ctypes.c_int]),
+            "rt_offer_params": (ctypes.c_int, [vp, dp, ctypes.c_int]),
+            "rt_sup_beat": (None, [vp]), "rt_sim_coast_pins": (None, [vp]),
+            "rt_now_ns": (ctypes.c_uint64, []),
+            "rt_run": (ctypes.c_int, [vp, vp, ctypes.POINTER(ctypes.c_int)]),
+            "hal_default_options": (None, [vp])}
+    for name, (res, args) in sigs.items():
+        f = getattr(lib, name)
+        f.restype, f.argtypes = res, args
+    return lib
+
+
+STATUS_FIELDS = ("state", "fault", "cycle", "misses", "skipped", "u", "theta", "r", "first_coast_cycle",
+                 "param_swaps", "param_swap_cycle", "pin_in1", "pin_in2", "duty", "loop_beat_ns", "exit_code",
+                 "param_seq", "param_applied")
+#: RT_ST_* of rt.h.
+STATE = {"running": 1, "armed": 2, "coasting": 4, "exited": 8, "sup_lost": 16}
+
+
+class SharedBlock:
+    """The shared block (rt_shm) in a file mapping (a real loop) or in process memory (tests).
+
+    Args:
+        lib: the runtime library (:func:`load_library`).
+        path: a file to create and map (e.g. under /dev/shm), or None for process memory.
+    """
+
+    def __init__(self, lib: ctypes.CDLL, path: str | os.PathLike[str] | None = None):
+        import mmap
+
+        self.lib = lib
+        self.size = int(lib.rt_sizeof(0))
+        self.path = None if path is None else os.fspath(path)
+        self._mm: Any = None
+        if self.path is None:
+            self._buf: Any = (ctypes.c_char * self.size)()
+            self.ptr = ctypes.cast(self._buf, ctypes.c_void_p)
+        else:
+            fd = os.open(self.path, os.O_RDWR | os.O_CREAT | os.O_EXCL, 0o600)
+            try:
+                os.ftruncate(fd, self.size)
+                self._mm = mmap.mmap(fd, self.size, mmap.MAP_SHARED, mmap.PROT_READ | mmap.PROT_WRITE)
+            finally:
+                os.close(fd)
+            self._buf = ctypes.c_char.from_buffer(self._mm)
+            self.ptr = ctypes.cast(ctypes.addressof(self._buf), ctypes.c_void_p)
+        self._samples = (RtSample * 1024)()
+        self._status = (ctypes.c_double * len(STATUS_FIELDS))()
+
+    def init(self, cfg: RtConfig, params: np.ndarray) -> None:
+        p = np.ascontiguousarray(params, dtype=float)
+        if p.size > RT_PARAM_N:
+            raise RuntimeError_(f"a parameter set has at most {RT_PARAM_N} numbers, got {p.size}")
+        arr = (ctypes.c_double * max(p.size, 1))(*p)
+        if self.lib.rt_shm_init(self.ptr, ctypes.byref(cfg), arr, int(p.size)) != 0:
+            raise RuntimeError_("rt_shm_init refused the block")
+
+    def status(self) -> dict[str, float]:
+        self.lib.rt_status.restype = ctypes.c_int
+        self.lib.rt_status(self.ptr, self._status, len(STATUS_FIELDS))
+        return dict(zip(STATUS_FIELDS, list(self._status)))
+
+    def report(self, bit: int) -> tuple[int, float, float] | None:
+        """(cycle, time [s], value) of the first report of fault bit ``bit``, or None."""
+        t, v = ctypes.c_double(), ctypes.c_double()
+        self.lib.rt_fault_report.restype = ctypes.c_int64
+        k = self.lib.rt_fault_report(self.ptr, int(bit), ctypes.byref(t), ctypes.byref(v))
+        return None if k < 0 else (int(k), t.value, v.value)
+
+    def pop_log(self) -> list[RtSample]:
+        out: list[RtSample] = []
+        while True:
+            n = self.lib.rt_pop_log(self.ptr, self._samples, len(self._samples))
+            out.extend(RtSample.from_buffer_copy(self._samples[i]) for i in range(n))
+            if n < len(self._samples):
+                return out
+
+    def push_cmd(self, name: str, value: float = 0.0, arg: int = 0) -> bool:
+        return self.lib.rt_push_cmd(self.ptr, CMD[name], arg, float(value)) == 0
+
+    def offer_params(self, params: np.ndarray) -> bool:
+        """Publish a new parameter set (False: the previous one has not been swapped in yet)."""
+        p = np.ascontiguousarray(params, dtype=float)
+        r = self.lib.rt_offer_params(self.ptr, p.ctypes.data_as(ctypes.POINTER(ctypes.c_double)), int(p.size))
+        if r < 0:
+            raise RuntimeError_(f"a parameter set has at most {RT_PARAM_N} numbers, got {p.size}")
+        return r == 0
+
+    def beat(self) -> None:
+        self.lib.rt_sup_beat(self.ptr)
+
+    def coast_sim_pins(self) -> None:
+        self.lib.rt_sim_coast_pins(self.ptr)
+
+    def run(self, stop: ctypes.c_int | None = None) -> int:
+        """Run the loop in this process (the library's HAL; tests and benchmarks)."""
+        opts = (ctypes.c_char * 256)()
+        self.lib.hal_default_options(opts)
+        return int(self.lib.rt_run(self.ptr, opts, ctypes.byref(stop if stop is not None else ctypes.c_int(0))))
+
+    def replay(self, v1: np.ndarray, v2: np.ndarray, adc_ok: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """The core on a recorded sensor sequence: (u [%] per cycle, drive flag per cycle)."""
+        n = len(v1)
+        a1, a2 = np.ascontiguousarray(v1, dtype=float), np.ascontiguousarray(v2, dtype=float)
+        ok = None if adc_ok is None else np.ascontiguousarray(adc_ok, dtype=np.intc)
+        u, d = np.zeros(max(n, 1)), np.zeros(max(n, 1), dtype=np.intc)
+        dp, ip = ctypes.POINTER(ctypes.c_double), ctypes.POINTER(ctypes.c_int)
+        self.lib.rt_replay.restype = ctypes.c_int
+        self.lib.rt_replay(self.ptr, a1.ctypes.data_as(dp), a2.ctypes.data_as(dp),
+                           None if ok is None else ok.ctypes.data_as(ip), n, u.ctypes.data_as(dp),
+                           d.ctypes.data_as(ip))
+        return u[: max(n - 1, 0)], d[: max(n - 1, 0)].astype(bool)
+
+    def close(self) -> None:
+        if self._mm is not None:
+            del self._buf
+            self._mm.close()
+            self._mm = None

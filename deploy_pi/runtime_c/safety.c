@@ -1,0 +1,105 @@
+/* deploy_pi/safety.py in C (see its docstring for the reasoning of every check). */
+#include "safety.h"
+
+#include <math.h>
+#include <string.h>
+
+static int bit_index(uint32_t f) {
+  int i = 0;
+  while (i < 31 && !(f & (1u << i))) ++i;
+  return i < RT_NFAULT ? i : RT_NFAULT - 1;
+}
+
+static void reset_windows(safety_t *s) {
+  s->bad[0] = s->bad[1] = s->bad[2] = 0;
+  s->track_on = s->stuck_on = 0;
+  s->track_t0 = s->stuck_t0 = 0.0;
+  s->stuck_lo = s->stuck_hi = 0.0;
+}
+
+void safety_init(safety_t *s, const rt_config *c) {
+  int i;
+  memset(s, 0, sizeof *s);
+  s->c = c;
+  for (i = 0; i < RT_NFAULT; ++i) s->reports[i].cycle = -1;
+  reset_windows(s);
+}
+
+void safety_trip(safety_t *s, uint32_t fault, int64_t cycle, double t, double value) {
+  if (!(s->latched & fault) && !(s->reported & fault)) {
+    rt_report *r = &s->reports[bit_index(fault)];
+    r->cycle = cycle;
+    r->t = t;
+    r->value = value;
+    s->reported |= fault;
+  }
+  s->latched |= fault;
+}
+
+uint32_t safety_clear(safety_t *s) {
+  uint32_t was = s->latched;
+  s->latched = 0;
+  reset_windows(s);
+  return was;
+}
+
+static void debounced(safety_t *s, int idx, uint32_t fault, int bad, int64_t cycle, double t, double value) {
+  int n = bad ? s->bad[idx] + 1 : 0;
+  s->bad[idx] = n;
+  if (n >= s->c->debounce) safety_trip(s, fault, cycle, t, value);
+}
+
+int safety_check_sensors(safety_t *s, int64_t cycle, double t, double v1, double v2, double a1, double a2) {
+  const rt_config *c = s->c;
+  /* "not (lo <= v <= hi)": a NaN voltage is out of range */
+  int bad1 = !(c->v_min_V <= v1 && v1 <= c->v_max_V);
+  int bad2 = !(c->v_min_V <= v2 && v2 <= c->v_max_V);
+  double d = fabs(a1 - a2);
+  debounced(s, 0, RT_F_SENSOR1_RANGE, bad1, cycle, t, v1);
+  debounced(s, 1, RT_F_SENSOR2_RANGE, bad2, cycle, t, v2);
+  debounced(s, 2, RT_F_SENSOR_DISAGREE, !(d <= c->disagree_rad), cycle, t, d);
+  return s->latched == 0;
+}
+
+int safety_check_output(safety_t *s, int64_t cycle, double t, int has_r, double r, double y, double u,
+                        double lateness_s, double link_age_s) {
+  const rt_config *c = s->c;
+  if (!(isfinite(u) && fabs(u) <= 100.0 + 1e-9)) safety_trip(s, RT_F_OUTPUT, cycle, t, u);
+  if (lateness_s > c->overrun_s) safety_trip(s, RT_F_OVERRUN, cycle, t, lateness_s);
+  if (c->link_timeout_s > 0 && link_age_s >= 0 && link_age_s > c->link_timeout_s)
+    safety_trip(s, RT_F_LINK, cycle, t, link_age_s);
+  if (has_r && isfinite(u)) {
+    double e = r - y;
+    int at_stop;
+    if (fabs(e) > c->track_error_rad) {
+      if (!s->track_on) {
+        s->track_on = 1;
+        s->track_t0 = t;
+      } else if (t - s->track_t0 >= c->track_time_s) {
+        safety_trip(s, RT_F_TRACKING, cycle, t, e);
+      }
+    } else {
+      s->track_on = 0;
+    }
+    at_stop = (u > 0 && y >= c->theta_max - c->stop_margin_rad) || (u < 0 && y <= c->theta_min + c->stop_margin_rad);
+    if (fabs(u) >= c->stuck_u_pct && fabs(e) > c->stuck_error_rad && !at_stop) {
+      if (!s->stuck_on) {
+        s->stuck_on = 1;
+        s->stuck_t0 = t;
+        s->stuck_lo = s->stuck_hi = y;
+      } else {
+        s->stuck_lo = fmin(s->stuck_lo, y);
+        s->stuck_hi = fmax(s->stuck_hi, y);
+        if (s->stuck_hi - s->stuck_lo > c->stuck_move_rad) {
+          s->stuck_t0 = t;
+          s->stuck_lo = s->stuck_hi = y;
+        } else if (t - s->stuck_t0 >= c->stuck_time_s) {
+          safety_trip(s, RT_F_STUCK, cycle, t, y);
+        }
+      }
+    } else {
+      s->stuck_on = 0;
+    }
+  }
+  return s->latched == 0;
+}

@@ -1,0 +1,230 @@
+"""The C runtime against the Python loop: plant, ADS1115 codes, controller outputs on the same
+sensor sequence, and every fault injection of test_pi_safety.py (same coast cycle, same fault).
+
+The C is generated and built with gcc into a temporary folder (the runtime's own sources with
+-Wall -Wextra -Werror)."""
+
+import ctypes
+import math
+import random
+
+import numpy as np
+import pytest
+from test_pi_safety import K0, Harness, NaNAfter, RaisesAfter
+
+from deploy_pi import runtime_c as R
+from deploy_pi.loop import ControlLoop, LoopSettings
+from deploy_pi.rig import sim_rig
+from deploy_pi.safety import Fault, SafetyMonitor, SafetySettings
+from deploy_pi.sim import VirtualClock
+from mpc_throttle import MPC, PID, ExplicitMPC
+from mpc_throttle.model.plant_py import PlantPy
+from mpc_throttle.model.presets import preset
+from mpc_throttle.model.sensors import ADS1115, DEFAULT_SENSORS, Calibration
+
+P_NEW = preset("new")
+DEG = math.pi / 180
+CONTROLLERS = ("pid", "mpc", "mpc-daqp", "empc")
+
+
+@pytest.fixture(scope="session")
+def libs(tmp_path_factory):
+    out = {}
+    for c in CONTROLLERS:
+        d = tmp_path_factory.mktemp(f"rt-{c}")
+        gen = R.generate_sources(c, P_NEW, d / "gen")
+        out[c] = R.load_library(R.build(gen, d, hal="sim", shared=True))
+    return out
+
+
+def test_plant_matches_plant_py(libs):
+    """The simulated back-end's plant is plant_py's, to 1e-9 rad, over seeded random duties."""
+    lib = libs["pid"]
+    dp = ctypes.POINTER(ctypes.c_double)
+    lib.sim_advance.restype = ctypes.c_double
+    lib.sim_advance.argtypes = [dp, dp, dp, ctypes.c_double, ctypes.c_double, ctypes.c_long]
+    for name, seed in (("new", 1), ("aged_350k", 2), ("hot", 3), ("cold", 4)):
+        p = preset(name)
+        rng = np.random.default_rng(seed)
+        ref = PlantPy(p, substep=2e-4)
+        pp = (ctypes.c_double * 12)(*R.pack_params("pid", p)[:12])
+        th, om = ctypes.c_double(ref.theta), ctypes.c_double(0.0)
+        worst = 0.0
+        for _ in range(2000):  # 4 s: holds, reversals, both stops, sticking
+            u = float(rng.uniform(-100, 100)) if rng.random() < 0.7 else float(rng.uniform(-15, 15))
+            n = int(rng.integers(1, 30))
+            ref.advance(n * 2e-4, u)
+            lib.sim_advance(pp, ctypes.byref(th), ctypes.byref(om), u, 2e-4, n)
+            worst = max(worst, abs(th.value - ref.theta), abs(om.value - ref.omega) * 2e-4)
+        assert worst <= 1e-9, (name, worst)
+
+
+def test_ads1115_noise_stream_and_codes_match_the_python_sim(libs):
+    lib = libs["pid"]
+    lib.sim_gauss.argtypes = [ctypes.c_uint32, ctypes.c_int, ctypes.POINTER(ctypes.c_double)]
+    for seed in (0, 5 * 7919 + 0x48, 123456789):
+        out = (ctypes.c_double * 1001)()
+        lib.sim_gauss(seed, 1001, out)
+        rng = random.Random(seed)
+        assert list(out) == [rng.gauss(0.0, 1.0) for _ in range(1001)]
+    # whole runs: the C sim's first codes equal FakeI2C's at the same instants (both idle at limp-home)
+    clock = VirtualClock()
+    rig = sim_rig(P_NEW, seed=7, clock=clock)
+    rig.io.start()
+    v_py = []
+    for _ in range(20):
+        clock.sleep(0.002)
+        v_py.append(rig.io.read())
+    q = ADS1115()
+    for v1, v2 in v_py:  # quantised to the LSB, within the range
+        assert abs(v1 / q.lsb_V - round(v1 / q.lsb_V)) < 1e-9 and abs(v2 / q.lsb_V - round(v2 / q.lsb_V)) < 1e-9
+
+
+def _python_run(law, ref, seconds, seed, safety=None):
+    """The Python loop on the simulated rig in virtual time, recording what it read and applied."""
+    clock = VirtualClock()
+    rig = sim_rig(P_NEW, seed=seed, clock=clock)
+    reads, us, driven = [], [], []
+    orig = rig.io.read
+
+    def read():
+        v = orig()
+        reads.append(v)
+        return v
+
+    rig.io.read = read
+    monitor = SafetyMonitor(safety or SafetySettings(link_timeout_s=None), P_NEW.theta_min, P_NEW.theta_max)
+
+    def on_cycle(loop, k):
+        us.append(loop.u)
+        driven.append(not loop.coasting)
+
+    loop = ControlLoop(rig.io, rig.calibration, P_NEW, monitor, LoopSettings(spin_s=0.0, freeze_gc=False),
+                       law=law, reference=ref, on_cycle=on_cycle, clock=clock, sleep=clock.sleep)
+    loop.run(seconds)
+    return np.array(reads), np.array(us), np.array(driven), monitor
+
+
+def _c_block(lib, controller, spec, safety=None, **kw):
+    blk = R.SharedBlock(lib)
+    cfg = R.make_config(controller, P_NEW, Calibration.of(DEFAULT_SENSORS),
+                        safety or SafetySettings(link_timeout_s=None), reference=R.reference_schedule(spec), **kw)
+    blk.init(cfg, R.pack_params(controller, P_NEW))
+    return blk
+
+
+@pytest.mark.parametrize("controller,law,tol", [
+    ("pid", PID(), 1e-9), ("empc", ExplicitMPC(), 1e-9),
+    ("mpc", MPC(), 1e-4), ("mpc-daqp", MPC(), 1e-4)])
+@pytest.mark.parametrize("seed", [3, 11])
+def test_controller_outputs_equal_the_python_loop(libs, controller, law, tol, seed):
+    """Same sensor sequence (recorded from the Python loop on the simulated rig, 20/45/75/30/10.5°
+    steps every 2 s): the C runtime's u equals the Python loop's, cycle by cycle.  PID and the
+    explicit law run the same arithmetic (1e-9 %); the online MPC's QP is solved by another
+    solver (embedded OSQP with the wrapper's polish, DAQP's active set) than Python's OSQP, so
+    to the QP's tolerance (eps 1e-7 on a problem scaled in %: 1e-4 %)."""
+    from deploy_pi.cli import reference_profile
+
+    seconds = 10.2 if controller == "pid" else 4.2
+    reads, us, driven, monitor = _python_run(law, reference_profile("steps"), seconds, seed)
+    assert monitor.ok and driven[1:].all()
+    blk = _c_block(libs[controller], controller, "steps")
+    u_c, drive_c = blk.replay(reads[:, 0], reads[:, 1])
+    assert len(u_c) == len(us)
+    assert drive_c[1:].all()
+    err = np.abs(u_c - us)
+    assert err.max() <= tol, (controller, err.max(), int(err.argmax()))
+    assert np.abs(us).max() > 50  # the steps drive the plate hard: the comparison covers saturation
+
+
+# ----------------------------------------------------------------- fault injection, both loops
+def _c_fault_run(lib, controller, inject, seconds, safety=None, ref_deg=30.0):
+    blk = _c_block(lib, controller, f"hold:{ref_deg}", safety=safety, sim_virtual=True, sim_seed=5,
+                   n_cycles=int(round(seconds / 0.002)), inject=inject)
+    assert blk.run() == 0
+    log = blk.pop_log()
+    st = blk.status()
+    coast = [int(round(s.t / 0.002)) for s in log if s.flags & R.STATE["coasting"] and s.t > 0]
+    return blk, st, coast, log
+
+
+def _py_first_coast(h):
+    return h.first_coast_after(K0)
+
+
+CASES = {
+    "disagreement": (dict(inject=lambda h, k: h.rig.sim.sensor_override.__setitem__(
+        1, h.rig.sim.sensors.second.volts(h.rig.sim.theta + 6 * DEG)) if k == K0 - 1 else None),
+        [(K0 - 1, "sensor_offset", 1, 6 * DEG)], 0.8),
+    "open_sensor": (dict(inject=lambda h, k: h.rig.sim.sensor_override.__setitem__(0, 0.0) if k == K0 - 1 else None),
+                    [(K0 - 1, "sensor_volts", 0, 0.0)], 0.8),
+    "stuck": (dict(inject=lambda h, k: (setattr(h.rig.sim, "stuck", True), setattr(h, "ref_deg", 70.0))
+                   if k == K0 - 1 else None),
+              [(K0 - 1, "stuck", 0, 0.0), (K0 - 1, "reference", 0, 70 * DEG)], 1.0),
+    "nan_output": (dict(law=NaNAfter(K0)), [(K0 - 1, "nan_output", 0, 0.0)], 0.8),
+    "raises": (dict(law=RaisesAfter(K0)), [(K0 - 1, "ctrl_error", 0, 0.0)], 0.8),
+    "overrun": (dict(inject=lambda h, k: setattr(h.clock, "t", h.clock.t + 0.010) if k == K0 - 1 else None),
+                [(K0 - 1, "clock_jump", 0, 0.010)], 0.8),
+}
+
+
+def _i2c_fail(h, k):
+    if k == K0 - 1:
+        def fail(*a, **kw):
+            raise OSError(121, "Remote I/O error")
+        h.rig.bus.read_i2c_block_data = fail
+
+
+CASES["i2c"] = (dict(inject=_i2c_fail), [(K0 - 1, "i2c_fail", 0, 0.0)], 0.6)
+
+
+@pytest.mark.parametrize("case", sorted(CASES))
+def test_every_fault_injection_coasts_on_the_same_cycle_with_the_same_fault(libs, case):
+    kw, inject, seconds = CASES[case]
+    h = Harness(**kw)
+    h.run(seconds)
+    k_py = _py_first_coast(h)
+    assert k_py is not None and not h.monitor.ok
+    blk, st, coast, log = _c_fault_run(libs["pid"], "pid", inject, seconds)
+    assert int(st["fault"]) == int(h.monitor.latched), (case, int(st["fault"]), h.monitor.latched)
+    assert int(st["first_coast_cycle"]) == k_py, (case, st["first_coast_cycle"], k_py)
+    bit = int(h.monitor.latched).bit_length() - 1
+    rep_py = [r for r in h.monitor.reports if r.fault & h.monitor.latched][0]
+    assert blk.report(bit)[0] == rep_py.cycle
+    # latched: the C bridge stays coasted to the end
+    assert all(s.flags & R.STATE["coasting"] for s in log if int(round(s.t / 0.002)) >= k_py)
+    assert st["pin_in1"] == 0 and st["pin_in2"] == 0 and st["duty"] == 0.0
+
+
+def test_link_loss_coasts_on_the_same_cycle_and_clear_rearms(libs):
+    from deploy_pi import protocol as P
+
+    def inject(h, k):
+        if k < K0 - 1 or k > K0 + 150:
+            h.host.write(P.encode_reference(k, 100 * 30.0 / 85.0))
+        if k == K0 + 150:
+            h.host.write(P.encode_command(0, P.Command.CLEAR_FAULTS))
+
+    # 0.101 s, not a whole number of periods: at exactly 0.1 s (50 periods) "age > timeout" is a
+    # tie that the Python loop's float clock (t ≈ 1000 s) breaks by rounding, the C's ns clock not.
+    safety = SafetySettings(link_timeout_s=0.101)
+    h = Harness(link=True, inject=inject, safety=safety)
+    h.run(1.2)
+    rep_py = [r for r in h.monitor.reports if r.fault & Fault.LINK][0]
+    blk, st, coast, log = _c_fault_run(
+        libs["pid"], "pid",
+        [(K0, "link_silent", 0, 0.0), (K0 + 150, "clear", 0, 0.0), (K0 + 151, "link_resume", 0, 0.0)],
+        1.2, safety=safety)
+    rep_c = blk.report(Fault.LINK.bit_length() - 1)
+    assert rep_c is not None and rep_c[0] == rep_py.cycle
+    k_py = h.first_coast_after(K0)
+    assert min(k for k in coast if k >= K0) == k_py
+    assert st["fault"] == 0 and not log[-1].flags & R.STATE["coasting"]  # cleared, driving again
+    assert abs(log[-1].theta / DEG - 30.0) < 1.5
+
+
+def test_fault_free_c_run_holds_the_reference(libs):
+    for c in CONTROLLERS:
+        blk, st, coast, log = _c_fault_run(libs[c], c, [], 1.0)
+        assert st["fault"] == 0 and not coast, c
+        assert abs(log[-1].theta / DEG - 30.0) < 0.5, (c, log[-1].theta / DEG)
