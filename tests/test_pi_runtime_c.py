@@ -138,9 +138,13 @@ def test_controller_outputs_equal_the_python_loop(libs, controller, law, tol, se
 
 
 # ----------------------------------------------------------------- fault injection, both loops
-def _c_fault_run(lib, controller, inject, seconds, safety=None, ref_deg=30.0):
-    blk = _c_block(lib, controller, f"hold:{ref_deg}", safety=safety, sim_virtual=True, sim_seed=5,
-                   n_cycles=int(round(seconds / 0.002)), inject=inject)
+def _c_fault_run(lib, controller, inject, seconds, safety=None, reference=None):
+    blk = R.SharedBlock(lib)
+    cfg = R.make_config(controller, P_NEW, Calibration.of(DEFAULT_SENSORS),
+                        safety or SafetySettings(link_timeout_s=None),
+                        reference=reference or R.reference_schedule("hold:30"), sim_virtual=True, sim_seed=5,
+                        n_cycles=int(round(seconds / 0.002)), inject=inject)
+    blk.init(cfg, R.pack_params(controller, P_NEW))
     assert blk.run() == 0
     log = blk.pop_log()
     st = blk.status()
@@ -148,52 +152,117 @@ def _c_fault_run(lib, controller, inject, seconds, safety=None, ref_deg=30.0):
     return blk, st, coast, log
 
 
-def _py_first_coast(h):
-    return h.first_coast_after(K0)
+def _set(h, k, k0, fn):
+    if k == k0:
+        fn(h)
 
 
+def _override(i, volts_fn):
+    return lambda h: h.rig.sim.sensor_override.__setitem__(i, volts_fn(h))
+
+
+def _glitch_py(kind, k0, cycles):
+    def inject(h, k):
+        sim = h.rig.sim
+        if k == k0 - 1 or (cycles is None and k >= k0 - 1):
+            if kind == "open":
+                sim.sensor_override[0] = 0.0
+            elif kind == "rail":
+                sim.sensor_override[0] = 5.0
+            else:
+                sim.sensor_override[1] = sim.sensors.second.volts(sim.theta + 6 * DEG)
+        elif cycles is not None and k == k0 - 1 + cycles:
+            sim.sensor_override.clear()
+    return inject
+
+
+def _glitch_c(kind, k0, cycles):
+    first = {"open": (k0 - 1, "sensor_volts", 0, 0.0), "rail": (k0 - 1, "sensor_volts", 0, 5.0),
+             "disagree": (k0 - 1, "sensor_offset", 1, 6 * DEG)}[kind]
+    return [first] + ([] if cycles is None else [(k0 - 1 + cycles, "sensor_restore", 0, 0.0)])
+
+
+def _i2c_fail(times):
+    def inject(h, k):
+        if k == K0 - 1:
+            real = h.rig.bus.read_i2c_block_data
+            left = [times]
+
+            def flaky(*a, **kw):
+                if times is None or left[0] > 0:
+                    left[0] -= 1
+                    raise OSError(121, "Remote I/O error")
+                return real(*a, **kw)
+            h.rig.bus.read_i2c_block_data = flaky
+    return inject
+
+
+def _drift_py(v, t_start):
+    def inject(h, k):
+        t = (k + 1) * 0.002
+        if t >= t_start:
+            sim = h.rig.sim
+            sim.sensor_override[1] = sim.sensors.second.volts(sim.theta + v * (t - t_start))
+    return inject
+
+
+STEP_30_60 = ([0.0, 0.3], [30 * DEG, 60 * DEG], 0.0)
+#: name → (Python harness arguments, C injections, seconds, C reference schedule or None for hold:30)
 CASES = {
-    "disagreement": (dict(inject=lambda h, k: h.rig.sim.sensor_override.__setitem__(
-        1, h.rig.sim.sensors.second.volts(h.rig.sim.theta + 6 * DEG)) if k == K0 - 1 else None),
-        [(K0 - 1, "sensor_offset", 1, 6 * DEG)], 0.8),
-    "open_sensor": (dict(inject=lambda h, k: h.rig.sim.sensor_override.__setitem__(0, 0.0) if k == K0 - 1 else None),
-                    [(K0 - 1, "sensor_volts", 0, 0.0)], 0.8),
-    "stuck": (dict(inject=lambda h, k: (setattr(h.rig.sim, "stuck", True), setattr(h, "ref_deg", 70.0))
-                   if k == K0 - 1 else None),
-              [(K0 - 1, "stuck", 0, 0.0), (K0 - 1, "reference", 0, 70 * DEG)], 1.0),
-    "nan_output": (dict(law=NaNAfter(K0)), [(K0 - 1, "nan_output", 0, 0.0)], 0.8),
-    "raises": (dict(law=RaisesAfter(K0)), [(K0 - 1, "ctrl_error", 0, 0.0)], 0.8),
-    "overrun": (dict(inject=lambda h, k: setattr(h.clock, "t", h.clock.t + 0.010) if k == K0 - 1 else None),
-                [(K0 - 1, "clock_jump", 0, 0.010)], 0.8),
+    "disagreement": (dict(inject=lambda h, k: _set(h, k, K0 - 1, _override(
+        1, lambda h: h.rig.sim.sensors.second.volts(h.rig.sim.theta + 6 * DEG)))),
+        [(K0 - 1, "sensor_offset", 1, 6 * DEG)], 0.8, None),
+    "open_sensor": (dict(inject=lambda h, k: _set(h, k, K0 - 1, _override(0, lambda h: 0.0))),
+                    [(K0 - 1, "sensor_volts", 0, 0.0)], 0.8, None),
+    "stuck": (dict(inject=lambda h, k: _set(h, k, K0 - 1, lambda h: (setattr(h.rig.sim, "stuck", True),
+                                                                     setattr(h, "ref_deg", 70.0)))),
+              [(K0 - 1, "stuck", 0, 0.0), (K0 - 1, "reference", 0, 70 * DEG)], 1.0, None),
+    "free_plate_step": (dict(inject=lambda h, k: _set(h, k, K0 - 1, lambda h: setattr(h, "ref_deg", 70.0))),
+                        [(K0 - 1, "reference", 0, 70 * DEG)], 1.0, None),
+    "nan_output": (dict(law=NaNAfter(K0)), [(K0 - 1, "nan_output", 0, 0.0)], 0.8, None),
+    "raises": (dict(law=RaisesAfter(K0)), [(K0 - 1, "ctrl_error", 0, 0.0)], 0.8, None),
+    "overrun": (dict(inject=lambda h, k: _set(h, k, K0 - 1, lambda h: setattr(h.clock, "t", h.clock.t + 0.010))),
+                [(K0 - 1, "clock_jump", 0, 0.010)], 0.8, None),
+    "i2c": (dict(inject=_i2c_fail(None)), [(K0 - 1, "i2c_fail", 0, 0.0)], 0.6, None),
+    "i2c_nack_once_retried": (dict(inject=_i2c_fail(1)), [(K0 - 1, "i2c_fail", 1, 0.0)], 0.6, None),
+    "i2c_nack_twice": (dict(inject=_i2c_fail(2)), [(K0 - 1, "i2c_fail", 2, 0.0)], 0.6, None),
+    "primary_fault_only": (dict(inject=lambda h, k: (_set(h, k, K0 - 1, lambda h: setattr(h, "ref_deg", 70.0)),
+                                                     _set(h, k, K0 + 200, _override(0, lambda h: 0.0)))),
+                           [(K0 - 1, "reference", 0, 70 * DEG), (K0 + 200, "sensor_volts", 0, 0.0)], 2.0, None),
+    "refused_local_reference": (dict(ref_deg=lambda t: 30.0 if t < 0.4 else 300.0), [], 1.0,
+                                ([0.0, 0.4], [30 * DEG, 300 * DEG], 0.0)),
+    "drift": (dict(inject=_drift_py(0.1 * DEG, 0.4)), [(199, "sensor_drift", 1, 0.1 * DEG)], 20.4, None),
 }
-
-
-def _i2c_fail(h, k):
-    if k == K0 - 1:
-        def fail(*a, **kw):
-            raise OSError(121, "Remote I/O error")
-        h.rig.bus.read_i2c_block_data = fail
-
-
-CASES["i2c"] = (dict(inject=_i2c_fail), [(K0 - 1, "i2c_fail", 0, 0.0)], 0.6)
+for _kind in ("open", "rail", "disagree"):
+    CASES[f"glitch_{_kind}_one_cycle"] = (dict(inject=_glitch_py(_kind, K0, 1)), _glitch_c(_kind, K0, 1), 0.7, None)
+    CASES[f"glitch_{_kind}_held_during_a_move"] = (
+        dict(inject=_glitch_py(_kind, K0, None), ref_deg=lambda t: 30.0 if t < 0.3 else 60.0),
+        _glitch_c(_kind, K0, None), 0.7, STEP_30_60)
 
 
 @pytest.mark.parametrize("case", sorted(CASES))
-def test_every_fault_injection_coasts_on_the_same_cycle_with_the_same_fault(libs, case):
-    kw, inject, seconds = CASES[case]
+def test_every_fault_injection_gives_the_same_run_in_c(libs, case):
+    """The C runtime on its simulated back-end and the Python loop on deploy_pi.sim, with the same
+    injection: the same latched faults, first reports, first coast cycle and the same duty every
+    cycle (the two sims give the same ADS1115 codes, so the runs are the same to the last bit)."""
+    kw, inject, seconds, reference = CASES[case]
     h = Harness(**kw)
-    h.run(seconds)
-    k_py = _py_first_coast(h)
-    assert k_py is not None and not h.monitor.ok
-    blk, st, coast, log = _c_fault_run(libs["pid"], "pid", inject, seconds)
+    stats = h.run(seconds)
+    blk, st, coast, log = _c_fault_run(libs["pid"], "pid", inject, seconds, reference=reference)
     assert int(st["fault"]) == int(h.monitor.latched), (case, int(st["fault"]), h.monitor.latched)
-    assert int(st["first_coast_cycle"]) == k_py, (case, st["first_coast_cycle"], k_py)
-    bit = int(h.monitor.latched).bit_length() - 1
-    rep_py = [r for r in h.monitor.reports if r.fault & h.monitor.latched][0]
-    assert blk.report(bit)[0] == rep_py.cycle
-    # latched: the C bridge stays coasted to the end
-    assert all(s.flags & R.STATE["coasting"] for s in log if int(round(s.t / 0.002)) >= k_py)
-    assert st["pin_in1"] == 0 and st["pin_in2"] == 0 and st["duty"] == 0.0
+    k_py = stats.first_coast_cycle
+    assert (None if st["first_coast_cycle"] < 0 else int(st["first_coast_cycle"])) == k_py, case
+    for rep in h.monitor.reports:
+        assert blk.report(int(rep.fault).bit_length() - 1)[0] == rep.cycle, (case, rep)
+    n = min(len(log), len(h.trace), 8000)
+    u_py = np.array([u for _k, _c, _l, u, *_ in h.trace[:n]])
+    u_c = np.array([s.u for s in log[:n]])
+    assert np.abs(u_c - u_py).max() <= 1e-9, (case, int(np.abs(u_c - u_py).argmax()))
+    assert [bool(s.flags & R.STATE["coasting"]) for s in log[1:n]] == [c for _k, c, *_ in h.trace[1:n]]
+    if h.monitor.latched:  # latched: the C bridge is coasted at the end
+        assert st["pin_in1"] == 0 and st["pin_in2"] == 0 and st["duty"] == 0.0
+    assert st["misses"] == stats.misses
+    assert st["refused"] == stats.refused_references and st["adc_retries"] == stats.adc_retries
 
 
 def test_link_loss_coasts_on_the_same_cycle_and_clear_rearms(libs):
@@ -226,5 +295,6 @@ def test_link_loss_coasts_on_the_same_cycle_and_clear_rearms(libs):
 def test_fault_free_c_run_holds_the_reference(libs):
     for c in CONTROLLERS:
         blk, st, coast, log = _c_fault_run(libs[c], c, [], 1.0)
+        assert st["misses"] == 0 and st["cycle"] == 499
         assert st["fault"] == 0 and not coast, c
         assert abs(log[-1].theta / DEG - 30.0) < 0.5, (c, log[-1].theta / DEG)

@@ -45,7 +45,8 @@ SOURCE_DIR = Path(__file__).resolve().parent
 CONTROLLERS = {"pid": 1, "mpc": 2, "mpc-daqp": 3, "empc": 4}
 #: RT_INJ_* of rt.h (fault injection on the simulated back-end).
 INJECT = {"sensor_volts": 1, "sensor_offset": 2, "stuck": 3, "i2c_fail": 4, "clock_jump": 5, "nan_output": 6,
-          "ctrl_error": 7, "reference": 8, "link_silent": 9, "clear": 10, "link_resume": 11}
+          "ctrl_error": 7, "reference": 8, "link_silent": 9, "clear": 10, "link_resume": 11,
+          "sensor_restore": 12, "sensor_drift": 13}
 #: RT_CMD_* of rt.h.
 CMD = {"ref": 1, "clear": 2, "stop": 3, "quit": 4, "ref_schedule": 5}
 FAULT_SUPERVISOR = 1 << 15
@@ -84,7 +85,8 @@ class RtConfig(ctypes.Structure):
     """rt_config of rt.h (checked against the C's sizeof by :func:`load_library`)."""
 
     _fields_ = [(n, ctypes.c_double) for n in (
-        "period_s", "v_min_V", "v_max_V", "disagree_rad", "track_error_rad", "track_time_s", "stuck_u_pct",
+        "period_s", "v_min_V", "v_max_V", "disagree_rad", "drift_rad", "drift_time_s", "track_error_rad",
+        "track_time_s", "stuck_u_pct",
         "stuck_error_rad", "stuck_move_rad", "stuck_time_s", "stop_margin_rad", "overrun_s", "link_timeout_s",
         "sup_timeout_s")] + [
         ("cal", ctypes.c_double * 4), ("theta_min", ctypes.c_double), ("theta_max", ctypes.c_double),
@@ -93,7 +95,7 @@ class RtConfig(ctypes.Structure):
         ("sim_params", ctypes.c_double * 12), ("sim_pot", ctypes.c_double * 4), ("sim_theta0", ctypes.c_double),
         ("sim_substep", ctypes.c_double)] + [(n, ctypes.c_int32) for n in (
             "debounce", "n_ref", "controller", "armed", "realtime_priority", "cpu", "lock_memory", "sim_seed",
-            "sim_virtual", "n_inject")] + [
+            "sim_virtual", "n_inject", "latched0", "pad0")] + [
         ("n_cycles", ctypes.c_int64), ("inject", RtInject * RT_NINJECT)]
 
 
@@ -128,19 +130,21 @@ def make_config(controller: str, params: ThrottleParams, calibration: Any, safet
                 realtime_priority: int | None = None, cpu: int | None = None, lock_memory: bool = False,
                 sim_params: ThrottleParams | None = None, sensors: Any = None, sim_seed: int = 0,
                 sim_virtual: bool = False, sim_theta0: float | None = None,
-                inject: Sequence[tuple[int, str, int, float]] = ()) -> RtConfig:
+                inject: Sequence[tuple[int, str, int, float]] = (), latched: int = 0) -> RtConfig:
     """The configuration block: controller, safety thresholds (a deploy_pi.safety.SafetySettings),
     calibration (mpc_throttle.model.sensors.Calibration), reference schedule, real-time settings,
     the simulated rig (parameters, potentiometers, noise seed, virtual time) and injections
-    ``(after cycle, kind, arg, value)`` with kind one of :data:`INJECT`."""
+    ``(after cycle, kind, arg, value)`` with kind one of :data:`INJECT`; ``latched``: fault bits
+    latched from the start (RETURN when the supervisor's limp-home return check failed)."""
     from deploy_pi.safety import SafetySettings
     from mpc_throttle.model.sensors import DEFAULT_SENSORS
 
     s = SafetySettings() if safety is None else safety
     c = RtConfig()
     c.period_s = period_s
-    for name in ("v_min_V", "v_max_V", "disagree_rad", "track_error_rad", "track_time_s", "stuck_u_pct",
-                 "stuck_error_rad", "stuck_move_rad", "stuck_time_s", "stop_margin_rad", "overrun_s"):
+    for name in ("v_min_V", "v_max_V", "disagree_rad", "drift_rad", "drift_time_s", "track_error_rad",
+                 "track_time_s", "stuck_u_pct", "stuck_error_rad", "stuck_move_rad", "stuck_time_s",
+                 "stop_margin_rad", "overrun_s"):
         setattr(c, name, float(getattr(s, name)))
     c.debounce = int(s.debounce)
     c.link_timeout_s = -1.0 if s.link_timeout_s is None else float(s.link_timeout_s)
@@ -177,6 +181,7 @@ def make_config(controller: str, params: ThrottleParams, calibration: Any, safet
             raise RuntimeError_(f"injection kind must be one of {sorted(INJECT)}, got {kind!r}")
         c.inject[i] = RtInject(int(k), INJECT[kind], int(arg), float(value))
     c.n_cycles = int(n_cycles)
+    c.latched0 = int(latched)
     return c
 
 
@@ -307,7 +312,7 @@ def generate_sources(controller: str, params: ThrottleParams, folder: str | os.P
             generate_osqp(form, out / "osqp", settings=s)
         elif controller == "empc":
             from mpc_throttle.codegen.explicit_c import emit_explicit
-            from mpc_throttle.control.empc import ExplicitSettings, cached_explicit
+            from mpc_throttle.control.mpc import ExplicitSettings, cached_explicit
 
             es = getattr(law, "settings", None) or ExplicitSettings(mpc=s)
             emit_explicit(cached_explicit(params, es), out / "thr_empc.c")
@@ -423,7 +428,7 @@ def load_library(path: str | os.PathLike[str]) -> ctypes.CDLL:
 
 STATUS_FIELDS = ("state", "fault", "cycle", "misses", "skipped", "u", "theta", "r", "first_coast_cycle",
                  "param_swaps", "param_swap_cycle", "pin_in1", "pin_in2", "duty", "loop_beat_ns", "exit_code",
-                 "param_seq", "param_applied")
+                 "param_seq", "param_applied", "refused", "adc_retries")
 #: RT_ST_* of rt.h.
 STATE = {"running": 1, "armed": 2, "coasting": 4, "exited": 8, "sup_lost": 16}
 

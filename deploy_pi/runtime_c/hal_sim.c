@@ -181,7 +181,9 @@ static struct {
   uint64_t t_last_ns;
   int stuck, i2c_fail, virt, in1, in2;
   double duty;
-  int override_on[2], link_sim, link_silent, frame_pending;
+  int override_on[2], link_sim, link_silent, frame_pending, drift_on, drift_sensor;
+  long i2c_fail_left;
+  double drift_rate, drift_t0;
   double override_v[2];
   uint64_t vt; /* virtual time [ns] */
   int rate;
@@ -310,6 +312,7 @@ int hal_read(double *v1, double *v2) {
     sim.frame_pending = 0;
   }
   if (sim.i2c_fail) {
+    if (sim.i2c_fail_left > 0 && --sim.i2c_fail_left == 0) sim.i2c_fail = 0;
     errno = EREMOTEIO;
     return -1;
   }
@@ -362,7 +365,17 @@ void hal_after_cycle(rt_loop *L, int64_t k) {
         sync_plant();
         sim.stuck = 1;
         break;
-      case RT_INJ_I2C_FAIL: sim.i2c_fail = 1; break;
+      case RT_INJ_I2C_FAIL:
+        sim.i2c_fail = 1;
+        sim.i2c_fail_left = j->arg;
+        break;
+      case RT_INJ_SENSOR_RESTORE: sim.override_on[0] = sim.override_on[1] = 0; sim.drift_on = 0; break;
+      case RT_INJ_SENSOR_DRIFT:
+        sim.drift_on = 1;
+        sim.drift_sensor = j->arg & 1;
+        sim.drift_rate = j->value;
+        sim.drift_t0 = (double)(k + 1) * c->period_s;
+        break;
       case RT_INJ_CLOCK_JUMP: sim.vt += (uint64_t)llround(j->value * 1e9); break;
       case RT_INJ_NAN_OUTPUT:
       case RT_INJ_CTRL_ERROR: rt_force(L, j->kind); break;
@@ -371,6 +384,12 @@ void hal_after_cycle(rt_loop *L, int64_t k) {
       case RT_INJ_LINK_RESUME: sim.link_silent = 0; sim.frame_pending = 1; break;
       default: break;
     }
+  }
+  if (sim.drift_on) { /* the drifting sensor for the next cycle's read */
+    int s = sim.drift_sensor;
+    double th = sync_plant() + sim.drift_rate * ((double)(k + 1) * c->period_s - sim.drift_t0);
+    sim.override_v[s] = sim.pot[2 * s] + sim.pot[2 * s + 1] * th;
+    sim.override_on[s] = 1;
   }
 }
 

@@ -40,7 +40,6 @@ int rt_run(rt_shm *S, const hal_options *o, volatile int *stop) {
   rt_loop *L;
   uint64_t P = (uint64_t)llround(c->period_s * 1e9), t0;
   int64_t k = 0, misses = 0, skipped = 0;
-  int coasting = 1;
   double overran = 0.0;
   if (hal_open(S, o)) return -1;
   L = rt_loop_new(S);
@@ -60,22 +59,20 @@ int rt_run(rt_shm *S, const hal_options *o, volatile int *stop) {
   while (!*stop && !rt_loop_quit(L) && (c->n_cycles <= 0 || k < c->n_cycles)) {
     uint64_t release = t0 + (uint64_t)k * P, start, end;
     double v1 = NAN, v2 = NAN, u = 0.0, late;
-    int adc_ok, drive;
+    int adc_ok, action;
     hal_sleep_until_ns(release);
     start = hal_now_ns();
     late = start > release ? (double)(start - release) * 1e-9 : 0.0;
     adc_ok = hal_read(&v1, &v2) == 0;
-    drive = rt_cycle(L, k, v1, v2, adc_ok, late > overran ? late : overran, start, &u);
-    if (drive) {
-      bridge_apply(u);
-      coasting = 0;
-    } else if (!coasting || k == 0) {
-      bridge_coast();
-      coasting = 1;
-      rt_note_coast(L, k);
-    } else {
-      rt_note_coast(L, k);
+    if (!adc_ok) { /* one retry in the cycle: the two reads take ~0.2 ms of the 2 ms */
+      atomic_fetch_add(&S->adc_retries, 1);
+      adc_ok = hal_read(&v1, &v2) == 0;
     }
+    action = rt_cycle(L, k, v1, v2, adc_ok, late > overran ? late : overran, start, &u);
+    if (action == RT_ACT_APPLY)
+      bridge_apply(u);
+    else if (action == RT_ACT_COAST)
+      bridge_coast();
     atomic_store_explicit(&S->loop_beat_ns, rt_now_ns(), memory_order_release);
     hal_after_cycle(L, k);
     end = hal_now_ns();

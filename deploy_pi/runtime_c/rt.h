@@ -38,6 +38,9 @@ enum {
   RT_F_OVERRUN = 1 << 6,
   RT_F_LINK = 1 << 7,
   RT_F_ADC = 1 << 8,
+  RT_F_INTERNAL = 1 << 9, /* the Python loop's "any other exception"; the C loop has no exceptions */
+  RT_F_RETURN = 1 << 10,  /* the limp-home return check failed (run by the supervisor before start) */
+  RT_F_SENSOR_DRIFT = 1 << 11,
   RT_F_SUPERVISOR = 1 << 15
 };
 
@@ -68,14 +71,16 @@ enum {
   RT_INJ_SENSOR_VOLTS = 1, /* arg: sensor 0/1, value: fixed voltage [V] */
   RT_INJ_SENSOR_OFFSET = 2, /* arg: sensor 0/1, value: angle offset [rad] at this moment, then held */
   RT_INJ_STUCK = 3,        /* the plate sticks where it is */
-  RT_INJ_I2C_FAIL = 4,     /* every read from now fails (EREMOTEIO) */
+  RT_INJ_I2C_FAIL = 4,     /* the next arg reads fail (EREMOTEIO); arg 0: every read from now */
   RT_INJ_CLOCK_JUMP = 5,   /* virtual time jumps by value [s] (the cycle's work "took" that long) */
   RT_INJ_NAN_OUTPUT = 6,   /* the controller returns NaN from the next cycle */
   RT_INJ_CTRL_ERROR = 7,   /* the controller fails (error code) from the next cycle */
   RT_INJ_REFERENCE = 8,    /* the built-in reference becomes value [rad] */
   RT_INJ_LINK_SILENT = 9,  /* a host link is simulated: a frame every cycle, none from this cycle on */
   RT_INJ_CLEAR = 10,       /* a CLEAR command arrives (as from the supervisor) */
-  RT_INJ_LINK_RESUME = 11  /* the simulated host sends frames again */
+  RT_INJ_LINK_RESUME = 11, /* the simulated host sends frames again */
+  RT_INJ_SENSOR_RESTORE = 12, /* both sensors read the plate again */
+  RT_INJ_SENSOR_DRIFT = 13    /* arg: sensor 0/1 reads the plate plus value [rad/s] * time since now */
 };
 
 typedef struct {
@@ -103,7 +108,7 @@ typedef struct {
 typedef struct {
   double period_s;
   /* the safety monitor (deploy_pi.safety.SafetySettings); link/supervisor timeouts <= 0: none */
-  double v_min_V, v_max_V, disagree_rad, track_error_rad, track_time_s, stuck_u_pct, stuck_error_rad,
+  double v_min_V, v_max_V, disagree_rad, drift_rad, drift_time_s, track_error_rad, track_time_s, stuck_u_pct, stuck_error_rad,
       stuck_move_rad, stuck_time_s, stop_margin_rad, overrun_s, link_timeout_s, sup_timeout_s;
   double cal[4]; /* offset1 [V], gain1 [V/rad], offset2, gain2 */
   double theta_min, theta_max, theta_lh; /* end stops and limp-home [rad] */
@@ -112,7 +117,7 @@ typedef struct {
   /* simulated back-end: the plant, the potentiometers, the start angle, substep, seed */
   double sim_params[12], sim_pot[4], sim_theta0, sim_substep;
   int32_t debounce, n_ref, controller, armed, realtime_priority, cpu, lock_memory, sim_seed, sim_virtual,
-      n_inject;
+      n_inject, latched0 /* faults latched from the start (RETURN from the supervisor's check) */, pad0;
   int64_t n_cycles; /* 0: until stopped */
   rt_inject inject[RT_NINJECT];
 } rt_config;
@@ -124,6 +129,7 @@ typedef struct {
   _Atomic uint32_t state, fault;
   _Atomic int64_t cycle, misses, skipped;
   double u, theta, r;
+  _Atomic int64_t refused, adc_retries; /* references refused (outside the travel), reads retried */
   int32_t exit_code, first_coast_valid;
   int64_t first_coast_cycle;
   rt_report reports[RT_NFAULT];
@@ -158,7 +164,8 @@ void rt_sim_coast_pins(rt_shm *S);
 /* The loop's core: one cycle given the sensors; the caller drives the bridge and the clock. */
 rt_loop *rt_loop_new(rt_shm *S);
 void rt_loop_free(rt_loop *L);
-/* Returns 1 when u [%] may be applied, 0 to coast.  adc_ok 0: the I2C read failed.
+enum { RT_ACT_NONE = 0, RT_ACT_APPLY = 1, RT_ACT_COAST = 2 };
+/* Returns RT_ACT_APPLY (apply *u [%]), RT_ACT_COAST (coast now) or RT_ACT_NONE (stay coasted).  adc_ok 0: the I2C read failed.
  * lateness_s: how far this start, or the previous end, was past its deadline.
  * now_ns: the HAL's clock, for the link's age (the supervisor's heartbeat uses CLOCK_MONOTONIC). */
 int rt_loop_start(rt_loop *L, double v1, double v2, int adc_ok);
@@ -167,7 +174,6 @@ int rt_cycle(rt_loop *L, int64_t k, double v1, double v2, int adc_ok, double lat
 int rt_loop_quit(const rt_loop *L);
 void rt_force(rt_loop *L, int kind); /* tests: RT_INJ_NAN_OUTPUT / RT_INJ_CTRL_ERROR / RT_INJ_REFERENCE */
 void rt_force_reference(rt_loop *L, double r);
-void rt_note_coast(rt_loop *L, int64_t k);
 void rt_log(rt_loop *L, int64_t k, double late_s, double compute_s);
 int rt_replay(rt_shm *S, const double *v1, const double *v2, const int *adc_ok, int n, double *u, int *drive);
 int rt_status(rt_shm *S, double *out, int n);

@@ -17,8 +17,8 @@ struct rt_loop {
   safety_t safety;
   double ps[RT_PARAM_N]; /* the parameter set in use (a private copy) */
   int64_t arm_cycle;
-  int armed, arm_pending, coasting, quit, have_ref_cmd, sup_lost, initialised;
-  double ref_cmd, ref_forced, y_last;
+  int armed, arm_pending, coasting, quit, have_ref_cmd, sup_lost, initialised, have_r_last;
+  double ref_cmd, ref_forced, r_last, u_good;
   int ref_forced_on, force_nan, force_error;
   uint32_t fault_sent;
 };
@@ -160,7 +160,8 @@ rt_loop *rt_loop_new(rt_shm *S) {
   atomic_store(&S->param_active, 0);
   L->armed = L->c->armed != 0;
   L->coasting = 1;
-  L->y_last = NAN;
+  L->r_last = NAN;
+  if (L->c->latched0) safety_trip(&L->safety, (uint32_t)L->c->latched0, 0, 0.0, 0.0);
   return L;
 }
 
@@ -186,6 +187,35 @@ static double schedule(const rt_config *c, double t) {
   return r;
 }
 
+static int in_travel(const rt_config *c, double r) { return c->theta_min <= r && r <= c->theta_max; }
+
+/* ControlLoop._reference_at: 1 with *r set, or 0 (no reference). */
+static int reference_at(rt_loop *L, double t, double *r) {
+  const rt_config *c = L->c;
+  double v;
+  if (L->ref_forced_on) {
+    v = L->ref_forced;
+  } else if (L->have_ref_cmd) {
+    *r = L->ref_cmd; /* range-checked when the command arrived */
+    L->r_last = *r;
+    L->have_r_last = 1;
+    return 1;
+  } else if (c->n_ref > 0) {
+    v = schedule(c, t);
+  } else {
+    return 0;
+  }
+  if (!in_travel(c, v)) { /* refused and counted: the previous reference stays */
+    atomic_fetch_add(&L->S->refused, 1);
+    *r = L->r_last;
+    return L->have_r_last;
+  }
+  L->r_last = v;
+  L->have_r_last = 1;
+  *r = v;
+  return 1;
+}
+
 static void angles(const rt_config *c, double v1, double v2, double *a1, double *a2) {
   *a1 = (v1 - c->cal[0]) / c->cal[1];
   *a2 = (v2 - c->cal[2]) / c->cal[3];
@@ -208,14 +238,19 @@ static void handle_commands(rt_loop *L, int64_t k, double y) {
     rt_cmd c = S->cmd[tail++ & (RT_CMD_N - 1)];
     switch (c.type) {
       case RT_CMD_REF:
-        L->ref_cmd = c.value;
-        L->have_ref_cmd = 1;
+        if (in_travel(L->c, c.value)) {
+          L->ref_cmd = c.value;
+          L->have_ref_cmd = 1;
+        } else {
+          atomic_fetch_add(&S->refused, 1);
+        }
         break;
       case RT_CMD_REF_SCHEDULE: L->have_ref_cmd = 0; break;
       case RT_CMD_CLEAR: /* as ControlLoop._arm: disarmed now, armed with a fresh state next cycle */
         safety_clear(&L->safety);
+        L->u_good = 0.0;
         L->armed = 0;
-        L->arm_pending = arm(L, y, L->have_ref_cmd ? L->ref_cmd : y) == 0;
+        L->arm_pending = L->safety.latched == 0 && arm(L, y, L->have_r_last ? L->r_last : y) == 0;
         L->arm_cycle = k + 1;
         break;
       case RT_CMD_STOP:
@@ -253,6 +288,7 @@ int rt_loop_start(rt_loop *L, double v1, double v2, int adc_ok) {
   y0 = 0.5 * (a1 + a2);
   if (!isfinite(y0)) y0 = c->theta_lh;
   r0 = c->n_ref > 0 ? schedule(c, 0.0) : y0;
+  if (!in_travel(c, r0)) r0 = y0;
   if (arm(L, y0, r0)) {
     L->armed = 0;
     return -1;
@@ -265,39 +301,37 @@ int rt_cycle(rt_loop *L, int64_t k, double v1, double v2, int adc_ok, double lat
   const rt_config *c = L->c;
   rt_shm *S = L->S;
   safety_t *sf = &L->safety;
-  double t = (double)k * c->period_s, a1, a2, y, r, u = 0.0, link_age = -1.0;
+  double t = (double)k * c->period_s, a1, a2, y, r = NAN, u = 0.0, link_age = -1.0;
   uint64_t link_ns;
-  int ok;
+  int good, ok, has_r, action;
+  /* sense: a failed read (after the caller's one retry) latches ADC */
   if (!adc_ok) {
     safety_trip(sf, RT_F_ADC, k, t, 0.0);
-    v1 = v2 = NAN;
+    y = NAN;
+    good = 0;
+  } else {
+    angles(c, v1, v2, &a1, &a2);
+    y = 0.5 * (a1 + a2);
+    good = safety_check_sensors(sf, k, t, v1, v2, a1, a2);
   }
-  angles(c, v1, v2, &a1, &a2);
-  y = 0.5 * (a1 + a2);
-  L->y_last = y;
-  ok = safety_check_sensors(sf, k, t, v1, v2, a1, a2);
   handle_commands(L, k, y);
-  /* the reference: the supervisor's, else the built-in schedule, else hold the angle */
-  if (L->ref_forced_on)
-    r = L->ref_forced;
-  else if (L->have_ref_cmd)
-    r = L->ref_cmd;
-  else if (c->n_ref > 0)
-    r = schedule(c, t);
-  else
-    r = isfinite(y) ? y : c->theta_lh;
+  /* the reference: the supervisor's, else the schedule (a sample outside the travel is refused
+     and the previous one stays), else none (the law holds the angle; no tracking windows) */
+  has_r = reference_at(L, t, &r);
   swap_params(L, k); /* a cycle boundary: before the law runs */
   if (L->arm_pending && k >= L->arm_cycle) {
     L->armed = 1;
     L->arm_pending = 0;
   }
-  if (ok && L->armed) {
-    if (L->force_error || ctrl_step(r, y, &u) != 0) {
-      u = NAN;
-      safety_trip(sf, RT_F_OUTPUT, k, t, NAN);
-    } else if (L->force_nan) {
-      u = NAN;
-    }
+  if (!(L->armed && sf->latched == 0)) {
+    u = 0.0;
+  } else if (!good) {
+    u = L->u_good; /* a suspect sample: the law never sees it, the last good duty is held */
+  } else if (L->force_error || ctrl_step(has_r ? r : y, y, &u) != 0) {
+    u = NAN;
+    safety_trip(sf, RT_F_OUTPUT, k, t, NAN);
+  } else if (L->force_nan) {
+    u = NAN;
   }
   /* the supervisor's heartbeat */
   if (c->sup_timeout_s > 0) {
@@ -309,29 +343,39 @@ int rt_cycle(rt_loop *L, int64_t k, double v1, double v2, int adc_ok, double lat
   }
   link_ns = atomic_load_explicit(&S->link_frame_ns, memory_order_acquire);
   if (link_ns != 0 && L->armed) link_age = now_ns > link_ns ? (double)(now_ns - link_ns) * 1e-9 : 0.0;
-  ok = safety_check_output(sf, k, t, L->armed, r, y, u, lateness_s, link_age) && ok;
-  S->u = (ok && L->armed) ? u : 0.0;
+  ok = safety_check_output(sf, k, t, L->armed && has_r, r, y, u, lateness_s, link_age);
+  /* actuate (ControlLoop._actuate) */
+  if (ok && L->armed && (good || !L->coasting)) {
+    action = RT_ACT_APPLY;
+    L->coasting = 0;
+    if (good) L->u_good = u;
+  } else {
+    action = RT_ACT_NONE;
+    if (!L->coasting || k == 0) {
+      action = RT_ACT_COAST;
+      L->coasting = 1;
+      if (!ok && !S->first_coast_valid) {
+        S->first_coast_valid = 1;
+        S->first_coast_cycle = k;
+      }
+    }
+    if (!ok) L->u_good = 0.0;
+    u = 0.0;
+  }
+  S->u = u;
   S->theta = y;
-  S->r = r;
+  S->r = has_r ? r : NAN;
   atomic_store(&S->fault, sf->latched);
   memcpy(S->reports, sf->reports, sizeof S->reports);
-  *u_out = (ok && L->armed) ? u : 0.0;
-  return ok && L->armed;
-}
-
-void rt_note_coast(rt_loop *L, int64_t k) {
-  rt_shm *S = L->S;
-  if (!S->first_coast_valid && L->safety.latched) {
-    S->first_coast_valid = 1;
-    S->first_coast_cycle = k;
-  }
+  *u_out = u;
+  return action;
 }
 
 void rt_log(rt_loop *L, int64_t k, double late_s, double compute_s) {
   rt_shm *S = L->S;
   uint64_t head = atomic_load_explicit(&S->log_head, memory_order_relaxed);
   uint64_t tail = atomic_load_explicit(&S->log_tail, memory_order_acquire);
-  uint32_t st = RT_ST_RUNNING | (L->armed ? RT_ST_ARMED : 0) | (bridge_coasting() ? RT_ST_COASTING : 0) |
+  uint32_t st = RT_ST_RUNNING | (L->armed ? RT_ST_ARMED : 0) | (L->coasting ? RT_ST_COASTING : 0) |
                 (L->sup_lost ? RT_ST_SUP_LOST : 0);
   atomic_store(&S->state, st);
   atomic_store(&S->cycle, k);
@@ -358,8 +402,7 @@ int rt_replay(rt_shm *S, const double *v1, const double *v2, const int *adc_ok, 
   /* sample 0 is the reading before the first deadline; cycle k uses sample k + 1 */
   rt_loop_start(L, v1[0], v2[0], adc_ok == NULL ? 1 : adc_ok[0]);
   for (k = 0; k + 1 < n && !rt_loop_quit(L); ++k) {
-    drive[k] = rt_cycle(L, k, v1[k + 1], v2[k + 1], adc_ok == NULL ? 1 : adc_ok[k + 1], 0.0, 0, &u[k]);
-    if (!drive[k]) u[k] = 0.0;
+    drive[k] = rt_cycle(L, k, v1[k + 1], v2[k + 1], adc_ok == NULL ? 1 : adc_ok[k + 1], 0.0, 0, &u[k]) == RT_ACT_APPLY;
   }
   rt_loop_free(L);
   return k;
@@ -367,7 +410,7 @@ int rt_replay(rt_shm *S, const double *v1, const double *v2, const int *adc_ok, 
 
 /* The loop's status for the supervisor (doubles; see STATUS_FIELDS in __init__.py). */
 int rt_status(rt_shm *S, double *out, int n) {
-  double v[18];
+  double v[20];
   int i;
   v[0] = (double)atomic_load(&S->state);
   v[1] = (double)atomic_load(&S->fault);
@@ -387,8 +430,10 @@ int rt_status(rt_shm *S, double *out, int n) {
   v[15] = (double)S->exit_code;
   v[16] = (double)atomic_load(&S->param_seq);
   v[17] = (double)atomic_load(&S->param_applied);
-  for (i = 0; i < n && i < 18; ++i) out[i] = v[i];
-  return 18;
+  v[18] = (double)atomic_load(&S->refused);
+  v[19] = (double)atomic_load(&S->adc_retries);
+  for (i = 0; i < n && i < 20; ++i) out[i] = v[i];
+  return 20;
 }
 
 /* The first report of fault bit `bit` (0...15) in the run, also after a clear: cycle (-1: none),
