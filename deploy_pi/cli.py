@@ -119,27 +119,54 @@ def _cmd_run(a: argparse.Namespace) -> int:
     return 0 if safety.ok else 3
 
 
+def _read_reference_csv(path: str) -> tuple[Any, Any]:
+    """(t [s], α_ref [rad]) from a CSV ``time_s,alpha_ref_deg`` (``throttle-bench reference``)."""
+    import csv
+
+    import numpy as np
+
+    from .host import HILError
+
+    try:
+        raw = Path(path).read_bytes()
+    except OSError as exc:
+        raise HILError(f"{path}: cannot read the reference CSV ({exc.strerror or exc})") from None
+    try:
+        lines = raw.decode("utf-8-sig").splitlines()
+    except UnicodeDecodeError as exc:
+        raise HILError(f"{path}: not UTF-8 text (byte 0x{raw[exc.start]:02X} at offset {exc.start}); "
+                       "save the reference as a UTF-8 CSV time_s,alpha_ref_deg") from None
+    rows = [r for r in csv.reader(lines) if r and not r[0].lstrip().startswith("#")]
+    if not rows or [c.strip() for c in rows[0][:2]] != ["time_s", "alpha_ref_deg"]:
+        raise HILError(f"{path}: the header must be time_s,alpha_ref_deg (throttle-bench reference writes it)")
+    try:
+        data = np.array([[float(r[0]), float(r[1])] for r in rows[1:]], dtype=float).reshape(-1, 2)
+    except (ValueError, IndexError):
+        raise HILError(f"{path}: every line after the header needs two numbers time_s,alpha_ref_deg") from None
+    t = data[:, 0]
+    if t.size < 2 or not np.all(np.isfinite(data)) or np.any(np.diff(t) <= 0):
+        raise HILError(f"{path}: needs ≥ 2 rows of finite numbers with strictly increasing time_s")
+    return t, np.radians(data[:, 1])
+
+
 def _cmd_hil(a: argparse.Namespace) -> int:
     import numpy as np
 
     from mpc_throttle.model.files import atomic_output, check_output_paths
     from mpc_throttle.model.timing import CONTROL_PERIOD_S
 
-    from .host import HILClient
+    from .host import HILClient, HILError
     from .link import open_serial
 
     check_output_paths(out=a.out, plot=a.plot)  # before the session, not after it
     params = _params(a.params, a.preset)
-    data = np.loadtxt(a.reference_csv, delimiter=",", skiprows=1, ndmin=2)
-    if data.shape[1] < 2:
-        raise SystemExit(f"deploy-pi hil: {a.reference_csv} needs columns time_s,alpha_ref_deg")
-    t, ref = data[:, 0], np.radians(data[:, 1])
+    t, ref = _read_reference_csv(a.reference_csv)
     ref = np.interp(np.arange(0.0, t[-1], CONTROL_PERIOD_S), t, ref)
     ref = ref[int(round(a.start / CONTROL_PERIOD_S)):]
     if a.duration is not None:
         ref = ref[: int(a.duration / CONTROL_PERIOD_S)]
     if ref.size == 0:
-        raise SystemExit("deploy-pi hil: --start/--duration leave no reference samples")
+        raise HILError("--start/--duration leave no reference samples")
 
     def progress(t: float, f: dict[str, float]) -> None:
         print(f"t {t:7.1f} s  ref {f['ref_deg']:6.2f}°  θ {f['theta_deg']:6.2f}°  u {f['u_pct']:7.2f} %  "
@@ -228,8 +255,9 @@ def _cmd_build(a: argparse.Namespace) -> int:
 
 
 def _cmd_push(a: argparse.Namespace) -> int:
-    from .deploy import DeployError, push
+    from .deploy import DeployError, check_bundle_tarball, push
 
+    check_bundle_tarball(a.bundle)  # a bad --bundle is bad input (exit 2), before any ssh
     try:
         rep = push(a.bundle, _target(a), use_systemd=not a.no_systemd, start=a.start)
     except DeployError as exc:

@@ -36,12 +36,13 @@ from typing import Any
 from mpc_throttle.control.catalog import controller_names
 from mpc_throttle.model.params import ThrottleParams
 
-__all__ = ["SSHTarget", "DeployError", "build_bundle", "push", "remote_status", "CONTROLLERS"]
+__all__ = ["SSHTarget", "DeployError", "build_bundle", "push", "remote_status", "CONTROLLERS",
+           "check_bundle_tarball", "BUNDLE_MARKER"]
 
 CONTROLLERS = tuple(controller_names())  #: the catalogue's (mpc_throttle.control.catalog)
 _PACKAGES = ("deploy_pi", "mpc_throttle", "identification")
-_HOST_RE = re.compile(r"^[A-Za-z0-9_.:\[\]-]+$")
-_USER_RE = re.compile(r"^[a-z_][a-z0-9_.-]*$", re.IGNORECASE)
+_HOST_RE = re.compile(r"[A-Za-z0-9_.:\[\]-]+")  # used with fullmatch ($ would accept a trailing newline)
+_USER_RE = re.compile(r"[a-z_][a-z0-9_.-]*", re.IGNORECASE)
 
 _UNPACK = (
     "import io,os,sys,tarfile\n"
@@ -83,9 +84,9 @@ class SSHTarget:
     ssh: str = "ssh"
 
     def __post_init__(self) -> None:
-        if not self.host or self.host.startswith("-") or not _HOST_RE.match(self.host):
+        if not self.host or self.host.startswith("-") or not _HOST_RE.fullmatch(self.host):
             raise DeployError(f"host must be a plain host name or address, got {self.host!r}")
-        if self.user is not None and not _USER_RE.match(self.user):
+        if self.user is not None and not _USER_RE.fullmatch(self.user):
             raise DeployError(f"user must be a plain login name, got {self.user!r}")
         if not 1 <= int(self.port) <= 65535:
             raise DeployError(f"port must be 1…65535, got {self.port!r}")
@@ -160,6 +161,16 @@ def _is_our_tarball(path: Path) -> bool:
     except (OSError, KeyError, ValueError, tarfile.TarError, EOFError):
         return False
     return isinstance(m, dict) and m.get("made_by") == BUNDLE_MARKER
+
+
+def check_bundle_tarball(path: str | os.PathLike[str]) -> Path:
+    """``path`` if it is a bundle tarball made by ``deploy-pi build``; :class:`DeployError` otherwise."""
+    p = Path(path)
+    if not p.is_file():
+        raise DeployError(f"--bundle {p}: no such file (deploy-pi build writes <out>.tar.gz)")
+    if not _is_our_tarball(p):
+        raise DeployError(f"--bundle {p}: not a bundle tarball made by deploy-pi build (no bundle manifest)")
+    return p
 
 
 def _check_bundle_outputs(out: Path, tar_path: Path) -> None:

@@ -155,21 +155,38 @@ def status(d: str) -> int:
         out["service"] = r.stdout.strip() or r.stderr.strip()
     pidf = os.path.join(d, "loop.pid")
     if os.path.exists(pidf):
-        with open(pidf, encoding="utf-8") as fh:
-            pid = int(fh.read().strip() or 0)
-        try:
-            os.kill(pid, 0)
-            out["process"] = f"running (pid {pid})"
-        except OSError:
-            out["process"] = f"not running (pid {pid} gone)"
+        out["process"] = _process_state(pidf)
     hp = os.path.join(d, "health.json")
     if os.path.exists(hp):
-        with open(hp, encoding="utf-8") as fh:
-            out["health"] = json.load(fh)
+        try:
+            with open(hp, encoding="utf-8") as fh:
+                out["health"] = json.load(fh)
+        except (OSError, ValueError) as exc:
+            out["health"] = None
+            out["health_error"] = f"{hp} is not readable JSON ({type(exc).__name__})"
         out["health_age_s"] = round(time.time() - os.path.getmtime(hp), 1)
     else:
         out["health"] = None
     return _out(out)
+
+
+def _process_state(pidf: str) -> str:
+    """What the pid file says: running, gone, or not a pid file (empty or garbage is not pid 0)."""
+    try:
+        with open(pidf, encoding="utf-8", errors="replace") as fh:
+            text = fh.read(64).strip()
+    except OSError as exc:
+        return f"unknown ({pidf} unreadable: {exc.strerror})"
+    if not (text.isascii() and text.isdigit() and 1 < int(text) < 1 << 22):
+        return f"unknown ({pidf} does not hold a process id: {text[:20]!r})"
+    pid = int(text)
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return f"not running (pid {pid} gone)"
+    except PermissionError:
+        return f"running (pid {pid}, another user's)"
+    return f"running (pid {pid})"
 
 
 def main(argv: list[str] | None = None) -> int:

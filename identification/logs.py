@@ -230,7 +230,7 @@ def read_log(path: str | os.PathLike[str]) -> Log:
     """Read a ``time_s,u_pct,theta_deg`` CSV (extra columns ignored) into a :class:`Log`."""
     spath = os.fspath(path)
     try:
-        fh = open(spath, encoding="utf-8", newline="")
+        fh = open(spath, encoding="utf-8-sig", newline="")  # a byte-order mark is accepted
     except OSError as exc:
         raise LogError(f"cannot open log {spath!r}: {exc.strerror}") from None
     comments: list[str] = []

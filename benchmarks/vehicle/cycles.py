@@ -131,6 +131,13 @@ class DriveCycle:
         return b"|".join(parts)
 
 
+#: The highest speed a cycle file may ask for [km/h]: the electronic limit of road cars (250 km/h);
+#: the fastest regulatory cycles (WLTC class 3 extra-high, US06) peak near 130 km/h.
+MAX_SPEED_KMH = 250.0
+#: The highest gear [–]: production car gearboxes have at most 10 forward gears.
+MAX_GEAR = 10
+
+
 def _err(path: str, line: int | None, what: str, fix: str) -> CycleFileError:
     where = f"{path}, line {line}" if line is not None else path
     return CycleFileError(f"{where}: {what}. {fix}")
@@ -162,12 +169,22 @@ def load_csv(path: str | Path, name: str | None = None) -> DriveCycle:
     """
     path = Path(path)
     try:
-        text = path.read_text(encoding="utf-8")
+        raw = path.read_bytes()
     except FileNotFoundError:
         raise CycleFileError(
             f"{path}: no such drive-cycle file. Give the path of a CSV 'time_s,speed_kmh[,gear]' "
             f"or one of the built-in names {list_cycles()}"
         ) from None
+    except IsADirectoryError:
+        raise CycleFileError(f"{path}: is a directory, not a drive-cycle file. Give a CSV 'time_s,speed_kmh[,gear]'"
+                             ) from None
+    except OSError as exc:
+        raise CycleFileError(f"{path}: cannot read the drive-cycle file ({exc.strerror or exc})") from None
+    try:
+        text = raw.decode("utf-8-sig")  # a byte-order mark (spreadsheet exports) is accepted
+    except UnicodeDecodeError as exc:
+        raise CycleFileError(f"{path}: not UTF-8 text (byte 0x{raw[exc.start]:02X} at offset {exc.start}). "
+                             "Save the cycle as a UTF-8 CSV 'time_s,speed_kmh[,gear]'") from None
     return _cycle_from_text(str(path), text.splitlines(), name or path.stem)
 
 
@@ -199,6 +216,10 @@ def _cycle_from_text(path: str, lines: list[str], name: str) -> DriveCycle:
         if not math.isfinite(v[k]) or v[k] < 0:
             raise _err(path, lineno, f"speed_kmh is {fields[i_v]!r}",
                        "Speeds must be finite and ≥ 0 km/h (a cycle never reverses)")
+        if v[k] > MAX_SPEED_KMH:
+            raise _err(path, lineno, f"speed_kmh is {fields[i_v]!r}",
+                       f"Speeds above {MAX_SPEED_KMH:g} km/h are not a road drive cycle (is the column in m/s·10 "
+                       "or mph·10?)")
         if k > 0 and t[k] <= t[k - 1]:
             raise _err(path, lineno, f"time_s {t[k]:g} does not increase (previous {t[k - 1]:g})",
                        "Sort the rows by time and remove duplicated times")
@@ -207,9 +228,9 @@ def _cycle_from_text(path: str, lines: list[str], name: str) -> DriveCycle:
                 gk = float(fields[i_g])
             except ValueError:
                 gk = float("nan")
-            if not (math.isfinite(gk) and gk == int(gk) and gk >= 0):
+            if not (math.isfinite(gk) and gk == int(gk) and 0 <= gk <= MAX_GEAR):
                 raise _err(path, lineno, f"gear is {fields[i_g]!r}",
-                           "Gears must be integers ≥ 0 (0 = clutch disengaged), or drop the gear column")
+                           f"Gears must be integers 0…{MAX_GEAR} (0 = clutch disengaged), or drop the gear column")
             g[k] = int(gk)
     return DriveCycle(name, t - t[0], v * KMH, g)
 

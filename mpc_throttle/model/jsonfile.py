@@ -21,7 +21,10 @@ _MAX_INT_DIGITS = 30
 
 
 def short(value: Any, limit: int = 60) -> str:
-    """``repr`` of a value, cut to ``limit`` characters (with a count of what was left out)."""
+    """``repr`` of a value, cut to ``limit`` characters (with a count of what was left out);
+    NumPy scalars show as the plain number (1.998, not ``np.float64(1.998)``)."""
+    if type(value).__module__ == "numpy" and hasattr(value, "item") and getattr(value, "ndim", 1) == 0:
+        value = value.item()
     text = repr(value)
     if len(text) <= limit:
         return text
@@ -76,11 +79,11 @@ def read_json_object(path: str | os.PathLike[str], error: type[Exception] = Valu
         with open(name, "rb") as fh:
             raw = fh.read(MAX_JSON_BYTES + 1)
     except FileNotFoundError:
-        raise error(f"{name}: no such file (expected a {what})") from None
+        raise error(f"{name}: cannot read the {what}: no such file") from None
     except IsADirectoryError:
-        raise error(f"{name}: is a directory, expected a {what}") from None
+        raise error(f"{name}: cannot read the {what}: it is a directory") from None
     except PermissionError:
-        raise error(f"{name}: permission denied (cannot read the {what})") from None
+        raise error(f"{name}: cannot read the {what}: permission denied") from None
     except OSError as exc:
         raise error(f"{name}: cannot read the {what} ({exc.strerror or exc})") from None
     if len(raw) > MAX_JSON_BYTES:

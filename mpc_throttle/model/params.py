@@ -52,6 +52,12 @@ _POSITIVE = ("J", "K", "K_fv")
 _NONNEGATIVE = ("T_c", "m_lh_minus", "m_lh_plus", "k_minus", "k_plus")
 
 
+def _short(value: Any, limit: int = 60) -> str:
+    from .jsonfile import short
+
+    return short(value, limit)
+
+
 def _is_concrete(value: Any) -> bool:
     """True for Python numbers and NumPy arrays; False for JAX tracers and other placeholders."""
     return isinstance(value, (int, float, np.ndarray, np.floating, np.integer))
@@ -97,44 +103,44 @@ class ThrottleParams:
         arrays = {}
         for name, value in values.items():
             if isinstance(value, bool):
-                raise ParameterError(f"{name} must be a number, got a bool ({value!r})")
+                raise ParameterError(f"{name} must be a number, got a bool ({_short(value)})")
             arr = np.asarray(value, dtype=float)
             if not np.all(np.isfinite(arr)):
                 raise ParameterError(
-                    f"{name} must be finite, got {value!r}; give it in {FIELD_UNITS[name][0]}"
+                    f"{name} must be finite, got {_short(value)}; give it in {FIELD_UNITS[name][0]}"
                 )
             arrays[name] = arr
         for name in _POSITIVE:
             if np.any(arrays[name] <= 0):
                 raise ParameterError(
                     f"{name} ({FIELD_UNITS[name][1]}) must be > 0 {FIELD_UNITS[name][0]}, "
-                    f"got {values[name]!r}"
+                    f"got {_short(values[name])}"
                 )
         for name in _NONNEGATIVE:
             if np.any(arrays[name] < 0):
                 raise ParameterError(
                     f"{name} ({FIELD_UNITS[name][1]}) must be ≥ 0 {FIELD_UNITS[name][0]}, "
-                    f"got {values[name]!r}; the sign convention is fixed by spec eq. 6"
+                    f"got {_short(values[name])}; the sign convention is fixed by spec eq. 6"
                 )
         a = arrays
         if np.any(a["theta_min"] >= a["theta_max"]):
             raise ParameterError(
-                f"theta_min ({values['theta_min']!r} rad) must be below theta_max "
-                f"({values['theta_max']!r} rad)"
+                f"theta_min ({_short(values['theta_min'])} rad) must be below theta_max "
+                f"({_short(values['theta_max'])} rad)"
             )
         if np.any(a["theta_lh_minus"] >= a["theta_lh_plus"]):
             raise ParameterError(
-                f"theta_lh_minus ({values['theta_lh_minus']!r} rad) must be below theta_lh_plus "
-                f"({values['theta_lh_plus']!r} rad): the limp-home region needs a width"
+                f"theta_lh_minus ({_short(values['theta_lh_minus'])} rad) must be below theta_lh_plus "
+                f"({_short(values['theta_lh_plus'])} rad): the limp-home region needs a width"
             )
         if np.any(a["theta_lh_minus"] <= a["theta_min"]) or np.any(
             a["theta_lh_plus"] >= a["theta_max"]
         ):
             raise ParameterError(
                 "the limp-home region [theta_lh_minus, theta_lh_plus] = "
-                f"[{values['theta_lh_minus']!r}, {values['theta_lh_plus']!r}] rad must lie strictly "
-                f"inside the travel [theta_min, theta_max] = [{values['theta_min']!r}, "
-                f"{values['theta_max']!r}] rad"
+                f"[{_short(values['theta_lh_minus'])}, {_short(values['theta_lh_plus'])}] rad must lie strictly "
+                f"inside the travel [theta_min, theta_max] = [{_short(values['theta_min'])}, "
+                f"{_short(values['theta_max'])}] rad"
             )
         if np.any(np.abs(a["theta_max"] - a["theta_min"]) > 2 * math.pi):
             raise ParameterError(
@@ -168,8 +174,11 @@ class ThrottleParams:
         unknown = sorted(set(data) - set(FIELD_UNITS))
         missing = [k for k in FIELD_UNITS if k not in data]
         if unknown:
+            shown = ", ".join(_short(k, 40) for k in unknown[:3])
+            if len(unknown) > 3:
+                shown += f" and {len(unknown) - 3} more"
             raise ParameterError(
-                f"{source}: unknown key(s) {unknown}; the keys are {list(FIELD_UNITS)} (SI units)"
+                f"{source}: unknown key(s) {shown}; the keys are {', '.join(FIELD_UNITS)} (SI units)"
             )
         if missing:
             raise ParameterError(f"{source}: missing key(s) {missing}; every field is required")
@@ -177,36 +186,48 @@ class ThrottleParams:
         for k in FIELD_UNITS:
             v = data[k]
             if isinstance(v, bool) or not isinstance(v, (int, float, list)):
-                raise ParameterError(f"{source}: {k} must be a number, got {v!r}")
+                raise ParameterError(f"{source}: {k} must be a number, got {_short(v)}")
             values[k] = np.asarray(v, dtype=float) if isinstance(v, list) else float(v)
-        return cls(**values)
+        try:
+            return cls(**values)
+        except ParameterError as exc:
+            if source == "the parameter set":
+                raise
+            raise ParameterError(f"{source}: {exc}") from None
 
     def to_json(self, path: str | os.PathLike[str] | None = None, *, indent: int = 2) -> str:
         """The parameters as JSON (keys = field names, SI units); also written to ``path`` if given."""
         text = json.dumps(self.as_dict(), indent=indent) + "\n"
         if path is not None:
-            with open(path, "w", encoding="utf-8") as fh:
-                fh.write(text)
+            from .files import write_text_atomic
+
+            write_text_atomic(path, text)
         return text
 
     @classmethod
     def from_json(cls, text_or_path: str | os.PathLike[str]) -> ThrottleParams:
-        """Parse JSON text, or read a ``.json`` file when given a path that exists."""
-        source = "the JSON text"
-        text = str(text_or_path)
-        if not text.lstrip().startswith("{"):
+        """Parse JSON text, or read a ``.json`` file when given a path.
+
+        A file is one throttle: an object with every field once, each a finite number (a batch is
+        built with :meth:`stack`, never read from a file).  Anything else — not UTF-8 (a byte-order
+        mark is accepted), not JSON, a duplicate key, an integer of hundreds of digits, a list
+        value, an unknown or missing key — is a :class:`ParameterError` of one line naming the file.
+        """
+        from .jsonfile import parse_json_object, read_json_object
+
+        text = text_or_path if isinstance(text_or_path, str) else None
+        if text is not None and text.lstrip("\ufeff \t\r\n").startswith("{"):
+            source = "the JSON text"
+            data = parse_json_object(text, source, ParameterError)
+        else:
             source = os.fspath(text_or_path)
-            try:
-                with open(source, encoding="utf-8") as fh:
-                    text = fh.read()
-            except OSError as exc:
-                raise ParameterError(f"cannot read parameter file {source!r}: {exc.strerror}") from None
-        try:
-            data = json.loads(text)
-        except json.JSONDecodeError as exc:
-            raise ParameterError(
-                f"{source} is not valid JSON (line {exc.lineno}, column {exc.colno}: {exc.msg})"
-            ) from None
+            data = read_json_object(source, ParameterError, "parameter file (ThrottleParams JSON)")
+        for k, v in data.items():
+            if isinstance(v, list):
+                raise ParameterError(
+                    f"{source}: {_short(k)} is a list; a parameter file holds one throttle, every value "
+                    "a number (for a batch use ThrottleParams.stack of several files)"
+                )
         return cls.from_dict(data, source=source)
 
     @classmethod
