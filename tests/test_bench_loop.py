@@ -109,6 +109,27 @@ def test_pid_loop_vmaps_over_throttles_like_single_runs():
         np.testing.assert_allclose(both.theta[i], one.theta[0], atol=1e-10)
 
 
+def test_run_returns_the_final_law_and_estimator_states():
+    """The carry at the end: the PID's last input and reading are the trace's last samples (chunk
+    dividing the run: no padding), the estimator has counted every sample."""
+    from identification.online_jax import jax_adaptation
+    from mpc_throttle import PID
+
+    n = 1500
+    rng = np.random.default_rng(11)
+    r = np.repeat(np.radians(rng.uniform(15.0, 60.0, n // 250)), 250)
+    noise = rng.standard_normal((2, n, 2))
+    plants = ThrottleParams.stack([NEW, AGED])
+    res = run_loops(PID(), ThrottleParams.stack([NEW, NEW]), plants, plants,
+                    LoopInputs(np.stack([r, r]), np.zeros((2, n)), noise), LoopSettings(chunk=500),
+                    adapt=jax_adaptation(NEW))
+    np.testing.assert_array_equal(np.asarray(res.law_state.u_prev), res.u[:, -1])
+    np.testing.assert_array_equal(np.asarray(res.law_state.r_prev), r[-1])
+    assert np.all(np.asarray(res.est_state.count) == n)
+    fixed = run_loops(PID(), NEW, NEW, NEW, LoopInputs(r[None], np.zeros((1, n)), noise[:1]))
+    assert fixed.est_state is None and np.asarray(fixed.law_state.u_prev)[0] == fixed.u[0, -1]
+
+
 @pytest.mark.parametrize("name", ["pid", "str", "mrac", "mpc"])
 def test_every_controller_holds_the_reference_through_the_real_sensor_chain(name):
     """Quantised, noisy, 1.2 ms old measurements (ADS1115 at 860 SPS): no limit cycle above 0.2°."""

@@ -99,6 +99,8 @@ class LoopResult(NamedTuple):
     u: np.ndarray  # (batch, n) duty [%]
     published: np.ndarray | None = None  # (batch, chunks, 7) estimator's published figures after each chunk
     published_k: np.ndarray | None = None  # (chunks,) control periods done at those instants
+    law_state: Any = None  # the law's state at the end of the run (leading lane axis): what it learnt
+    est_state: Any = None  # the estimator's state at the end (leading lane axis), None without one
 
 
 def interpolate_params(a: ThrottleParams, b: ThrottleParams, w: Any) -> ThrottleParams:
@@ -248,4 +250,5 @@ def run_loops(
             progress(min(k0 + chunk, n))
     pub = np.stack(published, axis=1) if published else None
     return LoopResult(out_th[:, :n], out_y[:, :n], out_u[:, :n], pub,
-                      np.asarray(published_k) if published else None)
+                      np.asarray(published_k) if published else None, law_state=carry[1],
+                      est_state=carry[2] if adapt is not None else None)
