@@ -191,7 +191,9 @@ class MRAC:
         dy_min: least motion per period [rad] for the plate to count as sliding; while it does
             not, the adaptation waits and the model is re-seeded on the plant (as outside the
             linear mode).
-        adapt: False freezes ρ = 1 (the nominal PID).
+        adapt: False freezes ρ = 1 (the nominal PID with the nominal friction compensation): ρ stays
+            bit for bit at 1 whatever the plant (tests/test_adaptive_freeze.py); the fleet
+            benchmark's "fixed" MRAC.
         adapt_friction: adapt ρ_F of the friction compensation too (False keeps ρ_F = 1).
         friction_bounds: projection set (lo, hi) of ρ_F (dimensionless, lo ≤ 1 ≤ hi).
         gamma_friction: adaptation rate of ρ_F [1/s] (None: ``gamma``).
@@ -256,6 +258,11 @@ class MRAC:
 
     def init_py(self, params: ThrottleParams, y0: float, r0: float) -> MRACState:
         return self.init(params, y0, r0, xp=PY)
+
+    def resume(self, state: MRACState, y0: Any, r0: Any, xp: Any = None) -> MRACState:
+        """A new run's start at rest at y0 with reference r0 [rad] that keeps what ``state`` learnt:
+        the parameters in use and the ratios ρ (model, filters and PID memory reset as in :meth:`init`)."""
+        return self.init(state.params, y0, r0, xp)._replace(rho=state.rho)
 
     def step(self, state: MRACState, r: Any, y: Any, xp: Any = None) -> tuple[MRACState, Any]:
         xp = _jnp() if xp is None else xp

@@ -149,7 +149,9 @@ class STR:
         trace_max: bound on the covariance trace (dimensionless).
         dy_min: smallest motion per period for an update [rad] (excitation dead zone).
         phi_min: smallest norm of the scaled regressor for an update (dimensionless).
-        adapt: False freezes the estimate at the safe start (a fixed pole-placement RST).
+        adapt: False freezes the estimate at the safe start (a fixed pole-placement RST): the RLS
+            never updates, so its estimate and covariance stay bit for bit what :meth:`init`
+            made (tests/test_adaptive_freeze.py); the fleet benchmark's "fixed" STR.
         comp: static compensation; ptos_alpha: margin of the large-signal braking curve.
         far_band: the large-signal mode acts beyond ``far_band``·e_l (dimensionless, ≥ 1).
         error_feedback: T = S (the law sees only r − y, like a PID) instead of T = t0·A_o.
@@ -247,6 +249,13 @@ class STR:
 
     def init_py(self, params: ThrottleParams, y0: float, r0: float) -> STRState:
         return self.init(params, y0, r0, xp=PY)
+
+    def resume(self, state: STRState, y0: Any, r0: Any, xp: Any = None) -> STRState:
+        """A new run's start at rest at y0 with reference r0 [rad] that keeps what ``state`` learnt:
+        the parameters in use, the RLS estimate and covariance and its input scale β (signals reset
+        as in :meth:`init`).  With ``adapt=False`` the estimate of a frozen law is the safe start."""
+        fresh = self.init(state.params, y0, r0, xp)
+        return fresh._replace(rls=state.rls, beta=state.beta)
 
     def step(self, state: STRState, r: Any, y: Any, xp: Any = None) -> tuple[STRState, Any]:
         xp = _jnp() if xp is None else xp
