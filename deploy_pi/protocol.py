@@ -13,6 +13,13 @@ frame, checks the CRC and on any failure drops only the start byte and rescans, 
 behind a corrupt or truncated one is still found.  Corrupt, oversized and unknown frames are
 dropped and counted in :class:`DecoderStats`; nothing raises on the loop path.
 
+The frames decoded depend only on the bytes, never on how they arrive in pieces: every decision is
+taken on a complete candidate frame (LEN + 6 bytes from its start byte), so a frame nested in
+another frame's payload is part of that frame whether the bytes come one at a time or all at
+once.  The price is that after a corrupt start byte the frames behind it wait until the bytes its
+LEN claims have arrived (at most MAX_PAYLOAD + 6 = 38 bytes, 3.3 ms of a busy 115200 bit/s line);
+:meth:`FrameDecoder.flush` resolves what is pending at the end of a stream.
+
 Link budget: 115200 bit/s 8N1 carries 11 520 byte/s, 23.04 bytes per 2 ms cycle in each direction
 (the UART is full duplex).  A telemetry frame is 6 + 10 = 16 bytes (69 % of the Pi→host budget),
 a reference or PWM frame 6 + 4 = 10 bytes (43 % of host→Pi).
@@ -187,18 +194,20 @@ class DecoderStats:
     """Counters of what the decoder saw (all cumulative)."""
 
     frames: int = 0  # good frames of a known type with the right length
-    crc_errors: int = 0
+    crc_errors: int = 0  # candidate frames whose CRC failed (corrupt, or truncated and overrun)
     bad_length: int = 0  # LEN above MAX_PAYLOAD, or not the length of the type's payload
     unknown_type: int = 0
     junk_bytes: int = 0  # bytes skipped while looking for a start byte
-    truncated: int = 0  # incomplete frames given up because a whole frame followed them
     seq_gaps: int = 0  # frames missing between two good frames (from SEQ)
+    repeated: int = 0  # good frames with the same SEQ as the one before (a retransmission)
 
 
 class FrameDecoder:
     """A streaming frame decoder: ``feed(bytes)`` returns the good frames found so far.
 
-    Never raises on input; keeps at most one partial frame (MAX_PAYLOAD + 6 bytes) between calls.
+    The concatenated output of any sequence of ``feed`` calls is the same for every way of
+    cutting the same bytes into pieces (and so are the statistics).  Never raises on input; keeps
+    at most one candidate frame (MAX_PAYLOAD + 6 bytes) between calls.
     """
 
     def __init__(self) -> None:
@@ -207,8 +216,16 @@ class FrameDecoder:
         self._last_seq: int | None = None
 
     def feed(self, data: bytes | bytearray) -> list[Frame]:
+        self._buf += data
+        return self._scan(final=False)
+
+    def flush(self) -> list[Frame]:
+        """The stream has ended: a pending candidate that cannot complete is dropped like a bad
+        CRC, and the frames behind it are decoded."""
+        return self._scan(final=True)
+
+    def _scan(self, final: bool) -> list[Frame]:
         buf = self._buf
-        buf += data
         out: list[Frame] = []
         st = self.stats
         while buf:
@@ -218,23 +235,21 @@ class FrameDecoder:
                 st.junk_bytes += n
                 del buf[:n]
                 continue
-            if len(buf) < HEADER:
+            if len(buf) < HEADER and not final:
                 break
-            length, msg_type = buf[1], buf[2]
-            if length > MAX_PAYLOAD:
+            length = buf[1] if len(buf) > 1 else 0
+            if len(buf) > 1 and length > MAX_PAYLOAD:
                 st.bad_length += 1
                 del buf[:1]
                 continue
             total = OVERHEAD + length
             if len(buf) < total:
-                # Incomplete: if a later start byte already begins a whole frame with a good CRC,
-                # this one was truncated (or junk) — drop it now rather than swallow that frame.
-                j = self._later_complete_frame(buf)
-                if j < 0:
-                    break
-                st.truncated += 1
-                del buf[:j]
+                if not final:
+                    break  # wait for the whole candidate: decisions never depend on the pieces
+                st.crc_errors += 1  # the stream ended inside it
+                del buf[:1]
                 continue
+            msg_type = buf[2]
             body = bytes(buf[1 : HEADER + length])
             if crc16(body) != int.from_bytes(buf[HEADER + length : total], "little"):
                 st.crc_errors += 1
@@ -251,24 +266,14 @@ class FrameDecoder:
                 st.bad_length += 1
                 continue
             if self._last_seq is not None:
-                st.seq_gaps += (seq - self._last_seq - 1) & 0xFF
+                if seq == self._last_seq:
+                    st.repeated += 1
+                else:
+                    st.seq_gaps += (seq - self._last_seq - 1) & 0xFF
             self._last_seq = seq
             st.frames += 1
             out.append(Frame(msg_type, seq, payload))
         return out
-
-    @staticmethod
-    def _later_complete_frame(buf: bytearray) -> int:
-        j = buf.find(SOF, 1)
-        while j >= 0:
-            if len(buf) - j >= HEADER:
-                length = buf[j + 1]
-                end = j + OVERHEAD + length
-                if length <= MAX_PAYLOAD and end <= len(buf):
-                    if crc16(buf[j + 1 : end - 2]) == int.from_bytes(buf[end - 2 : end], "little"):
-                        return j
-            j = buf.find(SOF, j + 1)
-        return -1
 
     @property
     def pending(self) -> int:

@@ -96,7 +96,59 @@ def test_frames_are_found_behind_any_junk(items):
         stream += junk + P.encode_reference(i, value)
         sent.append((i, value))
     dec = P.FrameDecoder()
-    got = [(f.seq, P.decode_payload(f)[0]) for f in dec.feed(stream)
+    got = [(f.seq, P.decode_payload(f)[0]) for f in dec.feed(stream) + dec.flush()
            if f.type == P.MsgType.REFERENCE]
     it = iter(got)
     assert all(any(g == s for g in it) for s in sent)  # `sent` is a subsequence of `got`
+
+
+def test_a_repeated_frame_is_counted_as_repeated_not_as_255_lost():
+    dec = P.FrameDecoder()
+    f = P.encode_reference(7, 1.0)
+    out = dec.feed(f + f + P.encode_reference(8, 2.0))
+    assert len(out) == 3 and dec.stats.seq_gaps == 0 and dec.stats.repeated == 1
+
+
+def test_a_frame_nested_in_a_payload_is_part_of_its_frame_however_the_bytes_come():
+    inner = P.encode_reference(1, 42.0)  # 10 bytes: fits in a 32-byte payload
+    outer = P.encode(0x42, 2, b"\x00" * 3 + inner + b"\x00" * 5)  # a frame of an unknown type
+    stream = P.encode_reference(0, 1.0) + outer + P.encode_reference(3, 3.0)
+    whole = P.FrameDecoder()
+    out_whole = whole.feed(stream)
+    bytewise = P.FrameDecoder()
+    out_bytes = [f for b in stream for f in bytewise.feed(bytes([b]))]
+    assert out_whole == out_bytes and whole.stats == bytewise.stats
+    assert [f.seq for f in out_whole] == [0, 3] and whole.stats.unknown_type == 1  # inner not delivered
+
+
+def _frames_and_junk():
+    """Streams of good frames, frames nested in other frames' payloads, corrupt and truncated
+    frames and junk (with start bytes in it)."""
+    ref = st.builds(lambda s, v: P.encode_reference(s, v), st.integers(0, 255), st.floats(-1e3, 1e3, width=32))
+    fault = st.builds(lambda s, b, c: P.encode_fault(s, b, c), st.integers(0, 255), st.integers(0, 0xFFFF),
+                      st.integers(0, 2 ** 32 - 1))
+    good = st.one_of(ref, fault)
+    nested = st.builds(lambda s, pre, g, post: P.encode(0x42, s, (pre + g + post)[: P.MAX_PAYLOAD]),
+                       st.integers(0, 255), st.binary(max_size=6), good, st.binary(max_size=6))
+    corrupt = st.builds(lambda g, i, x: bytes(b ^ (x if k == i % len(g) else 0) for k, b in enumerate(g)),
+                        good, st.integers(0, 40), st.integers(1, 255))
+    truncated = st.builds(lambda g, n: g[: max(1, n % len(g))], good, st.integers(1, 40))
+    junk = st.binary(max_size=12).map(lambda b: b.replace(b"\x00", bytes([P.SOF])))
+    return st.lists(st.one_of(good, nested, corrupt, truncated, junk), max_size=6).map(b"".join)
+
+
+@settings(max_examples=10_000, derandomize=True, deadline=None,
+          suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
+@given(_frames_and_junk(), st.lists(st.integers(0, 400), max_size=8))
+def test_the_decoded_frames_do_not_depend_on_the_chunking(stream, cuts):
+    """The same bytes, fed whole, one byte at a time, or cut anywhere: the same frames, the same
+    statistics (before and after the end-of-stream flush)."""
+    def run(pieces):
+        dec = P.FrameDecoder()
+        out = [f for piece in pieces for f in dec.feed(piece)]
+        return out, out + dec.flush(), dec.stats
+
+    bounds = [0] + sorted(min(c, len(stream)) for c in cuts) + [len(stream)]
+    whole = run([stream])
+    assert run([stream[a:b] for a, b in zip(bounds, bounds[1:])]) == whole
+    assert run([stream[i:i + 1] for i in range(len(stream))]) == whole
