@@ -34,11 +34,11 @@ from mpc_throttle.control.mpc import (
     MPCSettings,
     OSQPSolver,
     build_explicit,
-    clip_reference,
     evaluate,
     observe,
-    qp_parameter,
+    step_parameter,
 )
+from mpc_throttle.control.setpoint import DEFAULT_REF_RATE_DEG_S, shape_reference
 from mpc_throttle.model.plant_py import step_py
 from mpc_throttle.model.presets import preset
 from mpc_throttle.model.timing import CONTROL_PERIOD_S, CONTROL_RATE_HZ
@@ -49,30 +49,30 @@ def _stats(ns: list[int]) -> str:
     return f"median {np.median(a):8.2f} µs   p99 {np.percentile(a, 99):8.2f} µs   max {a.max():9.1f} µs"
 
 
-def _record(params, settings: MPCSettings, ref: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """QP parameters and measured angles of every period of an online-MPC loop on the exact plant."""
+def _record(params, settings: MPCSettings, ref: np.ndarray, target: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """QP parameters and measured angles of every period of an online-MPC loop on the exact plant
+    (ref: the shaped reference, target: the α_ref it heads to)."""
     law = MPC(settings)
     y, om = float(ref[0]), 0.0
     st = law.init(params, y, y)
-    P = np.empty((len(ref), 5))
+    P = np.empty((len(ref), settings.n_parameters))
     Y = np.empty(len(ref))
-    for k, r in enumerate(ref):
+    for k, (r, a) in enumerate(zip(ref, target, strict=True)):
         Y[k] = y
         xhat = observe(st.observer, st.xhat, st.v_prev, y)
-        p, _ = qp_parameter(params, settings, xhat, st.v_prev, clip_reference(params, settings, float(r)))
-        P[k] = p
-        st, u = law.step(st, float(r), y)
+        P[k] = step_parameter(params, settings, st.preview, xhat, st.v_prev, float(r), float(a))[0]
+        st, u = law.step(st, float(r), y, float(a))
         y, om = step_py(params, y, om, u)
     return P, Y
 
 
-def _time_steps(step, state, ref: np.ndarray, Y: np.ndarray) -> list[int]:
+def _time_steps(step, state, ref: np.ndarray, target: np.ndarray, Y: np.ndarray) -> list[int]:
     """Whole periods (observer, compensation, solve) replayed on the recorded measurements."""
     out = []
     clock = time.perf_counter_ns
-    for r, y in zip(ref, Y, strict=True):
+    for r, a, y in zip(ref, target, Y, strict=True):
         t0 = clock()
-        state, _u = step(state, float(r), float(y))
+        state, _u = step(state, float(r), float(y), float(a))
         out.append(clock() - t0)
     return out
 
@@ -170,7 +170,8 @@ def main(argv: list[str] | None = None) -> None:
     # start where the cycle moves the throttle (skip the idle start)
     moving = np.nonzero(np.abs(np.diff(ref)) > 1e-6)[0]
     k0 = max(int(moving[0]) - int(CONTROL_RATE_HZ), 0) if len(moving) else 0
-    seg = ref[k0:k0 + n]
+    alpha = ref[k0:k0 + n]
+    seg = shape_reference(alpha, DEFAULT_REF_RATE_DEG_S, settings.dt)  # the throttle task's setpoint limit
 
     t0 = time.perf_counter()
     table = build_explicit(params, es)
@@ -179,7 +180,7 @@ def main(argv: list[str] | None = None) -> None:
           f"{len(settings.blocks)} moves {settings.blocks}, dt = {1e3 * settings.dt:.0f} ms")
     print(f"explicit law: {table.n_regions} regions over the parameter box, built in {t_build:.1f} s")
 
-    P, Y = _record(params, settings, seg)
+    P, Y = _record(params, settings, seg, alpha)
     print(f"\nper-step solve time over {len(P)} periods of {args.cycle} from t = {k0 * CONTROL_PERIOD_S:.1f} s "
           "(same QP sequence for every form)")
     py = OSQPSolver(MPC(settings).init(params, 0.0, 0.0).form, settings)
@@ -203,14 +204,16 @@ def main(argv: list[str] | None = None) -> None:
         print("\nwhole period (observer + compensation + QP), replayed on the recorded measurements")
         mpc, emp = MPC(settings), ExplicitMPC(es)
         y0 = float(Y[0])
-        print(f"  MPC.step, Python OSQP          {_stats(_time_steps(mpc.step, mpc.init(params, y0, y0), seg, Y))}")
+        st_py = mpc.init(params, y0, y0)
+        print(f"  MPC.step, Python OSQP          {_stats(_time_steps(mpc.step, st_py, seg, alpha, Y))}")
         st_c = with_generated_osqp(mpc.init(params, y0, y0), c_osqp)
-        print(f"  MPC.step, generated OSQP C     {_stats(_time_steps(mpc.step, st_c, seg, Y))}")
+        print(f"  MPC.step, generated OSQP C     {_stats(_time_steps(mpc.step, st_c, seg, alpha, Y))}")
         st_e = emp.init(params, y0, y0, table=table)
-        print(f"  ExplicitMPC.step, NumPy        {_stats(_time_steps(emp.step, st_e, seg, Y))}")
-        print(f"  ExplicitMPC, law in C          {_stats(_time_steps(explicit_c_step(emp, c_emp), st_e, seg, Y))}")
+        print(f"  ExplicitMPC.step, NumPy        {_stats(_time_steps(emp.step, st_e, seg, alpha, Y))}")
+        law_c = explicit_c_step(emp, c_emp)
+        print(f"  ExplicitMPC, law in C          {_stats(_time_steps(law_c, st_e, seg, alpha, Y))}")
         full = full_c_step(emp, CasadiPrep(build_prep(f"{tmp}/prep", settings)), c_emp)
-        print(f"  ExplicitMPC, whole period in C {_stats(_time_steps(full, st_e, seg, Y))}")
+        print(f"  ExplicitMPC, whole period in C {_stats(_time_steps(full, st_e, seg, alpha, Y))}")
 
     if not args.skip_jax:
         print(f"\nJAX closed loop (explicit law + exact plant, jit + lax.scan) over all of {args.cycle}:")

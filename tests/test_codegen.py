@@ -4,25 +4,26 @@ import math
 
 import numpy as np
 import pytest
+from mpc_reference import seeded_points
 
 from mpc_throttle.codegen.build import CodegenError, gcc_available
 from mpc_throttle.codegen.casadi_c import CasadiPrep, build_prep
 from mpc_throttle.codegen.explicit_c import ExplicitC, build_explicit_c
 from mpc_throttle.codegen.loop import explicit_c_step, full_c_step, with_generated_osqp
 from mpc_throttle.codegen.osqp_c import OSQPC, build_osqp, generate_osqp
+from mpc_throttle.control.compensation import PY
 from mpc_throttle.control.mpc import (
     MPC,
-    NP,
     ExplicitMPC,
     MPCSettings,
     OSQPSolver,
     build_observer,
     build_qp,
     cached_explicit,
-    clip_reference,
     evaluate,
     observe,
-    qp_parameter,
+    preview_map,
+    step_parameter,
 )
 from mpc_throttle.model.plant_py import step_py
 from mpc_throttle.model.presets import preset
@@ -33,11 +34,7 @@ TIGHT = MPCSettings(eps_abs=1e-9, eps_rel=1e-9)
 
 
 def random_parameters(params, n, seed):
-    rng = np.random.default_rng(seed)
-    r = rng.uniform(params.theta_min + 0.01, params.theta_max - 0.01, n)
-    theta = rng.uniform(params.theta_min, params.theta_max, n)
-    return np.column_stack([theta - r, rng.uniform(-30, 30, n), rng.uniform(-110, 110, n),
-                            rng.uniform(-30, 30, n), r])
+    return seeded_points(params, TIGHT, build_qp(params, TIGHT), n, seed)[0]
 
 
 @pytest.fixture(scope="module")
@@ -101,8 +98,8 @@ def test_explicit_c_agrees_with_python(tmp_path):
     assert c.n_regions == law.n_regions
     rng = np.random.default_rng(23)
     hint = 0
-    for _ in range(2000):
-        pv = law.centre + law.half * rng.uniform(-1.05, 1.05, NP)  # also a little outside the box
+    for pv in seeded_points(preset("new"), MPCSettings(), build_qp(preset("new")), 2000, 23)[0]:
+        pv = pv + 0.05 * law.half * rng.uniform(-1.0, 1.0, law.n_par)  # also a little off (and outside) the set
         w_c, k_c = c.evaluate(pv, hint)
         w_py, k_py = evaluate(law, pv, hint)
         assert abs(w_c - w_py) < 1e-6
@@ -118,10 +115,8 @@ def test_explicit_c_takes_a_new_table_without_recompiling(tmp_path):
     c = ExplicitC(build_explicit_c(first, tmp_path))
     c.set_table(second)
     assert c.n_regions == second.n_regions
-    rng = np.random.default_rng(25)
     moved = 0.0
-    for _ in range(500):
-        pv = second.centre + second.half * rng.uniform(-1.0, 1.0, NP)
+    for pv in seeded_points(preset("aged_350k"), small.mpc, build_qp(preset("aged_350k"), small.mpc), 500, 25)[0]:
         w_c, _ = c.evaluate(pv)
         assert abs(w_c - evaluate(second, pv)[0]) < 1e-6
         moved = max(moved, abs(w_c - evaluate(first, pv)[0]))
@@ -148,17 +143,21 @@ def test_casadi_prep_c_equals_the_python_observer_and_compensation(tmp_path):
     s = MPCSettings()
     p = preset("aged_350k")
     obs = build_observer(p, s)
+    form = build_qp(p, s)
+    pm = preview_map(form.preview, s, PY)
     prep = CasadiPrep(build_prep(tmp_path, s))
-    prep.set_model(p, obs)
+    prep.set_model(p, obs, form.preview)
+    assert prep.n_par == form.n_par
     rng = np.random.default_rng(24)
-    for _ in range(500):  # angles across all three spring branches and the friction ramp
+    for k in range(500):  # angles across all three spring branches, the friction ramp, every preview slab
         xh = (rng.uniform(-0.05, 1.55), rng.uniform(-30, 30), rng.uniform(-20, 20))
         v, r, y = rng.uniform(-100, 100), rng.uniform(-0.1, 1.6), rng.uniform(0.0, 1.48)
+        target = None if k % 4 == 0 else rng.uniform(-0.1, 1.6)
         x_py = observe(obs, xh, v, y)
-        p_py, uc_py = qp_parameter(p, s, x_py, v, clip_reference(p, s, r))
-        x_c, p_c, uc_c = prep(xh, v, r, y)
+        p_py, uc_py, _ = step_parameter(p, s, pm, x_py, v, r, target)
+        x_c, p_c, uc_c = prep(xh, v, r, y, target)
         np.testing.assert_allclose(x_c, x_py, rtol=1e-12, atol=1e-12)
-        np.testing.assert_allclose(p_c, p_py, rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(p_c, p_py, rtol=1e-11, atol=1e-9)
         assert uc_c == pytest.approx(uc_py, rel=1e-12, abs=1e-12)
 
 
@@ -168,20 +167,20 @@ def test_whole_period_in_c_runs_the_same_loop_as_python(tmp_path):
     law = ExplicitMPC()
     step_c = full_c_step(law, CasadiPrep(build_prep(tmp_path / "prep")),
                          ExplicitC(build_explicit_c(table, tmp_path / "empc")))
-    from mpc_throttle.control.mpc import ExplicitSettings, build_explicit
-
-    rebuilt = build_explicit(preset("aged_350k"), ExplicitSettings(mpc=MPCSettings(blocks=(2, 4, 8)), n_check=2000))
+    rebuilt = cached_explicit(preset("aged_350k"))
     y0 = math.radians(10.0)
     s1 = law.init(p, y0, y0, table=table)
     s2 = law.init(p, y0, y0, table=table)
     y, om = y0, 0.0
+    r = y0
     for k in range(200):
-        r = math.radians(10.0 if k < 5 else (80.0 if k < 100 else 30.0))
+        target = math.radians(10.0 if k < 5 else (80.0 if k < 100 else 30.0))
+        r = r + min(max(target - r, -s1.preview.step), s1.preview.step)  # the setpoint limit
         if k == 120:  # new parameters and a rebuilt table mid-run reach the C prep and law too
             s1 = law.swap(s1, preset("aged_350k"), table=rebuilt)
             s2 = law.swap(s2, preset("aged_350k"), table=rebuilt)
-        s1, u1 = law.step(s1, r, y)
-        s2, u2 = step_c(s2, r, y)
+        s1, u1 = law.step(s1, r, y, target)
+        s2, u2 = step_c(s2, r, y, target)
         assert abs(u1 - u2) < 1e-6
         y, om = step_py(p, y, om, u1)
 

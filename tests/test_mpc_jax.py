@@ -4,10 +4,10 @@ import math
 
 import numpy as np
 import pytest
+from mpc_reference import seeded_points
 
 from mpc_throttle._jax import jax, jnp
 from mpc_throttle.control.mpc import (
-    NP,
     P_C,
     ExplicitMPC,
     ExplicitMPCJax,
@@ -34,11 +34,9 @@ def test_jax_law_gives_the_same_u_as_osqp_on_200_random_states(table):
     osqp = OSQPSolver(build_qp(p, s), s)
     jt = jax_table(table)
     ev = jax.jit(lambda pv, h: evaluate_jax(jt, pv, h))
-    rng = np.random.default_rng(31)
     worst = 0.0
     hint = jnp.asarray(0, dtype=jnp.int32)
-    for _ in range(200):
-        pv = table.centre + table.half * rng.uniform(-1.0, 1.0, NP)
+    for pv in seeded_points(p, s, build_qp(p, s), 200, 31)[0]:
         w_j, hint = ev(jnp.asarray(pv), hint)
         z, ok = osqp.solve(pv)
         assert ok
@@ -51,7 +49,8 @@ def test_vmapped_searches_agree_with_the_full_search_and_numpy(table):
 
     jt = jax_table(table)
     rng = np.random.default_rng(32)
-    P_np = table.centre + table.half * rng.uniform(-1.0, 1.0, (64, NP))
+    s = MPCSettings()
+    P_np = seeded_points(preset("new"), s, build_qp(preset("new"), s), 64, 33)[0]
     P = jnp.asarray(P_np)
     hints = jnp.asarray(rng.integers(0, table.n_regions, 64), dtype=jnp.int32)  # mostly wrong hints
     w_full, k_full = jax.vmap(lambda pv, h: evaluate_jax(jt, pv, h, search_always=True))(P, hints)

@@ -3,7 +3,8 @@
 ``emit_explicit(law, path)`` writes one self-contained C file with the regions' facets stored
 compactly (only the real rows of each region, ``row_start`` offsets) and
 
-    double <prefix>empc_eval(const double p[5], int *region);
+    double <prefix>empc_eval(const double p[NPAR], int *region);
+    int    <prefix>empc_npar(void);    /* length of p: 5, plus one preview force per move block */
 
 which clips ξ = (p − p̄)/Δp into the box, tests the region in ``*region`` (the last one: on a
 2 ms loop the plate almost never leaves it between two periods) and its neighbours first, then
@@ -22,7 +23,7 @@ import os
 
 import numpy as np
 
-from ..control.mpc import NP, ExplicitLaw
+from ..control.mpc import ExplicitLaw
 from .build import CodegenError, as_double_ptr, c_array, compile_shared, load_library
 
 __all__ = ["emit_explicit", "build_explicit_c", "ExplicitC", "compact"]
@@ -61,6 +62,8 @@ static double violation(int k, const double *xi, int early) {{
 }}
 
 int {prefix}empc_nregions(void) {{ return T.nreg; }}
+
+int {prefix}empc_npar(void) {{ return NPAR; }}
 
 double {prefix}empc_eval(const double *p, int *region) {{
   double xi[NPAR], best = 1e300;
@@ -113,7 +116,7 @@ def emit_explicit(law: ExplicitLaw, path: str | os.PathLike[str], *, prefix: str
         raise CodegenError(f"prefix must be a C identifier prefix such as 'thr_', got {prefix!r}")
     t = compact(law)
     text = _TEMPLATE.format(
-        R=law.n_regions, np=NP, prefix=prefix, K=law.neighbours.shape[1],
+        R=law.n_regions, np=law.n_par, prefix=prefix, K=law.neighbours.shape[1],
         centre=c_array("centre", t["centre"]), half=c_array("half", t["half"]),
         row_start=c_array("row_start", t["row_start"], ctype="int"),
         A=c_array("A_reg", t["A"]), b=c_array("b_reg", t["b"]),
@@ -143,7 +146,10 @@ class ExplicitC:
         self._eval = getattr(self._lib, f"{prefix}empc_eval")
         self._eval.restype = ctypes.c_double
         self.n_regions = int(getattr(self._lib, f"{prefix}empc_nregions")())
-        self._p = np.zeros(NP)
+        npar = getattr(self._lib, f"{prefix}empc_npar")
+        npar.restype = ctypes.c_int
+        self.n_par = int(npar())
+        self._p = np.zeros(self.n_par)
         self._pp = as_double_ptr(self._p)
         self._region = ctypes.c_int(0)
         self._rp = ctypes.byref(self._region)
@@ -154,6 +160,9 @@ class ExplicitC:
     def set_table(self, law: ExplicitLaw) -> None:
         """Use another table (e.g. a background rebuild) without recompiling: the C switches to
         these arrays in one assignment; this object keeps them alive."""
+        if law.n_par != self.n_par:
+            raise CodegenError(f"the new table has {law.n_par} parameters, the C was emitted for {self.n_par}; "
+                               "emit the C again for settings that change the QP's parameters")
         t = compact(law)
         ip = ctypes.POINTER(ctypes.c_int)
         self._table = t  # keep alive while the C points into it

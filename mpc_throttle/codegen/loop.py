@@ -20,7 +20,7 @@ import numpy as np
 
 from ..control.base import U_MAX
 from ..control.compensation import PY
-from ..control.mpc import P_C, ExplicitMPC, ExplicitState, MPCState, QPForm, clip_reference, observe, qp_parameter
+from ..control.mpc import P_C, ExplicitMPC, ExplicitState, MPCState, QPForm, observe, step_parameter
 from .casadi_c import CasadiPrep
 from .explicit_c import ExplicitC
 from .osqp_c import OSQPC
@@ -53,7 +53,7 @@ def with_generated_osqp(state: MPCState, library: str | os.PathLike[str] | OSQPC
     return state._replace(solver=GeneratedOSQPSolver(c))
 
 
-StepFn = Callable[[ExplicitState, float, float], tuple[Any, float]]
+StepFn = Callable[..., tuple[Any, float]]
 
 
 def explicit_c_step(law: ExplicitMPC, c: ExplicitC) -> StepFn:
@@ -63,15 +63,15 @@ def explicit_c_step(law: ExplicitMPC, c: ExplicitC) -> StepFn:
     s = law.settings.mpc
     tables: list[Any] = [None]
 
-    def step(state: ExplicitState, r: float, y: float) -> tuple[ExplicitState, float]:
+    def step(state: ExplicitState, r: float, y: float, target: float | None = None) -> tuple[ExplicitState, float]:
         if tables[0] is None:
             tables[0] = state.table  # assume the emitted table until the state brings another
         elif state.table is not tables[0]:
             c.set_table(state.table)
             tables[0] = state.table
         xhat = observe(state.observer, state.xhat, state.v_prev, float(y))
-        r_c = clip_reference(state.params, s, float(r))
-        p, u_c = qp_parameter(state.params, s, xhat, state.v_prev, r_c, PY)
+        p, u_c, _ = step_parameter(state.params, s, state.preview, xhat, state.v_prev, float(r),
+                                   None if target is None else float(target), PY)
         w0, k = c.evaluate(p, state.region)
         u = min(max(w0 + p[P_C], -U_MAX), U_MAX)
         return state._replace(xhat=xhat, v_prev=u - u_c, region=k), u
@@ -86,16 +86,17 @@ def full_c_step(law: ExplicitMPC, prep: CasadiPrep, c: ExplicitC) -> StepFn:
     the prep's inputs on the next call."""
     last: list[Any] = [None, None]
 
-    def step(state: ExplicitState, r: float, y: float) -> tuple[ExplicitState, float]:
-        if state.params is not last[0]:
-            prep.set_model(state.params, state.observer)
-            last[0] = state.params
+    def step(state: ExplicitState, r: float, y: float, target: float | None = None) -> tuple[ExplicitState, float]:
         if last[1] is None:
             last[1] = state.table
         elif state.table is not last[1]:
             c.set_table(state.table)
             last[1] = state.table
-        xhat, p, u_c = prep(state.xhat, state.v_prev, float(r), float(y))
+            last[0] = None  # the new table's preview map goes to the prep too
+        if state.params is not last[0]:
+            prep.set_model(state.params, state.observer, state.table.preview)
+            last[0] = state.params
+        xhat, p, u_c = prep(state.xhat, state.v_prev, float(r), float(y), target)
         w0, k = c.evaluate(p, state.region)
         u = min(max(w0 + p[P_C], -U_MAX), U_MAX)
         return state._replace(xhat=xhat, v_prev=u - u_c, region=k), u

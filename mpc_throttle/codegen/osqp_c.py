@@ -6,11 +6,15 @@ OSQP 1.x ``codegen(folder, parameters='matrices', compile=False, extension_name=
 needed).  Next to the generated solver it writes ``<prefix>mpc.c``, the only entry points the
 loop uses:
 
-    int  <prefix>mpc_solve(const double p[5], double *z);      /* q, u from p; solve; z = (w, s) */
+    int  <prefix>mpc_solve(const double p[NPAR], double *z);   /* q, u from p; solve; z = (w, s) */
     int  <prefix>mpc_update(const double *Px, const double *Ax,  /* new parameters: matrices ... */
                             const double *F, const double *f,  /* ... and the affine maps       */
                             const double *W, const double *S);
     void <prefix>mpc_dims(int d[4]);                            /* nz, m, nnz(P), nnz(A)       */
+    int  <prefix>mpc_npar(void);                                /* length of p                 */
+
+(p is the QP parameter of :func:`mpc_throttle.control.mpc.preview.step_parameter`: 5 numbers, plus
+one preview force per move block with the default ``MPCSettings(preview=True)``.)
 
 ``solve`` returns OSQP's ``status_val`` (1 = solved); the loop falls back on anything else.
 The maps are q = F p + f and u = W + S p (the lower bounds stay −∞), so a parameter update is
@@ -31,7 +35,7 @@ from dataclasses import replace
 import numpy as np
 
 from ..control.mpc.online import OSQPSolver, osqp_ax, osqp_px
-from ..control.mpc.qp import NP, MPCSettings, QPForm
+from ..control.mpc.qp import MPCSettings, QPForm
 from .build import CodegenError, as_double_ptr, c_array, compile_shared, load_library
 
 __all__ = ["generate_osqp", "build_osqp", "OSQPC"]
@@ -140,6 +144,8 @@ int {prefix}mpc_update(const double *Px, const double *Ax, const double *F, cons
 }}
 
 void {prefix}mpc_dims(int *d) {{ d[0] = NZ; d[1] = NC; d[2] = NNZP; d[3] = NNZA; }}
+
+int {prefix}mpc_npar(void) {{ return NPAR; }}
 """
 
 
@@ -158,7 +164,7 @@ def generate_osqp(form: QPForm, folder: str | os.PathLike[str], *, settings: MPC
                           compile=False, force_rewrite=True)
     nz, m = form.nz, form.m
     text = _WRAPPER.format(
-        prefix=prefix, nz=nz, m=m, np=NP, nnzp=nz * (nz + 1) // 2, nnza=nz * m,
+        prefix=prefix, nz=nz, m=m, np=form.n_par, nnzp=nz * (nz + 1) // 2, nnza=nz * m,
         F=c_array("F_map", form.F, const=False), f=c_array("f_map", form.f, const=False),
         W=c_array("W_map", form.W, const=False), S=c_array("S_map", form.S, const=False),
         Px0=c_array("Px0", osqp_px(form)), Ax0=c_array("Ax0", osqp_ax(form)),
@@ -195,7 +201,10 @@ class OSQPC:
         dims = (ctypes.c_int * 4)()
         getattr(self._lib, f"{prefix}mpc_dims")(dims)
         self.nz, self.m, self.nnz_p, self.nnz_a = list(dims)
-        self._p = np.zeros(NP)
+        npar = getattr(self._lib, f"{prefix}mpc_npar")
+        npar.restype = ctypes.c_int
+        self.n_par = int(npar())
+        self._p = np.zeros(self.n_par)
         self._z = np.zeros(self.nz)
         self._pp, self._zp = as_double_ptr(self._p), as_double_ptr(self._z)
 
@@ -207,8 +216,9 @@ class OSQPC:
 
     def update_form(self, form: QPForm) -> None:
         """Push the matrices and maps of a new QP (same sizes) into the running solver."""
-        if (form.nz, form.m) != (self.nz, self.m):
-            raise CodegenError(f"the new QP is {form.nz}×{form.m}, the generated solver {self.nz}×{self.m}; "
+        if (form.nz, form.m, form.n_par) != (self.nz, self.m, self.n_par):
+            raise CodegenError(f"the new QP is {form.nz}×{form.m} with {form.n_par} parameters, the generated "
+                               f"solver {self.nz}×{self.m} with {self.n_par}; "
                                "regenerate the C for settings that change the QP's size")
         arrays = [np.ascontiguousarray(a, dtype=float) for a in (
             osqp_px(form), osqp_ax(form), form.F, form.f, form.W, form.S)]

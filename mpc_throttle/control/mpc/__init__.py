@@ -5,6 +5,8 @@ One concept per module:
 * :mod:`.qp` — settings, the compensated linear model, the condensed QP
   min ½z'Hz + (F p + f)'z s.t. G z ≤ W + S p and the parameter map p(x̂, r) (the single source
   every back-end solves, and the tests' cvxpy reference with them);
+* :mod:`.preview` — the shaped reference ahead (the setpoint limit's ramp toward the target) as
+  the QP's preview forces;
 * :mod:`.observer` — the offset-free Kalman filter on (θ, ω, d);
 * :mod:`.online` — the online law :class:`MPC` (OSQP set up once, warm-started);
 * :mod:`.mpqp` — the multi-parametric solution: the explicit law's region table;
@@ -23,7 +25,10 @@ from typing import Any
 
 _LAZY = {
     **dict.fromkeys(("MPCError", "MPCSettings", "QPForm", "build_qp", "compensated_model", "qp_parameter",
-                     "clip_reference", "check_inputs", "NP", "P_E", "P_OMEGA", "P_WPREV", "P_C", "P_R"), "qp"),
+                     "clip_reference", "check_inputs", "N_BASE", "P_PREVIEW", "n_parameters",
+                     "P_E", "P_OMEGA", "P_WPREV", "P_C", "P_R"), "qp"),
+    **dict.fromkeys(("PreviewMap", "preview_map", "preview_reference", "preview_forces", "preview_forces_dense",
+                     "step_parameter"), "preview"),
     **dict.fromkeys(("ObserverModel", "build_observer", "observe", "rebase_disturbance"), "observer"),
     **dict.fromkeys(("OSQPSolver", "MPCState", "MPC", "fallback_input", "osqp_px", "osqp_ax"), "online"),
     **dict.fromkeys(("ExplicitLaw", "ExplicitSettings", "build_explicit", "cached_explicit", "parameter_box",

@@ -22,7 +22,8 @@ from ..base import U_MAX
 from ..compensation import PY
 from .mpqp import REGION_TOL, ExplicitLaw, ExplicitSettings, build_explicit, cached_explicit, linear_drift
 from .observer import ObserverModel, build_observer, observe, rebase_disturbance
-from .qp import P_C, MPCError, check_inputs, clip_reference, qp_parameter
+from .preview import PreviewMap, preview_map, step_parameter
+from .qp import P_C, MPCError, check_inputs
 
 __all__ = ["ExplicitMPC", "ExplicitState", "BackgroundRecompute", "locate", "evaluate"]
 
@@ -58,6 +59,7 @@ class ExplicitState(NamedTuple):
     xhat: tuple[float, float, float]
     v_prev: float
     region: int
+    preview: PreviewMap  # the parameter map's preview tables, of the table's QP
 
 
 @dataclass(frozen=True)
@@ -83,14 +85,17 @@ class ExplicitMPC:
             except TypeError:  # unhashable (array-valued) parameters: build without the memo
                 table = build_explicit(params, self.settings)
         obs = build_observer(params, self.settings.mpc)
-        return ExplicitState(params, table, obs, (float(y0), 0.0, 0.0), 0.0, 0)
+        return ExplicitState(params, table, obs, (float(y0), 0.0, 0.0), 0.0, 0,
+                             preview_map(table.preview, self.settings.mpc, PY))
 
-    def step(self, state: ExplicitState, r: float, y: float) -> tuple[ExplicitState, float]:
-        check_inputs(r, y)
+    def step(self, state: ExplicitState, r: float, y: float,
+             target: float | None = None) -> tuple[ExplicitState, float]:
+        """One period (r, y, target as :meth:`MPC.step <mpc_throttle.control.mpc.online.MPC.step>`)."""
+        check_inputs(r, y, target)
         s = self.settings.mpc
         xhat = observe(state.observer, state.xhat, state.v_prev, float(y))
-        r_c = clip_reference(state.params, s, float(r))
-        p, u_c = qp_parameter(state.params, s, xhat, state.v_prev, r_c, PY)
+        p, u_c, _ = step_parameter(state.params, s, state.preview, xhat, state.v_prev, float(r),
+                                   None if target is None else float(target))
         w0, k = evaluate(state.table, np.array(p), state.region)
         u = min(max(w0 + p[P_C], -U_MAX), U_MAX)
         return state._replace(xhat=xhat, v_prev=u - u_c, region=k), u
@@ -105,8 +110,10 @@ class ExplicitMPC:
              table: ExplicitLaw | None = None) -> ExplicitState:
         """New parameters (and optionally a new table) without a bump (see ``MPC.set_params``)."""
         obs = build_observer(params, self.settings.mpc)
-        return state._replace(params=params, observer=obs, table=state.table if table is None else table,
-                              xhat=rebase_disturbance(state.params, params, state.xhat), region=0)
+        table = state.table if table is None else table
+        return state._replace(params=params, observer=obs, table=table,
+                              xhat=rebase_disturbance(state.params, params, state.xhat), region=0,
+                              preview=preview_map(table.preview, self.settings.mpc, PY))
 
 
 class BackgroundRecompute:
@@ -160,7 +167,7 @@ class BackgroundRecompute:
         self._future = None
         table = fut.result()  # a failed build raises here, in the loop's thread, with its message
         self.n_rebuilds += 1
-        return state._replace(table=table, region=0)
+        return state._replace(table=table, region=0, preview=preview_map(table.preview, self.law.settings.mpc, PY))
 
     def wait(self, timeout: float | None = None) -> None:
         """Block until a running rebuild finishes (tests and off-line use, never in the loop)."""

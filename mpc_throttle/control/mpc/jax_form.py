@@ -28,7 +28,8 @@ from ...model.params import ThrottleParams
 from ..base import U_MAX
 from .mpqp import REGION_TOL, ExplicitLaw, ExplicitSettings, build_explicit, cached_explicit, linear_signature
 from .observer import build_observer, observe, rebase_disturbance
-from .qp import P_C, clip_reference, qp_parameter
+from .preview import PreviewMap, preview_map, step_parameter
+from .qp import P_C
 
 __all__ = ["ExplicitMPCJax", "JaxTable", "JaxMPCState", "evaluate_jax", "jax_table"]
 
@@ -48,9 +49,12 @@ class JaxTable(NamedTuple):
     neighbours: jax.Array  # (R, C) int32: each region, the regions across its facets, padded
     A_pad: jax.Array  # (n_chunks·C, m, NP): the regions in order, padded with empty regions
     b_pad: jax.Array  # (n_chunks·C, m)
+    pv_ramp: jax.Array  # (N+2, M) the preview tables of the table's QP (:mod:`.preview`)
+    pv_hold: jax.Array
+    pv_matrix: jax.Array  # (M, N+1)
 
 
-def jax_table(law: ExplicitLaw) -> JaxTable:
+def jax_table(law: ExplicitLaw, settings: ExplicitSettings | None = None) -> JaxTable:
     arrays = (law.A, law.b, law.g, law.g0, law.centre, law.half, law.ratios)
     R, m, n = law.A.shape
     size = max(32, law.neighbours.shape[1])  # one chunk of the search: neighbours or 32 regions
@@ -59,8 +63,9 @@ def jax_table(law: ExplicitLaw) -> JaxTable:
     b_pad = -np.ones((n_chunks * size, m))  # padding regions are empty: 0 ≤ −1 never holds
     A_pad[:R], b_pad[:R] = law.A, law.b
     nb = np.concatenate([law.neighbours, np.repeat(law.neighbours[:, :1], size - law.neighbours.shape[1], 1)], 1)
+    pm = preview_map(law.preview, (ExplicitSettings() if settings is None else settings).mpc, jnp)
     return JaxTable(*(jnp.asarray(a, dtype=float) for a in arrays), jnp.asarray(nb, dtype=jnp.int32),
-                    jnp.asarray(A_pad), jnp.asarray(b_pad))
+                    jnp.asarray(A_pad), jnp.asarray(b_pad), pm.ramp, pm.hold, pm.matrix)
 
 
 def _full_search(table: JaxTable, xi: jax.Array, dtype) -> jax.Array:
@@ -157,7 +162,7 @@ class ExplicitMPCJax:
     def init(self, params: ThrottleParams, y0: Any, r0: Any) -> JaxMPCState:
         # The observer belongs to the linear part the table was built for (concrete numbers).
         obs = self._observer()
-        return JaxMPCState(params, jax_table(self.law), obs.phi, obs.gamma, obs.L,
+        return JaxMPCState(params, jax_table(self.law, self.settings), obs.phi, obs.gamma, obs.L,
                            jnp.stack([jnp.asarray(y0, dtype=float), jnp.asarray(0.0), jnp.asarray(0.0)]),
                            jnp.asarray(0.0), jnp.asarray(0, dtype=jnp.int32))
 
@@ -171,12 +176,14 @@ class ExplicitMPCJax:
         o = build_observer(params, self.settings.mpc)
         return _Obs(jnp.asarray(o.phi), jnp.asarray(o.gamma), jnp.asarray(o.L))
 
-    def step(self, state: JaxMPCState, r: Any, y: Any, search_always: bool = False):
+    def step(self, state: JaxMPCState, r: Any, y: Any, target: Any = None, search_always: bool = False):
+        """One period (r, y, target as :meth:`MPC.step <mpc_throttle.control.mpc.online.MPC.step>`)."""
         s = self.settings.mpc
         obs = _Obs(state.obs_phi, state.obs_gamma, state.obs_L)
         xhat = observe(obs, (state.xhat[0], state.xhat[1], state.xhat[2]), state.v_prev, y)
-        r_c = clip_reference(state.params, s, r, jnp)
-        p, u_c = qp_parameter(state.params, s, xhat, state.v_prev, r_c, jnp)
+        tb = state.table
+        pm = PreviewMap(float(s.preview_rate * s.dt), tb.pv_ramp, tb.pv_hold, tb.pv_matrix)
+        p, u_c, _ = step_parameter(state.params, s, pm, xhat, state.v_prev, r, target, jnp)
         pv = jnp.stack([jnp.asarray(v, dtype=float) for v in p])
         w0, k = evaluate_jax(state.table, pv, state.region, search_always, self.batched)
         u = jnp.clip(w0 + p[P_C], -U_MAX, U_MAX)
@@ -194,6 +201,6 @@ class ExplicitMPCJax:
                 np.max(np.abs(linear_signature(params) / np.asarray(built_for) - 1.0))) > self.settings.drift_threshold:
             new = build_explicit(params, self.settings)
             obs = self._observer(params)
-            state = state._replace(table=jax_table(new), obs_phi=obs.phi, obs_gamma=obs.gamma,
+            state = state._replace(table=jax_table(new, self.settings), obs_phi=obs.phi, obs_gamma=obs.gamma,
                                    obs_L=obs.L, region=jnp.asarray(0, dtype=jnp.int32))
         return state

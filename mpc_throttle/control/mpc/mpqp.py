@@ -31,7 +31,7 @@ import numpy as np
 from scipy.optimize import linprog
 
 from ...model.params import ThrottleParams
-from .qp import NP, MPCError, MPCSettings, QPForm, build_qp
+from .qp import N_BASE, P_R, MPCError, MPCSettings, QPForm, build_qp
 
 __all__ = ["ExplicitLaw", "ExplicitSettings", "build_explicit", "cached_explicit", "parameter_box",
            "linear_signature", "linear_drift", "chebyshev_ball", "REGION_TOL"]
@@ -75,14 +75,72 @@ class ExplicitSettings:
             raise MPCError(f"mpc must be an MPCSettings, got {type(self.mpc).__name__}")
 
 
-def parameter_box(params: ThrottleParams, es: ExplicitSettings) -> tuple[np.ndarray, np.ndarray]:
-    """(centre p̄, half-width Δp) of the parameter box the law covers."""
+def parameter_box(params: ThrottleParams, es: ExplicitSettings,
+                  form: QPForm | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """(centre p̄, half-width Δp) of the parameter box the law covers.
+
+    With the preview, the box in each preview force π_j is the largest |π_j(δ)| over every
+    distance to the target inside the soft limits (π is piecewise linear in δ, so the largest
+    value is at a breakpoint ±ρ·dt·k or at the ends), with a 10⁻⁶ margin.
+    """
     lo = float(params.theta_min) + es.mpc.angle_margin
     hi = float(params.theta_max) - es.mpc.angle_margin
     travel = float(params.theta_max - params.theta_min)
-    centre = np.array([0.0, 0.0, 0.0, 0.0, 0.5 * (lo + hi)])
-    half = np.array([travel, es.omega_max, es.w_max, es.c_max, 0.5 * (hi - lo)])
-    return centre, half
+    centre = [0.0, 0.0, 0.0, 0.0, 0.5 * (lo + hi)]
+    half = [travel, es.omega_max, es.w_max, es.c_max, 0.5 * (hi - lo)]
+    if es.mpc.preview:
+        form = build_qp(params, es.mpc) if form is None else form
+        span = hi - lo
+        step = es.mpc.preview_rate * es.mpc.dt
+        n1 = form.preview.shape[1]
+        d = np.concatenate([step * np.arange(1, n1 + 1), [span]])
+        d = np.concatenate([d[d <= span], -d[d <= span]])
+        R = np.clip(d[:, None], -step * np.arange(1, n1 + 1), step * np.arange(1, n1 + 1))
+        pi_max = np.max(np.abs(R @ form.preview.T), axis=0) * (1.0 + 1e-6) + 1e-12
+        centre += [0.0] * len(pi_max)
+        half += list(pi_max)
+    return np.array(centre), np.array(half)
+
+
+class _Reachable:
+    """The parameters a running loop can produce, in box coordinates: any (e₀, ω₀, w₋₁, c, r) of
+    the box, and preview forces π(δ) on the curve of :mod:`.preview` for a target α inside the
+    soft limits (δ = α − r).  The law must be exact there; with the preview the box holds far
+    more (π off the curve) than the loop ever sees, so sampling and exploration stay on it."""
+
+    def __init__(self, params: ThrottleParams, es: ExplicitSettings, form: QPForm, centre, half):
+        self.preview = es.mpc.preview
+        self.centre, self.half = centre, half
+        self.lo = float(params.theta_min) + es.mpc.angle_margin
+        self.hi = float(params.theta_max) - es.mpc.angle_margin
+        self.Pi = form.preview
+        self.step = es.mpc.preview_rate * es.mpc.dt
+        self.k = np.arange(1, self.Pi.shape[1] + 1)
+
+    def _xi_pi(self, delta: np.ndarray) -> np.ndarray:
+        R = np.clip(delta[:, None], -self.step * self.k, self.step * self.k)
+        return (R @ self.Pi.T) / self.half[N_BASE:]
+
+    def sample(self, rng: np.random.Generator, n: int) -> np.ndarray:
+        base = rng.uniform(-1.0, 1.0, size=(n, N_BASE))
+        if not self.preview:
+            return base
+        r = self.centre[P_R] + self.half[P_R] * base[:, P_R]
+        # half the samples hold the target (δ = 0: the common case), half head to one at random
+        delta = np.where(rng.uniform(size=n) < 0.5, 0.0, rng.uniform(self.lo - r, self.hi - r))
+        return np.hstack([base, self._xi_pi(delta)])
+
+    def project(self, xi: np.ndarray) -> np.ndarray:
+        """The reachable point nearest to ξ in its preview part (the rest kept, clipped to the box)."""
+        out = np.clip(xi, -1.0, 1.0)
+        if not self.preview:
+            return out
+        r = self.centre[P_R] + self.half[P_R] * out[P_R]
+        grid = np.linspace(self.lo - r, self.hi - r, 801)
+        cand = self._xi_pi(np.concatenate([grid, [0.0]]))
+        best = int(np.argmin(np.sum((cand - out[N_BASE:]) ** 2, axis=1)))
+        out[N_BASE:] = cand[best]
+        return out
 
 
 class ExplicitLaw(NamedTuple):
@@ -102,10 +160,16 @@ class ExplicitLaw(NamedTuple):
     ratios: np.ndarray  # (K/J, K_fv/J, travel) the table was built for
     active_sets: tuple[tuple[int, ...], ...]
     neighbours: np.ndarray  # (R, K) int: region i itself, then the regions across its facets (padded with i)
+    preview: np.ndarray  # (M, N+1) the preview map Π of the QP the table solves (its parameter map's)
 
     @property
     def n_regions(self) -> int:
         return int(self.A.shape[0])
+
+    @property
+    def n_par(self) -> int:
+        """Length of the QP parameter vector p."""
+        return int(self.A.shape[2])
 
 
 def _normalised_form(form: QPForm, centre: np.ndarray, half: np.ndarray):
@@ -217,7 +281,9 @@ def _solve_daqp(H, q, G, bu):
 def build_explicit(params: ThrottleParams, es: ExplicitSettings = ExplicitSettings()) -> ExplicitLaw:
     """Explore the critical regions of the throttle QP over the parameter box (see module doc)."""
     form = build_qp(params, es.mpc)
-    centre, half = parameter_box(params, es)
+    centre, half = parameter_box(params, es, form)
+    NP = form.n_par
+    reach = _Reachable(params, es, form, centre, half)
     H, F, f, G, W, S = _normalised_form(form, centre, half)
     Hi = np.linalg.inv(H)
     rng = np.random.default_rng(es.seed)
@@ -225,32 +291,33 @@ def build_explicit(params: ThrottleParams, es: ExplicitSettings = ExplicitSettin
     facet_points: list[list[np.ndarray]] = []  # per region: points just across each facet
     seen: set[tuple[int, ...]] = set()
 
-    stack: list[Any] = [None, None, 0]  # padded (A, b) of the regions, rebuilt when regions grow
-
-    def stacked():
-        if stack[2] != len(regions):
-            m = max(A.shape[0] for A, *_ in regions)
-            A_s = np.zeros((len(regions), m, NP))
-            b_s = np.ones((len(regions), m))
-            for k, (A, b, *_r) in enumerate(regions):
-                A_s[k, :A.shape[0]], b_s[k, :A.shape[0]] = A, b
-            stack[:] = [A_s, b_s, len(regions)]
-        return stack[0], stack[1]
-
-    def covered_many(X):
-        if not regions:
-            return np.zeros(len(X), dtype=bool)
-        A_s, b_s = stacked()
-        R, m, _ = A_s.shape
-        A2 = A_s.reshape(R * m, NP)
-        out = np.zeros(len(X), dtype=bool)
-        for i in range(0, len(X), 2000):
-            V = (A2 @ X[i:i + 2000].T).reshape(R, m, -1) - b_s[:, :, None]
-            out[i:i + 2000] = np.any(np.all(V <= REGION_TOL, axis=1), axis=0)
-        return out
+    stack: list[Any] = [np.zeros((0, NP)), np.zeros(0), np.zeros(0, dtype=int), 0]  # rows of all regions
 
     def covered(xi):
-        return bool(covered_many(xi[None])[0])
+        """ξ lies in some region (every region's rows in one product)."""
+        if stack[3] != len(regions):
+            stack[:] = [np.vstack([A for A, *_ in regions]), np.concatenate([b for _, b, *_ in regions]),
+                        np.cumsum([0] + [len(b) for _, b, *_ in regions])[:-1], len(regions)]
+        ok = (stack[0] @ xi <= stack[1] + REGION_TOL).astype(np.int64)
+        n_rows = np.diff(np.append(stack[2], len(ok)))
+        return bool(np.any(np.add.reduceat(ok, stack[2]) == n_rows))
+
+    hits: list[int] = []  # samples found in each region so far (the order of the check)
+
+    def covered_many(X):
+        """Which rows of X lie in some region (each region checks only the rows still uncovered)."""
+        out = np.zeros(len(X), dtype=bool)
+        rest = np.arange(len(X))
+        hits.extend([0] * (len(regions) - len(hits)))
+        for i in np.argsort(-np.asarray(hits), kind="stable"):  # the largest regions first
+            if not len(rest):
+                break
+            A, b = regions[i][0], regions[i][1]
+            inside = np.all(X[rest] @ A.T <= b + REGION_TOL, axis=1)
+            hits[i] += int(np.count_nonzero(inside))
+            out[rest[inside]] = True
+            rest = rest[~inside]
+        return out
 
     def add_at(xi) -> list[np.ndarray]:
         _, act = _solve_daqp(H, F @ xi + f, G, W + S @ xi)
@@ -266,17 +333,19 @@ def build_explicit(params: ThrottleParams, es: ExplicitSettings = ExplicitSettin
         if len(regions) > es.max_regions:
             raise MPCError(f"the explicit law exceeds {es.max_regions} regions; shorten the horizon, "
                            "use fewer move blocks or angle_steps, or raise max_regions")
-        steps: list[np.ndarray] = []
-        facet_points.append(steps)
+        steps: list[np.ndarray] = []  # where to explore next: across each facet, on the reachable set
+        across: list[np.ndarray] = []
+        facet_points.append(across)
         for i in range(A.shape[0]):
             if np.count_nonzero(np.abs(A[i]) > 1e-12) == 1 and abs(abs(b[i]) - np.max(np.abs(A[i]))) < 1e-9:
                 continue  # a face of the box
             xc, r = chebyshev_ball(A, b, eq=i)
             if xc is not None and r > 1e-8:
-                steps.append(xc + min(1e-5, 0.5 * r) * A[i])
+                across.append(xc + min(1e-5, 0.5 * r) * A[i])
+                steps.append(reach.project(across[-1]))
         return steps
 
-    queue = [np.zeros(NP)]
+    queue = [np.zeros(NP), *reach.sample(rng, 20)]
     while True:
         while queue:
             xi = queue.pop()
@@ -284,11 +353,11 @@ def build_explicit(params: ThrottleParams, es: ExplicitSettings = ExplicitSettin
                 continue
             queue.extend(add_at(xi))
         # dense check for gaps; fill any uncovered sample
-        sample = rng.uniform(-1.0, 1.0, size=(es.n_check, NP))
+        sample = reach.sample(rng, es.n_check)
         gaps = list(sample[~covered_many(sample)])
         if not gaps:
             break
-        queue.extend(gaps[:50])
+        queue.extend(gaps)  # each is skipped once an earlier one's region covers it
         before = len(regions)
         while queue:
             xi = queue.pop()
@@ -319,7 +388,7 @@ def build_explicit(params: ThrottleParams, es: ExplicitSettings = ExplicitSettin
     K = max(len(n) for n in nb_lists)
     neighbours = np.array([n + [n[0]] * (K - len(n)) for n in nb_lists], dtype=np.int32)
     return ExplicitLaw(A_all, b_all, np.array([r[2] for r in regions]), np.array([r[3] for r in regions]),
-                       centre, half, ratios, tuple(r[4] for r in regions), neighbours)
+                       centre, half, ratios, tuple(r[4] for r in regions), neighbours, form.preview)
 
 
 @functools.lru_cache(maxsize=8)

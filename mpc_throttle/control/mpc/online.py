@@ -18,18 +18,8 @@ from ...model.params import ThrottleParams
 from ..base import U_MAX
 from ..compensation import PY
 from .observer import ObserverModel, build_observer, observe, rebase_disturbance
-from .qp import (
-    P_C,
-    P_E,
-    P_OMEGA,
-    MPCError,
-    MPCSettings,
-    QPForm,
-    build_qp,
-    check_inputs,
-    clip_reference,
-    qp_parameter,
-)
+from .preview import PreviewMap, preview_map, step_parameter
+from .qp import P_C, P_E, P_OMEGA, MPCError, MPCSettings, QPForm, build_qp, check_inputs
 
 __all__ = ["OSQPSolver", "MPCState", "MPC", "fallback_input", "osqp_px", "osqp_ax"]
 
@@ -111,6 +101,7 @@ class MPCState(NamedTuple):
     n_fallback: int
     n_steps: int
     solver: Any
+    preview: PreviewMap  # the parameter map's tables for the preview forces (of ``form``)
 
 
 def fallback_input(form: QPForm, p: tuple[float, ...], xp: Any = PY) -> Any:
@@ -134,15 +125,19 @@ class MPC:
         form = build_qp(params, self.settings)
         obs = build_observer(params, self.settings)
         xhat = (float(y0), 0.0, 0.0)
-        return MPCState(params, form, obs, xhat, 0.0, 0.0, 0, 0, OSQPSolver(form, self.settings))
+        return MPCState(params, form, obs, xhat, 0.0, 0.0, 0, 0, OSQPSolver(form, self.settings),
+                        preview_map(form.preview, self.settings, PY))
 
-    def step(self, state: MPCState, r: float, y: float) -> tuple[MPCState, float]:
-        check_inputs(r, y)
+    def step(self, state: MPCState, r: float, y: float, target: float | None = None) -> tuple[MPCState, float]:
+        """One period: r the shaped reference, y the measured angle [rad]; ``target`` the α_ref the
+        setpoint limit heads to (the preview: a ramp at ``settings.preview_rate`` toward it, then
+        held); None: r held over the horizon."""
+        check_inputs(r, y, target)
         p_th = state.params
         s = self.settings
         xhat = observe(state.observer, state.xhat, state.v_prev, float(y))
-        r_c = clip_reference(p_th, s, float(r))
-        p, u_c = qp_parameter(p_th, s, xhat, state.v_prev, r_c)
+        p, u_c, _ = step_parameter(p_th, s, state.preview, xhat, state.v_prev, float(r),
+                                   None if target is None else float(target))
         z, ok = state.solver.solve(np.array(p))
         if ok:
             u = min(max(float(z[0]) + p[P_C], -U_MAX), U_MAX)
@@ -163,4 +158,5 @@ class MPC:
         obs = build_observer(params, self.settings)
         state.solver.update_form(form)
         return state._replace(params=params, form=form, observer=obs,
+                              preview=preview_map(form.preview, self.settings, PY),
                               xhat=rebase_disturbance(state.params, params, state.xhat))

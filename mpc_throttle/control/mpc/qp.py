@@ -54,7 +54,9 @@ __all__ = [
     "qp_parameter",
     "clip_reference",
     "check_inputs",
-    "NP",
+    "N_BASE",
+    "P_PREVIEW",
+    "n_parameters",
     "P_E",
     "P_OMEGA",
     "P_WPREV",
@@ -63,9 +65,12 @@ __all__ = [
 ]
 
 
-#: Indices of the QP parameter vector p = (e₀ [rad], ω₀ [rad/s], w₋₁ [%], c [%], r [rad]).
+#: Indices of the QP parameter vector p = (e₀ [rad], ω₀ [rad/s], w₋₁ [%], c [%], r [rad], π₁…π_M);
+#: π (the preview forces, one per move block, :mod:`.preview`) is present when ``settings.preview``.
 P_E, P_OMEGA, P_WPREV, P_C, P_R = range(5)
-NP = 5
+#: Number of parameters without the preview; the preview forces start at this index.
+N_BASE = 5
+P_PREVIEW = N_BASE
 
 
 class MPCError(ValueError):
@@ -101,6 +106,12 @@ class MPCSettings:
         sigma_omega: process noise on ω per period [rad/s].
         sigma_d: random-walk step of the input disturbance per period [%].
         compensation: the static compensation (spring at the *estimated* angle, eq. 11 friction).
+        preview: let the QP see the shaped reference over the horizon (:mod:`.preview`): the ramp
+            the throttle task's setpoint limit produces toward the current target α_ref, reaching
+            and holding it.  Adds one parameter per move block (the preview forces π).  Off: the
+            reference is held constant over the horizon (p = (e₀, ω₀, w₋₁, c, r)).
+        preview_rate: the setpoint limit the preview assumes [rad/s]; must be the throttle task's
+            (:mod:`mpc_throttle.control.setpoint`, 400 °/s by default).
         eps_abs, eps_rel: OSQP tolerances; polish: OSQP solution polishing.
         max_iter: OSQP iteration cap per solve (a solve that hits it falls back, and is counted).
     """
@@ -120,6 +131,8 @@ class MPCSettings:
     sigma_omega: float = 0.05
     sigma_d: float = 0.05
     compensation: Compensation = field(default_factory=Compensation)
+    preview: bool = True
+    preview_rate: float = math.radians(400.0)
     eps_abs: float = 1e-7
     eps_rel: float = 1e-7
     polish: bool = True
@@ -130,7 +143,7 @@ class MPCSettings:
             len(self.blocks) >= 1 and all(isinstance(b, int) and b >= 1 for b in self.blocks),
             f"blocks must be a tuple of positive integers (periods per move), got {self.blocks!r}",
         )
-        for name in ("dt", "q_theta", "r_u", "sigma_theta", "sigma_omega", "sigma_d",
+        for name in ("dt", "q_theta", "r_u", "sigma_theta", "preview_rate", "sigma_omega", "sigma_d",
                      "eps_abs", "eps_rel", "rho_quadratic"):
             v = getattr(self, name)
             _check(math.isfinite(v) and v > 0, f"{name} must be a finite number > 0, got {v!r}")
@@ -152,11 +165,21 @@ class MPCSettings:
         return int(sum(self.blocks))
 
     @property
+    def n_parameters(self) -> int:
+        """Length of the QP parameter vector p (N_BASE, plus one preview force per move block)."""
+        return n_parameters(self)
+
+    @property
     def constrained_steps(self) -> tuple[int, ...]:
         """Steps at which the soft angle limits are imposed."""
         if self.angle_steps:
             return tuple(sorted(set(self.angle_steps)))
         return tuple(int(k) for k in np.cumsum(self.blocks))
+
+
+def n_parameters(settings: MPCSettings) -> int:
+    """Length of the QP parameter vector p for these settings."""
+    return N_BASE + (len(settings.blocks) if settings.preview else 0)
 
 
 # --------------------------------------------------------------------------- the linear model
@@ -188,6 +211,14 @@ class QPForm(NamedTuple):
     K_lqr: np.ndarray  #: LQR gain of the tail (w = −K_lqr·x̃), the fallback law's feedback
     phi: np.ndarray
     gamma: np.ndarray
+    #: (M, N+1): the preview forces π = preview·R of a reference preview R_k = r_{t+k} − r_t,
+    #: k = 1…N+1 [rad] (the linear term the moving reference adds to the cost, per move block).
+    preview: np.ndarray
+
+    @property
+    def n_par(self) -> int:
+        """Length of the parameter vector p."""
+        return self.F.shape[1]
 
     @property
     def nz(self) -> int:
@@ -231,7 +262,8 @@ def build_qp(params: ThrottleParams, settings: MPCSettings = MPCSettings()) -> Q
         T[start:start + length, i] = 1.0
         start += length
     Qbar = scipy.linalg.block_diag(*([Q] * (n_h - 1) + [P]))
-    Ex = np.zeros((2, NP))
+    npar = n_parameters(s)
+    Ex = np.zeros((2, npar))
     Ex[0, P_E] = Ex[1, P_OMEGA] = 1.0
     D = np.eye(n_h) - np.eye(n_h, k=-1)
     e1 = np.zeros(n_h)
@@ -239,11 +271,21 @@ def build_qp(params: ThrottleParams, settings: MPCSettings = MPCSettings()) -> Q
 
     SuT = Su @ T
     H = np.zeros((nz, nz))
-    F = np.zeros((nz, NP))
+    F = np.zeros((nz, npar))
     f = np.zeros(nz)
     H[:n_b, :n_b] = 2.0 * (SuT.T @ Qbar @ SuT + s.r_u * T.T @ T + s.r_du * T.T @ D.T @ D @ T)
     F[:n_b] = 2.0 * SuT.T @ Qbar @ Sx @ Ex
     F[:n_b, P_WPREV] += -2.0 * s.r_du * T.T @ D.T @ e1
+    # The reference preview R_k (k = 1…N+1, relative to r) shifts the tracked state of step k to
+    # (R_k, (R_{k+1} − R_k)/dt): x̃_k = x_k − that, so the cost's linear term gains −2·(SuT)'Q̄·E_R·R.
+    E_R = np.zeros((2 * n_h, n_h + 1))
+    for k in range(n_h):
+        E_R[2 * k, k] = 1.0
+        E_R[2 * k + 1, k + 1] = 1.0 / s.dt
+        E_R[2 * k + 1, k] = -1.0 / s.dt
+    preview = -2.0 * SuT.T @ Qbar @ E_R
+    if s.preview:
+        F[:n_b, P_PREVIEW:P_PREVIEW + n_b] = np.eye(n_b)
     H[n_b, n_b] = 2.0 * s.rho_quadratic
     f[n_b] = s.rho_linear
     H = 0.5 * (H + H.T)
@@ -258,7 +300,7 @@ def build_qp(params: ThrottleParams, settings: MPCSettings = MPCSettings()) -> Q
     for i in range(n_b):  # w_i + c ≤ 100 and −w_i − c ≤ 100
         g = np.zeros(nz)
         g[i] = 1.0
-        sv = np.zeros(NP)
+        sv = np.zeros(npar)
         sv[P_C] = -1.0
         row(g, U_MAX, sv)
         row(-g, U_MAX, -sv)
@@ -278,20 +320,24 @@ def build_qp(params: ThrottleParams, settings: MPCSettings = MPCSettings()) -> Q
         row(g, -lo, -sv)  # −e_k − s ≤ −θmin' + r + bx·p
     g = np.zeros(nz)
     g[n_b] = -1.0
-    row(g, 0.0, np.zeros(NP))  # s ≥ 0
+    row(g, 0.0, np.zeros(npar))  # s ≥ 0
     if s.hard_angle_limits:
-        row(-g, 0.0, np.zeros(NP))  # s ≤ 0
+        row(-g, 0.0, np.zeros(npar))  # s ≤ 0
     return QPForm(H, F, f, np.array(rows_G), np.array(rows_W, dtype=float), np.array(rows_S),
-                  K_lqr, phi, gamma)
+                  K_lqr, phi, gamma, preview)
 
 
 # --------------------------------------------------------------------------- the parameter map
 def qp_parameter(params: ThrottleParams, settings: MPCSettings, xhat: Any, v_prev: Any, r: Any,
-                 xp: Any = PY) -> tuple[tuple[Any, ...], Any]:
-    """(p, u_c): the QP parameter vector and the compensation u_c [%] for estimate x̂ and r."""
+                 xp: Any = PY, pi: tuple[Any, ...] = ()) -> tuple[tuple[Any, ...], Any]:
+    """(p, u_c): the QP parameter vector and the compensation u_c [%] for estimate x̂ and r.
+
+    ``pi`` are the preview forces (:func:`.preview.preview_forces`; one per move block with
+    ``settings.preview``, else empty); :func:`.preview.step_parameter` forms them from the target.
+    """
     th, om, d = xhat
     u_c = compensation(params, r, th, settings.compensation, xp)
-    return (th - r, om, v_prev + d, u_c - d, r), u_c
+    return (th - r, om, v_prev + d, u_c - d, r, *pi), u_c
 
 
 def clip_reference(params: ThrottleParams, settings: MPCSettings, r: Any, xp: Any = PY) -> Any:
@@ -299,10 +345,11 @@ def clip_reference(params: ThrottleParams, settings: MPCSettings, r: Any, xp: An
     return xp.clip(r, params.theta_min + settings.angle_margin, params.theta_max - settings.angle_margin)
 
 
-def check_inputs(r: float, y: float) -> None:
-    """Refuse a non-finite reference or measurement (the observer would never recover from it)."""
-    if not (math.isfinite(r) and math.isfinite(y)):
+def check_inputs(r: float, y: float, target: float | None = None) -> None:
+    """Refuse a non-finite reference, target or measurement (the observer would never recover)."""
+    if not (math.isfinite(r) and math.isfinite(y) and (target is None or math.isfinite(target))):
         raise MPCError(
-            f"the reference and the measured angle must be finite radians, got r={r!r}, y={y!r}; "
+            f"the reference, target and measured angle must be finite radians, got r={r!r}, "
+            f"target={target!r}, y={y!r}; "
             "a failed sensor read belongs to the safety monitor, not to the controller"
         )
