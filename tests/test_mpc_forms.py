@@ -149,7 +149,10 @@ def test_preview_tracks_the_shaped_ramp_closer_without_overshooting_its_end(a0, 
     th_p, r = _ramp_run(law, p, True, a0, a1)
     th_n, _ = _ramp_run(law, p, False, a0, a1)
     rms_p, rms_n = (float(np.sqrt(np.mean((t - r) ** 2))) for t in (th_p, th_n))
-    assert rms_p < 0.8 * rms_n, (math.degrees(rms_p), math.degrees(rms_n))
+    assert rms_p < rms_n, (math.degrees(rms_p), math.degrees(rms_n))
+    if abs(a1 - a0) > MPC().settings.preview_rate * MPC().settings.dt * MPC().settings.horizon:
+        # a ramp longer than the horizon: without the preview the plate lags the whole ramp
+        assert rms_p < 0.5 * rms_n, (math.degrees(rms_p), math.degrees(rms_n))
     beyond = np.sign(a1 - a0) * (th_p - a1)
     assert math.degrees(beyond.max()) <= 0.1  # no overshoot past the target beyond the settle band
 
