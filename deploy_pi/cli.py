@@ -263,8 +263,12 @@ def _cmd_push(a: argparse.Namespace) -> int:
     except DeployError as exc:
         print(f"deploy-pi push: {exc}", file=sys.stderr)
         return 1
+    if not rep.get("ok"):
+        fix = f"; run on the Pi: {rep['fix']}" if rep.get("fix") else ""
+        print(f"deploy-pi push: {rep.get('step', 'install')}: {rep.get('error', 'failed')}{fix}", file=sys.stderr)
+        return 1
     print(json.dumps(rep, indent=1))
-    return 0 if rep.get("ok") else 1
+    return 0
 
 
 def _cmd_status(a: argparse.Namespace) -> int:

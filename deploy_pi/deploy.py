@@ -314,9 +314,19 @@ def push(bundle_tar: str | os.PathLike[str], target: SSHTarget, use_systemd: boo
     d = target.directory
     _run(target.argv([target.python, "-c", _UNPACK, d]), "unpack on the target", stdin=data)
     flags = ([] if use_systemd else ["--no-systemd"]) + (["--start"] if start else [])
-    out = _run(target.argv([target.python, f"{d}/app/deploy_pi/remote.py", "install", d, *flags]),
-               "install on the target")
-    return json.loads(out)
+    argv = target.argv([target.python, f"{d}/app/deploy_pi/remote.py", "install", d, *flags])
+    try:
+        r = subprocess.run(argv, capture_output=True, timeout=600)
+    except subprocess.TimeoutExpired as exc:
+        raise DeployError("install on the target: timed out after 600 s") from exc
+    try:  # remote.py reports a failed step as JSON too (ok false, error, fix)
+        rep = json.loads(r.stdout.decode(errors="replace"))
+    except ValueError:
+        rep = None
+    if not isinstance(rep, dict):
+        err = (r.stderr.decode(errors="replace").strip() or r.stdout.decode(errors="replace").strip())[-500:]
+        raise DeployError(f"install on the target failed (exit {r.returncode}): {err}")
+    return rep
 
 
 def remote_status(target: SSHTarget) -> dict[str, Any]:

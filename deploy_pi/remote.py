@@ -24,27 +24,72 @@ import time
 
 UNIT_NAME = "throttle-loop.service"
 
+UNIT_DIR = "/etc/systemd/system"
+
 UNIT = """[Unit]
 Description=mpc-throttle 500 Hz throttle loop ({controller})
 After=network.target
 
 [Service]
 Type=simple
-WorkingDirectory={dir}
-ExecStart={python} -m deploy_pi.cli run --config {dir}/loop.json
+# a system unit (it starts at boot) running as the deploying user, not as root
+User={user}
+SupplementaryGroups=gpio i2c dialout
+WorkingDirectory={workdir}
+ExecStart={exec_start}
 Restart=on-failure
 RestartSec=2
-# real time: SCHED_FIFO 50 on the isolated core (isolcpus=3 nohz_full=3 in cmdline.txt), locked memory
+# real time: SCHED_FIFO 50 on the isolated core (isolcpus=3 nohz_full=3 in cmdline.txt), locked memory;
+# the two capabilities let the loop set its own priority and mlockall, nothing else
 CPUSchedulingPolicy=fifo
 CPUSchedulingPriority=50
 CPUAffinity=3
 LimitRTPRIO=99
 LimitMEMLOCK=infinity
 Nice=-10
+AmbientCapabilities=CAP_SYS_NICE CAP_IPC_LOCK
+CapabilityBoundingSet=CAP_SYS_NICE CAP_IPC_LOCK
+NoNewPrivileges=yes
+ProtectSystem=strict
+ReadWritePaths={rw_path}
+PrivateTmp=yes
 
 [Install]
 WantedBy=multi-user.target
 """
+
+
+class UnitError(ValueError):
+    """A value that cannot be written into a unit file."""
+
+
+def _unit_escape(value: str, exec_line: bool = False) -> str:
+    """One word of a unit file setting, quoted for systemd: \\ and \" escaped, % as %% (no
+    specifier expansion) and, on an Exec line, $ as $$ (no environment expansion), in double quotes."""
+    if any(ord(c) < 32 or ord(c) == 127 for c in value):
+        raise UnitError(f"{value!r} holds a control character; it cannot go into a systemd unit")
+    text = value.replace("\\", "\\\\").replace('"', '\\"').replace("%", "%%")
+    return '"' + (text.replace("$", "$$") if exec_line else text) + '"'
+
+
+def _unit_path(value: str) -> str:
+    """A path setting (WorkingDirectory=): absolute, % as %%, no control characters or quotes."""
+    if not os.path.isabs(value) or any(ord(c) < 32 or c in '"\\' for c in value):
+        raise UnitError(f"{value!r}: a unit's directory must be an absolute path without quotes, "
+                        "backslashes or control characters")
+    return value.replace("%", "%%")
+
+
+def unit_text(d: str, python: str, user: str, controller: str) -> str:
+    """The system unit for the loop in directory ``d`` run by ``python`` as ``user``."""
+    import re
+
+    if not re.fullmatch(r"[a-z_][a-z0-9_.-]*", user, re.IGNORECASE):
+        raise UnitError(f"user {user!r} is not a plain login name")
+    argv = [python, "-m", "deploy_pi.cli", "run", "--config", os.path.join(d, "loop.json")]
+    return UNIT.format(controller=re.sub(r"[^A-Za-z0-9_. -]", "", controller), user=user,
+                       workdir=_unit_path(d), exec_start=" ".join(_unit_escape(a, exec_line=True) for a in argv),
+                       rw_path=_unit_escape(d))
 
 
 def _out(obj: dict) -> int:
@@ -95,17 +140,9 @@ def install(d: str, use_systemd: bool, start: bool) -> int:
         manifest = json.load(fh)
     systemd = use_systemd and _has_systemd()
     if systemd:
-        unit = UNIT.format(dir=d, python=vpy, controller=manifest.get("controller", "?"))
-        unit_dir = "/etc/systemd/system" if os.geteuid() == 0 else os.path.expanduser("~/.config/systemd/user")
-        os.makedirs(unit_dir, exist_ok=True)
-        with open(os.path.join(unit_dir, UNIT_NAME), "w", encoding="utf-8") as fh:
-            fh.write(unit)
-        user = [] if os.geteuid() == 0 else ["--user"]
-        for cmd in (["daemon-reload"], ["enable", "--now", UNIT_NAME], ["restart", UNIT_NAME]):
-            r = subprocess.run(["systemctl", *user, *cmd], capture_output=True, text=True)
-            if r.returncode != 0:
-                return _out({"ok": False, "step": "systemctl " + " ".join(cmd), "error": r.stderr.strip()})
-        steps.append(f"systemd unit {UNIT_NAME} installed and started")
+        failed = install_unit(d, vpy, str(manifest.get("controller", "?")), steps)
+        if failed is not None:
+            return _out(failed)
     else:
         steps.append("no systemd here: start the loop with " + f"{vpy} -m deploy_pi.cli run --config {d}/loop.json")
         if start:
@@ -116,6 +153,44 @@ def install(d: str, use_systemd: bool, start: bool) -> int:
                 fh.write(f"{p.pid}\n")
             steps.append(f"started, pid {p.pid}")
     return _out({"ok": True, "dir": d, "systemd": systemd, "steps": steps})
+
+
+def install_unit(d: str, vpy: str, controller: str, steps: list[str]) -> dict | None:
+    """Write the system unit into ``d``, install it into /etc/systemd/system and start it.
+
+    Root is needed for that: as another user every root step runs through ``sudo -n`` (never a
+    password prompt); where sudo wants a password the report (``ok`` false) says, in ``fix``, the
+    one command line to run by hand on the Pi.  Returns None on success."""
+    import pwd
+
+    user = pwd.getpwuid(os.geteuid()).pw_name
+    try:
+        text = unit_text(d, vpy, user, controller)
+    except UnitError as exc:
+        return {"ok": False, "step": "systemd unit", "error": str(exc), "fix": "deploy to a plainer --dir"}
+    local = os.path.join(d, UNIT_NAME)
+    tmp = local + ".tmp"
+    with open(tmp, "w", encoding="utf-8") as fh:
+        fh.write(text)
+    os.replace(tmp, local)
+    root = [] if os.geteuid() == 0 else ["sudo", "-n"]
+    by_hand = (f"sudo install -m 0644 {local} {UNIT_DIR}/{UNIT_NAME} && sudo systemctl daemon-reload && "
+               f"sudo systemctl enable --now {UNIT_NAME}")
+    for cmd in (["install", "-m", "0644", local, os.path.join(UNIT_DIR, UNIT_NAME)],
+                ["systemctl", "daemon-reload"], ["systemctl", "enable", "--now", UNIT_NAME],
+                ["systemctl", "restart", UNIT_NAME]):
+        try:
+            r = subprocess.run([*root, *cmd], capture_output=True, text=True)
+        except FileNotFoundError as exc:
+            return {"ok": False, "step": " ".join(cmd), "error": f"{exc.filename} not found", "fix": by_hand}
+        if r.returncode != 0:
+            err = (r.stderr or r.stdout).strip().splitlines()
+            msg = err[-1] if err else f"exit {r.returncode}"
+            if root and ("password" in msg or "a terminal is required" in msg):
+                msg = "installing the system unit needs root, and sudo asks for a password"
+            return {"ok": False, "step": " ".join(cmd), "error": msg, "fix": by_hand}
+    steps.append(f"systemd unit {UNIT_NAME} installed in {UNIT_DIR} (User={user}) and started")
+    return None
 
 
 def compile_c(d: str) -> int:
@@ -150,8 +225,7 @@ def status(d: str) -> int:
         out["error"] = f"no bundle in {d}: run deploy-pi push first"
         return _out(out)
     if _has_systemd():
-        user = [] if os.geteuid() == 0 else ["--user"]
-        r = subprocess.run(["systemctl", *user, "is-active", UNIT_NAME], capture_output=True, text=True)
+        r = subprocess.run(["systemctl", "is-active", UNIT_NAME], capture_output=True, text=True)
         out["service"] = r.stdout.strip() or r.stderr.strip()
     pidf = os.path.join(d, "loop.pid")
     if os.path.exists(pidf):
