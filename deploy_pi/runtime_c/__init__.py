@@ -46,7 +46,7 @@ CONTROLLERS = {"pid": 1, "mpc": 2, "mpc-daqp": 3, "empc": 4}
 #: RT_INJ_* of rt.h (fault injection on the simulated back-end).
 INJECT = {"sensor_volts": 1, "sensor_offset": 2, "stuck": 3, "i2c_fail": 4, "clock_jump": 5, "nan_output": 6,
           "ctrl_error": 7, "reference": 8, "link_silent": 9, "clear": 10, "link_resume": 11,
-          "sensor_restore": 12, "sensor_drift": 13}
+          "sensor_restore": 12, "sensor_drift": 13, "param_publish": 14}
 #: RT_CMD_* of rt.h.
 CMD = {"ref": 1, "clear": 2, "stop": 3, "quit": 4, "ref_schedule": 5}
 FAULT_SUPERVISOR = 1 << 15
@@ -428,7 +428,7 @@ def load_library(path: str | os.PathLike[str]) -> ctypes.CDLL:
 
 STATUS_FIELDS = ("state", "fault", "cycle", "misses", "skipped", "u", "theta", "r", "first_coast_cycle",
                  "param_swaps", "param_swap_cycle", "pin_in1", "pin_in2", "duty", "loop_beat_ns", "exit_code",
-                 "param_seq", "param_applied", "refused", "adc_retries")
+                 "param_seq", "param_applied", "refused", "adc_retries", "cycles_run")
 #: RT_ST_* of rt.h.
 STATE = {"running": 1, "armed": 2, "coasting": 4, "exited": 8, "sup_lost": 16}
 
@@ -501,6 +501,29 @@ class SharedBlock:
         if r < 0:
             raise RuntimeError_(f"a parameter set has at most {RT_PARAM_N} numbers, got {p.size}")
         return r == 0
+
+    def stage_params(self, params: np.ndarray) -> None:
+        """Tests: write the inactive parameter set without publishing it (``param_publish`` does)."""
+        p = np.ascontiguousarray(params, dtype=float)
+        if self.lib.rt_stage_params(self.ptr, p.ctypes.data_as(ctypes.POINTER(ctypes.c_double)), int(p.size)):
+            raise RuntimeError_(f"a parameter set has at most {RT_PARAM_N} numbers, got {p.size}")
+
+    def emergency_coast(self, options: Any = None) -> int:
+        """Coast the bridge from this process (the loop has died): the HAL's hal_emergency_coast."""
+        opts = options
+        if opts is None:
+            opts = (ctypes.c_char * 256)()
+            self.lib.hal_default_options(opts)
+        return int(self.lib.hal_emergency_coast(self.ptr, opts))
+
+    def link_frame(self, now_ns: int) -> None:
+        """A good frame from the host arrived at ``now_ns`` (CLOCK_MONOTONIC): the LINK check's origin."""
+        self.lib.rt_link_frame.argtypes = [ctypes.c_void_p, ctypes.c_uint64]
+        self.lib.rt_link_frame(self.ptr, int(now_ns))
+
+    def loop_beat_ns(self) -> int:
+        self.lib.rt_loop_beat.restype = ctypes.c_uint64
+        return int(self.lib.rt_loop_beat(self.ptr))
 
     def beat(self) -> None:
         self.lib.rt_sup_beat(self.ptr)

@@ -41,5 +41,7 @@ void hal_sleep_until_ns(uint64_t t_ns);
 /* Simulated back-end: apply the fault injections scheduled after cycle k; no-op on hardware. */
 void hal_after_cycle(rt_loop *L, int64_t k);
 void hal_close(void);
+/* From the supervisor's process: coast a bridge whose loop has died (see hal_linux.c). */
+int hal_emergency_coast(rt_shm *S, const hal_options *o);
 
 #endif

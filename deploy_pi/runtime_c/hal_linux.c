@@ -257,3 +257,40 @@ void hal_close(void) {
     hw.i2c_fd = -1;
   }
 }
+
+/* The supervisor's coast when the loop has stopped (SIGKILL, OOM killer, a hang): the dead loop's
+ * line request was released with its descriptors, so the supervisor requests GPIO17/27 itself,
+ * as outputs driven low, and keeps them; the kernel PWM keeps its last duty when its user dies
+ * (its sysfs state belongs to the kernel), so duty 0 and enable 0 are written.  A hung loop still
+ * holds its request: the request fails with EBUSY and only the PWM is stopped (the bridge then
+ * sees no PWM, which coasts the motor just the same).  Returns 0 when both parts succeeded. */
+int hal_emergency_coast(rt_shm *S, const hal_options *o) {
+  static int held_fd = -1;
+  char dir[96], chip[64];
+  int rc = 0;
+  (void)S;
+  snprintf(chip, sizeof chip, "/sys/class/pwm/pwmchip%d", o->pwmchip);
+  snprintf(dir, sizeof dir, "%s/pwm%d", chip, o->pwm_channel);
+  if (write_file(dir, "duty_cycle", 0) != 0 || write_file(dir, "enable", 0) != 0) rc = -1;
+  if (held_fd < 0) {
+    struct gpio_v2_line_request req;
+    int chip_fd = open(o->gpiochip, O_RDWR | O_CLOEXEC);
+    if (chip_fd < 0) return -1;
+    memset(&req, 0, sizeof req);
+    req.offsets[0] = (uint32_t)o->in1;
+    req.offsets[1] = (uint32_t)o->in2;
+    req.num_lines = 2;
+    snprintf(req.consumer, sizeof req.consumer, "throttle-supervisor");
+    req.config.flags = GPIO_V2_LINE_FLAG_OUTPUT;
+    req.config.num_attrs = 1;
+    req.config.attrs[0].attr.id = GPIO_V2_LINE_ATTR_ID_OUTPUT_VALUES;
+    req.config.attrs[0].attr.values = 0;
+    req.config.attrs[0].mask = 3;
+    if (ioctl(chip_fd, GPIO_V2_GET_LINE_IOCTL, &req) < 0)
+      rc = -1;
+    else
+      held_fd = req.fd;
+    close(chip_fd);
+  }
+  return rc;
+}

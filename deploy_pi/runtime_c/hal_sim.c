@@ -381,6 +381,7 @@ void hal_after_cycle(rt_loop *L, int64_t k) {
       case RT_INJ_CTRL_ERROR: rt_force(L, j->kind); break;
       case RT_INJ_REFERENCE: rt_force_reference(L, j->value); break;
       case RT_INJ_CLEAR: rt_push_cmd(sim.S, RT_CMD_CLEAR, 0, 0.0); break;
+      case RT_INJ_PARAM_PUBLISH: rt_publish_params(sim.S); break;
       case RT_INJ_LINK_RESUME: sim.link_silent = 0; sim.frame_pending = 1; break;
       default: break;
     }
@@ -404,4 +405,11 @@ void sim_gauss(uint32_t seed, int n, double *out) {
   int i;
   mt_seed(&m, seed);
   for (i = 0; i < n; ++i) out[i] = mt_gauss(&m, 1.0);
+}
+
+/* The supervisor's coast when the loop has stopped (simulated back-end: the pins in the block). */
+int hal_emergency_coast(rt_shm *S, const hal_options *o) {
+  (void)o;
+  rt_sim_coast_pins(S);
+  return 0;
 }

@@ -16,6 +16,7 @@
 #include <stdlib.h>
 #include <string.h>
 #include <sys/mman.h>
+#include <sys/prctl.h>
 #include <sys/stat.h>
 #include <unistd.h>
 
@@ -120,6 +121,9 @@ int main(int argc, char **argv) {
   for (i = 0; i < (int)(sizeof fatal / sizeof fatal[0]); ++i) sigaction(fatal[i], &sa, NULL);
   signal(SIGPIPE, SIG_IGN);
   atexit(at_exit_coast);
+  /* the supervisor's death ends the loop through the catchable path (coast, exit) at once; a hung
+     supervisor is caught by its heartbeat (cfg.sup_timeout_s) */
+  (void)prctl(PR_SET_PDEATHSIG, SIGTERM);
   rt_realtime(&S->cfg, note, sizeof note);
   fprintf(stderr, "throttle-rt: %s, controller %d, %s\n", rt_version(), ctrl_kind(), note);
   if (rt_run(S, &o, &stop_flag)) {

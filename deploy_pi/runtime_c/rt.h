@@ -80,7 +80,8 @@ enum {
   RT_INJ_CLEAR = 10,       /* a CLEAR command arrives (as from the supervisor) */
   RT_INJ_LINK_RESUME = 11, /* the simulated host sends frames again */
   RT_INJ_SENSOR_RESTORE = 12, /* both sensors read the plate again */
-  RT_INJ_SENSOR_DRIFT = 13    /* arg: sensor 0/1 reads the plate plus value [rad/s] * time since now */
+  RT_INJ_SENSOR_DRIFT = 13,   /* arg: sensor 0/1 reads the plate plus value [rad/s] * time since now */
+  RT_INJ_PARAM_PUBLISH = 14   /* publish the staged parameter set (swapped in at the next cycle) */
 };
 
 typedef struct {
@@ -127,7 +128,7 @@ typedef struct {
   rt_config cfg;
   _Atomic uint64_t loop_beat_ns, sup_beat_ns, link_frame_ns; /* link_frame_ns 0: no link supervision */
   _Atomic uint32_t state, fault;
-  _Atomic int64_t cycle, misses, skipped;
+  _Atomic int64_t cycle, misses, skipped, cycles_run;
   double u, theta, r;
   _Atomic int64_t refused, adc_retries; /* references refused (outside the travel), reads retried */
   int32_t exit_code, first_coast_valid;
@@ -159,6 +160,9 @@ int rt_push_cmd(rt_shm *S, uint32_t type, uint32_t arg, double value);
 int rt_pop_log(rt_shm *S, rt_sample *out, int max);
 int rt_offer_params(rt_shm *S, const double *p, int n); /* 0 published, 1 busy (swap pending) */
 void rt_sup_beat(rt_shm *S);
+void rt_link_frame(rt_shm *S, uint64_t now_ns);
+int rt_stage_params(rt_shm *S, const double *p, int n);
+void rt_publish_params(rt_shm *S);
 void rt_sim_coast_pins(rt_shm *S);
 
 /* The loop's core: one cycle given the sensors; the caller drives the bridge and the clock. */

@@ -94,6 +94,18 @@ int rt_offer_params(rt_shm *S, const double *p, int n) {
   return 0;
 }
 
+/* Tests: write the inactive set without publishing it (RT_INJ_PARAM_PUBLISH publishes it). */
+int rt_stage_params(rt_shm *S, const double *p, int n) {
+  uint32_t active = atomic_load_explicit(&S->param_active, memory_order_acquire);
+  if (n < 0 || n > RT_PARAM_N) return -1;
+  memcpy(S->params[active ^ 1u], p, sizeof(double) * (size_t)n);
+  return 0;
+}
+
+void rt_publish_params(rt_shm *S) { atomic_fetch_add_explicit(&S->param_seq, 1, memory_order_release); }
+
+void rt_link_frame(rt_shm *S, uint64_t now_ns) { atomic_store_explicit(&S->link_frame_ns, now_ns, memory_order_release); }
+
 void rt_sup_beat(rt_shm *S) { atomic_store_explicit(&S->sup_beat_ns, rt_now_ns(), memory_order_release); }
 
 void rt_sim_coast_pins(rt_shm *S) {
@@ -379,6 +391,7 @@ void rt_log(rt_loop *L, int64_t k, double late_s, double compute_s) {
                 (L->sup_lost ? RT_ST_SUP_LOST : 0);
   atomic_store(&S->state, st);
   atomic_store(&S->cycle, k);
+  atomic_fetch_add(&S->cycles_run, 1);
   if (head - tail < RT_LOG_N) { /* full: the sample is dropped (the supervisor fell behind) */
     rt_sample *s = &S->log[head & (RT_LOG_N - 1)];
     s->t = (double)k * L->c->period_s;
@@ -410,7 +423,7 @@ int rt_replay(rt_shm *S, const double *v1, const double *v2, const int *adc_ok, 
 
 /* The loop's status for the supervisor (doubles; see STATUS_FIELDS in __init__.py). */
 int rt_status(rt_shm *S, double *out, int n) {
-  double v[20];
+  double v[21];
   int i;
   v[0] = (double)atomic_load(&S->state);
   v[1] = (double)atomic_load(&S->fault);
@@ -432,8 +445,9 @@ int rt_status(rt_shm *S, double *out, int n) {
   v[17] = (double)atomic_load(&S->param_applied);
   v[18] = (double)atomic_load(&S->refused);
   v[19] = (double)atomic_load(&S->adc_retries);
-  for (i = 0; i < n && i < 20; ++i) out[i] = v[i];
-  return 20;
+  v[20] = (double)atomic_load(&S->cycles_run);
+  for (i = 0; i < n && i < 21; ++i) out[i] = v[i];
+  return 21;
 }
 
 /* The first report of fault bit `bit` (0...15) in the run, also after a clear: cycle (-1: none),
