@@ -219,6 +219,7 @@ def pack_params(controller: str, params: ThrottleParams, law: Any = None) -> np.
     if controller != "empc":
         px = np.concatenate([form.H[: j + 1, j] for j in range(form.nz)])
         parts += [px, form.G.T.ravel(), np.asarray(form.F).ravel(), form.f, form.W, np.asarray(form.S).ravel()]
+    parts.append(np.asarray(form.preview, dtype=float).ravel())  # Π, row-major (the prep's input)
     return np.concatenate(parts).astype(float)
 
 
@@ -305,7 +306,8 @@ def generate_sources(controller: str, params: ThrottleParams, folder: str | os.P
         s = _mpc_settings(controller, law)
         _casadi_file([prep_function(s)], "thr_prep", out)
         form = build_qp(params, s)
-        defs += [f"#define NZ {form.nz}", f"#define NC {form.m}"]
+        defs += [f"#define NZ {form.nz}", f"#define NC {form.m}", f"#define NPAR {form.F.shape[1]}",
+                 f"#define NPV {int(np.asarray(form.preview).size)}"]
         if controller == "mpc":
             from mpc_throttle.codegen.osqp_c import generate_osqp
 

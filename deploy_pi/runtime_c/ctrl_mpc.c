@@ -23,7 +23,6 @@
 #define PS_OBS 12
 #define PS_KLQR 27
 #define PS_FORM 29
-#define NPAR 5
 #define NNZP (NZ * (NZ + 1) / 2)
 #define NNZA (NZ * NC)
 #define P_E 0
@@ -32,13 +31,20 @@
 #define U_MAX 100.0
 #define WMAX 4096
 
+/* NPAR (5, plus one preview force per move block) and NPV (the preview map, M x (N+1)) come from
+   thr_gen.h.  The loop passes no separate target: the target is r (no ramp ahead, pi = 0). */
 #define OFF_PX PS_FORM
 #define OFF_AX (OFF_PX + NNZP)
 #define OFF_F (OFF_AX + NNZA)
 #define OFF_F0 (OFF_F + NZ * NPAR)
 #define OFF_W (OFF_F0 + NZ)
 #define OFF_S (OFF_W + NC)
-#define N_PS (OFF_S + NC * NPAR)
+#if RT_CTRL_KIND == 4
+#define OFF_PV PS_FORM
+#else
+#define OFF_PV (OFF_S + NC * NPAR)
+#endif
+#define N_PS (OFF_PV + NPV)
 
 static double ps_cur[N_PS];
 static double xhat[3], v_prev;
@@ -105,13 +111,7 @@ static int daqp_setup(const double *ps) {
 #endif
 
 int ctrl_kind(void) { return RT_CTRL_KIND; }
-int ctrl_n_params(void) {
-#if RT_CTRL_KIND == 4
-  return PS_FORM;
-#else
-  return N_PS;
-#endif
-}
+int ctrl_n_params(void) { return N_PS; }
 long ctrl_fallbacks(void) { return n_fallback; }
 
 static double spring_ff(const double *t, double th) {
@@ -161,7 +161,7 @@ static double fallback(const double *p) {
 }
 
 int ctrl_step(double r, double y, double *u) {
-  const double *arg[6];
+  const double *arg[8];
   double *res_[3], xn[3], p[NPAR], u_c, w0 = NAN;
   int ok = 1;
   if (!isfinite(r) || !isfinite(y)) return -3; /* mpc.check_inputs: the observer would not recover */
@@ -171,6 +171,8 @@ int ctrl_step(double r, double y, double *u) {
   arg[3] = &y;
   arg[4] = ps_cur;
   arg[5] = ps_cur + PS_OBS;
+  arg[6] = &r; /* target: r itself */
+  arg[7] = ps_cur + OFF_PV;
   res_[0] = xn;
   res_[1] = p;
   res_[2] = &u_c;
