@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
@@ -142,10 +143,13 @@ def run_sweep(io: PiIO, calibration: Calibration, prior: ThrottleParams, log_pat
                        log=ring, clock=clock, sleep=sleep)
     try:
         stats = loop.run(len(u) * settings.period_s)
-    finally:
-        drain.close()
+    except BaseException:
+        drain.discard()
+        raise
     if not monitor.ok:
+        drain.discard()
         raise CalibrationError(f"the safety monitor stopped the sweep: {monitor.reports}")
+    drain.close()
     return stats
 
 
@@ -157,30 +161,41 @@ def calibrate(io: PiIO, prior: ThrottleParams, out_dir: str, s: CalibrationSetti
     sweep.csv into ``out_dir`` (params.json only for a throttle that passes the check)."""
     from identification.hysteresis import fit_hysteresis
     from identification.logs import read_log
+    from mpc_throttle.model.files import check_output_paths
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
+    check_output_paths(params=out / "params.json", calibration=out / "calibration.json", sweep=out / "sweep.csv")
+    # the sweep log is made under a temporary name and takes its name with params.json and
+    # calibration.json only when the throttle passed: a failed calibration leaves the previous three
+    staged = out / f".sweep.{os.getpid()}.partial.csv"
     io.start()
     try:
         cal, readings = calibrate_sensors(io, prior, s, settings.period_s, clock, sleep)
     finally:
         io.close()
-    stats = run_sweep(io, cal, prior, str(out / "sweep.csv"), s, settings, clock, sleep)
-    result = fit_hysteresis(read_log(out / "sweep.csv"), prior, K=float(prior.K))
-    params = result.params
-    io.start()
     try:
-        check = return_check(io, cal, params, returns, settings.period_s, clock, sleep)
+        stats = run_sweep(io, cal, prior, str(staged), s, settings, clock, sleep)
+        result = fit_hysteresis(read_log(staged), prior, K=float(prior.K))
+        params = result.params
+        io.start()
+        try:
+            check = return_check(io, cal, params, returns, settings.period_s, clock, sleep)
+        finally:
+            io.close()
+        if not check.passed:
+            raise CalibrationError(f"{Fault.RETURN.name} fault: {check.detail}; params.json not written",
+                                   Fault.RETURN)
+        report = {"calibration": asdict(cal), "readings": readings, "method": result.method,
+                  "identified": list(result.identified), "sweep_cycles": stats.cycles,
+                  "sweep_misses": stats.misses, "theta_lh_deg": math.degrees(float(params.theta_lh)),
+                  "Tc_over_K_pct": float(params.T_c / params.K), "return_check": check.sides}
+        _write_text(out / "params.json", params.to_json())
+        _write_text(out / "calibration.json", json.dumps(report, indent=1) + "\n")
+        os.replace(staged, out / "sweep.csv")
     finally:
-        io.close()
-    if not check.passed:
-        raise CalibrationError(f"{Fault.RETURN.name} fault: {check.detail}; params.json not written", Fault.RETURN)
-    report = {"calibration": asdict(cal), "readings": readings, "method": result.method,
-              "identified": list(result.identified), "sweep_cycles": stats.cycles, "sweep_misses": stats.misses,
-              "theta_lh_deg": math.degrees(float(params.theta_lh)), "Tc_over_K_pct": float(params.T_c / params.K),
-              "return_check": check.sides}
-    _write_text(out / "params.json", params.to_json())
-    _write_text(out / "calibration.json", json.dumps(report, indent=1) + "\n")
+        if staged.exists():
+            staged.unlink()
     return report
 
 

@@ -105,10 +105,22 @@ class LogDrain(threading.Thread):
         super().__init__(name="throttle-log", daemon=True)
         self.ring, self.health, self.health_path, self.interval_s = ring, health, health_path, interval_s
         self._writer: Any = None
+        self.path = path
+        self._tmp: str | None = None
         if path is not None:
-            from identification.logs import LogWriter
+            import tempfile
 
-            self._writer = LogWriter(path, comments=comments, flush_every=1000)
+            from identification.logs import LogWriter
+            from mpc_throttle.model.files import check_output_path
+
+            p = check_output_path(path, "log")
+            if health_path is not None:
+                check_output_path(health_path, "health file")
+            # the log grows in a temporary file beside it and takes its name when the run ends, so
+            # a previous run's log is never truncated by a run that then fails
+            fd, self._tmp = tempfile.mkstemp(dir=p.parent, prefix=f".{p.name}.", suffix=".partial.csv")
+            os.close(fd)
+            self._writer = LogWriter(self._tmp, comments=comments, flush_every=1000)
         self._halt = threading.Event()
         self.rows = 0
 
@@ -137,15 +149,33 @@ class LogDrain(threading.Thread):
                 self._write_health()
         self._drain_once()
         self._write_health()
+        self._finish()
+
+    _discarding = False
+
+    def _finish(self) -> None:
         if self._writer is not None:
             self._writer.close()
+            self._writer = None
+            if self._discarding:
+                os.unlink(self._tmp)
+            else:
+                os.replace(self._tmp, self.path)
+
+    def discard(self) -> None:
+        """Stop and drop the log written so far (the previous file at ``path`` stays)."""
+        self._discarding = True
+        self._halt.set()
+        if self.is_alive():
+            self.join()
+        else:
+            self._finish()
 
     def close(self) -> None:
-        """Stop, drain what is left and close the file."""
+        """Stop, drain what is left and close the file (it takes its name now)."""
         self._halt.set()
         if self.is_alive():
             self.join()
         else:
             self._drain_once()
-            if self._writer is not None:
-                self._writer.close()
+            self._finish()

@@ -42,11 +42,14 @@ def _cmd_params(args: argparse.Namespace) -> int:
 
 
 def _cmd_static_map(args: argparse.Namespace) -> int:
+    from .model.files import atomic_output, check_output_path
     from .model.static_map import plot_static_map
 
     p = _throttle(args.throttle)
     out = args.out or f"static_map_{os.path.splitext(os.path.basename(args.throttle))[0]}.png"
-    plot_static_map(p, out, title=args.throttle, amplitude=args.amplitude, period=args.period)
+    check_output_path(out, "--out")
+    with atomic_output(out) as tmp:
+        plot_static_map(p, tmp, title=args.throttle, amplitude=args.amplitude, period=args.period)
     print(f"hysteresis band 2·T_c/K = {2 * p.T_c / p.K:.2f} % duty around T_s(θ)/K; limp-home "
           f"{math.degrees(p.theta_lh_minus):.2f}–{math.degrees(p.theta_lh_plus):.2f}°")
     print(f"simulated sweep ±{args.amplitude:g} % over {args.period:g} s; where it leaves the band, that is the "
@@ -59,7 +62,10 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     import numpy as np
 
     from .demo import pd_closed_loop, pd_gains, step_metrics, step_reference
+    from .model.files import check_output_path
 
+    out = args.out or "step_response.png"
+    check_output_path(out, "--out")  # before the simulation
     p = _throttle(args.throttle)
     steps = [(10.0, 80.0), (80.0, 10.0), (5.0, 15.0), (9.0, 11.0), (20.0, 21.0), (30.0, 60.0)]
     hold = 0.6
@@ -78,7 +84,6 @@ def _cmd_demo(args: argparse.Namespace) -> int:
         rows.append(m)
         settle = "never" if not math.isfinite(m["settle_ms"]) else f"{m['settle_ms']:.0f} ms"
         print(f"{f'{a:g}→{b:g}°':>12} {settle:>13} {m['overshoot_deg']:9.2f}° {m['final_error_deg']:9.3f}°")
-    out = args.out or "step_response.png"
     import matplotlib
 
     matplotlib.use("Agg")
@@ -99,7 +104,10 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     a2.grid(alpha=0.3)
     fig.suptitle(f"Step responses, throttle '{args.throttle}'", fontsize=10)
     fig.tight_layout()
-    fig.savefig(out)
+    from mpc_throttle.model.files import atomic_output
+
+    with atomic_output(out) as tmp:
+        fig.savefig(tmp)
     plt.close(fig)
     print(f"wrote {out}")
     return 0
@@ -127,11 +135,12 @@ def _parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
+    from .model.files import OutputPathError
     from .model.params import ParameterError
 
     try:
         return args.func(args)
-    except (ParameterError, OSError) as exc:
+    except (ParameterError, OutputPathError, OSError) as exc:
         print(f"mpc-throttle: error: {exc}", file=sys.stderr)
         return 2
 

@@ -146,3 +146,15 @@ def test_a_bom_params_file_works_through_the_cli(tmp_path, capsys):
     f = tmp_path / "unit.json"
     f.write_bytes(b"\xef\xbb\xbf" + _params_text().encode())
     assert model_main(["params", "--throttle", str(f)]) == 0
+
+
+def test_messages_show_numbers_not_numpy_reprs():
+    import numpy as np
+
+    from mpc_throttle.model.params import ParameterError, ThrottleParams
+
+    d = {k: np.float64(v) for k, v in GOOD_PARAMS.items()}
+    d["theta_min"] = np.float64(1.998)
+    with pytest.raises(ParameterError) as e:
+        ThrottleParams(**d)
+    assert "1.998" in str(e.value) and "np.float64" not in str(e.value)

@@ -92,3 +92,18 @@ def test_calibrate_accepts_a_params_file_for_the_simulated_throttle(tmp_path, ca
     rc = main(["calibrate", "--sim", "--sim-preset", str(good), "--out", str(out), "--sweep-periods", "1"])
     assert rc == 0, capsys.readouterr().err
     assert (out / "params.json").exists()
+
+
+def test_a_failed_calibration_leaves_the_previous_outputs(tmp_path, capsys):
+    import hashlib
+
+    out = tmp_path / "cal"
+    good = _write(tmp_path, preset("new"), "good.json")
+    p0 = preset("new")
+    bad = _write(tmp_path, p0.replace(T_c=p0.m_lh_minus), "sticky.json")
+    assert main(["calibrate", "--sim", "--sim-preset", str(good), "--out", str(out), "--sweep-periods", "1"]) == 0
+    names = ("params.json", "calibration.json", "sweep.csv")
+    before = {n: hashlib.sha256((out / n).read_bytes()).hexdigest() for n in names}
+    assert main(["calibrate", "--sim", "--sim-preset", str(bad), "--out", str(out), "--sweep-periods", "1"]) == 3
+    assert {n: hashlib.sha256((out / n).read_bytes()).hexdigest() for n in names} == before
+    assert sorted(p.name for p in out.iterdir()) == sorted(names)  # no temporaries left

@@ -119,3 +119,22 @@ def test_the_return_check_at_loop_start_keeps_a_sticky_throttle_coasted():
                     clock=clock, sleep=clock.sleep)
     rt.run(1.0)
     assert rt.monitor.ok and rt.return_check_result.passed and abs(rt.rig.sim.theta / DEG - 40.0) < 1.0
+
+
+def test_the_log_takes_its_name_only_when_the_run_ends(tmp_path):
+    """While the loop runs the log grows under a temporary name; the previous run's log is not
+    truncated by a new run (and a run that is discarded leaves it as it was)."""
+    from deploy_pi.ring import LogDrain, LogRing
+
+    log = tmp_path / "run.csv"
+    log.write_text("previous run\n")
+    ring = LogRing(64)
+    drain = LogDrain(ring, str(log))
+    ring.push(0.0, 1.0, 0.2)
+    assert log.read_text() == "previous run\n"
+    drain.discard()
+    assert log.read_text() == "previous run\n" and sorted(p.name for p in tmp_path.iterdir()) == ["run.csv"]
+    drain = LogDrain(ring, str(log))
+    ring.push(0.002, 1.0, 0.2)
+    drain.close()
+    assert log.read_text().startswith("time_s,u_pct,theta_deg") and len(list(tmp_path.iterdir())) == 1
