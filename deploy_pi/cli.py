@@ -257,9 +257,10 @@ def _cmd_build(a: argparse.Namespace) -> int:
 def _cmd_push(a: argparse.Namespace) -> int:
     from .deploy import DeployError, check_bundle_tarball, push
 
-    check_bundle_tarball(a.bundle)  # a bad --bundle is bad input (exit 2), before any ssh
+    check_bundle_tarball(a.bundle)  # a bad --bundle or target is bad input (exit 2), before any ssh
+    target = _target(a)
     try:
-        rep = push(a.bundle, _target(a), use_systemd=not a.no_systemd, start=a.start)
+        rep = push(a.bundle, target, use_systemd=not a.no_systemd, start=a.start)
     except DeployError as exc:
         print(f"deploy-pi push: {exc}", file=sys.stderr)
         return 1

@@ -92,6 +92,10 @@ class SSHTarget:
             raise DeployError(f"port must be 1…65535, got {self.port!r}")
         if not self.python or self.python.startswith("-") or any(c.isspace() for c in self.python):
             raise DeployError(f"python must be a program name or path, got {self.python!r}")
+        for what, f in (("identity", self.identity), ("known_hosts", self.known_hosts)):
+            if f is not None and not os.path.isfile(f):
+                raise DeployError(f"--{what.replace('_', '-')} {f}: no such file (an ssh "
+                                  f"{'private key' if what == 'identity' else 'known_hosts file'})")
         if not self.directory or "\n" in self.directory or "\x00" in self.directory or self.directory.startswith("-"):
             raise DeployError(f"directory must be a plain path, got {self.directory!r}")
 

@@ -417,7 +417,7 @@ class ControlLoop:
         y, good = self._sense(k, t)
         if self.link is not None:
             self.link.poll(start)
-            self._handle_commands(y)
+            self._handle_commands(y if good else math.nan)  # a re-armed law never starts from a suspect angle
         r, u = self._output(k, t, start, y, good)
         link = self.link
         age = link.link_age(start) if (link is not None and self.armed) else None

@@ -55,10 +55,11 @@ BAD = {
         "not_numbers": b"time_s,alpha_ref_deg\n0,x\n1,2\n", "one_column": b"time_s\n0\n1\n",
     },
     "bundle": {"missing": None, "directory": "DIR", "not_a_tarball": b"hello", "empty": b""},
+    "ssh_file": {"missing": None, "directory": "DIR"},
 }
 
 SUFFIX = {"params": ".json", "loop": ".json", "log": ".csv", "cycle": ".csv", "reference": ".csv",
-          "bundle": ".tar.gz"}
+          "bundle": ".tar.gz", "ssh_file": ""}
 
 # (CLI, argv with {} for the file, file type)
 TABLE = [
@@ -84,9 +85,28 @@ TABLE = [
     (pi_main, "deploy-pi calibrate --sim --sim-preset {}", "params"),
     (pi_main, "deploy-pi build --params {} --out OUTDIR", "params"),
     (pi_main, "deploy-pi push pi@localhost --bundle {}", "bundle"),
+    (pi_main, "deploy-pi push pi@localhost --bundle BUNDLE --identity {}", "ssh_file"),
+    (pi_main, "deploy-pi status pi@localhost --known-hosts {}", "ssh_file"),
 ]
 
 CASES = [(fn, cmd, ftype, kind) for fn, cmd, ftype in TABLE for kind in BAD[ftype]]
+
+
+_BUNDLE_CACHE = {}
+
+
+def _bundle(path):
+    """A real bundle tarball at ``path`` (built once per session)."""
+    import shutil
+
+    from deploy_pi.deploy import build_bundle
+
+    if "tar" not in _BUNDLE_CACHE:
+        import tempfile
+
+        d = tempfile.mkdtemp(prefix="bundle_")
+        _BUNDLE_CACHE["tar"] = build_bundle(f"{d}/b", preset("new"), "pid")
+    shutil.copy(_BUNDLE_CACHE["tar"], path)
 
 
 def _good_log(path):
@@ -110,6 +130,8 @@ def test_a_bad_file_exits_2_with_one_line_naming_it(fn, cmd, ftype, kind, tmp_pa
         bad.write_bytes(content)
     _good_log(tmp_path / "LOG")
     (tmp_path / "REF").write_text("time_s,alpha_ref_deg\n0,10\n1,20\n")
+    if "BUNDLE" in cmd:
+        _bundle(tmp_path / "BUNDLE")
     argv = [a.replace("{}", str(bad)) for a in cmd.split()[1:]]
     rc = fn(argv)
     err = capsys.readouterr().err.strip().splitlines()
