@@ -103,7 +103,7 @@ def test_a_chunk_that_is_not_a_multiple_of_the_period_falls_back_to_per_step(est
     calls = []
     monkeypatch.setattr(cl, "_block_step", lambda *a: calls.append(1))
     n = 2 * 1234
-    inputs = LoopInputs(*(np.asarray(a)[:, :n] for a in loop_inputs))
+    inputs = LoopInputs(*(None if a is None else np.asarray(a)[:, :n] for a in loop_inputs))
     res = run_loops(make_law("pid", NEW, DT), NEW, PLANTS, PLANTS, inputs, LoopSettings(chunk=1234), estimator)
     assert not calls and np.all(np.isfinite(res.u))
     assert Adaptation(estimator.init, estimator.step).period is None  # no block form: per step

@@ -233,3 +233,30 @@ def test_py_namespace_matches_jax_numpy():
 def test_frozen_settings():
     with pytest.raises(dataclasses.FrozenInstanceError):
         PID().dt = 0.001  # type: ignore[misc]
+
+
+def test_the_preview_of_the_next_reference_move_tracks_a_shaped_ramp_closer():
+    """With target= the PID feeds the shaped reference's next move forward (K_D·ṙ, K_fv/K·ṙ);
+    the Pi form and the JAX form agree, and a 400 °/s ramp is followed closer than without."""
+    from mpc_throttle._jax import jnp
+    from mpc_throttle.model.plant_py import step_py as plant_step
+
+    p = preset("new")
+    law = PID()
+    step = law.ref_rate * law.dt
+    errs = {}
+    for preview in (False, True):
+        y, om = math.radians(10.0), 0.0
+        st, st_j = law.init_py(p, y, y), law.init(p, y, y)
+        r, e = y, []
+        for k in range(200):
+            alpha = math.radians(10.0 if k < 5 else 60.0)
+            r = r + min(max(alpha - r, -step), step)
+            tgt = alpha if preview else None
+            st, u = law.step_py(st, r, y, tgt)
+            st_j, u_j = law.step(st_j, jnp.asarray(r), jnp.asarray(y), target=None if tgt is None else jnp.asarray(tgt))
+            assert abs(float(u_j) - u) < 1e-9
+            e.append(r - y)
+            y, om = plant_step(p, y, om, u)
+        errs[preview] = float(np.sqrt(np.mean(np.square(e))))
+    assert errs[True] < 0.7 * errs[False], errs

@@ -3,7 +3,8 @@
 One control period k (500 Hz by default):
 
     y_k = measure(θ(t_k − age))            both potentiometers → ADS1115 codes + noise → calibrated mean
-    (state, u_k) = law.step(state, r_k, y_k)
+    (state, u_k) = law.step(state, r_k, y_k)              (or step(state, r_k, y_k, target=α_k): the
+                                                          preview of the shaped reference, LoopInputs.target)
     plant: u_k held over [t_k, t_k+1] (ZOH), ``substeps`` exact substeps, with the *true*
            parameters p(t) = p_a + w_k·(p_b − p_a)   (drift scenarios: aging, a friction step, heat)
 
@@ -70,6 +71,9 @@ class LoopInputs(NamedTuple):
     r: Any  # (n,) reference [rad]
     w: Any  # (n,) drift weight in [0, 1]: p(t) = p_a + w·(p_b − p_a)
     noise: Any  # (n, 2) standard-normal sensor noise
+    #: (n,) the target α_ref [rad] the setpoint limit heads to, passed as ``law.step(..., target=)``
+    #: (the preview of the shaped reference); None: laws get (r, y) only
+    target: Any = None
 
 
 class Adaptation(NamedTuple):
@@ -124,8 +128,8 @@ def _loop_step(law, s: LoopSettings, adapt: Adaptation | None):
 
     def body(carry, xs):
         x, cstate, est, y, p_a, p_b = carry
-        r, w, nz = xs
-        cstate, u = law.step(cstate, r, y)
+        r, w, nz, *a = xs
+        cstate, u = law.step(cstate, r, y, target=a[0]) if a else law.step(cstate, r, y)
         if adapt is not None:
             est, p_new, publish = adapt.step(est, u, y)
             cstate = jax.lax.cond(publish, lambda c: law.set_params(c, p_new), lambda c: c, cstate)
@@ -148,8 +152,8 @@ def _block_step(law, s: LoopSettings, adapt: Adaptation):
 
     def period(carry, xs):
         x, cstate, est, y, p_a, p_b = carry
-        r, w, nz = xs
-        cstate, u = law.step(cstate, r, y)
+        r, w, nz, *a = xs
+        cstate, u = law.step(cstate, r, y, target=a[0]) if a else law.step(cstate, r, y)
         est, row = adapt.sample(est, u, y)
         x1, y_next = _plant_period(s, interpolate_params(p_a, p_b, w), x, u, nz)
         return (x1, cstate, est, y_next, p_a, p_b), ((x.theta, y, u), row)
@@ -198,11 +202,14 @@ def run_loops(
     lanes, n = r.shape
     w = np.broadcast_to(np.asarray(inputs.w, dtype=float), (lanes, n))
     noise = np.broadcast_to(np.asarray(inputs.noise, dtype=float), (lanes, n, 2))
+    target = None if inputs.target is None else np.broadcast_to(np.asarray(inputs.target, dtype=float), (lanes, n))
     chunk = min(settings.chunk, n)
     n_pad = -(-n // chunk) * chunk
     pad = n_pad - n
     if pad:
         r = np.concatenate([r, np.repeat(r[:, -1:], pad, axis=1)], axis=1)
+        if target is not None:
+            target = np.concatenate([target, np.repeat(target[:, -1:], pad, axis=1)], axis=1)
         w = np.concatenate([w, np.repeat(w[:, -1:], pad, axis=1)], axis=1)
         noise = np.concatenate([noise, np.zeros((lanes, pad, 2))], axis=1)
 
@@ -239,6 +246,8 @@ def run_loops(
     for k0 in range(0, n_pad, chunk):
         xs = (jnp.asarray(r[:, k0:k0 + chunk]), jnp.asarray(w[:, k0:k0 + chunk]),
               jnp.asarray(noise[:, k0:k0 + chunk]))
+        if target is not None:
+            xs = (*xs, jnp.asarray(target[:, k0:k0 + chunk]))
         carry, (th, yy, uu) = run_chunk(carry, xs)
         out_th[:, k0:k0 + chunk] = np.asarray(th)
         out_y[:, k0:k0 + chunk] = np.asarray(yy)

@@ -19,7 +19,7 @@ import numpy as np
 from benchmarks.loop.closed_loop import LoopInputs, LoopSettings, run_loops
 from benchmarks.loop.metrics import tracking_metrics
 from benchmarks.loop.scenarios import scenario_target, scenario_weights
-from mpc_throttle.control.catalog import CATALOG, jax_law, loop_names
+from mpc_throttle.control.catalog import CATALOG, controller, jax_law, loop_names
 from mpc_throttle.control.setpoint import DEFAULT_REF_RATE_DEG_S
 from mpc_throttle.model.params import ThrottleParams
 from mpc_throttle.model.presets import load_throttle
@@ -89,6 +89,9 @@ def run_matrix(cfg: BenchConfig, progress: bool = True) -> tuple[list[LaneResult
     rng = np.random.default_rng(cfg.seed)
     noise_by_cycle = {c: rng.standard_normal((n, 2)) for c in cfg.cycles}
     R = np.stack([np.r_[refs[c], np.full(n - len(refs[c]), refs[c][-1])] for c, _ in lanes])
+    # what the setpoint limit heads to: the preview of laws that take it (at the limit they assume)
+    A = np.stack([np.r_[raw_refs[c], np.full(n - len(raw_refs[c]), raw_refs[c][-1])] for c, _ in lanes])
+    preview_ok = cfg.ref_rate_deg_s == DEFAULT_REF_RATE_DEG_S
     W = np.stack([scenario_weights(cfg.scenario, n, dt) for _ in lanes])
     N = np.stack([noise_by_cycle[c] for c, _ in lanes])
     p_a = ThrottleParams.stack([throttles[th] for _, th in lanes])
@@ -123,7 +126,8 @@ def run_matrix(cfg: BenchConfig, progress: bool = True) -> tuple[list[LaneResult
             done[0] = k
 
         t1 = time.perf_counter()
-        per_run[key] = run_loops(law, p_c, p_a, p_b, LoopInputs(R, W, N), settings, adapt, tick)
+        target = A if preview_ok and controller("pid" if key == baseline else key).preview else None
+        per_run[key] = run_loops(law, p_c, p_a, p_b, LoopInputs(R, W, N, target), settings, adapt, tick)
         timing[key] = time.perf_counter() - t1
     bar.close()
     for name in [*cfg.controllers, *([baseline] if baseline else [])]:

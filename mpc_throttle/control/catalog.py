@@ -47,6 +47,9 @@ class ControllerSpec:
         adaptive: the law adapts by itself (its own estimator inside the law).
         codegen: the C code the Pi build generates for it (``"osqp"``, ``"explicit"``) or None.
         explicit: the law is a precomputed piecewise-affine table.
+        preview: the law's step takes ``target=`` (the α_ref the throttle task's setpoint limit
+            heads to, at :data:`~mpc_throttle.control.setpoint.DEFAULT_REF_RATE_DEG_S`): it sees
+            the shaped reference ahead, not only its present value.
     """
 
     name: str
@@ -57,6 +60,7 @@ class ControllerSpec:
     adaptive: bool = False
     codegen: str | None = None
     explicit: bool = False
+    preview: bool = False
 
 
 def _pid_jax(p: ThrottleParams, dt: float) -> Any:
@@ -115,15 +119,15 @@ def _empc_pi(dt: float) -> Any:
 
 CATALOG: dict[str, ControllerSpec] = {s.name: s for s in (
     ControllerSpec("pid", "PID with friction/limp-home compensation, anti-windup, bumpless transfer, scheduling",
-                   _pid_jax, _pid_pi, loop="pid"),
+                   _pid_jax, _pid_pi, loop="pid", preview=True),
     ControllerSpec("str", "self-tuning regulator: RLS + pole placement (Åström–Wittenmark)",
                    _str_jax, _str_pi, loop="str", adaptive=True),
     ControllerSpec("mrac", "model-reference adaptive control, MIT rule with normalisation and projection",
                    _mrac_jax, _mrac_pi, loop="mrac", adaptive=True),
     ControllerSpec("mpc", "online MPC (OSQP); in the JAX loop the same QP solved explicitly",
-                   _mpc_jax, _mpc_pi, loop="mpc", codegen="osqp"),
+                   _mpc_jax, _mpc_pi, loop="mpc", codegen="osqp", preview=True),
     ControllerSpec("empc", "explicit MPC: piecewise-affine law over critical regions",
-                   _mpc_jax, _empc_pi, loop="mpc", codegen="explicit", explicit=True),
+                   _mpc_jax, _empc_pi, loop="mpc", codegen="explicit", explicit=True, preview=True),
 )}
 
 

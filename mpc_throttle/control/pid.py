@@ -47,6 +47,7 @@ from mpc_throttle.model.timing import CONTROL_PERIOD_S
 from ..model.params import ThrottleParams
 from .base import U_MAX
 from .compensation import PY, Compensation, compensation
+from .setpoint import DEFAULT_REF_RATE_DEG_S
 from .tuning import PoleSpec, braking_accel, linear_band, pid_schedule, ptos_proportional
 
 __all__ = ["PID", "PIDState", "PIDError"]
@@ -95,6 +96,10 @@ class PID:
         integrate_in_deadzone: keep integrating while |e| ≤ θ_d (default False).
         integral_cap: bound on |I| [%]; None derives it from the parameters
             (:meth:`integral_limit`), at most 100.
+        ref_rate: the throttle task's setpoint limit [rad/s] (:mod:`.setpoint`).  When a step gets
+            the target α_ref (``target=``), the reference's next move is known,
+            ṙ = clip(α − r, ±ref_rate·dt)/dt, and the law feeds it forward: the derivative acts on
+            ẏ − ṙ and the viscous torque of ṙ is added, (K_fv/K)·ṙ (the same preview the MPC gets).
         name: label.
     """
 
@@ -108,6 +113,7 @@ class PID:
     ptos_alpha: float = 0.9
     integrate_in_deadzone: bool = False
     integral_cap: float | None = None
+    ref_rate: float = math.radians(DEFAULT_REF_RATE_DEG_S)
     name: str = "PID"
 
     def __post_init__(self) -> None:
@@ -165,11 +171,13 @@ class PID:
         """The Pi form of :meth:`init` (plain floats)."""
         return self.init(params, y0, r0, xp=PY)
 
-    def step(self, state: PIDState, r: Any, y: Any, xp: Any = None) -> tuple[PIDState, Any]:
-        """One control period: (new state, u [%])."""
-        return self.step_with(state, r, y, 0.0, xp)
+    def step(self, state: PIDState, r: Any, y: Any, xp: Any = None, target: Any = None) -> tuple[PIDState, Any]:
+        """One control period: (new state, u [%]); ``target``: the α_ref the setpoint limit heads
+        to (feeds the reference's next move forward, see ``ref_rate``), None: none."""
+        return self.step_with(state, r, y, 0.0, xp, target)
 
-    def step_with(self, state: PIDState, r: Any, y: Any, u_extra: Any, xp: Any = None) -> tuple[PIDState, Any]:
+    def step_with(self, state: PIDState, r: Any, y: Any, u_extra: Any, xp: Any = None,
+                  target: Any = None) -> tuple[PIDState, Any]:
         """:meth:`step` with ``u_extra`` [%] added to the static compensation (inside the
         saturation and the anti-windup, as part of u_s + u_f): the hook through which an adaptive
         law (:class:`.MRAC`) corrects the friction compensation."""
@@ -177,6 +185,12 @@ class PID:
         p = state.params
         h = self.dt
         e = r - y
+        if target is None:
+            rd, u_rd = 0.0, 0.0
+        else:
+            step_max = self.ref_rate * h
+            rd = xp.clip(target - r, -step_max, step_max) / h  # the shaped reference's next move [rad/s]
+            u_rd = p.K_fv / p.K * rd
         kp, ki, kd = self._select(p, state.gains, y, xp)
         # T_f = T_d/N of the gains in use until now: a gain switch must not change this step's
         # derivative estimate, or the switch itself would move u (eq. 12–13 keep only e and ∫e).
@@ -189,11 +203,11 @@ class PID:
         # Bumpless transfer (eq. 12–13), only where the old output was not saturated.
         p_old = self._proportional(e, state.kp, state.kd, acc, xp)
         p_new = self._proportional(e, kp, kd, acc, xp)
-        v_old = p_old + state.integ - state.kd * yd + uc
-        d_int = (p_old - p_new) - (state.kd - kd) * yd
+        v_old = p_old + state.integ - state.kd * (yd - rd) + uc + u_rd
+        d_int = (p_old - p_new) - (state.kd - kd) * (yd - rd)
         integ = state.integ + xp.where(xp.abs(v_old) < U_MAX, d_int, 0.0)
 
-        v = p_new + integ - kd * yd + uc
+        v = p_new + integ - kd * (yd - rd) + uc + u_rd
         u = xp.clip(v, -U_MAX, U_MAX)
 
         # Integrator update with anti-windup (spec §5.4).
@@ -229,9 +243,9 @@ class PID:
             return self.integral_cap
         return 2.0 * self.comp.friction.k_if * p.T_c / p.K + 10.0
 
-    def step_py(self, state: PIDState, r: float, y: float) -> tuple[PIDState, float]:
+    def step_py(self, state: PIDState, r: float, y: float, target: float | None = None) -> tuple[PIDState, float]:
         """The Pi form of :meth:`step`: the same code on plain floats."""
-        return self.step(state, r, y, xp=PY)
+        return self.step(state, r, y, xp=PY, target=target)
 
     def set_params(self, state: PIDState, params: ThrottleParams, xp: Any = None) -> PIDState:
         """Take new parameters: new gains (bumpless at the next step, eq. 13) and the change of

@@ -44,6 +44,7 @@ from mpc_throttle.model.timing import CONTROL_PERIOD_S
 from ...model.params import ThrottleParams
 from ..base import U_MAX
 from ..compensation import PY, Compensation, compensation
+from ..setpoint import DEFAULT_REF_RATE_DEG_S
 
 __all__ = [
     "MPCError",
@@ -132,7 +133,7 @@ class MPCSettings:
     sigma_d: float = 0.05
     compensation: Compensation = field(default_factory=Compensation)
     preview: bool = True
-    preview_rate: float = math.radians(400.0)
+    preview_rate: float = math.radians(DEFAULT_REF_RATE_DEG_S)
     eps_abs: float = 1e-7
     eps_rel: float = 1e-7
     polish: bool = True
