@@ -3,6 +3,7 @@
 Subcommands (one function each; add new ones with :func:`_add_<name>` + ``_cmd_<name>``):
 
     throttle-bench run                         every controller × cycle × throttle; table, JSON, CSV, plots, report
+    throttle-bench fleet --n 64 --seed 0       every controller on a seeded fleet: fixed, adaptive, oracle
     throttle-bench list                        cycles, throttle presets, controllers and scenarios
     throttle-bench sensitivity                 sweep each parameter over its aging/temperature range
     throttle-bench list-cycles                 built-in cycles with duration, distance, top speed
@@ -104,8 +105,10 @@ def build_parser() -> argparse.ArgumentParser:
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     from benchmarks.cli.commands import add_list, add_run, add_sensitivity
+    from benchmarks.cli.fleet import add_fleet
 
     add_run(sub)
+    add_fleet(sub)
     add_list(sub)
     add_sensitivity(sub)
     _add_list_cycles(sub)
