@@ -19,6 +19,9 @@ member: the fixed and oracle laws from a fresh start, the adaptive law from what
 with — the parameters it holds (the estimator's last publication) and, for STR and MRAC, their
 adapted states (``resume``: STR's RLS estimate, MRAC's ratios ρ).
 
+Laws whose catalogue entry takes a preview (``preview``: PID, MPC) get the α_ref the setpoint
+limit heads to as ``target``, at the default limit, as in the benchmark matrix.
+
 **Randomness** is derived from the seed and the member index only, never from the order in which
 work is done: the fleet (``SeedSequence(seed).spawn(n)``), each member's sensor noise on each cycle
 (``SeedSequence([seed, 1, member, cycle])``) and in the step suite (``SeedSequence([seed, 2,
@@ -139,23 +142,32 @@ def _load_calibration(cfg: FleetConfig) -> ThrottleParams:
 
 
 @lru_cache(maxsize=16)
-def _reference(cycle: str, rate_hz: float, max_seconds: float | None, ref_rate_deg_s: float) -> np.ndarray:
-    """The throttle task's reference [rad] on ``cycle``: the ECU's α_ref after the setpoint limit;
-    with ``max_seconds``, its busiest stretch of that length (where the reference moves most)."""
+def _reference(cycle: str, rate_hz: float, max_seconds: float | None, ref_rate_deg_s: float
+               ) -> tuple[np.ndarray, np.ndarray]:
+    """(shaped, raw) [rad] on ``cycle``: the throttle task's reference (the ECU's α_ref after the
+    setpoint limit) and the α_ref it heads to; with ``max_seconds``, their busiest stretch of that
+    length (where the reference moves most)."""
     from benchmarks.loop.metrics import busiest_window
     from benchmarks.vehicle.reference import reference_trace
     from mpc_throttle.control.setpoint import shape_reference
 
-    r = shape_reference(np.asarray(reference_trace(cycle, rate_hz=rate_hz).alpha_ref, dtype=float),
-                        ref_rate_deg_s, 1.0 / rate_hz)
+    raw = np.asarray(reference_trace(cycle, rate_hz=rate_hz).alpha_ref, dtype=float)
+    r = shape_reference(raw, ref_rate_deg_s, 1.0 / rate_hz)
     if max_seconds is not None:
-        r = r[busiest_window(r, max_seconds, 1.0 / rate_hz)]
-    return r
+        sl = busiest_window(r, max_seconds, 1.0 / rate_hz)
+        r, raw = r[sl], raw[sl]
+    return r, raw
 
 
 def references(cfg: FleetConfig) -> dict[str, np.ndarray]:
-    """Every cycle's reference [rad] (cached per process)."""
-    return {c: _reference(c, float(cfg.rate_hz), cfg.max_seconds, float(cfg.ref_rate_deg_s)) for c in cfg.cycles}
+    """Every cycle's shaped reference [rad] (cached per process)."""
+    return {c: _reference(c, float(cfg.rate_hz), cfg.max_seconds, float(cfg.ref_rate_deg_s))[0] for c in cfg.cycles}
+
+
+def targets(cfg: FleetConfig) -> dict[str, np.ndarray]:
+    """Every cycle's α_ref [rad] that the setpoint limit heads to: the preview of the laws that take
+    it (catalogue ``preview``), given only at the limit they assume, as in the benchmark matrix."""
+    return {c: _reference(c, float(cfg.rate_hz), cfg.max_seconds, float(cfg.ref_rate_deg_s))[1] for c in cfg.cycles}
 
 
 _LAWS: dict[tuple, Any] = {}
@@ -193,8 +205,8 @@ class Resumed:
         resume = getattr(self.law, "resume", None)
         return resume(state, y0, r0) if resume is not None else self.law.init(state.params, y0, r0)
 
-    def step(self, state: Any, r: Any, y: Any) -> tuple[Any, Any]:
-        return self.law.step(state, r, y)
+    def step(self, state: Any, r: Any, y: Any, **kw: Any) -> tuple[Any, Any]:
+        return self.law.step(state, r, y, **kw)
 
     def set_params(self, state: Any, params: ThrottleParams) -> Any:
         return self.law.set_params(state, params)
@@ -258,6 +270,10 @@ def run_shard(task: ShardTask) -> dict[str, Any]:
     n_max = max(lengths.values())
     lanes = [(i, m, c) for ci, c in enumerate(cfg.cycles) for i, m in enumerate(task.members)]
     R = np.stack([np.r_[refs[c], np.full(n_max - lengths[c], refs[c][-1])] for _, _, c in lanes])
+    target = None
+    if controller(task.loop).preview and cfg.ref_rate_deg_s == DEFAULT_REF_RATE_DEG_S:
+        tg = targets(cfg)
+        target = np.stack([np.r_[tg[c], np.full(n_max - lengths[c], tg[c][-1])] for _, _, c in lanes])
     N = np.zeros((len(lanes), n_max, 2))
     for k, (_, m, c) in enumerate(lanes):
         N[k, :lengths[c]] = cycle_noise(cfg.seed, m, cfg.cycles.index(c), lengths[c])
@@ -270,7 +286,7 @@ def run_shard(task: ShardTask) -> dict[str, Any]:
 
         adapt = jax_adaptation(task.calibration, dt=dt)
     t0 = time.perf_counter()
-    res = run_loops(law, p_ctrl, p_plant, p_plant, LoopInputs(R, 0.0, N),
+    res = run_loops(law, p_ctrl, p_plant, p_plant, LoopInputs(R, 0.0, N, target),
                     LoopSettings(dt=dt, substeps=cfg.substeps), adapt)
     t_cycles = time.perf_counter() - t0
 
