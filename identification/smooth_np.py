@@ -86,6 +86,9 @@ def step_batch_stick(X: np.ndarray, P: np.ndarray, u: float, dt: float, substeps
         a0 = (u - spring_over_K(th, *args) - P[:, 1] * om) / J_K
         th_p = th + h * om
         om_p = om + h * a0
+        # the predictor loses the friction impulse as the corrector does (otherwise a first-order
+        # splitting error: the viscous term misses K_fv·impulse each substep, T_c/K biased low)
+        om_p = np.sign(om_p) * np.maximum(np.abs(om_p) - fimp, 0.0)
         a1 = (u - spring_over_K(th_p, *args) - P[:, 1] * om_p) / J_K
         om_star = om + 0.5 * h * (a0 + a1)
         om_new = np.sign(om_star) * np.maximum(np.abs(om_star) - fimp, 0.0)
