@@ -118,6 +118,10 @@ def test_stick_model_converges_to_the_exact_plant_through_stick_slip():
     """The time-stepping friction model tends to the Karnopp plant (steps, reversals, stops, sticking)."""
     e4, stuck4 = _stick_vs_plant(4)
     e16, stuck16 = _stick_vs_plant(16)
-    assert e4 < 1.0 and e16 < 0.2
-    assert e16 < e4 / 2.5  # first order in the substep at stick events
+    # Within 0.01° of the Karnopp plant at 4 substeps already: the predictor loses the friction
+    # impulse as the corrector does, so sliding is second order and what is left is at the level
+    # of the plant's own discretisation (its restart is up to one of its substeps late).  Before
+    # that fix the error was first order (≈ 0.5° at 4 substeps, 0.15° at 16).
+    assert e4 < 0.01 and e16 < 0.01
+    assert e16 <= e4
     assert stuck4 >= 15 and stuck16 >= 15  # at the end of most holds both plates are exactly at rest
