@@ -1,7 +1,16 @@
-"""The Pi loop on simulated hardware in real time: timing per controller, and the Pi 3 B+ budget.
+"""The Pi loop: instructions per cycle → the Pi 3 B+ budget (C and Python runtimes), and timing here.
 
-    python -m benchmarks.bench_loop                      # 60 s each: pid, mpc, mpc-c, empc
-    python -m benchmarks.bench_loop --duration 20 --controllers pid
+    python -m benchmarks.bench_loop                      # counts (C and Python) + 20 s real time per C law
+    python -m benchmarks.bench_loop --duration 60 --python-realtime   # also the Python loop in real time
+    python -m benchmarks.bench_loop --no-count --controllers pid      # real time only
+
+**The budget** comes from instruction counts (:mod:`benchmarks.bench_loop_cost`: callgrind per
+cycle, the x86-64 → AArch64 ratio counted under qemu, an IPC and clock for the Cortex-A53, plus
+the I2C and PWM I/O).  **On this machine** the C runtime runs on its simulated back-end in real
+time under the supervisor (SCHED_FIFO 50 and mlockall when permitted) and prints release and period
+jitter and deadline misses; ``--python-realtime`` runs the Python loop the same way (below).
+
+The Python loop in real time (``--python-realtime``):
 
 For each controller the 500 Hz loop (deploy_pi.loop, SCHED_FIFO 50 when permitted) runs the
 simulated rig (plant + register-level ADS1115 + fake GPIO) through a reference of steps for
@@ -127,15 +136,69 @@ def run_one(name: str, duration: float, priority: int | None, seed: int = 0) -> 
             "pi_budget_us": budget, "final_deg": math.degrees(rig.sim.theta)}
 
 
+def run_c(name: str, duration: float, priority: int | None, work: str) -> dict:
+    """The C runtime on its simulated back-end in real time under the supervisor."""
+    import os
+
+    from deploy_pi import runtime_c as R
+    from deploy_pi.safety import SafetySettings
+    from deploy_pi.supervisor import Supervisor, prepare_runtime
+    from mpc_throttle.model.presets import preset
+    from mpc_throttle.model.sensors import DEFAULT_SENSORS, Calibration
+
+    p = preset("new")
+    prog, lib = prepare_runtime(name, p, os.path.join(work, f"rt-{name}"))
+    # overrun relaxed: the benchmark measures misses, it must not stop at the first one
+    cfg = R.make_config(name, p, Calibration.of(DEFAULT_SENSORS), SafetySettings(link_timeout_s=None, overrun_s=1.0),
+                        reference=R.reference_schedule("steps"), sup_timeout_s=0.5, realtime_priority=priority,
+                        lock_memory=True)
+    sup = Supervisor(prog, lib, cfg, R.pack_params(name, p))
+    sup.start()
+    st = sup.run(duration)
+    late = np.asarray(st.jitter_s) * 1e6
+    period = np.abs(np.diff(late))
+    comp = np.asarray(st.compute_s) * 1e6
+    return {"controller": name, "cycles": st.cycles, "misses": st.misses, "skipped": st.skipped,
+            "faults": st.faults, "release_jitter_us": (_pct(late, 50), _pct(late, 99), float(late.max())),
+            "period_jitter_us": (_pct(period, 50), _pct(period, 99), float(period.max())),
+            "compute_us": (_pct(comp, 50), _pct(comp, 99), float(comp.max())),
+            "final_deg": math.degrees(sup.status_at_stop["theta"])}
+
+
 def main(argv: list[str] | None = None) -> int:
+    import tempfile
+
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--duration", type=float, default=60.0, help="seconds per controller (default 60)")
-    ap.add_argument("--controllers", default="pid,mpc,mpc-c,empc", help="pid, mpc, mpc-c (generated C), empc, ...")
+    ap.add_argument("--duration", type=float, default=20.0, help="real-time seconds per controller (default 20)")
+    ap.add_argument("--controllers", default="pid,mpc,mpc-daqp,empc",
+                    help="C runtime laws for the real-time runs (pid, mpc, mpc-daqp, empc)")
+    ap.add_argument("--py-controllers", default="pid,mpc,mpc-c,empc",
+                    help="Python loop laws (counts; with --python-realtime also real time)")
     ap.add_argument("--priority", type=int, default=50, help="SCHED_FIFO priority (0: none)")
+    ap.add_argument("--no-count", action="store_true", help="skip the instruction counts (valgrind, qemu)")
+    ap.add_argument("--python-realtime", action="store_true", help="also run the Python loop in real time")
     a = ap.parse_args(argv)
-    print(f"loop benchmark: {a.duration:.0f} s per controller, 500 Hz, simulated rig in real time")
+    work = tempfile.mkdtemp(prefix="bench_loop_")
+    c_names = [n.strip() for n in a.controllers.split(",") if n.strip()]
+    py_names = [n.strip() for n in a.py_controllers.split(",") if n.strip()]
+    if not a.no_count:
+        from benchmarks.bench_loop_cost import budget_table, format_table
+
+        print("== instructions per cycle and the estimated Pi 3 B+ p99 CPU time per cycle (I/O included)")
+        print(format_table(budget_table(work, c_controllers=c_names, py_controllers=py_names)))
     fmt = lambda t: f"{t[0]:8.1f} {t[1]:8.1f} {t[2]:9.1f}"
-    for name in a.controllers.split(","):
+    for name in c_names if a.duration > 0 else []:
+        r = run_c(name, a.duration, a.priority or None, work)
+        print(f"\n== C runtime {r['controller']}, {a.duration:.0f} s in real time (simulated back-end): cycles "
+              f"{r['cycles']}, deadline misses {r['misses']} (skipped periods {r['skipped']}), faults {r['faults']}")
+        print(f"   {'[µs]':28s} {'median':>8s} {'p99':>8s} {'max':>9s}")
+        print(f"   {'release jitter':28s} {fmt(r['release_jitter_us'])}")
+        print(f"   {'period jitter':28s} {fmt(r['period_jitter_us'])}")
+        print(f"   {'cycle (with the plant sim)':28s} {fmt(r['compute_us'])}")
+    if not a.python_realtime:
+        return 0
+    print(f"\nPython loop: {a.duration:.0f} s per controller, 500 Hz, simulated rig in real time")
+    for name in py_names:
         r = run_one(name.strip(), a.duration, a.priority or None)
         print(f"\n== {r['controller']}  [{r['realtime']}]  cycles {r['cycles']}, deadline misses {r['misses']} "
               f"(skipped periods {r['skipped']}), faults {r['faults'] or 'none'}")

@@ -21,6 +21,7 @@ into the program and, for the supervisor and the tests, a shared library of the 
 from __future__ import annotations
 
 import concurrent.futures
+import dataclasses
 import ctypes
 import math
 import os
@@ -51,6 +52,12 @@ INJECT = {"sensor_volts": 1, "sensor_offset": 2, "stuck": 3, "i2c_fail": 4, "clo
 CMD = {"ref": 1, "clear": 2, "stop": 3, "quit": 4, "ref_schedule": 5}
 FAULT_SUPERVISOR = 1 << 15
 
+#: ADMM tolerance of the runtime's embedded OSQP.  ADMM only has to find the active set: the
+#: wrapper's polish (the KKT system on the active set, kept only when primal and dual feasible;
+#: mpc_throttle.codegen.osqp_c) then returns the exact QP solution, so a looser tolerance changes
+#: how soon the solve ends, not what it returns (tests/test_pi_runtime_c.py: within 1e-4 % of the
+#: Python law's OSQP at 1e-7).
+OSQP_EPS = 1e-5
 RT_REF_N = 64
 RT_NINJECT = 16
 RT_PARAM_N = 1024
@@ -311,7 +318,8 @@ def generate_sources(controller: str, params: ThrottleParams, folder: str | os.P
         if controller == "mpc":
             from mpc_throttle.codegen.osqp_c import generate_osqp
 
-            generate_osqp(form, out / "osqp", settings=s)
+            generate_osqp(form, out / "osqp", settings=dataclasses.replace(
+                s, eps_abs=OSQP_EPS, eps_rel=OSQP_EPS))
         elif controller == "empc":
             from mpc_throttle.codegen.explicit_c import emit_explicit
             from mpc_throttle.control.mpc import ExplicitSettings, cached_explicit
@@ -350,13 +358,16 @@ def _strict(src: Path) -> bool:
 
 
 def build(gen: str | os.PathLike[str], out_dir: str | os.PathLike[str], *, hal: str = "sim",
-          shared: bool = False, cc: str = "gcc", cflags: Sequence[str] = (), strict_all: bool = False) -> Path:
+          shared: bool = False, cc: str = "gcc", cflags: Sequence[str] = (), strict_all: bool = False,
+          ldflags: Sequence[str] = ()) -> Path:
     """gcc the runtime for the controller generated in ``gen``: the program ``throttle-rt``
     (``hal="linux"``) or ``throttle-rt-sim`` (``hal="sim"``), or with ``shared`` the library
     ``libthrrt-<hal>.so`` (supervisor helpers, the core, and ``rt_run`` for in-process runs).
 
     Our sources build with ``-Wall -Wextra -Werror``; with ``strict_all`` (the cross-build check)
-    the generated and vendored C does too.  Objects go to a temporary folder; the output is
+    the generated and vendored C does too, except ``-Wunused-parameter`` (CasADi's and OSQP's
+    fixed function signatures) and, in OSQP's own library sources, four style warnings
+    (``parentheses``, ``empty-body``, ``missing-field-initializers``, ``unused-function``).  Objects go to a temporary folder; the output is
     renamed into place.  Returns the output path."""
     if hal not in ("sim", "linux"):
         raise RuntimeError_(f"hal must be 'sim' or 'linux', got {hal!r}")
@@ -380,13 +391,21 @@ def build(gen: str | os.PathLike[str], out_dir: str | os.PathLike[str], *, hal: 
         jobs = []
         for i, s in enumerate(srcs):
             o = Path(tmp) / f"{i:03d}_{s.stem}.o"
-            warn = ["-Wall", "-Wextra", "-Werror"] if (strict_all or _strict(s)) else ["-w"]
+            if _strict(s):
+                warn = ["-Wall", "-Wextra", "-Werror"]
+            elif strict_all:  # generated/vendored: their fixed call signatures leave parameters unused
+                warn = ["-Wall", "-Wextra", "-Werror", "-Wno-unused-parameter"]
+                if "osqp" in s.parts:  # OSQP's own library code (its style, not bugs)
+                    warn += ["-Wno-parentheses", "-Wno-empty-body", "-Wno-missing-field-initializers",
+                             "-Wno-unused-function"]
+            else:
+                warn = ["-w"]
             jobs.append([cc, *base, *warn, "-c", str(s), "-o", str(o)])
         with concurrent.futures.ThreadPoolExecutor(max_workers=max(os.cpu_count() or 1, 1)) as pool:
             list(pool.map(_run, jobs))
         objs = [j[-1] for j in jobs]
         tmp_out = Path(tmp) / name
-        _run([cc, *pic, *(["-shared"] if shared else []), *objs, "-o", str(tmp_out), "-lm"])
+        _run([cc, *pic, *(["-shared"] if shared else []), *objs, "-o", str(tmp_out), *ldflags, "-lm"])
         os.replace(tmp_out, target) if _same_fs(tmp_out, target) else shutil.move(str(tmp_out), str(target))
     return target
 
