@@ -21,8 +21,8 @@ into the program and, for the supervisor and the tests, a shared library of the 
 from __future__ import annotations
 
 import concurrent.futures
-import dataclasses
 import ctypes
+import dataclasses
 import math
 import os
 import shutil
@@ -367,8 +367,8 @@ def build(gen: str | os.PathLike[str], out_dir: str | os.PathLike[str], *, hal: 
     Our sources build with ``-Wall -Wextra -Werror``; with ``strict_all`` (the cross-build check)
     the generated and vendored C does too, except ``-Wunused-parameter`` (CasADi's and OSQP's
     fixed function signatures) and, in OSQP's own library sources, four style warnings
-    (``parentheses``, ``empty-body``, ``missing-field-initializers``, ``unused-function``).  Objects go to a temporary folder; the output is
-    renamed into place.  Returns the output path."""
+    (``parentheses``, ``empty-body``, ``missing-field-initializers``, ``unused-function``).
+    Objects go to a temporary folder; the output is renamed into place.  Returns the output path."""
     if hal not in ("sim", "linux"):
         raise RuntimeError_(f"hal must be 'sim' or 'linux', got {hal!r}")
     if shutil.which(cc) is None:

@@ -23,8 +23,17 @@ import sys
 import tempfile
 from pathlib import Path
 
-from . import CONTROLLERS, RuntimeError_, SharedBlock, build, generate_sources, load_library, make_config, \
-    pack_params, reference_schedule
+from . import (
+    CONTROLLERS,
+    RuntimeError_,
+    SharedBlock,
+    build,
+    generate_sources,
+    load_library,
+    make_config,
+    pack_params,
+    reference_schedule,
+)
 
 CROSS = "aarch64-linux-gnu-gcc"
 QEMU = "qemu-aarch64"
