@@ -65,11 +65,10 @@ def _closed_loop(name: str, seconds: float, seed: int, per_step: bool):
 
 
 def _coupled(name: str, cycle_name: str, seed: int, per_step: bool):
-    from benchmarks.loop.coupled import _lane_inputs, _run_lanes, coupled_runs
+    from benchmarks.loop.coupled import coupled_runs, ideal_runs
     from benchmarks.vehicle.cycles import cycle
-    from benchmarks.vehicle.drive_sim import ChainSettings, ideal_throttle
+    from benchmarks.vehicle.drive_sim import ChainSettings
     from identification.online_jax import jax_adaptation
-    from mpc_throttle._jax import jnp
     from mpc_throttle.control.catalog import jax_law
     from mpc_throttle.model.presets import preset
 
@@ -78,7 +77,7 @@ def _coupled(name: str, cycle_name: str, seed: int, per_step: bool):
     c = cycle(cycle_name)
     marks = []
     if cycle_name not in _IDEAL:  # the ideal-throttle run, once (not part of the timing)
-        _IDEAL[cycle_name] = _run_lanes(s, ideal_throttle().step, jnp.zeros(1), _lane_inputs([c], s)[1], None)
+        _IDEAL[cycle_name] = ideal_runs([c], s)
     cache = {"ideal": _IDEAL[cycle_name]}
     law = jax_law(name, new)
     t0 = time.perf_counter()

@@ -21,7 +21,7 @@ from mpc_throttle.model.timing import CONTROL_PERIOD_S
 
 from ._jax import jax, jnp
 from .model.params import ThrottleParams
-from .model.plant import PlantState, _spring, pack, packed_view, step_packed
+from .model.plant import PlantState, pack, packed_view, spring_packed, step_packed
 
 __all__ = ["PDGains", "pd_gains", "pd_closed_loop", "step_reference", "step_metrics"]
 
@@ -53,7 +53,7 @@ def pd_closed_loop(p: ThrottleParams, r, gains: PDGains, x0=None, dt: float = CO
         y = x.theta
         w = w + alpha * ((y - y_prev) / dt - w)
         e = rk - y
-        u = (_spring(q, rk) + q.T_c * jnp.clip(e * (1.0 / gains.e_f), -1.0, 1.0)) * inv_K
+        u = (spring_packed(q, rk) + q.T_c * jnp.clip(e * (1.0 / gains.e_f), -1.0, 1.0)) * inv_K
         u = jnp.clip(u + gains.kp * e - gains.kd * w, -100.0, 100.0)
         x1 = step_packed(c, x, u, dt, substeps)
         return (x1, y, w), (x1.theta, u)

@@ -2,7 +2,7 @@
 
 The online estimator publishes only at the last sample of every ``period``-sample block, so the
 benchmark loops run a block of law + estimator sample + plant, then the estimator's RLS and offer
-and one ``law.set_params`` (benchmarks.loop.closed_loop._block_step, benchmarks.loop.coupled._close_block).
+and one ``law.set_params`` (benchmarks.loop.kernel.close_block, benchmarks.loop.coupled.close_task_block).
 Reference: the per-step form (the estimator's ``step`` and a ``set_params`` cond every period).
 """
 
@@ -11,7 +11,7 @@ import pytest
 
 import benchmarks.loop.closed_loop as cl
 from benchmarks.loop.closed_loop import Adaptation, LoopInputs, LoopSettings, run_loops
-from benchmarks.loop.coupled import _close_block, _loop_step
+from benchmarks.loop.coupled import close_task_block, throttle_task
 from identification.experiment import simulate_closed_loop, wltc_like_reference
 from identification.online_jax import jax_adaptation
 from mpc_throttle._jax import jax, jnp
@@ -87,8 +87,8 @@ def test_block_loop_gives_the_per_step_traces(name, estimator, loop_inputs, monk
     s = LoopSettings(dt=DT)
     ref = run_loops(law, NEW, PLANTS, PLANTS, loop_inputs, s, estimator, per_step=True)
     used = []
-    real = cl._block_step
-    monkeypatch.setattr(cl, "_block_step", lambda *a: used.append(1) or real(*a))
+    real = cl.close_block
+    monkeypatch.setattr(cl, "close_block", lambda *a: used.append(1) or real(*a))
     got = run_loops(law, NEW, PLANTS, PLANTS, loop_inputs, s, estimator)
     assert used, "the block form was not used"
     np.testing.assert_allclose(got.theta, ref.theta, rtol=0, atol=1e-9)
@@ -101,7 +101,7 @@ def test_block_loop_gives_the_per_step_traces(name, estimator, loop_inputs, monk
 
 def test_a_chunk_that_is_not_a_multiple_of_the_period_falls_back_to_per_step(estimator, loop_inputs, monkeypatch):
     calls = []
-    monkeypatch.setattr(cl, "_block_step", lambda *a: calls.append(1))
+    monkeypatch.setattr(cl, "close_block", lambda *a: calls.append(1))
     n = 2 * 1234
     inputs = LoopInputs(*(None if a is None else np.asarray(a)[:, :n] for a in loop_inputs))
     res = run_loops(make_law("pid", NEW, DT), NEW, PLANTS, PLANTS, inputs, LoopSettings(chunk=1234), estimator)
@@ -110,7 +110,7 @@ def test_a_chunk_that_is_not_a_multiple_of_the_period_falls_back_to_per_step(est
 
 
 def test_coupled_throttle_loop_in_blocks_gives_the_per_step_angles(estimator):
-    """The drive chain's throttle loop (coupled._loop_step) per step and in blocks + _close_block."""
+    """The drive chain's throttle loop (coupled.throttle_task) per step and in blocks + close_task_block."""
     law = make_law("pid", NEW, DT)
     ls = LoopSettings(dt=DT)
     B = estimator.period
@@ -127,9 +127,9 @@ def test_coupled_throttle_loop_in_blocks_gives_the_per_step_angles(estimator):
         return (law.init(NEW, a0, a0), PlantState(jnp.asarray(a0), jnp.asarray(0.0)), jnp.asarray(a0),
                 pack(p), jnp.asarray(0, dtype=jnp.int32), est, jnp.asarray(a0))
 
-    per_step = _loop_step(law, ls, noise, estimator)
-    in_blocks = _loop_step(law, ls, noise, estimator, block=True)
-    after = _close_block(law, estimator)
+    per_step = throttle_task(law, ls, estimator)(noise)
+    in_blocks = throttle_task(law, ls, estimator, block=True)(noise)
+    after = close_task_block(law, estimator)
 
     def run_per_step(p):
         return jax.lax.scan(per_step, carry0(p, False), alpha)[1]

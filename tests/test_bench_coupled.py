@@ -33,11 +33,11 @@ def test_vmapped_coupled_runs_match_drive_sim_with_an_ideal_sensor():
 
 def test_setpoint_limit_in_the_chain_is_the_benchmark_shaping():
     """The drive chain's throttle task with ``ref_rate_deg_s`` gives exactly the angles of the same
-    loop fed with :func:`benchmarks.vehicle.reference.shape_reference` of the raw α_ref."""
+    loop fed with :func:`mpc_throttle.control.setpoint.shape_reference` of the raw α_ref."""
     import jax
     import jax.numpy as jnp
 
-    from benchmarks.loop.coupled import _loop_step
+    from benchmarks.loop.coupled import throttle_task
     from mpc_throttle.control.setpoint import shape_reference
     from mpc_throttle.model.plant import PlantState, pack
 
@@ -50,8 +50,8 @@ def test_setpoint_limit_in_the_chain_is_the_benchmark_shaping():
     a0 = float(alpha[0])
     carry = (law.init(new, a0, a0), PlantState(jnp.asarray(a0), jnp.asarray(0.0)), jnp.asarray(a0), pack(new),
              jnp.asarray(0, dtype=jnp.int32), jnp.asarray(0.0), jnp.asarray(a0))
-    limited = _loop_step(law, ls, noise, ref_rate_deg_s=400.0)
-    raw = _loop_step(law, ls, noise)
+    limited = throttle_task(law, ls, ref_rate_deg_s=400.0)(noise)
+    raw = throttle_task(law, ls)(noise)
     got = jax.jit(lambda c, a: jax.lax.scan(limited, c, a)[1])(carry, jnp.asarray(alpha))
     want = jax.jit(lambda c, a: jax.lax.scan(raw, c, a)[1])(carry, jnp.asarray(shape_reference(alpha, 400.0, ls.dt)))
     np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=0, atol=1e-12)

@@ -43,11 +43,11 @@ def test_frictionless_free_motion_matches_solve_ivp(theta0_deg, u):
 
 def test_plant_spring_is_eq6():
     """The plant's ramp form of the spring is the piecewise definition of spec eq. 6."""
-    from mpc_throttle.model.plant import _Packed, _spring, pack
+    from mpc_throttle.model.plant import pack, packed_view, spring_packed
 
     for p in (NEW, preset("aged_350k")):
         th = np.linspace(p.theta_min - 0.1, p.theta_max + 0.1, 5001)
-        got = np.asarray(_spring(_Packed(*pack(p)), jnp.asarray(th)))
+        got = np.asarray(spring_packed(packed_view(pack(p)), jnp.asarray(th)))
         np.testing.assert_allclose(got, spring_torque(p, th), rtol=0, atol=1e-13)
 
 

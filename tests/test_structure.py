@@ -68,6 +68,20 @@ def test_model_does_not_import_control_or_identification():
     assert not bad, bad
 
 
+def test_no_module_imports_a_private_name_of_another():
+    """``from x import _name`` across modules (``_jax``, the package's JAX import, is the one
+    shared private module)."""
+    bad = []
+    for p in _sources(*PACKAGES):
+        for node in ast.walk(ast.parse(p.read_text())):
+            if isinstance(node, ast.ImportFrom) and node.module != "__future__":
+                for a in node.names:
+                    if a.name.startswith("_") and not a.name.startswith("__"):
+                        bad.append(f"{p.relative_to(ROOT)}:{node.lineno} imports {node.module}.{a.name}")
+    assert not bad, bad
+
+
+
 @pytest.mark.parametrize("module", ["mpc_throttle.model.params", "mpc_throttle.model.presets",
                                     "mpc_throttle.model", "mpc_throttle.control.setpoint",
                                     "mpc_throttle.model.timing"])

@@ -270,37 +270,6 @@ class StepSuiteResult:
 
 
 # ---------------------------------------------------------------------------------- runners
-def _jax_runner():
-    from mpc_throttle._jax import jax, jnp
-    from mpc_throttle.model.plant import PlantState
-    from mpc_throttle.model.plant import step as plant_step
-    from mpc_throttle.model.sensors import measure_angle
-
-    def one(law, p_ctrl, p_plant, dt, substeps, sensed, theta0, r_seq, noise):
-        state = law.init(p_ctrl, theta0, r_seq[0])
-        x = PlantState(jnp.asarray(theta0, dtype=float), jnp.asarray(0.0))
-
-        def body(carry, inp):
-            x, s = carry
-            r, n = inp
-            y = measure_angle(x.theta, n, xp=jnp) if sensed else x.theta
-            s, u = law.step(s, r, y)
-            x = plant_step(p_plant, x, u, dt, substeps)
-            return (x, s), (x.theta, u)
-
-        _, (ys, us) = jax.lax.scan(body, (x, state), (r_seq, noise))
-        return ys, us
-
-    def batch(law, p_ctrl, p_plant, dt, substeps, sensed, theta0s, r_seqs, noise):
-        return jax.vmap(lambda th, rs, nz: one(law, p_ctrl, p_plant, dt, substeps, sensed, th, rs, nz))(
-            theta0s, r_seqs, noise)
-
-    return jax.jit(batch, static_argnums=(0, 3, 4, 5))
-
-
-_JAX_RUN: list[Any] = []
-
-
 def run_step_suite(
     law: Any,
     params: ThrottleParams,
@@ -358,11 +327,19 @@ def run_step_suite(
              else np.zeros((len(cases), n_max, 2)))
 
     if backend == "jax":
-        if not _JAX_RUN:
-            _JAX_RUN.append(_jax_runner())
-        ys, us = _JAX_RUN[0](law, params, plant, float(dt), int(substeps), bool(sensors), theta0s, refs,
-                             noise)
-        ys, us = np.asarray(ys), np.asarray(us)
+        from benchmarks.loop.closed_loop import LoopInputs, run_loops
+        from benchmarks.loop.kernel import LoopSettings
+
+        # the kernel's loop with a fresh reading of the angle at each control instant (no
+        # conversion age) through the sensor chain, or the exact angle
+        ls = LoopSettings(dt=float(dt), substeps=int(substeps), age_substeps=0, noise=bool(sensors),
+                          ideal_sensor=not sensors, chunk=n_max + 1)
+        # run_loops gives θ at each control instant, the suite's samples are at the period ends:
+        # one more period (reference held), and θ shifted by one
+        r1 = np.concatenate([refs, refs[:, -1:]], axis=1)
+        n1 = np.concatenate([noise, noise[:, -1:]], axis=1)
+        res = run_loops(law, params, plant, plant, LoopInputs(r1, np.zeros_like(r1), n1), ls, theta0=theta0s)
+        ys, us = res.theta[:, 1:], res.u[:, :-1]
     else:
         from mpc_throttle.model.plant_py import step_py
         from mpc_throttle.model.sensors import measure_angle
@@ -374,11 +351,12 @@ def run_step_suite(
         for i, th0 in enumerate(theta0s):
             state = init(params, float(th0), float(refs[i, 0]))
             th, om = float(th0), 0.0
+            y = th  # the first reading is the rest angle; then each period's end, measured
             for k in range(n_max):
-                y = float(measure_angle(th, noise[i, k])) if sensors else th
                 state, u = step(state, float(refs[i, k]), y)
                 u = float(u)
                 th, om = step_py(plant, th, om, u, dt, substeps)
+                y = float(measure_angle(th, noise[i, k])) if sensors else th
                 ys[i, k], us[i, k] = th, u
 
     metrics, traces = [], []

@@ -20,8 +20,6 @@ Long cycles are cut into chunks of one fixed length, so every cycle reuses one c
 
 from __future__ import annotations
 
-import functools
-import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any, NamedTuple
@@ -46,9 +44,10 @@ from mpc_throttle._jax import jax, jnp
 from mpc_throttle.model.timing import CONTROL_PERIOD_S, CONTROL_RATE_HZ
 
 __all__ = ["ChainSettings", "ThrottleLoop", "ideal_throttle", "p_spring_loop", "controller_loop", "DriveResult",
-           "simulate", "idle_point", "driveability"]
+           "simulate", "idle_point", "driveability", "chain_step", "initial_state", "cycle_inputs", "chunk_steps",
+           "CHUNK_S"]
 
-_CHUNK_S = 60.0  # length of one compiled scan [s of cycle time]
+CHUNK_S = 60.0  #: length of one compiled scan chunk [s of cycle time]
 
 
 @dataclass(frozen=True)
@@ -162,7 +161,7 @@ def idle_point(s: ChainSettings) -> tuple[float, float]:
     return float(p), float(throttle_area_inverse(e, feedforward_area(e, s.ecu.N_idle, p)))
 
 
-def _chain_step(s: ChainSettings, loop_step, x: ChainState, inp):
+def chain_step(s: ChainSettings, loop_step, x: ChainState, inp):
     v_ref, a_ref, v_now, gear_cycle = inp
     h = 1.0 / s.rate_hz
     n = s.substeps
@@ -200,13 +199,6 @@ def _chain_step(s: ChainSettings, loop_step, x: ChainState, inp):
     return ChainState(drive, p_man, sh, drv, ecu, loop), out
 
 
-@functools.lru_cache(maxsize=32)
-def _runner(s: ChainSettings, loop_step, length: int, unroll: int):
-    def run(x, xs):
-        return jax.lax.scan(lambda c, i: _chain_step(s, loop_step, c, i), x, xs, length=length, unroll=unroll)
-    return jax.jit(run)
-
-
 @dataclass(frozen=True, eq=False)
 class DriveResult:
     """One simulated cycle at the model rate (arrays in SI units).
@@ -234,14 +226,8 @@ class DriveResult:
         """RMS of (speed − target) [km/h]."""
         return float(np.sqrt(np.mean((self.signals["speed"] - self.signals["v_ref"]) ** 2)) * 3.6)
 
-    def theta_trace(self) -> tuple[np.ndarray, np.ndarray]:
-        """(t [s], plate angle [rad]) at the control rate."""
-        n = self.settings.substeps
-        th = self.signals["theta"].reshape(-1)
-        return self.t[0] + np.arange(1, th.size + 1) / (n * self.settings.rate_hz), th
 
-
-def _inputs(c: DriveCycle, s: ChainSettings) -> tuple[np.ndarray, tuple[np.ndarray, ...]]:
+def cycle_inputs(c: DriveCycle, s: ChainSettings) -> tuple[np.ndarray, tuple[np.ndarray, ...]]:
     t, v_now, _ = c.resample(s.rate_hz)
     tp = t + s.driver.preview
     v_ref = c.speed_at(tp)
@@ -252,7 +238,7 @@ def _inputs(c: DriveCycle, s: ChainSettings) -> tuple[np.ndarray, tuple[np.ndarr
     return t, (v_ref, a_ref, v_now, gear)
 
 
-def _initial_state(s: ChainSettings, loop: ThrottleLoop) -> ChainState:
+def initial_state(s: ChainSettings, loop: ThrottleLoop) -> ChainState:
     p0, _ = idle_point(s)
     drive = DrivelineState(jnp.asarray(0.0), jnp.asarray(float(s.ecu.N_idle)), jnp.asarray(False))
     return ChainState(drive, jnp.asarray(p0), shift_init(), driver_init(), ecu_init(), loop.init_carry)
@@ -270,44 +256,36 @@ def simulate(c: DriveCycle, settings: ChainSettings | None = None, loop: Throttl
     if not isinstance(c, DriveCycle):
         raise TypeError("simulate expects a DriveCycle (benchmarks.vehicle.cycles.cycle('nedc')), "
                         f"got {type(c).__name__}")
-    t, inputs = _inputs(c, s)
-    n_total = len(t)
-    L = int(round(_CHUNK_S * s.rate_hz))
-    n_chunks = math.ceil(n_total / L)
-    pad = n_chunks * L - n_total
-    padded = [np.concatenate([a, np.repeat(a[-1:], pad)]) for a in inputs]
-    if not (isinstance(unroll, int) and unroll >= 1):
-        raise ValueError(f"unroll must be a positive integer, got {unroll!r}")
-    run = _runner(s, loop.step, L, unroll)
-    x = _initial_state(s, loop)
-    outs = []
-    for k in range(n_chunks):
-        xs = tuple(jnp.asarray(a[k * L:(k + 1) * L]) for a in padded)
-        x, out = run(x, xs)
-        outs.append(out)
-    signals = {key: np.concatenate([np.asarray(o[key]) for o in outs])[:n_total] for key in outs[0]}
+    from benchmarks.loop.kernel import run_chunked
+
+    t, inputs = cycle_inputs(c, s)
+    key = (s, loop.step, unroll)
+    if key not in _COMPILED and len(_COMPILED) >= 32:
+        _COMPILED.clear()
+    compiled = _COMPILED.setdefault(key, {})
+    _, signals = run_chunked(lambda x, i, _k: chain_step(s, loop.step, x, i), initial_state(s, loop), inputs,
+                             chunk=chunk_steps(s), batched=False, compiled=compiled, unroll=unroll)
     return DriveResult(c, s, t, signals)
 
 
-def driveability(reference: DriveResult, coupled: DriveResult) -> dict[str, float]:
-    """How the car driven by a real throttle loop differs from the ideal-throttle run.
+_COMPILED: dict = {}  # compiled chain chunks by (settings, throttle-loop step, unroll)
 
-    Returns RMS and max |Δ| of vehicle speed [km/h] and engine torque [N·m], the RMS plate-angle
-    tracking error [deg] and both runs' tolerance-band fractions.
-    """
+
+def chunk_steps(s: ChainSettings) -> int:
+    """Chain steps per compiled chunk (:data:`CHUNK_S` of cycle time)."""
+    return int(round(CHUNK_S * s.rate_hz))
+
+
+def driveability(reference: DriveResult, coupled: DriveResult) -> dict[str, float]:
+    """How the car driven by a real throttle loop differs from the ideal-throttle run: the figures of
+    :func:`benchmarks.vehicle.driveability.drive_figures`, plus the RMS plate-angle tracking error
+    ``theta_rms_deg`` [°] of the coupled run."""
+    from benchmarks.vehicle.driveability import drive_figures
+
     if reference.t.shape != coupled.t.shape:
         raise ValueError("driveability needs two runs of the same cycle at the same rate "
                          f"(got {reference.t.shape[0]} and {coupled.t.shape[0]} samples)")
-    dv = (coupled["speed"] - reference["speed"]) * 3.6
-    dT = coupled["T_e"] - reference["T_e"]
+    out = drive_figures(coupled.cycle, coupled.t, reference.signals, coupled.signals, coupled.settings.rate_hz)
     e_th = coupled["theta"] - coupled["alpha_ref"][:, None]
-    return {
-        "speed_rms_kmh": float(np.sqrt(np.mean(dv**2))),
-        "speed_max_kmh": float(np.max(np.abs(dv))),
-        "torque_rms_nm": float(np.sqrt(np.mean(dT**2))),
-        "torque_max_nm": float(np.max(np.abs(dT))),
-        "theta_rms_deg": float(np.degrees(np.sqrt(np.mean(e_th**2)))),
-        "band_reference": reference.band_fraction(),
-        "band_coupled": coupled.band_fraction(),
-    }
-
+    out["theta_rms_deg"] = float(np.degrees(np.sqrt(np.mean(e_th**2))))
+    return out

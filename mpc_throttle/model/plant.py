@@ -31,7 +31,8 @@ from .._jax import jax, jnp
 from .params import ThrottleParams
 from .timing import CONTROL_PERIOD_S
 
-__all__ = ["PlantState", "U_MAX", "step", "step_packed", "pack", "complete_packed", "packed_view", "simulate",
+__all__ = ["PlantState", "U_MAX", "step", "step_packed", "pack", "complete_packed", "packed_view", "spring_packed",
+           "simulate",
            "substep", "DEFAULT_SUBSTEPS"]
 
 U_MAX = 100.0  #: input saturation [% duty]
@@ -91,7 +92,7 @@ def complete_packed(fields: jax.Array) -> jax.Array:
 
 
 
-def _spring(q: _Packed, theta):
+def spring_packed(q: _Packed, theta):  # q: packed_view(pack(p))
     """Spec eq. 6 written with ramps: the same piecewise-linear curve as :func:`.spring.spring_torque`
     (a test checks), but two ``max`` instead of three branches and two selects per evaluation."""
     return (-q.m_lh_minus + q.k_minus * (theta - q.theta_lh_minus)
@@ -102,14 +103,14 @@ def _spring(q: _Packed, theta):
 def _substep(q: _Packed, theta, omega, u, h):
     """One substep on the packed parameters; returns (θ, ω).  See the module docstring."""
     Tu = q.K * u
-    T_net0 = Tu - _spring(q, theta)
+    T_net0 = Tu - spring_packed(q, theta)
     moving = omega != 0.0
     stuck = jnp.logical_not(moving) & (jnp.abs(T_net0) <= q.T_c)
     s = jnp.where(moving, jnp.sign(omega), jnp.sign(T_net0))
     T_fric = q.T_c * s
 
     def accel(th, om):
-        return (Tu - _spring(q, th) - q.K_fv * om - T_fric) * q.inv_J
+        return (Tu - spring_packed(q, th) - q.K_fv * om - T_fric) * q.inv_J
 
     # Classical RK4 on (θ, ω) with the friction direction held over the substep.
     a1 = accel(theta, omega)
