@@ -35,6 +35,7 @@ from typing import Any
 import numpy as np
 
 from mpc_throttle.model.params import FIELD_UNITS, ThrottleParams
+from mpc_throttle.model.timing import CONTROL_PERIOD_S
 
 __all__ = ["SOURCE_DIR", "CONTROLLERS", "RuntimeError_", "RtConfig", "RtSample", "RtInject", "generate_sources",
            "build", "pack_params", "make_config", "load_library", "controller_of", "supports", "INJECT",
@@ -132,7 +133,8 @@ def reference_schedule(spec: str | None) -> tuple[list[float], list[float], floa
 
 
 def make_config(controller: str, params: ThrottleParams, calibration: Any, safety: Any = None, *,
-                period_s: float = 0.002, reference: tuple[Sequence[float], Sequence[float], float] | None = None,
+                period_s: float = CONTROL_PERIOD_S,
+                reference: tuple[Sequence[float], Sequence[float], float] | None = None,
                 armed: bool = True, n_cycles: int = 0, sup_timeout_s: float = 0.0,
                 realtime_priority: int | None = None, cpu: int | None = None, lock_memory: bool = False,
                 sim_params: ThrottleParams | None = None, sensors: Any = None, sim_seed: int = 0,
