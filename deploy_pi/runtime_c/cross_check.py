@@ -23,6 +23,8 @@ import sys
 import tempfile
 from pathlib import Path
 
+from mpc_throttle.model.timing import CONTROL_PERIOD_S
+
 from . import (
     CONTROLLERS,
     RuntimeError_,
@@ -51,7 +53,7 @@ def check(controller: str, work: Path, seconds: float, strict_all: bool) -> str:
     build(gen, d / "pi", hal="linux", cc=CROSS, cflags=flags, strict_all=strict_all)
     prog = build(gen, d / "sim", hal="sim", cc=CROSS, cflags=flags, strict_all=strict_all, ldflags=("-static",))
     lib = load_library(build(gen, d / "host", hal="sim", shared=True))  # to write the block from here
-    n = int(round(seconds / 0.002))
+    n = int(round(seconds / CONTROL_PERIOD_S))
     cfg = make_config(controller, p, Calibration.of(DEFAULT_SENSORS), SafetySettings(link_timeout_s=None),
                       reference=reference_schedule("hold:30"), n_cycles=n, sim_virtual=True, sim_seed=1)
     path = d / "block.rt"
