@@ -84,7 +84,7 @@ def _cmd_run(a: argparse.Namespace) -> int:
                       pwm=a.pwm, rate_sps=a.rate_sps, telemetry_every=a.telemetry_every, log=_abs(a.log),
                       health=_abs(a.health), calibration=_abs(a.calibration), estimator=a.estimator,
                       c_library=_abs(a.c_library), reference=a.reference, overrun_ms=a.overrun_ms,
-                      link_timeout_ms=a.link_timeout_ms, return_check=a.return_check)
+                      link_timeout_ms=a.link_timeout_ms, return_check=a.return_check, runtime=a.runtime)
     if a.preset and not a.params:
         cfg = dataclasses.replace(cfg, params=None)  # --preset on the command line wins over loop.json's file
     if a.no_link or (a.sim and not a.port) or a.pty:
@@ -95,6 +95,15 @@ def _cmd_run(a: argparse.Namespace) -> int:
         master, pty_host, name = open_pty_pair()
         print(f"deploy-pi: serving the simulated UART on {name}", flush=True)
         link = PiLink(master)
+    from .runtime_c.launch import resolve_runtime, run_c_loop
+
+    c_law = resolve_runtime(cfg)
+    if c_law is not None:  # the C runtime under the Python supervisor
+        try:
+            return run_c_loop(cfg, base, c_law, sim=a.sim, seed=a.seed, duration_s=a.duration, link=link)
+        finally:
+            if pty_host is not None:
+                pty_host.close()
     rt = build_loop(cfg, base_dir=base, sim=a.sim, seed=a.seed, link=link)
     loop, safety = rt.loop, rt.monitor
     signal.signal(signal.SIGTERM, lambda *_: loop.stop())
@@ -324,6 +333,9 @@ def parser() -> argparse.ArgumentParser:
     r.add_argument("--estimator", action="store_true", default=None,
                    help="run the online estimator on the loop and feed the controller (PID)")
     r.add_argument("--c-library", dest="c_library", help="generated MPC library (lib/libthr_mpc.so of a bundle)")
+    r.add_argument("--runtime", choices=["auto", "c", "c-daqp", "python"], default=None,
+                   help="the C runtime (default for pid, mpc, empc on-board; c-daqp: the MPC on DAQP) or the "
+                        "Python loop (reference and fallback)")
     r.set_defaults(fn=_cmd_run)
 
     h = sub.add_parser("hil", help="host side: stream a drive cycle's α_ref to the Pi, record the angle")
@@ -390,10 +402,11 @@ def _input_errors() -> tuple[type[BaseException], ...]:
     from .link import LinkError
     from .loop import LoopError
     from .runtime import LoopConfigError
+    from .runtime_c import RuntimeError_ as CRuntimeError
     from .safety import SafetyError
 
     return (ParameterError, LoopConfigError, LoopError, SafetyError, LinkError, DeployError, HILError,
-            UnknownControllerError, ADCConfigError, HardwareUnavailable, BridgeError, OSError)
+            UnknownControllerError, ADCConfigError, HardwareUnavailable, BridgeError, OSError, CRuntimeError)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -128,6 +128,16 @@ def _copy_package(name: str, dest: Path) -> int:
 
 
 def _generate_c(controller: str, params: ThrottleParams, csrc: Path) -> list[str]:
+    from .runtime_c import generate_sources, supports
+
+    made = []
+    if supports(controller):  # the C runtime's controller; gcc'ed on the target into lib/rt
+        generate_sources(controller, params, csrc / "rt")
+        made.append("csrc/rt (the C runtime's controller)")
+    return made + _generate_python_loop_c(controller, params, csrc)
+
+
+def _generate_python_loop_c(controller: str, params: ThrottleParams, csrc: Path) -> list[str]:
     if controller == "mpc":
         from mpc_throttle.codegen.osqp_c import generate_osqp
         from mpc_throttle.control.mpc import MPCSettings, build_qp

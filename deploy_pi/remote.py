@@ -209,6 +209,9 @@ def compile_c(d: str) -> int:
         empc = os.path.join(csrc, "empc")
         src = [os.path.join(empc, n) for n in sorted(os.listdir(empc)) if n.endswith(".c")]
         built.append(compile_shared(src, os.path.join(lib, "libthr_empc.so")))
+    from deploy_pi.runtime_c.launch import compile_bundle
+
+    built += compile_bundle(d)  # the C runtime (csrc/rt → lib/rt)
     print("compiled " + ", ".join(os.path.basename(b) for b in built) if built else "no C to compile")
     return 0
 

@@ -64,6 +64,8 @@ class LoopConfig:
         overrun_ms: overrun fault threshold.  link_timeout_ms: host silence that latches LINK.
         return_check: run the limp-home return check before the loop arms (a failure latches
             RETURN: the loop stays coasted).
+        runtime: ``auto`` (the C runtime for the laws it has, on-board: pid, mpc, empc; else the
+            Python loop), ``c``, ``c-daqp`` (the online MPC on DAQP) or ``python``.
     """
 
     controller: str = "pid"
@@ -87,6 +89,7 @@ class LoopConfig:
     overrun_ms: float = 4.0
     link_timeout_ms: float = 100.0
     return_check: bool = False
+    runtime: str = "auto"
 
     def __post_init__(self) -> None:
         def need(ok: bool, name: str, expected: str) -> None:
@@ -123,6 +126,7 @@ class LoopConfig:
              "'steps', 'sine' or 'hold:DEG'")
         need(is_num(self.overrun_ms) and self.overrun_ms > 0, "overrun_ms", "a number of ms > 0")
         need(is_num(self.link_timeout_ms) and self.link_timeout_ms > 0, "link_timeout_ms", "a number of ms > 0")
+        need(self.runtime in ("auto", "c", "c-daqp", "python"), "runtime", "'auto', 'c', 'c-daqp' or 'python'")
 
     @classmethod
     def keys(cls) -> list[str]:

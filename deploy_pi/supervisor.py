@@ -90,15 +90,16 @@ class Supervisor:
         estimator: an online estimator (``update(u, θ)`` → new ThrottleParams or None).
         repack: ThrottleParams → parameter set (for the estimator's offers).
         program_args: extra arguments for the program (``--i2c`` …).
+        law_name: the law as health.json names it.
     """
 
     def __init__(self, program: str | os.PathLike[str], library: str | os.PathLike[str], config: R.RtConfig,
                  params: np.ndarray, *, loop_timeout_s: float = 0.02, period_s: float = 0.004,
                  log_path: str | None = None, health_path: str | None = None, comments: tuple[str, ...] = (),
                  link: Any = None, estimator: Any = None, repack: Callable[[Any], np.ndarray] | None = None,
-                 program_args: tuple[str, ...] = (), name: str = "throttle"):
-        if not (0.002 <= loop_timeout_s <= 1.0):
-            raise SupervisorError(f"loop_timeout_s must be 2 ms…1 s, got {loop_timeout_s!r}")
+                 program_args: tuple[str, ...] = (), name: str = "throttle", law_name: str | None = None):
+        if not (config.period_s <= loop_timeout_s <= 1.0):
+            raise SupervisorError(f"loop_timeout_s must be one loop period…1 s, got {loop_timeout_s!r}")
         if config.sup_timeout_s > 0 and not period_s < config.sup_timeout_s / 2:
             raise SupervisorError(f"the supervisor period ({period_s} s) must be well below the loop's "
                                   f"supervisor timeout ({config.sup_timeout_s} s)")
@@ -108,6 +109,8 @@ class Supervisor:
         self.link, self.estimator, self.repack = link, estimator, repack
         self.program_args = tuple(program_args)
         self.stats = SupervisorStats()
+        self.controller = {v: k for k, v in R.CONTROLLERS.items()}.get(config.controller, str(config.controller))
+        self.law_name = law_name or f"{self.controller} (C runtime)"
         self.block: R.SharedBlock | None = None
         self.proc: subprocess.Popen[bytes] | None = None
         self._path = os.path.join(_shm_dir(), f"{name}-{os.getpid()}-{time.monotonic_ns()}.rt")
@@ -295,7 +298,8 @@ class Supervisor:
 
         fault = int(st["fault"])
         names = [f.name for f in Fault if f and fault & f] + (["SUPERVISOR"] if fault & R.FAULT_SUPERVISOR else [])
-        return {"runtime": "c", "cycles": int(st["cycles_run"]), "misses": int(st["misses"]), "faults": fault,
+        return {"runtime": "c", "controller": "mpc" if self.controller == "mpc-daqp" else self.controller,
+                "law": self.law_name, "cycles": int(st["cycles_run"]), "misses": int(st["misses"]), "faults": fault,
                 "fault_names": names, "armed": bool(int(st["state"]) & R.STATE["armed"] and fault == 0),
                 "theta_deg": round(math.degrees(st["theta"]), 3) if math.isfinite(st["theta"]) else None,
                 "u_pct": round(st["u"], 3), "param_swaps": int(st["param_swaps"]),

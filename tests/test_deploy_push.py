@@ -104,6 +104,7 @@ def test_build_push_run_status(sshd, tmp_path):
     assert st["ok"] and st["installed"] and st["bundle"]["controller"] == "mpc"
     assert st["health"]["cycles"] >= 450 and st["health"]["faults"] == 0 and st["health"]["controller"] == "mpc"
     assert "generated OSQP C" in st["health"]["law"]  # the loop ran the C compiled on the target
+    assert st["health"]["runtime"] == "c" and (target_dir / "lib" / "rt" / "throttle-rt").exists()  # C runtime
     assert (target_dir / "run.csv").read_text().splitlines()[2] == "time_s,u_pct,theta_deg"
 
 

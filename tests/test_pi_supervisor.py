@@ -237,3 +237,25 @@ def test_sigkill_of_the_supervisor_process_coasts_the_loop_within_100_ms(built, 
         proc.stdout.close()
         if path and os.path.exists(path):
             os.unlink(path)
+
+
+@pytest.mark.parametrize("runtime", ["c", "c-daqp", "python"])
+def test_deploy_pi_run_sim_with_either_runtime(tmp_path, capsys, runtime):
+    """``deploy-pi run --sim --runtime c`` (the default for pid/mpc/empc) and the Python loop as
+    the reference and fallback: both hold the reference and write the same kind of log and health."""
+    import json
+
+    from deploy_pi.cli import main
+    from identification.logs import read_log
+
+    log, health = tmp_path / "run.csv", tmp_path / "health.json"
+    controller = "mpc" if runtime == "c-daqp" else "pid"
+    rc = main(["run", "--sim", "--runtime", runtime, "--controller", controller, "--duration", "1.5",
+               "--reference", "hold:40", "--log", str(log), "--health", str(health), "--overrun-ms", "500"])
+    out = capsys.readouterr().out
+    assert rc == 0, out
+    cycles = int(out.split("deploy-pi run: ")[1].split(" cycles")[0])
+    lg = read_log(log)
+    assert len(lg) == cycles >= 375 and abs(lg.theta_deg[-1] - 40.0) < 1.0
+    h = json.loads(health.read_text())
+    assert h["faults"] == 0 and h["controller"] == controller and (h.get("runtime") == "c") == (runtime != "python")
