@@ -23,6 +23,9 @@ __all__ = ["resolve_runtime", "run_c_loop", "runtime_dir", "compile_bundle"]
 #: The supervisor's heartbeat older than this latches SUPERVISOR in the loop (it coasts): well above
 #: the supervisor's 4 ms period and a Python pause, and with the detection within 100 ms.
 SUP_TIMEOUT_S = 0.08
+#: With --sim (no motor; a shared development machine may not schedule a normal-priority Python
+#: process for tens of ms): 0.5 s.  tests/test_pi_supervisor.py checks the 100 ms coast with 50 ms.
+SUP_TIMEOUT_SIM_S = 0.5
 
 
 def resolve_runtime(cfg: Any) -> str | None:
@@ -127,7 +130,8 @@ def run_c_loop(cfg: Any, base: Path | None, controller: str, *, sim: bool, seed:
                             overrun_s=cfg.overrun_ms * 1e-3)
     reference = None if link is not None else reference_schedule(cfg.reference)
     config = make_config(controller, params, _calibration(cfg, base, sim), safety, reference=reference,
-                         armed=link is None, sup_timeout_s=SUP_TIMEOUT_S, realtime_priority=cfg.rt_priority,
+                         armed=link is None, sup_timeout_s=SUP_TIMEOUT_SIM_S if sim else SUP_TIMEOUT_S,
+                         realtime_priority=cfg.rt_priority,
                          cpu=cfg.cpu, lock_memory=cfg.lock_memory, sim_seed=seed, latched=latched)
     estimator = None
     if cfg.estimator:
