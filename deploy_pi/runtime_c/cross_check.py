@@ -38,14 +38,14 @@ from . import (
 )
 
 CROSS = "aarch64-linux-gnu-gcc"
-QEMU = "qemu-aarch64"
+QEMU = "qemu-aarch64-static" if shutil.which("qemu-aarch64-static") and not shutil.which("qemu-aarch64") \
+    else "qemu-aarch64"
 
 
 def check(controller: str, work: Path, seconds: float, strict_all: bool) -> str:
     from deploy_pi.safety import SafetySettings
     from mpc_throttle.model.presets import preset
     from mpc_throttle.model.sensors import DEFAULT_SENSORS, Calibration
-    from mpc_throttle.model.timing import CONTROL_PERIOD_S
 
     p = preset("new")
     d = work / controller
