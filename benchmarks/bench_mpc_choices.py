@@ -8,10 +8,11 @@ row per variant and throttle, averaged over the cycles:
     python -m benchmarks.bench_mpc_choices                      # all cycles, full length
     python -m benchmarks.bench_mpc_choices --seconds 300 --cycle wltc3b --cycle us06
 
-Variants: ``pid`` and ``mpc`` without the preview (the present value of the shaped reference
-only), ``pid+preview`` (the feed-forward of the reference's next move) and ``mpc+preview``
-(the ramp ahead in the QP, :mod:`mpc_throttle.control.mpc.preview`), and the friction options of
-:class:`~mpc_throttle.control.mpc.qp.MPCSettings` given with ``--friction``.
+Variants: ``pid`` without and with the preview (the feed-forward of the shaped reference's next
+move), ``mrac``, and the MPC as it was before (no preview, q_ω = 0.5, σ_ω = 0.05 rad/s, σ_d =
+0.05 %), with the preview only (the ramp ahead in the QP, :mod:`mpc_throttle.control.mpc.preview`),
+with the observer and weight change only (σ_ω = 0.01 rad/s, σ_d = 0.2 %, q_ω = 0.3), and with
+both (the default).
 """
 
 from __future__ import annotations
@@ -57,7 +58,10 @@ def main(argv: list[str] | None = None) -> None:
     calib = preset("new")
     throttles = {"new": preset("new"), "aged_350k": preset("aged_350k")}
     base = MPCSettings()
-    mpc_settings = {"mpc": replace(base, preview=False), "mpc+preview": base}
+    # the settings before the preview and the observer/weight change (docs/mpc.md, "design choices")
+    before = replace(base, preview=False, q_omega=0.5, sigma_omega=0.05, sigma_d=0.05)
+    mpc_settings = {"mpc-before": before, "mpc+preview": replace(before, preview=True),
+                    "mpc+observer": replace(base, preview=False), "mpc (default)": base}
     variants = _variants(calib, mpc_settings)
     if args.only:
         keep = [v.strip() for v in args.only.split(",")]

@@ -103,7 +103,11 @@ def test_explicit_c_agrees_with_python(tmp_path):
         w_c, k_c = c.evaluate(pv, hint)
         w_py, k_py = evaluate(law, pv, hint)
         assert abs(w_c - w_py) < 1e-6
-        assert k_c == k_py
+        if k_c != k_py:  # a tie that rounding decides: a point on the facet two regions share, or
+            # (off the reachable set) two least-violated regions violating the same facet equally
+            xi = np.clip((pv - law.centre) / law.half, -1.0, 1.0)
+            v_c, v_py = (np.max(law.A[k] @ xi - law.b[k]) for k in (k_c, k_py))
+            assert abs(v_c - v_py) <= 1e-9 or max(v_c, v_py) <= 1e-8
         hint = k_c
 
 

@@ -120,7 +120,7 @@ class MPCSettings:
     blocks: tuple[int, ...] = (1, 1, 2, 4, 4, 8)
     dt: float = CONTROL_PERIOD_S
     q_theta: float = 2.0e4
-    q_omega: float = 0.5
+    q_omega: float = 0.3
     r_u: float = 1.0e-4
     r_du: float = 2.0e-4
     rho_quadratic: float = 1.0e6
@@ -129,8 +129,8 @@ class MPCSettings:
     angle_steps: tuple[int, ...] = ()
     hard_angle_limits: bool = False
     sigma_theta: float = math.radians(0.004)
-    sigma_omega: float = 0.05
-    sigma_d: float = 0.05
+    sigma_omega: float = 0.01
+    sigma_d: float = 0.2
     compensation: Compensation = field(default_factory=Compensation)
     preview: bool = True
     preview_rate: float = math.radians(DEFAULT_REF_RATE_DEG_S)
