@@ -71,15 +71,142 @@ def _row(case, method, res, truth, seconds):
     return worst_ok
 
 
+SECTIONS = ("noise", "robust", "mhe-coverage", "accuracy", "cost")
+#: issue 12: angle noise σ [°] → (θ_lh± tolerance [°], torque-figure tolerance [-])
+NOISE_TOL = {0.01: (0.1, 0.02), 0.02: (0.15, 0.03), 0.05: (0.3, 0.05)}
+_TORQUES = ("T_c_K", "m_lh_minus_K", "m_lh_plus_K", "k_minus_K", "k_plus_K")
+
+
+def _noise_section() -> bool:
+    """The hysteresis method on a ±40 %/20 s sweep through ADS1115 quantisation with angle noise σ."""
+    from mpc_throttle.model.fleet import sample_fleet
+
+    throttles = {"new": preset("new"), "aged_350k": preset("aged_350k"),
+                 **{f"fleet{i}": p for i, p in enumerate(sample_fleet(6, seed=5).members)}}
+    u = triangle_sweep(40.0, 20.0, 2.0)
+    print("\nHysteresis method, ±40 %/20 s sweep, angle noise σ before the ADS1115 quantisation: worst error over "
+          f"{len(throttles)} throttles × 2 noise seeds ('!' = outside issue 12's target)")
+    ok_all = True
+    for sigma, (tol_deg, tol) in NOISE_TOL.items():
+        worst: dict[str, float] = {}
+        t0 = time.perf_counter()
+        for i, truth in enumerate(throttles.values()):
+            for seed in (1, 2):
+                res = fit_hysteresis(simulate_open_loop(truth, u, seed=100 * seed + i, angle_noise_deg=sigma))
+                for k, e in relative_errors(res, truth).items():
+                    worst[k] = max(worst.get(k, 0.0), abs(math.degrees(e)) if k.startswith("theta") else abs(e))
+        cells = []
+        for k in ("theta_lh_minus", "theta_lh_plus") + _TORQUES:
+            lim, v = (tol_deg, worst[k]) if k.startswith("theta") else (tol, worst[k])
+            bad = v > lim
+            ok_all &= not bad
+            cells.append(f"{k}={v:.3f}°" if k.startswith("theta") else f"{k}={100 * v:.2f}%")
+            cells[-1] += "!" if bad else ""
+        n = 2 * len(throttles)
+        per = (time.perf_counter() - t0) / n
+        print(f"  σ = {sigma:.2f}°  (targets {tol_deg}°, {100 * tol:.0f} %; {per:.2f} s/fit)  " + "  ".join(cells))
+    return ok_all
+
+
+def _robust_section() -> bool:
+    """Outliers, dropouts and NaN rows: how far each method moves from its clean-log result."""
+    from identification.logs import Log
+
+    truth = preset("aged_350k")
+    n0 = preset("new").normalised()
+    prior = truth.replace(J=n0.J_K * truth.K, K_fv=n0.K_fv_K * truth.K, T_c=n0.T_c_K * truth.K)
+    log = simulate_closed_loop(truth, random_steps_reference(12.0, seed=2), prior=preset("new"), seed=8)
+    th = log.theta_rad
+    cases = {"+1e6° glitch, 10 samples": np.where((np.arange(len(log)) >= 3000) & (np.arange(len(log)) < 3010),
+                                                   th + math.radians(1e6), th),
+             "5 s dropout, angle held": np.where((np.arange(len(log)) >= 1500) & (np.arange(len(log)) < 4000),
+                                                  th[1500], th),
+             "NaN rows (ADC fault), 0.2 s": np.where((np.arange(len(log)) >= 2000) & (np.arange(len(log)) < 2100),
+                                                      np.nan, th)}
+    print("\nOutliers and dropouts (aged_350k, 12 s of closed-loop steps): largest change of J/K, K_fv/K, T_c/K "
+          "against the clean-log result (target < 5 %)")
+    ok_all = True
+    fits = {"batch-ls": lambda lg: fit_batch_ls(lg), "ekf": lambda lg: fit_ekf(lg, prior),
+            "ukf": lambda lg: fit_ukf(lg, prior)}
+    for name, fit in fits.items():
+        clean = fit(log)
+        cells = []
+        for case, theta in cases.items():
+            res = fit(Log(log.time_s, log.u_pct, theta))
+            moved = max(abs(res.figure(k) / clean.figure(k) - 1) for k in ("J_K", "K_fv_K", "T_c_K"))
+            rejected = res.diagnostics.get("rejected_outside", 0) + res.diagnostics.get("rejected_held", 0)
+            ok_all &= moved < 0.05
+            cells.append(f"{case}: {100 * moved:.3f} %{'' if moved < 0.05 else '!'} ({rejected} rejected)")
+        print(f"  {name:<9} " + "   ".join(cells))
+    return ok_all
+
+
+def _mhe_coverage_section(n: int) -> bool:
+    """MHE from the ``new`` prior on throttles unlike it: errors, and how often the truth is within ±2σ."""
+    from identification.experiment import shifted_limp_home
+    from mpc_throttle.model.fleet import sample_fleet
+
+    new = preset("new")
+    throttles = {"shifted": shifted_limp_home(new), "fleet33": sample_fleet(1, seed=33).members[0]}
+    r = random_steps_reference(6.0, seed=7)
+    print(f"\nMHE from the new prior, 6 s of closed-loop steps, stride 0.25 s, {n} noise realisations: "
+          "worst error, median reported std, truth within ±2σ (target ≥ 90 %, and within 5 % or not identifiable)")
+    ok_all = True
+    for name, truth in throttles.items():
+        t = truth.normalised()
+        hits: dict[str, int] = {}
+        worst: dict[str, float] = {}
+        stds: dict[str, list[float]] = {}
+        t0 = time.perf_counter()
+        for seed in range(n):
+            res = fit_mhe(simulate_closed_loop(truth, r, prior=new, seed=1000 + seed), new,
+                          settings=MHESettings(stride_s=0.25))
+            for k in res.identified:
+                if k.startswith("theta"):
+                    continue
+                ref = float(getattr(t, k))
+                if k == "m_lh_plus_K" and "theta_lh_plus" not in res.identified:  # the line at the edge used
+                    ref = t.m_lh_plus_K + t.k_plus_K * (float(res.params.theta_lh_plus) - float(truth.theta_lh_plus))
+                if k == "m_lh_minus_K" and "theta_lh_minus" not in res.identified:
+                    d = float(truth.theta_lh_minus) - float(res.params.theta_lh_minus)
+                    ref = t.m_lh_minus_K + t.k_minus_K * d
+                hits[k] = hits.get(k, 0) + int(abs(res.figure(k) - ref) <= 2 * res.std[k])
+                worst[k] = max(worst.get(k, 0.0), abs(res.figure(k) / ref - 1))
+                stds.setdefault(k, []).append(res.std[k] / abs(ref))
+        cells = []
+        for k in hits:
+            good = hits[k] >= 0.9 * n and worst[k] < 0.05
+            ok_all &= good
+            cells.append(f"{k}: {100 * worst[k]:.2f} %, σ {100 * float(np.median(stds[k])):.2f} %, "
+                         f"{hits[k]}/{n}{'' if good else '!'}")
+        print(f"  {name:<8} ({(time.perf_counter() - t0) / n:.1f} s/fit)  " + "   ".join(cells))
+        print(f"           not identifiable from these logs: {', '.join(res.not_identifiable) or 'none'}")
+    return ok_all
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--cases", nargs="+", default=["new", "aged_350k", "random"])
     ap.add_argument("--methods", nargs="+", default=["hysteresis", "batch-ls", "ekf", "ukf", "mhe"])
     ap.add_argument("--mhe-stride", type=float, default=0.05, help="MHE window shift [s] (0.05 = 20 Hz)")
+    ap.add_argument("--sections", nargs="+", default=list(SECTIONS), choices=list(SECTIONS),
+                    help="accuracy (issue 6 table), noise (hysteresis at σ = 0.01/0.02/0.05°), robust (glitch, "
+                         "dropout, NaN rows), mhe-coverage (±2σ over 20 noise realisations), cost")
+    ap.add_argument("--realisations", type=int, default=20, help="noise realisations of mhe-coverage")
     args = ap.parse_args(argv)
-    cases = _cases(args.cases)
-    print("Identification accuracy (relative error, angles in degrees; '!' = outside the issue-6 tolerance)")
     all_ok = True
+    if "noise" in args.sections:
+        all_ok &= _noise_section()
+    if "robust" in args.sections:
+        all_ok &= _robust_section()
+    if "mhe-coverage" in args.sections:
+        all_ok &= _mhe_coverage_section(args.realisations)
+    if "accuracy" not in args.sections and "cost" not in args.sections:
+        print("\nall within tolerance" if all_ok else "\nsome figures are OUTSIDE the tolerance (marked '!')")
+        return 0
+    cases = _cases(args.cases) if "accuracy" in args.sections else {}
+    if cases:
+        print("\nIdentification accuracy (relative error, angles in degrees; '!' = outside the issue-6 tolerance)")
     n0 = preset("new").normalised()
     r_steps = random_steps_reference(20.0, seed=1)
     for name, truth in cases.items():
@@ -108,7 +235,7 @@ def main(argv: list[str] | None = None) -> int:
                 raise SystemExit(f"unknown method {method!r}")
             all_ok &= _row(name, method, res, truth, time.perf_counter() - t0)
 
-    if "mhe" in args.methods:
+    if "cost" in args.sections and "mhe" in args.methods:
         truth = preset("new")
         log = simulate_closed_loop(truth, r_steps, seed=21)
         est = MovingHorizonEstimator(truth, log.dt, MHESettings(), noise_sigma(log.theta_rad))
@@ -124,6 +251,9 @@ def main(argv: list[str] | None = None) -> int:
               f"median {ms:.1f} ms, p90 {1e3 * np.percentile(times, 90):.1f} ms per window "
               f"→ up to {1e3 / ms:.0f} Hz (target ≥ 20 Hz: {'met' if ms <= 50 else 'NOT met'})")
 
+    if "cost" not in args.sections:
+        print("\nall within tolerance" if all_ok else "\nsome figures are OUTSIDE the tolerance (marked '!')")
+        return 0
     # online: cost per sample and tracking of the aging step
     r = wltc_like_reference(55.0, seed=2)
     log = simulate_closed_loop(preset("new"), r, seed=4, switch=(20.0, preset("aged_350k")))

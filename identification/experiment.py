@@ -38,6 +38,7 @@ __all__ = [
     "simulate_open_loop",
     "simulate_closed_loop",
     "random_params",
+    "shifted_limp_home",
 ]
 
 _DEG = math.pi / 180.0
@@ -248,3 +249,16 @@ def random_params(seed: int, base: ThrottleParams | None = None, spread: float =
         theta_lh_minus=b.theta_lh_minus + rng.uniform(-1.5, 1.5) * _DEG,
         theta_lh_plus=b.theta_lh_plus + rng.uniform(-1.5, 1.5) * _DEG,
     )
+
+
+def shifted_limp_home(base: ThrottleParams | None = None) -> ThrottleParams:
+    """A throttle unlike ``base`` (default ``new``) where a fixed calibration hurts most: the
+    limp-home band ≈ 1° lower and narrower (7.2°–10.4°), asymmetric springs (m_lh- 0.45, m_lh+
+    0.34 N·m; k- 0.25, k+ 0.075 N·m/rad), J and K_fv +15 %, K −8 % and T_c/K +25 %: the test case
+    of the identification robustness work (inside the fleet's ranges, :mod:`mpc_throttle.model.fleet`)."""
+    from mpc_throttle.model.presets import preset
+
+    b = preset("new") if base is None else base
+    return b.replace(theta_lh_minus=7.2 * _DEG, theta_lh_plus=10.4 * _DEG, m_lh_minus=0.45, m_lh_plus=0.34,
+                     k_minus=0.25, k_plus=0.075, J=b.J * 1.15, K_fv=b.K_fv * 1.15, K=b.K * 0.92,
+                     T_c=b.T_c * 1.25 * 0.92)

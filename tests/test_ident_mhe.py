@@ -11,7 +11,7 @@ import math
 import numpy as np
 import pytest
 
-from identification.experiment import random_steps_reference, simulate_closed_loop
+from identification.experiment import random_steps_reference, shifted_limp_home, simulate_closed_loop
 from identification.logs import Log
 from identification.mhe import MHESettings, fit_mhe
 from mpc_throttle.model import preset
@@ -20,9 +20,7 @@ from mpc_throttle.model.fleet import sample_fleet
 NEW = preset("new")
 #: the issue's throttle: band ≈ 1° lower and narrower, asymmetric springs, J and K_fv +15 %,
 #: T_c/K +25 %, K −8 %
-SHIFTED = NEW.replace(theta_lh_minus=math.radians(7.2), theta_lh_plus=math.radians(10.4), m_lh_minus=0.45,
-                      m_lh_plus=0.34, k_minus=0.25, k_plus=0.075, J=NEW.J * 1.15, K_fv=NEW.K_fv * 1.15,
-                      K=NEW.K * 0.92, T_c=NEW.T_c * 1.25 * 0.92)
+SHIFTED = shifted_limp_home(NEW)
 FAST = MHESettings(stride_s=0.25)
 
 
