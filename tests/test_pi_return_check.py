@@ -76,13 +76,21 @@ def _write(tmp_path, p, name):
     return f
 
 
-def test_calibrate_refuses_a_throttle_that_does_not_return(tmp_path, capsys):
+@pytest.mark.parametrize("edge", ["plus", "minus"])
+def test_calibrate_refuses_a_throttle_that_does_not_return(edge, tmp_path, capsys):
+    """deploy-pi calibrate --sim --sim-preset FILE.json with T_c = m_lh+ (or m_lh-), the other
+    preload above it: the RETURN fault names the side, and no params.json is written."""
     p0 = preset("new")
-    bad = _write(tmp_path, p0.replace(T_c=p0.m_lh_minus), "sticky.json")
+    if edge == "plus":
+        p = p0.replace(m_lh_plus=0.85 * p0.m_lh_minus, T_c=0.85 * p0.m_lh_minus)
+    else:
+        p = p0.replace(m_lh_minus=0.85 * p0.m_lh_plus, T_c=0.85 * p0.m_lh_plus)
+    bad = _write(tmp_path, p, "sticky.json")
     out = tmp_path / "cal"
     rc = main(["calibrate", "--sim", "--sim-preset", str(bad), "--out", str(out), "--sweep-periods", "1"])
     err = capsys.readouterr().err.strip().splitlines()
-    assert rc == 3 and len(err) == 1 and "RETURN" in err[0] and "below limp-home" in err[0]
+    side = "above" if edge == "plus" else "below"
+    assert rc == 3 and len(err) == 1 and "RETURN" in err[0] and f"({side} limp-home)" in err[0]
     assert not (out / "params.json").exists()
 
 
