@@ -233,6 +233,16 @@ class ControlLoop:
         self._to_pct, self._th0 = 100.0 / span, params.theta_min
 
     # ------------------------------------------------------------------ helpers
+    @property
+    def clock(self) -> Callable[[], float]:
+        """The loop's time source [s] (real or virtual)."""
+        return self._clock
+
+    @property
+    def sleep(self) -> Callable[[float], None]:
+        """The loop's sleep function."""
+        return self._sleep
+
     def stop(self) -> None:
         """Ask the loop to end after the current cycle (thread-safe)."""
         self._stop.set()

@@ -237,7 +237,7 @@ class Runtime:
     def run(self, duration_s: float | None = None, comments: tuple[str, ...] = ()) -> Any:
         """Run the loop with the log/health writer thread; returns the loop's statistics."""
         if self.config.return_check:
-            self.check_return(self.loop._clock, self.loop._sleep)
+            self.check_return(self.loop.clock, self.loop.sleep)
         drain = LogDrain(self.ring, self.log_path, health=self.health, health_path=self.health_path,
                          comments=(f"controller {self.config.controller}", f"mode {self.config.mode}") + comments)
         drain.start()
