@@ -37,10 +37,9 @@ from mpc_throttle.model.sensors import Calibration
 from mpc_throttle.model.static_map import triangle_sweep
 from mpc_throttle.model.timing import CONTROL_PERIOD_S
 
-from .loop import ControlLoop, LoopSettings, PiIO
+from .loop import LoopSettings, PiIO
 from .return_check import ReturnCheckSettings, return_check
-from .ring import LogDrain, LogRing
-from .safety import Fault, SafetyMonitor, SafetySettings
+from .safety import Fault, SafetySettings
 
 __all__ = ["CalibrationSettings", "CalibrationError", "calibrate_sensors", "run_sweep", "calibrate", "SweepLaw"]
 
@@ -133,23 +132,16 @@ def run_sweep(io: PiIO, calibration: Calibration, prior: ThrottleParams, log_pat
     u = triangle_sweep(s.sweep_amplitude_pct, s.sweep_period_s, s.sweep_periods, dt=settings.period_s)
     # The sweep pushes the plate against the stops and away from any reference on purpose: the
     # tracking and stuck checks do not apply (no reference is given to the monitor), the rest does.
-    monitor = SafetyMonitor(SafetySettings(link_timeout_s=None, v_min_V=s.v_min_V, v_max_V=s.v_max_V),
-                            prior.theta_min, prior.theta_max)
-    ring = LogRing(1 << 15)
-    drain = LogDrain(ring, log_path, comments=("deploy-pi calibrate: open-loop triangular sweep",
-                                               f"amplitude {s.sweep_amplitude_pct} %, period {s.sweep_period_s} s"))
-    drain.start()
-    loop = ControlLoop(io, calibration, prior, monitor, settings, law=SweepLaw(u), reference=None,
-                       log=ring, clock=clock, sleep=sleep)
-    try:
-        stats = loop.run(len(u) * settings.period_s)
-    except BaseException:
-        drain.discard()
-        raise
-    if not monitor.ok:
-        drain.discard()
-        raise CalibrationError(f"the safety monitor stopped the sweep: {monitor.reports}")
-    drain.close()
+    from .runtime import LoopConfig, build_loop
+
+    rt = build_loop(LoopConfig(reference="none", log=log_path), io=io, calibration=calibration, params=prior,
+                    law=SweepLaw(u), settings=settings, clock=clock, sleep=sleep,
+                    safety=SafetySettings(link_timeout_s=None, v_min_V=s.v_min_V, v_max_V=s.v_max_V))
+    stats = rt.run(len(u) * settings.period_s, keep_log_on_fault=False,
+                   comments=("deploy-pi calibrate: open-loop triangular sweep",
+                             f"amplitude {s.sweep_amplitude_pct} %, period {s.sweep_period_s} s"))
+    if not rt.monitor.ok:
+        raise CalibrationError(f"the safety monitor stopped the sweep: {rt.monitor.reports}")
     return stats
 
 

@@ -60,7 +60,8 @@ class LoopConfig:
         calibration: calibration.json from ``deploy-pi calibrate`` (hardware only).
         c_library: the bundle's compiled MPC library (``mpc``), used when present.
         estimator: run the online estimator on the loop (PID).
-        reference: without a link, ``steps``, ``sine`` or ``hold:DEG``.
+        reference: without a link, ``steps``, ``sine``, ``hold:DEG`` or ``none`` (no reference:
+            the law holds the angle and the tracking and stuck windows do not run).
         overrun_ms: overrun fault threshold.  link_timeout_ms: host silence that latches LINK.
         return_check: run the limp-home return check before the loop arms (a failure latches
             RETURN: the loop stays coasted).
@@ -123,7 +124,7 @@ class LoopConfig:
         need(is_int(self.rate_sps) and self.rate_sps in (475, 860), "rate_sps", "475 or 860")
         need(is_int(self.telemetry_every) and self.telemetry_every >= 1, "telemetry_every", "an integer ≥ 1")
         need(isinstance(self.reference, str) and _reference_ok(self.reference), "reference",
-             "'steps', 'sine' or 'hold:DEG'")
+             "'steps', 'sine', 'hold:DEG' or 'none'")
         need(is_num(self.overrun_ms) and self.overrun_ms > 0, "overrun_ms", "a number of ms > 0")
         need(is_num(self.link_timeout_ms) and self.link_timeout_ms > 0, "link_timeout_ms", "a number of ms > 0")
         need(self.runtime in ("auto", "c", "c-daqp", "python"), "runtime", "'auto', 'c', 'c-daqp' or 'python'")
@@ -159,6 +160,8 @@ class LoopConfig:
 
 
 def _reference_ok(spec: str) -> bool:
+    if spec == "none":
+        return True
     try:
         reference_profile(spec)
     except LoopConfigError:
@@ -234,17 +237,30 @@ class Runtime:
             self.monitor.trip(Fault.RETURN, 0, 0.0, res.detail)
         return self.monitor.ok
 
-    def run(self, duration_s: float | None = None, comments: tuple[str, ...] = ()) -> Any:
-        """Run the loop with the log/health writer thread; returns the loop's statistics."""
+    def run(self, duration_s: float | None = None, comments: tuple[str, ...] = (),
+            keep_log_on_fault: bool = True) -> Any:
+        """Run the loop with the log/health writer thread; returns the loop's statistics.
+
+        The log takes its name when the run ends; with ``keep_log_on_fault`` False a run that
+        ended with a latched fault (or raised) leaves the previous log in place instead."""
         if self.config.return_check:
             self.check_return(self.loop.clock, self.loop.sleep)
         drain = LogDrain(self.ring, self.log_path, health=self.health, health_path=self.health_path,
                          comments=(f"controller {self.config.controller}", f"mode {self.config.mode}") + comments)
         drain.start()
         try:
-            return self.loop.run(duration_s)
-        finally:
+            stats = self.loop.run(duration_s)
+        except BaseException:
+            if keep_log_on_fault:
+                drain.close()
+            else:
+                drain.discard()
+            raise
+        if keep_log_on_fault or self.monitor.ok:
             drain.close()
+        else:
+            drain.discard()
+        return stats
 
 
 def _resolve(path: str | None, base: Path | None) -> str | None:
@@ -259,7 +275,8 @@ def build_loop(config: LoopConfig = LoopConfig(), *, base_dir: str | os.PathLike
                safety: SafetySettings | None = None, period_s: float | None = None, spin_s: float | None = None,
                freeze_gc: bool = True, armed: bool | None = None, clock: Callable[[], float] = time.perf_counter,
                sleep: Callable[[float], None] = time.sleep, on_cycle: Callable[..., None] | None = None,
-               sim_params: ThrottleParams | None = None, log_capacity: int = 1 << 15) -> Runtime:
+               sim_params: ThrottleParams | None = None, io: Any = None, calibration: Any = None,
+               settings: LoopSettings | None = None, log_capacity: int = 1 << 15) -> Runtime:
     """Assemble the loop from ``config``.
 
     Args:
@@ -274,6 +291,9 @@ def build_loop(config: LoopConfig = LoopConfig(), *, base_dir: str | os.PathLike
         period_s, spin_s, freeze_gc, armed: loop timing overrides (armed default: without a link).
         clock, sleep: the loop's (and the simulated rig's) time source.
         on_cycle: the loop's per-cycle hook.
+        io, calibration: hardware already opened (with its sensor calibration), e.g. by
+            ``deploy-pi calibrate``; then neither the simulated rig nor the Pi's is built.
+        settings: the loop's timing settings as a whole (instead of ``config``'s and the overrides).
     """
     from mpc_throttle.model.presets import preset as preset_params
 
@@ -287,7 +307,11 @@ def build_loop(config: LoopConfig = LoopConfig(), *, base_dir: str | os.PathLike
 
         link = PiLink(open_serial(c.port, c.baudrate))
     rig = None
-    if sim:
+    if io is not None:
+        if calibration is None:
+            raise LoopConfigError("build_loop(io=...) needs the sensor calibration of that hardware too")
+        cal = calibration
+    elif sim:
         from .rig import sim_rig
 
         rig = sim_rig(sim_params or params, seed=seed, clock=clock, rate_sps=c.rate_sps)
@@ -312,7 +336,7 @@ def build_loop(config: LoopConfig = LoopConfig(), *, base_dir: str | os.PathLike
         s_kw["period_s"] = period_s
     if spin_s is not None:
         s_kw["spin_s"] = spin_s
-    settings = LoopSettings(**s_kw)
+    settings = settings if settings is not None else LoopSettings(**s_kw)
     if safety is None:
         safety = SafetySettings(link_timeout_s=c.link_timeout_ms * 1e-3 if link is not None else None,
                                 overrun_s=c.overrun_ms * 1e-3)
@@ -324,7 +348,7 @@ def build_loop(config: LoopConfig = LoopConfig(), *, base_dir: str | os.PathLike
         from identification.online import OnlineEstimator
 
         estimator = OnlineEstimator(params)
-    if reference is None and link is None:
+    if reference is None and link is None and c.reference != "none":
         reference = reference_profile(c.reference)
     ring = LogRing(log_capacity)
     loop = ControlLoop(io, cal, params, monitor, settings, law=law, reference=reference, link=link, log=ring,

@@ -38,7 +38,7 @@ def test_errors_say_what_to_do(capsys):
     with pytest.raises(LoopConfigError, match="steps, sine or hold:DEG"):
         reference_profile("zigzag")
     assert main(["run", "--sim", "--reference", "zigzag"]) == 2
-    assert "reference must be 'steps', 'sine' or 'hold:DEG'" in capsys.readouterr().err
+    assert "reference must be 'steps', 'sine', 'hold:DEG' or 'none'" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         main(["run", "--sim", "--controller", "lqr"])
 
