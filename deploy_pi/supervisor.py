@@ -7,9 +7,10 @@ first parameter set, starts the program on it and then, every few milliseconds:
 * beats its heartbeat (the loop latches SUPERVISOR and coasts when the beat is older than
   ``sup_timeout_s``; the loop also gets SIGTERM from the kernel when this process dies, via
   ``PR_SET_PDEATHSIG``, and coasts on its way out);
-* watches the loop's heartbeat: older than ``loop_timeout_s`` (SIGKILL, the OOM killer, a hang) or
-  the program gone, it coasts the bridge itself (``hal_emergency_coast``: GPIO17/27 requested low
-  and held, the kernel PWM's duty 0 and disabled — the PWM keeps its last duty when its user dies);
+* watches the loop's heartbeat: older than ``loop_timeout_s`` (SIGKILL, the OOM killer, a hang —
+  a hung loop is killed first, so it cannot drive on) or the program gone, it coasts the bridge
+  itself (``hal_emergency_coast``: GPIO17/27 requested low and held, the kernel PWM's duty 0 and
+  disabled — the PWM keeps its last duty when its user dies);
 * drains the log ring into the identification CSV and ``health.json`` (deploy_pi.ring.LogDrain);
 * serves the serial link: host references → REF commands (range-checked in the loop),
   CLEAR_FAULTS/STOP → commands, every good frame stamps the link's age for the LINK check;
@@ -171,6 +172,10 @@ class Supervisor:
         exited = self.proc.poll() is not None
         beat = blk.loop_beat_ns()
         stale = beat != 0 and now - beat > self.loop_timeout_s * 1e9
+        if stale and not exited:  # hung (or starved): it must not drive on after the coast below
+            self.proc.kill()
+            self.proc.wait()
+            exited = True
         if (stale or exited) and not self._coasted:
             st = blk.status()
             if not (exited and self._quit_sent and int(st["state"]) & R.STATE["exited"]):

@@ -123,7 +123,7 @@ def test_a_supervised_real_time_run_holds_the_reference_and_logs(built, tmp_path
     prog, lib = built["pid"]
     sup = Supervisor(prog, lib, _cfg("pid", True, sup_timeout_s=0.5, reference=R.reference_schedule("hold:35")),
                      R.pack_params("pid", P_NEW), log_path=str(tmp_path / "log.csv"),
-                     health_path=str(tmp_path / "health.json"))
+                     health_path=str(tmp_path / "health.json"), loop_timeout_s=0.5)
     sup.start()
     stats = sup.run(1.5)
     assert stats.loop_exit == 0 and stats.watchdog_coasts == 0 and stats.faults == 0
@@ -137,7 +137,9 @@ def test_a_supervised_real_time_run_holds_the_reference_and_logs(built, tmp_path
 
 def test_sigkill_of_the_loop_is_coasted_by_the_supervisor_within_100_ms(built):
     prog, lib = built["pid"]
-    sup = Supervisor(prog, lib, _cfg("pid", True, sup_timeout_s=0.5), R.pack_params("pid", P_NEW), loop_timeout_s=0.02)
+    # 50 ms: the coast still comes within 100 ms of the kill, and a stall of this loaded machine
+    # before the kill is not taken for a dead loop
+    sup = Supervisor(prog, lib, _cfg("pid", True, sup_timeout_s=0.5), R.pack_params("pid", P_NEW), loop_timeout_s=0.05)
     sup.start()
     done = threading.Event()
     th = threading.Thread(target=lambda: sup.run(stop=done.is_set), daemon=True)
@@ -158,7 +160,8 @@ def test_sigkill_of_the_loop_is_coasted_by_the_supervisor_within_100_ms(built):
 def test_a_hung_supervisor_is_coasted_by_the_loop_within_100_ms(built):
     """The supervisor stops beating (a hang): the loop latches SUPERVISOR and coasts."""
     prog, lib = built["pid"]
-    sup = Supervisor(prog, lib, _cfg("pid", True, sup_timeout_s=0.05), R.pack_params("pid", P_NEW), period_s=0.002)
+    sup = Supervisor(prog, lib, _cfg("pid", True, sup_timeout_s=0.05), R.pack_params("pid", P_NEW), period_s=0.002,
+                     loop_timeout_s=0.5)
     sup.start()
     try:
         t_end = time.monotonic() + 0.5

@@ -26,6 +26,9 @@ SUP_TIMEOUT_S = 0.08
 #: With --sim (no motor; a shared development machine may not schedule a normal-priority Python
 #: process for tens of ms): 0.5 s.  tests/test_pi_supervisor.py checks the 100 ms coast with 50 ms.
 SUP_TIMEOUT_SIM_S = 0.5
+#: The loop's heartbeat older than this: the supervisor kills it and coasts the bridge (10 periods;
+#: with --sim 0.5 s, for the same reason as above).
+LOOP_TIMEOUT_S, LOOP_TIMEOUT_SIM_S = 0.02, 0.5
 
 
 def resolve_runtime(cfg: Any) -> str | None:
@@ -144,7 +147,8 @@ def run_c_loop(cfg: Any, base: Path | None, controller: str, *, sim: bool, seed:
     sup = Supervisor(prog, lib, config, pack_params(controller, params), log_path=log_path,
                      health_path=health_path, link=link, estimator=estimator,
                      repack=lambda p: pack_params(controller, p), law_name=_law_name(controller),
-                     comments=(f"controller {cfg.controller}", f"mode {cfg.mode}"))
+                     comments=(f"controller {cfg.controller}", f"mode {cfg.mode}"),
+                     loop_timeout_s=LOOP_TIMEOUT_SIM_S if sim else LOOP_TIMEOUT_S)
     stopping = {"now": False}
     old = signal.signal(signal.SIGTERM, lambda *_: stopping.__setitem__("now", True))
     try:
@@ -170,7 +174,7 @@ def run_c_loop(cfg: Any, base: Path | None, controller: str, *, sim: bool, seed:
     for n in names:
         print(f"  fault {n}")
     if st.watchdog_coasts:
-        print("  the supervisor coasted the bridge: the loop stopped without coasting")
+        print("  the loop stopped beating or died without coasting: the supervisor coasted the bridge")
     if final and math.isfinite(final.get("theta", math.nan)):
         print(f"  final angle {math.degrees(final['theta']):.2f}°")
     return 0 if st.faults == 0 and st.loop_exit == 0 else 3
