@@ -96,6 +96,11 @@ class PID:
         integrate_in_deadzone: keep integrating while |e| ≤ θ_d (default False).
         integral_cap: bound on |I| [%]; None derives it from the parameters
             (:meth:`integral_limit`), at most 100.
+        gain_scale: factors (s_P, s_I, s_D) on the pole-placement gains of every region,
+            (K_P, K_I, K_D) = (s_P·K_P⁰, s_I·K_I⁰, s_D·K_D⁰) (dimensionless, > 0; default 1: the
+            hand rule).  The fleet tuner (``benchmarks.tune``) writes these and ``derivative_n``;
+            the gains still follow each throttle's parameters through the pole placement.
+            Non-concrete values (JAX tracers, while the tuner differentiates) are not checked.
         ref_rate: the throttle task's setpoint limit [rad/s] (:mod:`.setpoint`).  When a step gets
             the target α_ref (``target=``), the reference's next move is known,
             ṙ = clip(α − r, ±ref_rate·dt)/dt, and the law feeds it forward: the derivative acts on
@@ -114,6 +119,7 @@ class PID:
     integrate_in_deadzone: bool = False
     integral_cap: float | None = None
     ref_rate: float = math.radians(DEFAULT_REF_RATE_DEG_S)
+    gain_scale: tuple[float, float, float] = (1.0, 1.0, 1.0)
     name: str = "PID"
 
     def __post_init__(self) -> None:
@@ -121,8 +127,13 @@ class PID:
             raise PIDError(f"dt must be a control period in (0, 0.1) s, got {self.dt!r} (500 Hz: 0.002)")
         if self.anti_windup not in ("backcalc", "clamp", "none"):
             raise PIDError(f"anti_windup must be 'backcalc', 'clamp' or 'none', got {self.anti_windup!r}")
-        if not (math.isfinite(self.derivative_n) and self.derivative_n > 0):
+        if _concrete(self.derivative_n) and not (math.isfinite(self.derivative_n) and self.derivative_n > 0):
             raise PIDError(f"derivative_n must be > 0 (typically 8–20), got {self.derivative_n!r}")
+        if not (isinstance(self.gain_scale, (tuple, list)) and len(self.gain_scale) == 3):
+            raise PIDError(f"gain_scale must be three factors (s_P, s_I, s_D), got {self.gain_scale!r}")
+        for v in self.gain_scale:
+            if _concrete(v) and not (math.isfinite(v) and v > 0):
+                raise PIDError(f"gain_scale factors must be finite and > 0 (1: the hand rule), got {self.gain_scale!r}")
         if not (math.isfinite(self.ptos_alpha) and 0 < self.ptos_alpha <= 1):
             raise PIDError(f"ptos_alpha must be in (0, 1], got {self.ptos_alpha!r}")
         if self.integral_cap is not None and not (math.isfinite(self.integral_cap) and 0 < self.integral_cap <= 100):
@@ -136,6 +147,9 @@ class PID:
     def gains(self, p: ThrottleParams, xp: Any = PY) -> Any:
         """The scheduled gains for parameters p: ((K_P, K_I, K_D) below, inside, above)."""
         g = pid_schedule(p, self.dt, self.poles, self.comp.spring_at == "measurement", xp)
+        sp, si, sd = self.gain_scale
+        if not (_concrete(sp) and _concrete(si) and _concrete(sd) and sp == si == sd == 1.0):
+            g = tuple((kp * sp, ki * si, kd * sd) for kp, ki, kd in g)
         return g if self.schedule else (g[2], g[2], g[2])
 
     def _select(self, p: ThrottleParams, gains: Any, y: Any, xp: Any) -> tuple[Any, Any, Any]:
@@ -257,6 +271,11 @@ class PID:
 
     def set_params_py(self, state: PIDState, params: ThrottleParams) -> PIDState:
         return self.set_params(state, params, xp=PY)
+
+
+def _concrete(v: Any) -> bool:
+    """A Python/NumPy number (checked), not a JAX tracer (the tuner's traced settings)."""
+    return isinstance(v, (int, float)) or (type(v).__module__ == "numpy" and getattr(v, "ndim", 1) == 0)
 
 
 def _jnp() -> Any:

@@ -1,0 +1,94 @@
+"""Tuned parameters in an unconstrained space, with the map to a controller's settings.
+
+**PID** (:class:`mpc_throttle.control.pid.PID`), four parameters z = (z_P, z_I, z_D, z_N) ∈ ℝ⁴:
+
+    s_j = exp(L·tanh(z_j / L)),   j ∈ {P, I, D},  L = ln 4       the factor on the hand rule's gain
+    N   = N⁰·exp(L_N·tanh(z_N / L_N)),  N⁰ = 10, L_N = ln 2.5     the derivative filter T_f = T_d/N
+
+so z = 0 is the hand rule (pole placement at ω0 of :mod:`mpc_throttle.control.tuning`, N = 10),
+every gain stays positive, within a factor 4 of the pole placement (far enough to move every pole,
+near enough that the linearised loop stays the loop the rule was derived for), and N stays in
+[4, 25], around Åström & Hägglund's usual 8–20.  Near z = 0 the map is the logarithm
+(ds/dz = s at z = 0), so a gradient step is a relative change of the gain.  The gains still follow
+each throttle's J, K, K_fv through the pole placement: the tuner moves the factors, not numbers
+of one throttle.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from mpc_throttle._jax import jnp
+
+__all__ = ["PIDSpace", "SPACES", "space"]
+
+
+def _bounded_log(z: Any, half_width: float) -> Any:
+    """exp(L·tanh(z/L)): positive, = exp(z) to first order, within [e^-L, e^L]."""
+    return jnp.exp(half_width * jnp.tanh(z / half_width))
+
+
+def _bounded_log_inv(v: float, half_width: float) -> float:
+    x = math.log(v) / half_width
+    if not -1.0 < x < 1.0:
+        raise ValueError(f"{v!r} is outside the map's range [{math.exp(-half_width):.3g}, {math.exp(half_width):.3g}]")
+    return half_width * math.atanh(x)
+
+
+@dataclass(frozen=True)
+class PIDSpace:
+    """The PID's tuned parameters (see the module docstring for the map)."""
+
+    gain_half_width: float = math.log(4.0)
+    n0: float = 10.0
+    n_half_width: float = math.log(2.5)
+    controller: str = "pid"
+    names: tuple[str, ...] = ("z_P", "z_I", "z_D", "z_N")
+
+    @property
+    def size(self) -> int:
+        return 4
+
+    def zero(self) -> np.ndarray:
+        """z of the hand rule."""
+        return np.zeros(self.size)
+
+    def settings(self, z: Any) -> dict[str, Any]:
+        """z → the PID's keyword settings (JAX values: differentiable)."""
+        s = _bounded_log(z[:3], self.gain_half_width)
+        n = self.n0 * _bounded_log(z[3], self.n_half_width)
+        return {"gain_scale": (s[0], s[1], s[2]), "derivative_n": n}
+
+    def settings_json(self, z: Any) -> dict[str, Any]:
+        """z → plain-number settings for the tuning file (what ``PID(**settings)`` takes)."""
+        st = self.settings(jnp.asarray(np.asarray(z, dtype=float)))
+        return {"gain_scale": [float(v) for v in st["gain_scale"]], "derivative_n": float(st["derivative_n"])}
+
+    def from_settings(self, settings: dict[str, Any]) -> np.ndarray:
+        """The inverse map (settings of a tuning file → z), for a warm start."""
+        g = settings.get("gain_scale", (1.0, 1.0, 1.0))
+        n = settings.get("derivative_n", self.n0)
+        return np.array([*(_bounded_log_inv(float(v), self.gain_half_width) for v in g),
+                         _bounded_log_inv(float(n) / self.n0, self.n_half_width)])
+
+    def law(self, z: Any, dt: float) -> Any:
+        """The JAX law for z (traced values allowed)."""
+        from mpc_throttle.control.pid import PID
+
+        return PID(dt=dt, **self.settings(z))
+
+
+SPACES = {"pid": PIDSpace()}
+
+
+def space(controller: str) -> PIDSpace:
+    """The tuned space of a controller family (``pid``)."""
+    sp = SPACES.get(str(controller).strip().lower())
+    if sp is None:
+        raise ValueError(f"no tuned space for controller {controller!r}; the tuner has {', '.join(SPACES)} "
+                         "(the MPC's weights are not yet tuned)")
+    return sp

@@ -1,0 +1,197 @@
+"""Tune a controller family over a fleet by gradient (optax), and validate it on the exact plant.
+
+:func:`build_batch` makes the tuning problem (the fleet members, the busiest window of each cycle,
+the step moves); :func:`tune` runs optax's Adam on the cost of :mod:`.cost` with ``jax.grad``
+through the smooth closed loop and keeps the best iterate; :func:`validate` runs the hand rule
+and the tuned settings on the exact plant with the sensor chain (the kernel,
+:func:`benchmarks.loop.closed_loop.run_loops`) and reports plain and settled RMS per member.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from mpc_throttle._jax import jax, jnp
+from mpc_throttle.control.setpoint import DEFAULT_REF_RATE_DEG_S, shape_reference
+from mpc_throttle.model.params import ThrottleParams
+
+from .cost import CostSettings, TuneBatch, fleet_cost, hand_norms, member_terms
+from .smooth_loop import SmoothLoop, pad_windows
+from .space import PIDSpace
+
+__all__ = ["cycle_windows", "build_batch", "TuneResult", "tune", "loss_and_grad", "validate", "STEP_MOVES"]
+
+#: step moves of the cost (start, end) [°]: across limp-home, small, medium, large (step suite)
+STEP_MOVES: tuple[tuple[float, float], ...] = ((5.0, 15.0), (20.0, 21.0), (30.0, 60.0), (10.0, 80.0))
+STEP_PRE_S = 0.05  #: rest before a move [s]
+STEP_AFTER_S = 0.45  #: time after it [s]
+
+
+def cycle_windows(cycles: list[str], seconds: float | None, dt: float,
+                  ref_rate_deg_s: float = DEFAULT_REF_RATE_DEG_S) -> tuple[np.ndarray, np.ndarray, list[int]]:
+    """(shaped r, raw α_ref, lengths): the busiest ``seconds`` of each cycle (whole cycle: None),
+    as (W, n) arrays padded by holding the last sample."""
+    from benchmarks.loop.metrics import busiest_window
+    from benchmarks.vehicle.reference import reference_trace
+
+    rs, as_ = [], []
+    for name in cycles:
+        a = np.asarray(reference_trace(name, rate_hz=1.0 / dt).alpha_ref, dtype=float)
+        r = shape_reference(a, ref_rate_deg_s, dt)
+        sl = busiest_window(r, seconds, dt) if seconds is not None else slice(0, len(r))
+        rs.append(r[sl])
+        as_.append(a[sl])
+    n = max(len(r) for r in rs)
+    R = np.stack([np.r_[r, np.full(n - len(r), r[-1])] for r in rs])
+    A = np.stack([np.r_[a, np.full(n - len(a), a[-1])] for a in as_])
+    return R, A, [len(r) for r in rs]
+
+
+def _step_data(s: SmoothLoop, moves: tuple[tuple[float, float], ...], after_s: float) -> dict[str, np.ndarray]:
+    n_pre = int(round(STEP_PRE_S / s.dt))
+    n = n_pre + int(round(after_s / s.dt))
+    k = np.arange(n)
+    r = np.stack([np.where(k < n_pre, a, b) for a, b in moves]) * math.pi / 180.0
+    rp, mask = pad_windows(r, s.chunk)
+    kk = np.arange(rp.shape[1])
+    after = (kk >= n_pre)[None] * mask
+    return {"step_r": rp, "step_mask": after, "step_t": np.maximum(kk - n_pre + 1, 0)[None] * s.dt * after,
+            "step_end": np.array([b for _, b in moves]) * math.pi / 180.0,
+            "step_dir": np.sign([b - a for a, b in moves]).astype(float),
+            "step_theta0": np.array([a for a, _ in moves]) * math.pi / 180.0}
+
+
+def build_batch(members: list[ThrottleParams], calibration: ThrottleParams | None, r: np.ndarray, target: np.ndarray,
+                lengths: list[int], s: SmoothLoop, step_moves: tuple[tuple[float, float], ...] = STEP_MOVES,
+                step_after_s: float = STEP_AFTER_S) -> TuneBatch:
+    """The tuning problem: members (true throttles), the calibration the law is built from
+    (None: each member's own parameters), windows (W, n) and their real lengths, the step moves
+    ((start, end) [°], each held ``step_after_s`` after a rest of STEP_PRE_S)."""
+    M = len(members)
+    if M == 0:
+        raise ValueError("the tuning fleet is empty")
+    rp, mask = pad_windows(r, s.chunk)
+    tp, _ = pad_windows(target, s.chunk)
+    for i, n in enumerate(lengths):
+        mask[i, n:] = 0.0
+    pc = ThrottleParams.stack(members if calibration is None else [calibration] * M)
+    pp = ThrottleParams.stack(members)
+    cast = jax.tree.map(lambda a: jnp.asarray(a, dtype=float), (pc, pp))
+    if not step_moves:
+        raise ValueError("give at least one step move (start, end) [°]")
+    st = _step_data(s, tuple(step_moves), float(step_after_s))
+    return TuneBatch(cast[0], cast[1], jnp.asarray(rp), jnp.asarray(tp), jnp.asarray(mask),
+                     **{k: jnp.asarray(v) for k, v in st.items()})
+
+
+@dataclass
+class TuneResult:
+    """z: the best iterate; history: the cost at each iterate (z₀ first); wall_s: per iterate
+    (elapsed since the start, compile included); terms_hand/terms_tuned: per-member raw terms."""
+
+    z: np.ndarray
+    history: list[float]
+    wall_s: list[float]
+    terms_hand: dict[str, np.ndarray]
+    terms_tuned: dict[str, np.ndarray]
+    norms: dict[str, float]
+    settings: dict[str, Any] = field(default_factory=dict)
+
+
+def tune(space: PIDSpace, batch: TuneBatch, s: SmoothLoop = SmoothLoop(), cs: CostSettings = CostSettings(),
+         iters: int = 30, lr: float = 0.05, z0: np.ndarray | None = None,
+         progress: Callable[[int, float], None] | None = None) -> TuneResult:
+    """Adam (optax) on the fleet cost, gradient by ``jax.grad`` through the smooth loop."""
+    import optax
+
+    if not (isinstance(iters, int) and iters >= 0):
+        raise ValueError(f"iters must be a non-negative integer, got {iters!r}")
+    vg = loss_and_grad(space, s, cs)
+    z = jnp.asarray(space.zero() if z0 is None else z0, dtype=float)
+    t0 = time.perf_counter()
+    # the first call (the hand rule, unit norms) gives the norms: one compile serves every call
+    _, (_, terms_hand) = vg(jnp.asarray(space.zero()), batch, _unit_norms())[0]
+    terms_hand = jax.tree.map(np.asarray, terms_hand)
+    norms = hand_norms(terms_hand)
+    nj = {k: jnp.asarray(np.float64(v)) for k, v in norms.items()}
+    opt = optax.adam(lr)
+    state = opt.init(z)
+    history, wall = [], []
+    best_z, best_v, best_terms = np.asarray(z), math.inf, terms_hand
+    for it in range(iters + 1):
+        (v, (_, terms)), g = vg(z, batch, nj)
+        v = float(v)
+        history.append(v)
+        wall.append(time.perf_counter() - t0)
+        if progress is not None:
+            progress(it, v)
+        if math.isfinite(v) and v < best_v:
+            best_v, best_z, best_terms = v, np.asarray(z), terms
+        if it == iters or not np.all(np.isfinite(np.asarray(g))):
+            break
+        upd, state = opt.update(g, state, z)
+        z = optax.apply_updates(z, upd)
+    terms_tuned = jax.tree.map(np.asarray, best_terms)
+    return TuneResult(best_z, history, wall, terms_hand, terms_tuned, norms, space.settings_json(best_z))
+
+
+def _unit_norms() -> dict[str, Any]:
+    return {k: jnp.asarray(np.float64(1.0)) for k in ("track", "activity", "reversals", "settle")}
+
+
+def loss_and_grad(space: PIDSpace, s: SmoothLoop = SmoothLoop(), cs: CostSettings = CostSettings()):
+    """``f(z, batch, norms) -> ((cost, (J_i, terms)), dcost/dz)``, jitted: ``jax.value_and_grad``
+    through the smooth closed loop (norms: the hand tuning's term means, :func:`.cost.hand_norms`)."""
+
+    def loss(z, b, norms):
+        terms = member_terms(space.law(z, s.dt), b, s, cs)
+        c, j = fleet_cost(terms, norms, cs)
+        return c, (j, terms)
+
+    return jax.jit(jax.value_and_grad(loss, has_aux=True))
+
+
+def validate(settings: dict[str, dict[str, Any]], members: list[ThrottleParams], calibration: ThrottleParams | None,
+             r: np.ndarray, target: np.ndarray, lengths: list[int], seed: int, dt: float) -> dict[str, dict[str, Any]]:
+    """Each named PID settings on the exact plant with the sensor chain (the kernel) over every
+    member × window: per member the plain and settled RMS [°] over all its windows, with the
+    median and worst member."""
+    from benchmarks.loop.closed_loop import LoopInputs, LoopSettings, run_loops
+    from benchmarks.loop.metrics import settled_mask
+    from mpc_throttle.control.pid import PID
+
+    M, W = len(members), r.shape[0]
+    lanes = [(i, w) for i in range(M) for w in range(W)]
+    R = np.stack([r[w] for _, w in lanes])
+    A = np.stack([target[w] for _, w in lanes])
+    noise = np.random.default_rng(seed).standard_normal((len(lanes), r.shape[1], 2))
+    p_true = ThrottleParams.stack([members[i] for i, _ in lanes])
+    p_c = p_true if calibration is None else ThrottleParams.stack([calibration] * len(lanes))
+    out: dict[str, dict[str, Any]] = {}
+    for name, st in settings.items():
+        law = PID(dt=dt, **{k: (tuple(v) if isinstance(v, list) else v) for k, v in st.items()})
+        res = run_loops(law, p_c, p_true, p_true, LoopInputs(R, np.zeros_like(R), noise, A), LoopSettings(dt=dt))
+        e2 = np.zeros(M)
+        n_all = np.zeros(M)
+        es2 = np.zeros(M)
+        ns = np.zeros(M)
+        for j, (i, w) in enumerate(lanes):
+            n = lengths[w]
+            e = np.degrees(res.theta[j, :n] - R[j, :n])
+            sm = settled_mask(R[j, :n], dt)
+            e2[i] += np.sum(e ** 2)
+            n_all[i] += n
+            es2[i] += np.sum(e[sm] ** 2)
+            ns[i] += np.count_nonzero(sm)
+        rms = np.sqrt(e2 / n_all)
+        rms_s = np.sqrt(es2 / np.maximum(ns, 1))
+        out[name] = {"rms_deg": rms, "rms_settled_deg": rms_s,
+                     "median_rms_deg": float(np.median(rms)), "worst_rms_deg": float(np.max(rms)),
+                     "median_settled_deg": float(np.median(rms_s)), "worst_settled_deg": float(np.max(rms_s))}
+    return out

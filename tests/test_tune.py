@@ -1,0 +1,83 @@
+"""The fleet tuner: its gradient through the smooth closed loop against central finite
+differences, its parameter map, and the PID settings it writes."""
+
+import math
+
+import numpy as np
+import pytest
+
+from benchmarks.tune.cost import CostSettings
+from benchmarks.tune.smooth_loop import SmoothLoop
+from benchmarks.tune.space import PIDSpace
+from benchmarks.tune.tuner import build_batch, loss_and_grad
+from mpc_throttle._jax import jnp
+from mpc_throttle.control.pid import PID, PIDError
+from mpc_throttle.model.fleet import sample_fleet
+from mpc_throttle.model.presets import load_throttle
+
+DT = 0.002
+
+
+def _ramp_windows(seed: int, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """Two seeded windows of the shaped kind: ramps at the setpoint limit between random angles
+    inside the travel, with the raw α_ref (the target) they head to."""
+    rng = np.random.default_rng(seed)
+    rs, ts = [], []
+    for _ in range(2):
+        a, b = np.radians(rng.uniform(20.0, 60.0, 2))
+        k = np.arange(n)
+        ramp = np.clip(a + np.sign(b - a) * np.radians(300.0) * DT * np.maximum(k - 20, 0), min(a, b), max(a, b))
+        rs.append(ramp)
+        ts.append(np.where(k < 20, a, b))
+    return np.stack(rs), np.stack(ts)
+
+
+_S = SmoothLoop(chunk=50)
+_VG = loss_and_grad(PIDSpace(), _S, CostSettings())  # one compile for every seed (same shapes)
+
+
+@pytest.mark.parametrize("seed", [3, 11])
+def test_gradient_matches_central_differences(seed):
+    s = _S
+    fleet = sample_fleet(2, seed)
+    r, tg = _ramp_windows(seed, 100)
+    batch = build_batch(fleet.members, load_throttle("new"), r, tg, [100, 100], s,
+                        step_moves=((20.0, 21.0),), step_after_s=0.1)
+    space = PIDSpace()
+    vg = _VG
+    norms = {k: jnp.asarray(np.float64(1.0)) for k in ("track", "activity", "reversals", "settle")}
+    z = np.random.default_rng(seed).normal(0.0, 0.2, space.size)
+    (_, _), g = vg(jnp.asarray(z), batch, norms)
+    g = np.asarray(g)
+    fd = np.zeros_like(z)
+    eps = 1e-5
+    for i in range(z.size):
+        zp, zm = z.copy(), z.copy()
+        zp[i] += eps
+        zm[i] -= eps
+        cp = float(vg(jnp.asarray(zp), batch, norms)[0][0])
+        cm = float(vg(jnp.asarray(zm), batch, norms)[0][0])
+        fd[i] = (cp - cm) / (2 * eps)
+    assert np.all(np.isfinite(g)) and np.linalg.norm(fd) > 0
+    assert np.linalg.norm(g - fd) / np.linalg.norm(fd) <= 1e-3, (g, fd)
+
+
+def test_map_is_the_hand_rule_at_zero_and_inverts():
+    sp = PIDSpace()
+    st = sp.settings_json(sp.zero())
+    assert st == {"gain_scale": [1.0, 1.0, 1.0], "derivative_n": 10.0}
+    z = np.random.default_rng(5).normal(0.0, 0.5, sp.size)
+    st = sp.settings_json(z)
+    assert all(0.25 < v < 4.0 for v in st["gain_scale"]) and 4.0 < st["derivative_n"] < 25.0
+    np.testing.assert_allclose(sp.from_settings(st), z, rtol=1e-9, atol=1e-12)
+
+
+def test_pid_gain_scale_scales_every_region_and_rejects_bad_factors():
+    p = load_throttle("aged_350k")
+    g0 = PID().gains(p)
+    g1 = PID(gain_scale=(2.0, 0.5, 1.5)).gains(p)
+    for a, b in zip(g0, g1):
+        np.testing.assert_allclose(b, (2.0 * a[0], 0.5 * a[1], 1.5 * a[2]), rtol=1e-12)
+    for bad in ((1.0, 0.0, 1.0), (1.0, math.nan, 1.0), (1.0, 1.0)):
+        with pytest.raises(PIDError):
+            PID(gain_scale=bad)
