@@ -1,7 +1,8 @@
 """Identification accuracy per method and parameter, and what each costs.
 
-    python -m benchmarks.bench_ident                 # all methods, new / aged_350k / random draw
-    python -m benchmarks.bench_ident --methods mhe --cases new
+    python -m benchmarks.bench_ident                 # every section (≈ 10 min on this machine, loaded)
+    python -m benchmarks.bench_ident --sections noise robust mhe-coverage   # issue 12's figures
+    python -m benchmarks.bench_ident --sections accuracy cost --methods mhe --cases new
 
 Data (as in the tests, issue 6): the exact plant with ADS1115/potentiometer noise;
 *sweep* = open-loop ±40 % triangle, 20 s period, 2 periods, 500 Hz (hysteresis method);
@@ -9,7 +10,14 @@ Data (as in the tests, issue 6): the exact plant with ADS1115/potentiometer nois
 MHE).  The filters and the MHE take the spring from the hysteresis result on the sweep of the
 same throttle (the recommended workflow) and start the dynamic figures from the ``new`` preset.
 
-Printed: the relative error of each identified figure (angles: error in degrees) against the
+Sections: ``noise`` (the hysteresis method at angle noise σ = 0.01°, 0.02°, 0.05° before the
+ADS1115 quantisation, on 8 throttles, against issue 12's targets), ``robust`` (a +1e6° glitch on
+10 samples, a 5 s dropout with the angle held and NaN rows: how far batch LS, EKF and UKF move from
+their clean-log result), ``mhe-coverage`` (the MHE from the ``new`` prior on throttles unlike it:
+worst error, reported std, and how often the truth is within ±2σ over ``--realisations`` noise
+seeds), ``accuracy`` and ``cost`` (below).
+
+Printed (accuracy, cost): the relative error of each identified figure (angles: error in degrees) against the
 issue's tolerance, the wall time per fit, the MHE cost per 1 s window (and so the rate it can run
 at), the online estimator's cost per sample and its tracking of an aging step, and the tanh-friction
 EKF that motivates the stick-capable filter model.
