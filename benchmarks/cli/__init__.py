@@ -4,6 +4,7 @@ Subcommands (one function each; add new ones with :func:`_add_<name>` + ``_cmd_<
 
     throttle-bench run                         every controller × cycle × throttle; table, JSON, CSV, plots, report
     throttle-bench fleet --n 64 --seed 0       every controller on a seeded fleet: fixed, adaptive, oracle
+    throttle-bench tune --controller pid --fleet 32 --seed 1 --cycle wltc3b --cycle us06   tune over a fleet
     throttle-bench list                        cycles, throttle presets, controllers and scenarios
     throttle-bench sensitivity                 sweep each parameter over its aging/temperature range
     throttle-bench list-cycles                 built-in cycles with duration, distance, top speed
@@ -106,11 +107,13 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     from benchmarks.cli.commands import add_list, add_run, add_sensitivity
     from benchmarks.cli.fleet import add_fleet
+    from benchmarks.cli.tune import add_tune
 
     add_run(sub)
     add_fleet(sub)
     add_list(sub)
     add_sensitivity(sub)
+    add_tune(sub)
     _add_list_cycles(sub)
     _add_plot_cycle(sub)
     _add_reference(sub)

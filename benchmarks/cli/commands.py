@@ -37,6 +37,8 @@ def add_run(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--adaptive", choices=("on", "off"), default="off",
                    help="online identification feeding the controllers (default: off)")
     p.add_argument("--seed", type=int, default=0, help="seed of the sensor noise (default 0)")
+    p.add_argument("--tuning", default=None, metavar="FILE.json",
+                   help="tuned settings written by throttle-bench tune (default: the hand rules)")
     p.add_argument("--ref-rate", type=float, default=DEFAULT_REF_RATE_DEG_S, metavar="DEG_PER_S",
                    help="setpoint gradient limit of the throttle task on the ECU's α_ref "
                         f"(default {DEFAULT_REF_RATE_DEG_S:g} °/s; 0: track the raw α_ref)")
@@ -117,7 +119,8 @@ def deploy_compute_times(names: list[str], p_ctrl, trace: dict[str, np.ndarray],
 
 
 def driveability_matrix(cycles: list[str], controllers: list[str], throttles: dict[str, Any], p_ctrl,
-                        seed: int, progress: bool, adaptive: bool = False, ref_rate_deg_s: float | None = None
+                        seed: int, progress: bool, adaptive: bool = False, ref_rate_deg_s: float | None = None,
+                        tuning: dict[str, dict[str, Any]] | None = None
                         ) -> dict[tuple[str, str, str], dict[str, float]]:
     """Coupled runs (vehicle driven through controller + exact plant + sensors) against the ideal."""
     from tqdm.auto import tqdm
@@ -143,7 +146,8 @@ def driveability_matrix(cycles: list[str], controllers: list[str], throttles: di
             from identification.online_jax import jax_adaptation
 
             adapt = jax_adaptation(p_ctrl)
-        law = jax_law("pid" if key == "pid-fixed" else key, p_ctrl)
+        law = jax_law("pid" if key == "pid-fixed" else key, p_ctrl,
+                      settings=(tuning or {}).get("pid" if key == "pid-fixed" else key))
         res = coupled_runs(law, p_ctrl, cyc, throttles, s, seed=seed, ideal_cache=cache,
                            progress=lambda: bar.update(1), adapt=adapt, ref_rate_deg_s=ref_rate_deg_s)
         for name in controllers:
@@ -213,9 +217,15 @@ def cmd_run(args: argparse.Namespace) -> int:
         raise BenchInputError(f"--seconds must be > 1 s, got {args.seconds!r}")
     if not (math.isfinite(args.ref_rate) and args.ref_rate >= 0):
         raise BenchInputError(f"--ref-rate must be ≥ 0 °/s (0: no limit), got {args.ref_rate!r}")
+    tuning = None
+    if args.tuning is not None:
+        from mpc_throttle.control.catalog import load_tuning
+
+        tuned_name, tuned = load_tuning(args.tuning)
+        tuning = {tuned_name: tuned}
     cfg = BenchConfig(cycles=tuple(cycles), controllers=tuple(controllers), throttles=tuple(throttle_names),
                       calibration=args.calibration, scenario=args.scenario, adaptive=args.adaptive == "on",
-                      seed=args.seed, max_seconds=args.seconds, ref_rate_deg_s=args.ref_rate)
+                      seed=args.seed, max_seconds=args.seconds, ref_rate_deg_s=args.ref_rate, tuning=tuning)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     results, info = run_matrix(cfg, progress=not args.quiet)
@@ -235,7 +245,7 @@ def cmd_run(args: argparse.Namespace) -> int:
 
     if not args.no_driveability and args.seconds is None:
         drive = driveability_matrix(cycles, controllers, throttles, calib, args.seed, not args.quiet,
-                                    adaptive=cfg.adaptive, ref_rate_deg_s=cfg.ref_rate_deg_s)
+                                    adaptive=cfg.adaptive, ref_rate_deg_s=cfg.ref_rate_deg_s, tuning=tuning)
         for r in results:
             r.metrics.update({f"drive_{k}": v for k, v in drive[(r.cycle, r.controller, r.throttle)].items()})
         for (c, th) in summary["rms_deg"]:
@@ -245,7 +255,8 @@ def cmd_run(args: argparse.Namespace) -> int:
 
     sections: dict[str, str] = {}
     if not args.no_steps:
-        sections["Step suite (ideal sensor, rest-to-rest moves)"] = _step_suite_text(controllers, calib, throttles)
+        sections["Step suite (ideal sensor, rest-to-rest moves)"] = _step_suite_text(controllers, calib, throttles,
+                                                                                     tuning)
         extra["step_suite"] = sections["Step suite (ideal sensor, rest-to-rest moves)"]
 
     info["total_wall_s"] = time.perf_counter() - t_start
@@ -272,12 +283,13 @@ def cmd_run(args: argparse.Namespace) -> int:
     return 0
 
 
-def _step_suite_text(controllers: list[str], calib, throttles: dict[str, Any]) -> str:
+def _step_suite_text(controllers: list[str], calib, throttles: dict[str, Any],
+                     tuning: dict[str, dict[str, Any]] | None = None) -> str:
     from benchmarks.loop.steps import run_step_suite
 
     parts = []
     for key in loop_names(controllers):
-        law = jax_law(key, calib)
+        law = jax_law(key, calib, settings=(tuning or {}).get(key))
         for th_name, plant in throttles.items():
             res = run_step_suite(law, calib, plant_params=plant, law_name=key, plant_name=th_name)
             parts.append(res.table())

@@ -46,6 +46,8 @@ class BenchConfig:
     max_seconds: float | None = None  # cut every cycle to this length (quick runs, tests)
     ref_rate_deg_s: float = DEFAULT_REF_RATE_DEG_S  # setpoint gradient limit of the throttle task (0: none)
     keep_traces: bool = True
+    #: tuned settings per controller (a tuning file's, :func:`mpc_throttle.control.catalog.load_tuning`)
+    tuning: dict[str, dict[str, Any]] | None = None
 
 
 @dataclass
@@ -112,7 +114,8 @@ def run_matrix(cfg: BenchConfig, progress: bool = True) -> tuple[list[LaneResult
                desc="closed loops", dynamic_ncols=True)
     per_run: dict[str, Any] = {}
     for key in runs:
-        law = jax_law("pid" if key == baseline else key, calib, dt)
+        name = "pid" if key == baseline else key
+        law = jax_law(name, calib, dt, settings=(cfg.tuning or {}).get(name))
         adapt = None
         if cfg.adaptive and key != baseline:
             from identification.online_jax import jax_adaptation

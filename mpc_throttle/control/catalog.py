@@ -27,11 +27,21 @@ from mpc_throttle.model.params import ThrottleParams
 from mpc_throttle.model.timing import CONTROL_PERIOD_S
 
 __all__ = ["ControllerSpec", "CATALOG", "UnknownControllerError", "controller", "controller_names",
-           "parse_controllers", "jax_law", "pi_law", "loop_names"]
+           "parse_controllers", "jax_law", "pi_law", "loop_names", "TuningFileError", "TUNING_FORMAT",
+           "TUNABLE", "check_settings", "load_tuning"]
+
+#: the ``format`` of a tuning file (written by ``throttle-bench tune``)
+TUNING_FORMAT = "mpc-throttle tuning 1"
+#: the settings a tuning file may give, per controller (keyword arguments of its law)
+TUNABLE: dict[str, tuple[str, ...]] = {"pid": ("gain_scale", "derivative_n")}
 
 
 class UnknownControllerError(ValueError):
     """A controller name the catalogue does not have."""
+
+
+class TuningFileError(ValueError):
+    """A tuning file or settings the controller cannot take (the message says what and how to fix it)."""
 
 
 @dataclass(frozen=True)
@@ -41,8 +51,10 @@ class ControllerSpec:
     Attributes:
         name: the name users type (``--controllers pid,mpc``).
         description: one line for ``list`` and reports.
-        jax: ``(p_ctrl, dt) -> law``, the JAX form built for the calibration ``p_ctrl`` [SI], period dt [s].
-        pi: ``(dt) -> law``, the deployable form (plain floats / OSQP / explicit table), period dt [s].
+        jax: ``(p_ctrl, dt) -> law``, the JAX form built for the calibration ``p_ctrl`` [SI], period dt [s];
+            controllers in :data:`TUNABLE` also take ``settings=`` (a tuning file's settings).
+        pi: ``(dt) -> law``, the deployable form (plain floats / OSQP / explicit table), period dt [s];
+            ``settings=`` as for ``jax``.
         loop: the JAX closed loop it runs (entries with the same ``loop`` share one run).
         adaptive: the law adapts by itself (its own estimator inside the law).
         codegen: the C code the Pi build generates for it (``"osqp"``, ``"explicit"``) or None.
@@ -63,16 +75,22 @@ class ControllerSpec:
     preview: bool = False
 
 
-def _pid_jax(p: ThrottleParams, dt: float) -> Any:
-    from .pid import PID
+def _pid(dt: float, settings: dict[str, Any] | None) -> Any:
+    from .pid import PID, PIDError
 
-    return PID(dt=dt)
+    kw = check_settings("pid", settings or {})
+    try:
+        return PID(dt=dt, **kw)
+    except PIDError as exc:
+        raise TuningFileError(f"PID settings: {exc}") from None
 
 
-def _pid_pi(dt: float) -> Any:
-    from .pid import PID
+def _pid_jax(p: ThrottleParams, dt: float, settings: dict[str, Any] | None = None) -> Any:
+    return _pid(dt, settings)
 
-    return PID(dt=dt)
+
+def _pid_pi(dt: float, settings: dict[str, Any] | None = None) -> Any:
+    return _pid(dt, settings)
 
 
 def _str_jax(p: ThrottleParams, dt: float) -> Any:
@@ -159,11 +177,65 @@ def loop_names(names: list[str]) -> list[str]:
     return list(dict.fromkeys(controller(n).loop for n in names))
 
 
-def jax_law(name: str, p_ctrl: ThrottleParams, dt: float = CONTROL_PERIOD_S) -> Any:
-    """The JAX form of controller ``name`` (or of a loop name) for the calibration ``p_ctrl``."""
-    return controller(name).jax(p_ctrl, dt)
+def jax_law(name: str, p_ctrl: ThrottleParams, dt: float = CONTROL_PERIOD_S,
+            settings: dict[str, Any] | None = None) -> Any:
+    """The JAX form of controller ``name`` (or of a loop name) for the calibration ``p_ctrl``,
+    with a tuning file's ``settings`` (None: the hand rule)."""
+    spec = controller(name)
+    if settings is None:
+        return spec.jax(p_ctrl, dt)
+    check_settings(spec.name, settings)
+    return spec.jax(p_ctrl, dt, settings=settings)
 
 
-def pi_law(name: str, dt: float = CONTROL_PERIOD_S) -> Any:
-    """The deployable form of controller ``name`` (no JAX needed for pid/str/mrac/mpc/empc)."""
-    return controller(name).pi(dt)
+def pi_law(name: str, dt: float = CONTROL_PERIOD_S, settings: dict[str, Any] | None = None) -> Any:
+    """The deployable form of controller ``name`` (no JAX needed for pid/str/mrac/mpc/empc), with
+    a tuning file's ``settings`` (None: the hand rule)."""
+    spec = controller(name)
+    if settings is None:
+        return spec.pi(dt)
+    check_settings(spec.name, settings)
+    return spec.pi(dt, settings=settings)
+
+
+def check_settings(name: str, settings: Any) -> dict[str, Any]:
+    """A tuning's settings for controller ``name`` as law keyword arguments (lists → tuples);
+    :class:`TuningFileError` for a controller without tunable settings or an unknown key."""
+    allowed = TUNABLE.get(name)
+    if allowed is None:
+        raise TuningFileError(f"controller {name!r} takes no tuned settings (tunable: {', '.join(TUNABLE)})")
+    if not isinstance(settings, dict):
+        raise TuningFileError(f"the settings of {name!r} must be a JSON object, got {type(settings).__name__}")
+    unknown = sorted(set(settings) - set(allowed))
+    if unknown:
+        raise TuningFileError(f"unknown {name} setting(s) {', '.join(unknown)}; a tuning file may set "
+                              f"{', '.join(allowed)}")
+    out: dict[str, Any] = {}
+    for k, v in settings.items():
+        if isinstance(v, list):
+            v = tuple(v)
+        vals = v if isinstance(v, tuple) else (v,)
+        if not all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in vals):
+            raise TuningFileError(f"{name} setting {k} must be numbers, got {v!r}")
+        out[k] = v
+    return out
+
+
+def load_tuning(path: Any) -> tuple[str, dict[str, Any]]:
+    """(controller, settings) of a tuning file written by ``throttle-bench tune``."""
+    from mpc_throttle.model.jsonfile import read_json_object
+
+    doc = read_json_object(path, TuningFileError, "tuning file")
+    if doc.get("format") != TUNING_FORMAT:
+        raise TuningFileError(f"{path}: not a tuning file (format {doc.get('format')!r}, expected "
+                              f"{TUNING_FORMAT!r}); write one with throttle-bench tune")
+    name = doc.get("controller")
+    if name not in TUNABLE:
+        raise TuningFileError(f"{path}: controller {name!r} has no tuned settings (tunable: {', '.join(TUNABLE)})")
+    settings = doc.get("settings")
+    try:
+        kw = check_settings(name, settings)
+        controller(name).pi(CONTROL_PERIOD_S, settings=settings)  # the law takes them (e.g. N > 0)
+    except TuningFileError as exc:
+        raise TuningFileError(f"{path}: {exc}") from None
+    return name, kw

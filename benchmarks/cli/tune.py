@@ -1,0 +1,213 @@
+"""``throttle-bench tune``: tune a controller over a seeded fleet by gradient, validate it held out.
+
+    throttle-bench tune --controller pid --fleet 32 --seed 1 --cycle wltc3b --cycle us06
+
+tunes on fleet seed S over the busiest ``--seconds`` of each ``--cycle`` (:mod:`benchmarks.tune`),
+then runs the hand rule and the tuned settings on the exact plant with the sensor chain: on the
+tuning fleet and cycles, and held out on fleet seed ``--validate-seed`` (default S + 1) over the
+benchmark cycles not tuned on, plus the step suite on the calibration.  Writes the tuned settings
+(``--out``, the file ``throttle-bench run --tuning`` and :func:`mpc_throttle.control.catalog.
+load_tuning` read), a plot of the cost over iterations and a before/after table (Markdown).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+__all__ = ["add_tune", "cmd_tune", "TuneInputError"]
+
+
+class TuneInputError(ValueError):
+    """Bad input to ``throttle-bench tune`` (one line: what came, what is expected)."""
+
+
+def add_tune(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("tune", help="tune a controller over a seeded fleet by gradient; validate held out",
+                       description=__doc__.splitlines()[0])
+    p.add_argument("--controller", default="pid", help="controller family to tune (pid)")
+    p.add_argument("--fleet", type=int, default=32, help="throttles in the tuning fleet (default 32)")
+    p.add_argument("--seed", type=int, default=1, help="seed of the tuning fleet (default 1)")
+    p.add_argument("--validate-seed", type=int, default=None, help="seed of the held-out fleet (default seed + 1)")
+    p.add_argument("--validate-fleet", type=int, default=None, help="throttles in the held-out fleet (default --fleet)")
+    p.add_argument("--cycle", action="append", dest="cycles", metavar="NAME",
+                   help="cycle to tune on (repeatable; default wltc3b and us06)")
+    p.add_argument("--validate-cycle", action="append", dest="validate_cycles", metavar="NAME",
+                   help="held-out cycle (repeatable; default: the benchmark cycles not tuned on)")
+    p.add_argument("--seconds", type=float, default=300.0, help="busiest window of each tuning cycle [s] (300)")
+    p.add_argument("--validate-seconds", type=float, default=60.0,
+                   help="busiest window of each cycle in the validation runs [s] (60)")
+    p.add_argument("--iters", type=int, default=30, help="optimiser iterations (default 30)")
+    p.add_argument("--lr", type=float, default=0.05, help="Adam step size in the unconstrained space (0.05)")
+    p.add_argument("--risk", choices=("mean", "cvar"), default="mean", help="fleet aggregate of the cost")
+    p.add_argument("--calibration", default="new", metavar="PRESET|FILE.json",
+                   help="parameters the controller is built from (default new, as in run)")
+    p.add_argument("--noise-seed", type=int, default=0, help="sensor noise of the validation runs (default 0)")
+    p.add_argument("--out", default="tuning-pid.json", help="tuned settings JSON (default tuning-pid.json)")
+    p.add_argument("--plot", default=None, help="cost-over-iterations PNG (default: beside --out, -cost.png)")
+    p.add_argument("--table", default=None, help="before/after table, Markdown (default: beside --out, -table.md)")
+    p.add_argument("--no-steps", action="store_true", help="skip the step suite of the validation")
+    p.add_argument("--quiet", action="store_true", help="no progress lines")
+    p.set_defaults(func=cmd_tune)
+
+
+def _check(args: argparse.Namespace) -> dict[str, Any]:
+    from benchmarks.loop.runner import DEFAULT_CYCLES
+    from benchmarks.tune.space import SPACES
+    from benchmarks.vehicle.cycles import cycle, list_cycles
+    from mpc_throttle.model.files import check_output_path
+    from mpc_throttle.model.presets import load_throttle
+
+    name = str(args.controller).strip().lower()
+    if name not in SPACES:
+        raise TuneInputError(f"--controller {args.controller!r} cannot be tuned yet; choose from {', '.join(SPACES)}")
+    for flag, v in (("--fleet", args.fleet), ("--validate-fleet", args.validate_fleet)):
+        if v is not None and not (1 <= v <= 4096):
+            raise TuneInputError(f"{flag} must be a number of throttles in [1, 4096], got {v}")
+    for flag, v in (("--seed", args.seed), ("--validate-seed", args.validate_seed), ("--noise-seed", args.noise_seed)):
+        if v is not None and v < 0:
+            raise TuneInputError(f"{flag} must be a non-negative integer, got {v}")
+    for flag, v in (("--seconds", args.seconds), ("--validate-seconds", args.validate_seconds)):
+        if not (math.isfinite(v) and 1.0 <= v <= 3600.0):
+            raise TuneInputError(f"{flag} must be a window in [1, 3600] s, got {v!r}")
+    if not (0 <= args.iters <= 10_000):
+        raise TuneInputError(f"--iters must be in [0, 10000], got {args.iters}")
+    if not (math.isfinite(args.lr) and 0 < args.lr <= 1.0):
+        raise TuneInputError(f"--lr must be in (0, 1], got {args.lr!r}")
+    cycles = [cycle(c).name for c in (args.cycles or ["wltc3b", "us06"])]
+    held = args.validate_cycles or [c for c in DEFAULT_CYCLES if c not in cycles]
+    held = [cycle(c).name for c in held]
+    if not held:
+        raise TuneInputError(f"no held-out cycle: every benchmark cycle is tuned on; give --validate-cycle "
+                             f"(built in: {', '.join(list_cycles())})")
+    out = Path(args.out)
+    plot = Path(args.plot) if args.plot else out.with_name(out.stem + "-cost.png")
+    table = Path(args.table) if args.table else out.with_name(out.stem + "-table.md")
+    if len({out.resolve(), plot.resolve(), table.resolve()}) < 3:
+        raise TuneInputError(f"--out, --plot and --table must be three different files, got {out}, {plot}, {table}")
+    for what, p in (("--out", out), ("--plot", plot), ("--table", table)):
+        check_output_path(p, what)
+    return {"controller": name, "cycles": cycles, "held": held, "out": out, "plot": plot, "table": table,
+            "calibration": load_throttle(args.calibration),
+            "validate_seed": args.seed + 1 if args.validate_seed is None else args.validate_seed,
+            "validate_fleet": args.fleet if args.validate_fleet is None else args.validate_fleet}
+
+
+def _plain(x: Any) -> Any:
+    """A JSON value: floats (None for non-finite), lists of them."""
+    if np.ndim(x) == 0:
+        v = float(x)
+        return v if math.isfinite(v) else None
+    return [_plain(v) for v in np.asarray(x)]
+
+
+def _pct(before: float, after: float) -> str:
+    return f"{100.0 * (after / before - 1.0):+.1f} %" if before > 0 else "n/a"
+
+
+def cmd_tune(args: argparse.Namespace) -> int:
+    from benchmarks.tune.cost import CostSettings
+    from benchmarks.tune.smooth_loop import SmoothLoop
+    from benchmarks.tune.space import space
+    from benchmarks.tune.tuner import build_batch, cycle_windows, tune, validate
+    from mpc_throttle.control.catalog import TUNING_FORMAT
+    from mpc_throttle.model.files import atomic_output, write_text_atomic
+    from mpc_throttle.model.fleet import sample_fleet
+
+    c = _check(args)
+    say = (lambda *_: None) if args.quiet else (lambda text: print(text, flush=True))
+    t0 = time.perf_counter()
+    sp = space(c["controller"])
+    s = SmoothLoop(chunk=250 if args.seconds < 60 else 500)
+    cs = CostSettings(risk=args.risk)
+    calib = c["calibration"]
+    fleet = sample_fleet(args.fleet, args.seed)
+    R, A, L = cycle_windows(c["cycles"], args.seconds, s.dt)
+    batch = build_batch(fleet.members, calib, R, A, L, s)
+    say(f"tuning {c['controller']} on {args.fleet} throttles (seed {args.seed}), {', '.join(c['cycles'])}, "
+        f"busiest {args.seconds:g} s each; {args.iters} iterations")
+    res = tune(sp, batch, s, cs, iters=args.iters, lr=args.lr,
+               progress=lambda it, v: say(f"  iteration {it:3d}  cost {v:.5f}  ({time.perf_counter() - t0:.0f} s)"))
+    t_tune = time.perf_counter() - t0
+    settings = {"hand": {}, "tuned": res.settings}
+
+    say("validating on the exact plant with the sensor chain")
+    vfleet = sample_fleet(c["validate_fleet"], c["validate_seed"])
+    Rt, At, Lt = cycle_windows(c["cycles"], args.validate_seconds, s.dt)
+    Rh, Ah, Lh = cycle_windows(c["held"], args.validate_seconds, s.dt)
+    sets = {
+        f"tuning fleet (seed {args.seed}), tuning cycles": validate(settings, fleet.members, calib, Rt, At, Lt,
+                                                                   args.noise_seed, s.dt),
+        f"held-out fleet (seed {c['validate_seed']}), held-out cycles ({', '.join(c['held'])})":
+            validate(settings, vfleet.members, calib, Rh, Ah, Lh, args.noise_seed, s.dt),
+    }
+    steps: dict[str, list[tuple[str, float, float]]] = {}
+    if not args.no_steps:
+        from benchmarks.loop.steps import run_step_suite
+        from mpc_throttle.control.catalog import jax_law
+
+        ratios = {}
+        for k, st in settings.items():
+            r = run_step_suite(jax_law(c["controller"], calib, s.dt, settings=st or None), calib)
+            ratios[k] = [(m.case.name, float(m.ratio)) for m in r.metrics]
+        steps = ratios
+    t_all = time.perf_counter() - t0
+
+    smooth_gain = 1.0 - min(res.history) / res.history[0]
+    lines = [f"# {c['controller']} tuned over a fleet ({TUNING_FORMAT})", "",
+             f"Tuned on {args.fleet} throttles of fleet seed {args.seed}, busiest {args.seconds:g} s of "
+             f"{', '.join(c['cycles'])}; {len(res.history) - 1} Adam iterations, {t_tune:.0f} s "
+             f"(all, with validation: {t_all:.0f} s). Cost on the smooth model: {res.history[0]:.4f} → "
+             f"{min(res.history):.4f} ({100 * smooth_gain:.1f} % lower).", "",
+             f"Settings: gain_scale = {', '.join(f'{v:.4f}' for v in res.settings['gain_scale'])}, "
+             f"derivative_n = {res.settings['derivative_n']:.3f}.", "",
+             "Exact plant with the sensor chain, busiest "
+             f"{args.validate_seconds:g} s of each cycle, per member RMS over its cycles [°]:", "",
+             "| set | figure | hand | tuned | change |", "|---|---|---|---|---|"]
+    for label, v in sets.items():
+        h, t = v["hand"], v["tuned"]
+        for key, text in (("median_rms_deg", "plain RMS, median member"), ("worst_rms_deg", "plain RMS, worst member"),
+                          ("median_settled_deg", "settled RMS, median member"),
+                          ("worst_settled_deg", "settled RMS, worst member")):
+            lines.append(f"| {label} | {text} | {h[key]:.4f} | {t[key]:.4f} | {_pct(h[key], t[key])} |")
+    if steps:
+        lines += ["", "Step suite on the calibration (settle time / time-optimal):", "",
+                  "| move | hand | tuned | change |", "|---|---|---|---|"]
+        for (name, a), (_, b) in zip(steps["hand"], steps["tuned"]):
+            lines.append(f"| {name} | {a:.3f} | {b:.3f} | {_pct(a, b) if math.isfinite(a) else 'n/a'} |")
+    text = "\n".join(lines) + "\n"
+
+    doc = {"format": TUNING_FORMAT, "controller": c["controller"], "settings": res.settings,
+           "tuned_on": {"fleet": args.fleet, "seed": args.seed, "cycles": c["cycles"], "seconds": args.seconds,
+                        "iterations": len(res.history) - 1, "lr": args.lr, "risk": args.risk,
+                        "calibration": args.calibration, "z": [float(v) for v in res.z]},
+           "cost_history": res.history,
+           "validation": {label: {name: {k: _plain(x) for k, x in figs.items()} for name, figs in v.items()}
+                          for label, v in sets.items()},
+           "step_ratios": {k: [[n, _plain(x)] for n, x in rows] for k, rows in steps.items()}}
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 3.5))
+    ax.plot(np.arange(len(res.history)), res.history, marker="o", ms=3)
+    ax.set_xlabel("iteration")
+    ax.set_ylabel("fleet cost (hand rule = Σ weights)")
+    ax.set_title(f"{c['controller']}: {args.fleet} throttles, {', '.join(c['cycles'])}")
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    with atomic_output(c["plot"]) as tmp:
+        fig.savefig(tmp, dpi=110)
+    plt.close(fig)
+    write_text_atomic(c["table"], text)
+    write_text_atomic(c["out"], json.dumps(doc, indent=1, allow_nan=False) + "\n")
+    say(text)
+    say(f"wrote {c['out']}, {c['plot']}, {c['table']}")
+    return 0

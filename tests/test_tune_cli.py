@@ -1,0 +1,69 @@
+"""The tuning file (catalogue side) and ``throttle-bench tune``'s bad-input handling."""
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from mpc_throttle.control.catalog import TUNING_FORMAT, TuningFileError, jax_law, load_tuning, pi_law
+from mpc_throttle.model.presets import load_throttle
+
+
+def _write(path, doc):
+    path.write_text(json.dumps(doc), encoding="utf-8")
+    return path
+
+
+def _good(tmp_path, scale=(1.3, 0.7, 1.1), n=12.0):
+    return _write(tmp_path / "t.json", {"format": TUNING_FORMAT, "controller": "pid",
+                                        "settings": {"gain_scale": list(scale), "derivative_n": n}})
+
+
+def test_tuning_file_reaches_both_builders(tmp_path):
+    name, st = load_tuning(_good(tmp_path))
+    assert name == "pid"
+    p = load_throttle("new")
+    hand, tuned = jax_law("pid", p).gains(p), jax_law("pid", p, settings=st).gains(p)
+    for a, b in zip(hand, tuned):
+        np.testing.assert_allclose(b, (1.3 * a[0], 0.7 * a[1], 1.1 * a[2]), rtol=1e-12)
+    law = pi_law("pid", settings=st)
+    assert law.gain_scale == (1.3, 0.7, 1.1) and law.derivative_n == 12.0
+
+
+@pytest.mark.parametrize("doc, words", [
+    ({"format": "other", "controller": "pid", "settings": {}}, "not a tuning file"),
+    ({"format": TUNING_FORMAT, "controller": "mpc", "settings": {}}, "no tuned settings"),
+    ({"format": TUNING_FORMAT, "controller": "pid", "settings": {"kp": 1.0}}, "unknown pid setting"),
+    ({"format": TUNING_FORMAT, "controller": "pid", "settings": {"gain_scale": [1, 0, 1]}}, "gain_scale"),
+    ({"format": TUNING_FORMAT, "controller": "pid", "settings": {"derivative_n": "ten"}}, "must be numbers"),
+])
+def test_bad_tuning_files_say_what(tmp_path, doc, words):
+    with pytest.raises(TuningFileError, match=words):
+        load_tuning(_write(tmp_path / "bad.json", doc))
+
+
+def test_settings_for_an_untunable_controller_are_refused():
+    with pytest.raises(TuningFileError, match="takes no tuned settings"):
+        jax_law("str", load_throttle("new"), settings={"gain_scale": [1, 1, 1]})
+
+
+
+@pytest.mark.parametrize("argv", [
+    ["tune", "--controller", "str"],
+    ["tune", "--fleet", "0"],
+    ["tune", "--seconds", "0.5"],
+    ["tune", "--lr", "-1"],
+    ["tune", "--cycle", "nosuchcycle"],
+    ["tune", "--out", "/nonexistent-dir/t.json"],
+    ["tune", "--out", "a.json", "--plot", "a.json"],
+    ["run", "--tuning", "/nonexistent-dir/t.json", "--controllers", "pid"],
+])
+def test_cli_bad_input_exits_2_with_one_line(argv, tmp_path):
+    res = subprocess.run([sys.executable, "-m", "benchmarks.cli", *argv], capture_output=True, text=True,
+                         timeout=300, cwd=tmp_path)
+    assert res.returncode == 2, res.stderr
+    lines = [ln for ln in res.stderr.splitlines() if ln.strip()]
+    assert len(lines) == 1 and "Traceback" not in res.stderr, res.stderr
+    assert list(tmp_path.iterdir()) == []
