@@ -176,3 +176,17 @@ class _Explicit(ExplicitMPC):
 
     def init(self, params, y0, r0, table=None):
         return super().init(params, y0, r0, table=self._table)
+
+
+def test_the_controller_runner_passes_the_target_to_the_law():
+    from mpc_throttle.control.base import ControllerRunner
+
+    p = preset("new")
+    law = MPC()
+    runner = ControllerRunner(law, p, 0.3)
+    st = law.init(p, 0.3, 0.3)
+    for r, y, a in ((0.3, 0.3, None), (0.31, 0.3, 0.8), (0.32, 0.301, 0.8)):
+        st, u = law.step(st, r, y, a)
+        assert runner.update(r, y, target=a) == pytest.approx(u, abs=1e-12)
+    st2 = law.init(p, 0.3, 0.3)
+    assert law.step(st2, 0.31, 0.3, 0.8)[1] != pytest.approx(law.step(st2, 0.31, 0.3)[1])  # it matters

@@ -58,8 +58,13 @@ class ControllerRunner:
         self._step = step_fn or law.step
         self._set_params = set_params_fn or law.set_params
 
-    def update(self, r: float, y: float) -> float:
-        self.state, u = self._step(self.state, r, y)
+    def update(self, r: float, y: float, target: float | None = None) -> float:
+        """One period; ``target``: the α_ref the setpoint limit heads to, for laws that take the
+        preview (``step(state, r, y, target=)``: MPC, explicit MPC, PID), None: (r, y) only."""
+        if target is None:
+            self.state, u = self._step(self.state, r, y)
+        else:
+            self.state, u = self._step(self.state, r, y, target=target)
         return float(u)
 
     def set_params(self, params: ThrottleParams) -> None:
