@@ -3,7 +3,7 @@ the Python supervisor.
 
 The program comes from the bundle (``lib/rt/``, compiled on the target by ``deploy-pi push``
 from the C that ``deploy-pi build`` generated into ``csrc/rt/``), or — outside a bundle — is
-generated and compiled here into a temporary folder.  ``--sim`` uses the simulated back-end
+generated and compiled once into the user's cache.  ``--sim`` uses the simulated back-end
 (``throttle-rt-sim``), otherwise the Raspberry Pi one (``throttle-rt``).
 """
 
@@ -71,7 +71,7 @@ def compile_bundle(bundle: str | os.PathLike[str]) -> list[str]:
     return built
 
 
-def _program(controller: str, params: Any, base: Path | None, sim: bool, law: Any) -> tuple[Path, Path]:
+def _program(controller: str, params: Any, base: Path | None, sim: bool) -> tuple[Path, Path]:
     hal = "sim" if sim else "linux"
     d = runtime_dir(base)
     names = (("throttle-rt-sim" if sim else "throttle-rt"), f"libthrrt-{hal}.so")
@@ -82,9 +82,46 @@ def _program(controller: str, params: Any, base: Path | None, sim: bool, law: An
             raise RuntimeError_(f"the bundle's C runtime was built for {made_for!r}, loop.json asks for "
                                 f"{controller!r}: rebuild the bundle (deploy-pi build) or use --runtime python")
         return d / names[0], d / names[1]
-    work = Path(tempfile.mkdtemp(prefix=f"throttle-rt-{controller}-"))
-    gen = generate_sources(controller, params, work / "gen", law=law)
-    return build(gen, work, hal=hal), build(gen, work, hal=hal, shared=True)
+    return _cached_build(controller, params, hal)
+
+
+def _cached_build(controller: str, params: Any, hal: str) -> tuple[Path, Path]:
+    """Outside a bundle: the runtime generated and built once per (controller, parameters, runtime
+    sources) in the user's cache (``$XDG_CACHE_HOME/mpc-throttle/rt``), made in a temporary folder
+    beside it and renamed into place."""
+    import hashlib
+    import shutil
+
+    from . import SOURCE_DIR
+
+    h = hashlib.sha256(controller.encode() + b"\0" + params.to_json().encode())
+    for f in sorted(SOURCE_DIR.rglob("*")):
+        if f.suffix in (".c", ".h", ".py") and f.is_file():
+            h.update(f.name.encode() + f.read_bytes())
+    root = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "mpc-throttle" / "rt"
+    entry = root / f"{controller}-{h.hexdigest()[:16]}"
+    names = ("throttle-rt-sim" if hal == "sim" else "throttle-rt", f"libthrrt-{hal}.so")
+    if not (entry / names[0]).exists() or not (entry / names[1]).exists():
+        root.mkdir(parents=True, exist_ok=True)
+        work = Path(tempfile.mkdtemp(dir=root, prefix=f".{entry.name}-"))
+        try:
+            if (entry / "gen" / "controller.txt").exists():
+                gen = entry / "gen"
+                dest = entry
+            else:
+                gen = generate_sources(controller, params, work / "gen")
+                dest = work
+            build(gen, dest, hal=hal)
+            build(gen, dest, hal=hal, shared=True)
+            if dest is work:
+                try:
+                    work.rename(entry)
+                except OSError:  # another run made it meanwhile: use that one
+                    pass
+        finally:
+            if work.exists():
+                shutil.rmtree(work, ignore_errors=True)  # our own temporary folder only
+    return entry / names[0], entry / names[1]
 
 
 def _calibration(cfg: Any, base: Path | None, sim: bool) -> Any:
@@ -128,7 +165,7 @@ def run_c_loop(cfg: Any, base: Path | None, controller: str, *, sim: bool, seed:
         rt = build_loop(cfg.replace(controller="pid"), base_dir=base, sim=sim, seed=seed, params=params)
         if not rt.check_return():
             latched = int(Fault.RETURN)
-    prog, lib = _program(controller, params, base, sim, None)
+    prog, lib = _program(controller, params, base, sim)
     safety = SafetySettings(link_timeout_s=cfg.link_timeout_ms * 1e-3 if link is not None else None,
                             overrun_s=cfg.overrun_ms * 1e-3)
     reference = None if link is not None else reference_schedule(cfg.reference)
