@@ -195,19 +195,20 @@ def make_config(controller: str, params: ThrottleParams, calibration: Any, safet
 
 
 # --------------------------------------------------------------------------- parameters
-def _pid_law(law: Any) -> Any:
-    from mpc_throttle.control.pid import PID
+def _catalogue_law(controller: str) -> Any:
+    """The law the Python loop deploys for this controller (mpc_throttle.control.catalog)."""
+    from mpc_throttle.control.catalog import pi_law
 
-    return PID() if law is None else law
+    return pi_law("mpc" if controller == "mpc-daqp" else controller)
+
+
+def _pid_law(law: Any) -> Any:
+    return _catalogue_law("pid") if law is None else law
 
 
 def _mpc_settings(controller: str, law: Any) -> Any:
-    from mpc_throttle.control.mpc import MPCSettings
-
-    if law is None:
-        return MPCSettings()
-    s = getattr(law, "settings", None)
-    return getattr(s, "mpc", s) or MPCSettings()
+    s = getattr(_catalogue_law(controller) if law is None else law, "settings", None)
+    return getattr(s, "mpc", s)
 
 
 def pack_params(controller: str, params: ThrottleParams, law: Any = None) -> np.ndarray:
