@@ -1,97 +1,186 @@
-"""Online identification for the running loop: RLS with forgetting and an excitation monitor.
+"""Online identification of the whole identifiable set, limp-home edges included, for the running loop.
 
-Plain Python + NumPy per sample (no JAX: it runs on the Pi).  Each sample (u_k, θ_k) goes into a
-short ring buffer; M samples later the modulating-function regression row of
-:mod:`.regressors` for that sample is formed (same kernel and same equation (R1) as batch LS):
+One algorithm, written once as pure functions on an array namespace ``xp`` (NumPy on the Pi,
+``jax.numpy`` in the jitted, scanned and vmapped benchmark loop, :mod:`.online_jax`), with its
+constants built once (:func:`build_constants`) and a thin stateful NumPy class
+(:class:`OnlineEstimator`) for the Pi.  Both run the same functions, so they agree sample for sample
+(a test checks it to round-off).
 
-    u_f = φᵀ·p,   p = (J/K, K_fv/K, T_c/K, m_lh-/K, m_lh+/K, k-/K, k+/K)
+**The regression row** (modulating functions, :mod:`.regressors`; spec eq. 5–7 divided by K):
 
-**Excitation monitor / data gate** (spec ch. 6: closed-loop data carry information only while the
-plate moves; a stuck plate has friction anywhere in [−T_c, T_c] and satisfies no regression).  A
-row updates the estimate only when the plate slides one way through the whole kernel window, away
-from the end stops and outside the limp-home band (whose steep spring step is left to the
-hysteresis method: a 0.5° error of θ_lh± there would be a 3 % torque error).  Otherwise nothing
-changes — no forgetting either — so a constant reference for hours neither moves the estimate nor
-winds up the covariance.
+    y = wu·u = (J/K)·(w2·θ) + (K_fv/K)·(w1·θ) + (T_c/K)·sign(θ') + w0·T_s(θ; q)/K          (R1)
 
-**RLS with regularised forgetting** (Gunnarsson 1996; the information form of Kulhavý's
-"bounded" forgetting), in information form R = P⁻¹:
+over a window of W = 2M+1 measured angles while the plate slides one way.  With the limp-home edges
+q_a = θ_lh−, q_b = θ_lh+ in the parameter vector q (:data:`~mpc_throttle.model.params.IDENTIFIABLE`:
+J/K, K_fv/K, T_c/K, m_lh−/K, m_lh+/K, k−/K, k+/K, θ_lh−, θ_lh+) the row is nonlinear in q: the
+spring (spec eq. 6) is continuous and piecewise linear in θ with kinks at the edges, and its
+derivatives with respect to the edges are
 
-    R_k = λ·R_{k−1} + (1−λ)·R₀ + φφᵀ/σ²,      p_k = p_{k−1} + R_k⁻¹·φ·(y − φᵀp_{k−1})/σ²
+    θ < q_a:  ∂T_s/∂q_a = −k−          between: ∂T_s/∂q_a = k_lh·(θ − q_b)/(q_b − q_a),
+                                                ∂T_s/∂q_b = −k_lh·(θ − q_a)/(q_b − q_a)
+    θ > q_b:  ∂T_s/∂q_b = −k+          (k_lh = (m_lh+ + m_lh−)/(q_b − q_a), torques over K)
 
-R never falls below R₀ (P ≤ P₀: no wind-up in directions the data do not excite) and never grows
-beyond R₀ + max|φ|²/((1−λ)σ²) (the estimator stays alert).  The recursion itself is left
-unprojected (so it stays the exact regularised least-squares solution); what is read out and
-published is projected onto the physical box (all figures ≥ 0, J/K and K_fv/K > 0).
+Every tip-out and fuel cut closes the plate through the band, so the kinks are seen in ordinary
+driving.  Each accepted row is linearised at the current estimate (recursive Gauss–Newton, the
+extended RLS of a prediction-error method): h(q) and H = ∂h/∂q.  The part of a row that does not
+depend on q (the window, its filtered derivatives, the filtered duty, the gate) is formed per
+sample (:func:`regression_row`) and applied by :func:`update_row`, so a loop may form a block's
+rows first and apply them after the block (the block form of :mod:`.online_jax`, same numbers).
+A Gauss–Newton step moves an edge correctly only while the kink does not pass a sample of the
+window, so each row's edge step is capped at the window's mean sample spacing.
 
-**Gradual updates for controllers** (spec ch. 6: adapt gradually): every ``publish_every_s`` the
-estimator offers new :class:`ThrottleParams`: figures whose variance has fallen below
-``identified_ratio``·prior variance move a fraction ``blend`` of the way to the estimate, at most
-``max_step`` (relative) per publication; the others keep their value.  The controllers then take
-them through their bumpless ``set_params``.
+**Sensor age.**  The angle sampled at control instant k was converted τ = ``sensor_age_s`` earlier
+(ADS1115 in continuous mode), so the duty is integrated against the kernel shifted by τ (exact for
+ZOH; τ = 0 gives :class:`~.regressors.Kernel`'s ``wu``).  Without it the equation error of the
+benchmark's loop is 3–4 times larger.
+
+**Gates** (nothing changes when a row is refused: no forgetting, no covariance growth, so an hour
+without excitation leaves the estimate and its uncertainty where they were):
+
+1. motion: every ±span central difference over the buffer beyond ±ω_min with one sign (a stuck
+   plate has any friction in [−T_c, T_c] and satisfies no regression).  A dropout that holds the
+   angle is a plate at rest to this gate: it gives no rows at all;
+2. end stops: the window stays ``stop_margin`` inside the travel;
+3. innovation: z = e/√S with e = y − h(q) and S = s² + Hᵀ·R⁻¹·H (the innovation variance:
+   equation noise plus parameter uncertainty).  Rows with |z| > ``innovation_gate`` are outliers
+   (noise bursts, the jump at the end of a dropout) and refused; below that a Huber weight
+   min(1, k/|z|) bounds each row's pull.  s is the *measured* equation-error scale: it starts at
+   σ_θ·‖(J/K)·w2 + (K_fv/K)·w1‖ from the angle noise σ_θ of the sensor chain and tracks the median
+   of |z| over the moving rows (stochastic quantile tracking, log s += α·(1[|z| > 0.674] − ½)),
+   which one outlier moves by α/2 whatever its size, so a burst neither enters the estimate nor
+   widens the gate much;
+4. a non-finite sample is a gap: the buffer restarts, and rows resume after a full buffer.
+
+**RLS with regularised forgetting** (Gunnarsson 1996) in information form, R = P⁻¹ [1/unit²],
+with the Huber weight w:
+
+    R_k = λ·R_{k−1} + (1−λ)·R₀ + w·HHᵀ/s²,      q_k = q_{k−1} + R_k⁻¹·H·w·e/s²
+
+R never falls below R₀ (the prior: ``prior_rel_std`` of each figure, ``prior_angle_std`` of the
+edges), so unexcited directions cannot wind up.  After each row the edges are projected into the
+travel with a band at least ``min_band`` wide.
+
+**Publication** every ``publish_every_s``, if ``min_rows`` rows came in since the last offer:
+figures whose variance diag(R⁻¹) fell below ``identified_ratio``·prior variance (excitation per
+figure) move ``blend`` of the way to the estimate (projected on the physical box), at most
+``max_step`` relative (``max_angle_step`` for the edges) per offer; the others keep their value.
+The published uncertainty is sqrt(diag(R⁻¹)) with the measured s (:func:`std`).  Published
+parameters keep the prior's K and end stops (``ThrottleParams.with_vector``).
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import numpy as np
 
-from mpc_throttle.model.params import NormalisedParams, ThrottleParams
+from mpc_throttle.model.params import IDENTIFIABLE, ThrottleParams
 from mpc_throttle.model.timing import CONTROL_PERIOD_S
 
-from .regressors import NAMES, Kernel, spring_columns
+from .regressors import NAMES, Kernel
 
-__all__ = ["OnlineSettings", "RLSState", "rls_init", "rls_update", "OnlineEstimator", "prior_vector"]
+__all__ = ["OnlineSettings", "OnlineConstants", "OnlineState", "Row", "build_constants", "init_state",
+           "shift", "regression_row", "linearise", "count_rejected", "update_row", "close_block", "step",
+           "estimate", "std", "shifted_duty_weights",
+           "OnlineEstimator", "OnlineError", "prior_vector", "default_angle_noise", "FIGURES"]
+
+#: The order of the estimate vector q (alias of ``mpc_throttle.model.params.IDENTIFIABLE``).
+FIGURES = IDENTIFIABLE
+_NP = len(NAMES)  # the seven K-normalised torque figures
+_NQ = len(FIGURES)
+_IA, _IB = _NQ - 2, _NQ - 1  # indices of θ_lh− and θ_lh+ in q
+_Z_MEDIAN = 0.6744897501960817  # median of |z| for z ~ N(0, 1)
 
 
 class OnlineError(ValueError):
     """Bad settings or inputs for the online estimator."""
 
 
+def default_angle_noise() -> float:
+    """σ [rad] of the measured angle with the default sensor chain (two potentiometers averaged,
+    each read by an ADS1115 at 860 SPS: noise and quantisation LSB²/12)."""
+    from mpc_throttle.model.sensors import ADS1115, DEFAULT_SENSORS
+
+    adc = ADS1115()
+    g = abs(DEFAULT_SENSORS.first.gain_V_per_rad)
+    per_sensor = math.sqrt(adc.noise_V**2 + adc.lsb_V**2 / 12.0) / g
+    return per_sensor / math.sqrt(2.0)
+
+
 @dataclass(frozen=True)
 class OnlineSettings:
-    """Settings of the online estimator.
+    """Settings of the online estimator (SI units; torques over K in %).
 
     Attributes:
-        dt: sample period [s] of the loop feeding :meth:`OnlineEstimator.update`.
-        M: kernel half-width [samples]; the estimate lags the data by M samples.
-        forgetting: λ per accepted row [-]; memory ≈ 1/(1−λ) accepted rows.
-        sigma_eq: equation-error scale σ [%] (sensor noise through the kernel, ≈ 0.05–0.2 %).
-        prior_rel_std: prior standard deviation of each figure relative to its prior value [-];
-            also the bound of P (no wind-up beyond it).
+        dt: sample period [s] of the loop feeding the estimator.
+        M: kernel half-width [samples]; a row lags the data by M + span samples.
+        forgetting: λ per accepted row [-]; memory ≈ 1/(1−λ) rows (2·10⁴ rows ≈ a WLTC's worth).
+        prior_rel_std: prior standard deviation of each torque figure relative to its value [-].
+        prior_angle_std: prior standard deviation of each limp-home edge [rad].
         omega_min: speed [rad/s] above which the plate counts as moving.
-        band_margin: margin [rad] added on both sides of the prior limp-home band that is skipped.
+        angle_noise: σ of the measured angle [rad]; None = the default sensor chain
+            (:func:`default_angle_noise`).  Sets the initial equation-error scale only.
+        sensor_age_s: age of the angle sample at the control instant [s], < dt; None = the mean
+            conversion age of the default chain's ADS1115 in continuous mode at 860 SPS (1/860 s;
+            the benchmark loop samples 1.2 ms early).
+        huber_k: Huber threshold on |z| [-] (2: 95 %+ efficiency on Gaussian rows).
+        scale_rate: α of the log-scale quantile tracking per moving row [-].
+        stop_margin: rows within this of an end stop are skipped [rad].
+        min_band: narrowest limp-home band the estimate may take [rad].
         publish_every_s: time [s] between parameter offers.
         blend: fraction of the way to the estimate a published figure moves per offer [-].
-        max_step: largest relative change of a published figure per offer [-].
+        max_step: largest relative change of a published torque figure per offer [-].
+        max_angle_step: largest change of a published limp-home edge per offer [rad].
         identified_ratio: a figure is published once its variance < ratio·prior variance [-].
         min_rows: accepted rows needed since the last offer before a new one is made.
     """
 
     dt: float = CONTROL_PERIOD_S
     M: int = 6
-    forgetting: float = 0.999
-    sigma_eq: float = 0.1
+    forgetting: float = 0.99995
     prior_rel_std: float = 0.5
+    prior_angle_std: float = math.radians(2.0)
     omega_min: float = 0.03
-    band_margin: float = math.radians(1.0)
+    angle_noise: float | None = None
+    sensor_age_s: float | None = None
+    innovation_gate: float = 5.0
+    huber_k: float = 2.0
+    scale_rate: float = 0.002
+    stop_margin: float = math.radians(0.3)
+    min_band: float = math.radians(0.5)
     publish_every_s: float = 0.5
     blend: float = 0.3
     max_step: float = 0.1
+    max_angle_step: float = math.radians(0.2)
     identified_ratio: float = 0.05
     min_rows: int = 20
 
     def __post_init__(self) -> None:
+        def fin(x):
+            return isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x)
+
         checks = {
-            "dt": self.dt > 0, "M": int(self.M) >= 3, "forgetting": 0.0 < self.forgetting <= 1.0,
-            "sigma_eq": self.sigma_eq > 0, "prior_rel_std": self.prior_rel_std > 0,
-            "omega_min": self.omega_min > 0, "band_margin": self.band_margin >= 0,
-            "publish_every_s": self.publish_every_s > 0, "blend": 0.0 < self.blend <= 1.0,
-            "max_step": self.max_step > 0, "identified_ratio": 0.0 < self.identified_ratio <= 1.0,
-            "min_rows": self.min_rows >= 0,
+            "dt": fin(self.dt) and self.dt > 0, "M": isinstance(self.M, int) and self.M >= 3,
+            "forgetting": fin(self.forgetting) and 0.0 < self.forgetting <= 1.0,
+            "prior_rel_std": fin(self.prior_rel_std) and self.prior_rel_std > 0,
+            "prior_angle_std": fin(self.prior_angle_std) and self.prior_angle_std > 0,
+            "omega_min": fin(self.omega_min) and self.omega_min > 0,
+            "angle_noise": self.angle_noise is None or (fin(self.angle_noise) and self.angle_noise > 0),
+            "sensor_age_s": self.sensor_age_s is None
+            or (fin(self.sensor_age_s) and 0.0 <= self.sensor_age_s < self.dt),
+            "innovation_gate": isinstance(self.innovation_gate, (int, float)) and self.innovation_gate > 1.0,
+            "huber_k": fin(self.huber_k) and self.huber_k > 0,
+            "scale_rate": fin(self.scale_rate) and 0.0 <= self.scale_rate < 1.0,
+            "stop_margin": fin(self.stop_margin) and self.stop_margin >= 0,
+            "min_band": fin(self.min_band) and self.min_band > 0,
+            "publish_every_s": fin(self.publish_every_s) and self.publish_every_s > 0,
+            "blend": fin(self.blend) and 0.0 < self.blend <= 1.0,
+            "max_step": fin(self.max_step) and self.max_step > 0,
+            "max_angle_step": fin(self.max_angle_step) and self.max_angle_step > 0,
+            "identified_ratio": fin(self.identified_ratio) and 0.0 < self.identified_ratio <= 1.0,
+            "min_rows": isinstance(self.min_rows, int) and self.min_rows >= 0,
         }
         bad = [k for k, ok in checks.items() if not ok]
         if bad:
@@ -99,180 +188,409 @@ class OnlineSettings:
 
 
 def prior_vector(p: ThrottleParams) -> np.ndarray:
-    """The normalised parameter vector (order :data:`~identification.regressors.NAMES`) of ``p``."""
-    n = p.normalised()
-    return np.array([float(getattr(n, k)) for k in NAMES])
+    """The seven K-normalised torque figures of ``p`` (order :data:`~.regressors.NAMES`)."""
+    return np.asarray(p.to_vector(NAMES), dtype=float)
 
 
-class RLSState(NamedTuple):
-    """Pure RLS state: estimate p, information R = P⁻¹, regulariser R₀, accepted-row count."""
+class OnlineConstants(NamedTuple):
+    """Everything the pure functions need that does not change while running (built once)."""
 
-    p: np.ndarray
-    R: np.ndarray
-    R0: np.ndarray
-    rows: int
+    M: int
+    W: int
+    span: int
+    nbuf: int
+    publish_every: int
+    w0: np.ndarray
+    w1: np.ndarray
+    w2: np.ndarray
+    wu: np.ndarray  # (W + 1,): duties at buffer indices span−1 … span+W−1 (sensor age shift)
+    d_scale: float
+    omega_min: float
+    stop_lo: float
+    stop_hi: float
+    edge_lo: float
+    edge_hi: float
+    min_band: float
+    R0: np.ndarray  # (9, 9) prior information
+    P0diag: np.ndarray  # (9,) prior variances
+    q0: np.ndarray  # (9,) prior
+    lower: np.ndarray  # (9,) read-out box
+    upper: np.ndarray
+    step_limit_abs: np.ndarray  # (9,) absolute per-offer limit (angles), 0 for the torque figures
+    log_s0: float
+    lam: float
+    innovation_gate: float
+    huber: float
+    alpha: float
+    blend: float
+    max_step: float
+    identified_ratio: float
+    min_rows: int
+    prior: ThrottleParams
 
 
-_LOWER = np.array([1e-6, 1e-6, 0.0, 0.0, 0.0, 0.0, 0.0])
+class OnlineState(NamedTuple):
+    """State of the online estimator (arrays; a pytree under JAX).
+
+    Attributes:
+        theta: the last ``nbuf`` measured angles [rad], oldest first.  u: the duties [%] applied
+            from those samples on.  count: valid samples in the buffer since the last gap.
+        q: the estimate (order :data:`FIGURES`), unprojected torque figures.  R: information
+            matrix (9×9).
+        log_s: log of the measured equation-error scale s [%].
+        rows: accepted rows.  rejected: full-buffer samples the motion/stop gate refused.
+        outliers: moving rows the innovation gate refused.  gaps: non-finite samples.
+        rows_at_publish: ``rows`` at the last offer that had enough data.
+        since_publish: samples since the last publication instant.
+        published: the figures last published (the prior's at first).
+    """
+
+    theta: Any
+    u: Any
+    count: Any
+    q: Any
+    R: Any
+    log_s: Any
+    rows: Any
+    rejected: Any
+    outliers: Any
+    gaps: Any
+    rows_at_publish: Any
+    since_publish: Any
+    published: Any
 
 
-def rls_init(prior: np.ndarray, rel_std: float) -> RLSState:
-    """State at the prior with covariance diag((rel_std·prior)²)."""
-    prior = np.asarray(prior, dtype=float)
-    scale = np.maximum(np.abs(prior), 1e-3) * rel_std
+class Row(NamedTuple):
+    """What a sample contributes, independent of the estimate: the window of angles ``w`` [rad]
+    (W,), its filtered second and first derivatives ``a2`` = w2·w, ``a1`` = w1·w, the sliding
+    direction ``sign``, the filtered duty ``y`` [%], and ``ok``: it passed the motion and stop gates
+    (and the buffer holds W + 2·span valid samples).  :func:`update_row` linearises it at the
+    current estimate."""
+
+    w: Any
+    a2: Any
+    a1: Any
+    sign: Any
+    y: Any
+    ok: Any
+
+
+def shifted_duty_weights(M: int, dt: float, tau: float) -> np.ndarray:
+    """ZOH duty weights of the kernel (1 − (s/T)²)⁴, T = (M+1)·dt, against angles sampled τ early.
+
+    The angle at buffer index j is θ(t_j − τ); the duty of index i acts over [t_i, t_i + dt), i.e.
+    at lags (l_i − τ − dt, l_i − τ] of the window centred on the angle sample's time.  Indices
+    −1 … 2M relative to the window (W + 1 weights; the first is 0 when τ = 0).
+    """
+    T = (M + 1) * dt
+    xg, wg = np.polynomial.legendre.leggauss(8)
+
+    def g(x):
+        z = 1.0 - (x / T) ** 2
+        return np.where(np.abs(x) < T, z**4, 0.0)
+
+    idx = np.arange(-1, 2 * M + 1)
+    lag = (M - idx) * dt - tau  # upper end of each duty's lag interval
+    wu = np.empty(idx.size)
+    for j, b in enumerate(lag):
+        a = max(b - dt, -T)
+        bb = min(b, T)
+        if bb <= a:
+            wu[j] = 0.0
+            continue
+        x = 0.5 * (bb - a) * xg + 0.5 * (a + bb)
+        wu[j] = 0.5 * (bb - a) * float(np.dot(wg, g(x)))
+    return wu / wu.sum()
+
+
+def _sensor_age(s: OnlineSettings) -> float:
+    if s.sensor_age_s is not None:
+        return float(s.sensor_age_s)
+    from mpc_throttle.model.sensors import conversion_age
+
+    age = conversion_age(860)[1]
+    if age >= s.dt:
+        raise OnlineError(f"the default sensor age {age * 1e3:.3f} ms is not below dt = {s.dt * 1e3:.3f} ms: "
+                          "give OnlineSettings(sensor_age_s=...) for this loop")
+    return age
+
+
+def build_constants(prior: ThrottleParams, settings: OnlineSettings = OnlineSettings()) -> OnlineConstants:
+    """The estimator's constants for one prior throttle (scalar fields) and settings."""
+    if not isinstance(prior, ThrottleParams):
+        raise OnlineError(f"prior must be a ThrottleParams, got {type(prior).__name__}")
+    if prior.batch_shape != ():
+        raise OnlineError(f"prior must be one throttle (scalar fields), got a batch of shape {prior.batch_shape}: "
+                          "build one estimator per prior, or vmap over lanes that share it")
+    if not isinstance(settings, OnlineSettings):
+        raise OnlineError(f"settings must be an OnlineSettings, got {type(settings).__name__}")
+    s = settings
+    ker = Kernel.make(s.M, s.dt)
+    W = ker.width
+    sp = max(2, s.M // 2)
+    q0 = np.asarray(prior.to_vector(FIGURES), dtype=float)
+    scale = np.r_[np.maximum(np.abs(q0[:_NP]), 1e-3) * s.prior_rel_std, s.prior_angle_std, s.prior_angle_std]
     R0 = np.diag(1.0 / scale**2)
-    return RLSState(prior.copy(), R0.copy(), R0, 0)
+    th_min, th_max = float(prior.theta_min), float(prior.theta_max)
+    noise = default_angle_noise() if s.angle_noise is None else float(s.angle_noise)
+    a = q0[0] * ker.w2 + q0[1] * ker.w1
+    sigma_e0 = noise * float(np.linalg.norm(a))
+    lower = np.r_[1e-6, 1e-6, np.zeros(_NP - 2), th_min + s.stop_margin, th_min + s.stop_margin + s.min_band]
+    upper = np.r_[np.full(_NP, np.inf), th_max - s.stop_margin - s.min_band, th_max - s.stop_margin]
+    step_abs = np.r_[np.zeros(_NP), s.max_angle_step, s.max_angle_step]
+    return OnlineConstants(
+        M=s.M, W=W, span=sp, nbuf=W + 2 * sp, publish_every=max(int(round(s.publish_every_s / s.dt)), 1),
+        w0=ker.w0, w1=ker.w1, w2=ker.w2, wu=shifted_duty_weights(s.M, s.dt, _sensor_age(s)), d_scale=2 * sp * s.dt,
+        omega_min=s.omega_min, stop_lo=th_min + s.stop_margin, stop_hi=th_max - s.stop_margin,
+        edge_lo=float(lower[_IA]), edge_hi=float(upper[_IB]), min_band=s.min_band, R0=R0,
+        P0diag=np.diag(np.linalg.inv(R0)).copy(), q0=q0, lower=lower, upper=upper, step_limit_abs=step_abs,
+        log_s0=math.log(sigma_e0), lam=s.forgetting, innovation_gate=float(s.innovation_gate), huber=s.huber_k,
+        alpha=s.scale_rate,
+        blend=s.blend, max_step=s.max_step, identified_ratio=s.identified_ratio, min_rows=s.min_rows,
+        prior=prior,
+    )
 
 
-def rls_update(s: RLSState, phi: np.ndarray, y: float, lam: float, sigma: float) -> RLSState:
-    """One regularised-forgetting RLS step (see the module docstring); pure."""
-    R = lam * s.R + (1.0 - lam) * s.R0 + np.outer(phi, phi) / sigma**2
-    e = y - float(phi @ s.p)
-    p = s.p + np.linalg.solve(R, phi) * (e / sigma**2)
-    return RLSState(p, R, s.R0, s.rows + 1)
+# ---------------------------------------------------------------------------------- pure functions
+def init_state(c: OnlineConstants, xp: Any = np) -> OnlineState:
+    """The state at the prior (empty buffer)."""
+    i64 = xp.int64
+    zero = xp.asarray(0, dtype=i64)
+    return OnlineState(
+        theta=xp.zeros(c.nbuf), u=xp.zeros(c.nbuf), count=zero, q=xp.asarray(c.q0),
+        R=xp.asarray(c.R0), log_s=xp.asarray(c.log_s0),  rows=zero, rejected=zero, outliers=zero, gaps=zero,
+        rows_at_publish=zero, since_publish=zero, published=xp.asarray(c.q0),
+    )
 
 
+def shift(c: OnlineConstants, st: OnlineState, u: Any, theta: Any, xp: Any = np) -> OnlineState:
+    """Take the duty u [%] applied from this sample on and the angle θ [rad] measured now.
+
+    A non-finite sample is a gap: the buffer is not shifted and its count restarts, so no row
+    spans the gap.  The publication clock runs on regardless.
+    """
+    u = xp.asarray(u, dtype=float)
+    theta = xp.asarray(theta, dtype=float)
+    finite = xp.isfinite(u) & xp.isfinite(theta)
+    th = xp.where(finite, xp.concatenate([st.theta[1:], xp.where(finite, theta, 0.0)[None]]), st.theta)
+    uu = xp.where(finite, xp.concatenate([st.u[1:], xp.where(finite, u, 0.0)[None]]), st.u)
+    count = xp.where(finite, st.count + 1, 0)
+    return st._replace(theta=th, u=uu, count=count, gaps=st.gaps + (~finite).astype(st.gaps.dtype),
+                       since_publish=st.since_publish + 1)
+
+
+def _spring(w: Any, q: Any, xp: Any) -> tuple[Any, Any]:
+    """T_s/K at the angles w [rad] and its derivatives by (m−, m+, k−, k+, q_a, q_b), shape (W, 6)."""
+    mm, mp, km, kp, a, b = q[3], q[4], q[5], q[6], q[_IA], q[_IB]
+    width = b - a
+    lo = w < a
+    up = w > b
+    mid = ~(lo | up)
+    sfrac = (w - a) / width
+    klh = (mp + mm) / width
+    zero = xp.zeros_like(w)
+    cols = xp.stack([
+        xp.where(mid, -1.0 + sfrac, xp.where(lo, -1.0, 0.0)),
+        xp.where(mid, sfrac, xp.where(up, 1.0, 0.0)),
+        xp.where(lo, w - a, zero),
+        xp.where(up, w - b, zero),
+        xp.where(lo, -km, xp.where(mid, klh * (w - b) / width, 0.0)),
+        xp.where(up, -kp, xp.where(mid, -klh * (w - a) / width, 0.0)),
+    ], axis=-1)
+    ts = cols[:, 0] * mm + cols[:, 1] * mp + cols[:, 2] * km + cols[:, 3] * kp
+    return ts, cols
+
+
+def regression_row(c: OnlineConstants, st: OnlineState, xp: Any = np) -> Row:
+    """The row of the sample M + span back, with its motion/stop gate."""
+    sp, W = c.span, c.W
+    th = st.theta
+    d = (th[2 * sp:] - th[:-2 * sp]) / c.d_scale
+    pos = xp.min(d) > c.omega_min
+    neg = xp.max(d) < -c.omega_min
+    w = th[sp: sp + W]
+    clear = (xp.min(w) > c.stop_lo) & (xp.max(w) < c.stop_hi)
+    sign = xp.where(pos, 1.0, -1.0)
+    y = c.wu @ st.u[sp - 1: sp + W]
+    return Row(w, c.w2 @ w, c.w1 @ w, sign, y, (pos | neg) & clear & (st.count >= c.nbuf))
+
+
+def linearise(c: OnlineConstants, row: Row, q: Any, xp: Any = np) -> tuple[Any, Any]:
+    """(h, H): the row's model output h(q) [%] and its gradient H = ∂h/∂q (order :data:`FIGURES`)."""
+    ts, cols = _spring(row.w, q, xp)
+    H = xp.concatenate([xp.stack([row.a2, row.a1, row.sign]), c.w0 @ cols])
+    h = q[0] * row.a2 + q[1] * row.a1 + q[2] * row.sign + c.w0 @ ts
+    return h, H
+
+
+def update_row(c: OnlineConstants, st: OnlineState, row: Row, xp: Any = np) -> OnlineState:
+    """The innovation gate, the scale tracking and the RLS step for one row (no-op unless ``row.ok``)."""
+    ok = row.ok
+    h, H = linearise(c, row, st.q, xp)
+    s2 = xp.exp(2.0 * st.log_s)
+    e = row.y - h
+    S = s2 + H @ xp.linalg.solve(st.R, H)
+    az = xp.abs(e) / xp.sqrt(S)
+    inlier = ok & (az <= c.innovation_gate)
+    w = xp.where(inlier, xp.minimum(1.0, c.huber / xp.maximum(az, 1e-300)), 0.0)
+    R = xp.where(inlier, c.lam * st.R + (1.0 - c.lam) * c.R0 + (w / s2) * xp.outer(H, H), st.R)
+    dq = xp.linalg.solve(R, H) * (w * e / s2)
+    # A Gauss–Newton step in an edge is valid while the kink does not pass a sample of the window:
+    # cap it at the window's mean sample spacing.
+    cap = xp.abs(row.w[-1] - row.w[0]) / (c.W - 1)
+    dq = xp.concatenate([dq[:_IA], xp.clip(dq[_IA:], -cap, cap)])
+    q = xp.where(inlier, st.q + dq, st.q)
+    a = xp.clip(q[_IA], c.edge_lo, c.edge_hi - c.min_band)
+    b = xp.clip(q[_IB], a + c.min_band, c.edge_hi)
+    q = xp.concatenate([q[:_IA], xp.stack([a, b])])
+    log_s = st.log_s + xp.where(ok, c.alpha * (xp.where(az > _Z_MEDIAN, 1.0, 0.0) - 0.5), 0.0)
+    i64 = st.rows.dtype
+    return st._replace(q=q, R=R, log_s=log_s, rows=st.rows + inlier.astype(i64),
+                       outliers=st.outliers + (ok & ~inlier).astype(i64))
+
+
+def count_rejected(c: OnlineConstants, st: OnlineState, row: Row) -> OnlineState:
+    """Count a full-buffer sample whose row the motion/stop gate refused."""
+    full = st.count >= c.nbuf
+    return st._replace(rejected=st.rejected + (full & ~row.ok).astype(st.rejected.dtype))
+
+
+def close_block(c: OnlineConstants, st: OnlineState, xp: Any = np) -> tuple[OnlineState, Any]:
+    """The publication instant: the offer (see the module docstring) and a restarted clock.
+    Returns (state, published now)."""
+    var = xp.diag(xp.linalg.inv(st.R))
+    enough = st.rows - st.rows_at_publish >= c.min_rows
+    ok = var < c.identified_ratio * c.P0diag
+    pub = st.published
+    target = xp.where(ok, xp.clip(st.q, c.lower, c.upper), pub)
+    limit = xp.where(c.step_limit_abs > 0, c.step_limit_abs, c.max_step * xp.maximum(xp.abs(pub), 1e-6))
+    new = pub + xp.clip(c.blend * (target - pub), -limit, limit)
+    band_ok = new[_IB] - new[_IA] >= c.min_band * (1.0 - 1e-9)
+    new = xp.where(band_ok, new, xp.concatenate([new[:_IA], pub[_IA:]]))
+    same = xp.all(xp.abs(new - pub) <= 1e-9 * xp.abs(pub))
+    publish = enough & xp.any(ok) & ~same
+    return st._replace(
+        published=xp.where(publish, new, pub), rows_at_publish=xp.where(enough, st.rows, st.rows_at_publish),
+        since_publish=xp.zeros_like(st.since_publish)), publish
+
+
+def step(c: OnlineConstants, st: OnlineState, u: Any, theta: Any, xp: Any = np) -> tuple[OnlineState, Any]:
+    """One sample as pure function (every branch evaluated; the NumPy class skips the no-ops).
+
+    Returns (state, published now).
+    """
+    st = shift(c, st, u, theta, xp)
+    row = regression_row(c, st, xp)
+    st = update_row(c, count_rejected(c, st, row), row, xp)
+    due = st.since_publish >= c.publish_every
+    closed, publish = close_block(c, st, xp)
+    st = type(st)(*(xp.where(due, a, b) for a, b in zip(closed, st)))
+    return st, due & publish
+
+
+def estimate(c: OnlineConstants, st: OnlineState, xp: Any = np) -> Any:
+    """The current (unblended) estimate projected onto the physical box, order :data:`FIGURES`."""
+    return xp.clip(st.q, c.lower, c.upper)
+
+
+def std(st: OnlineState, xp: Any = np) -> Any:
+    """Standard deviations of the estimate, sqrt(diag(R⁻¹)), order :data:`FIGURES`."""
+    return xp.sqrt(xp.diag(xp.linalg.inv(st.R)))
+
+
+def params_of(c: OnlineConstants, v: Any) -> ThrottleParams:
+    """The prior with the figures of ``v`` (order :data:`FIGURES`): K and end stops kept."""
+    return c.prior.with_vector(v, FIGURES)
+
+
+# ---------------------------------------------------------------------------------- the Pi's class
 class OnlineEstimator:
-    """Stateful wrapper for a loop: ``params = est.update(u, theta)`` once per sample.
+    """Stateful NumPy wrapper for a loop: ``params = est.update(u, theta)`` once per sample.
 
     Args:
-        prior: the parameters to start from; its K, limp-home edges and end stops are kept.
+        prior: the parameters to start from (its K and end stops are kept).
         settings: :class:`OnlineSettings`.
 
-    ``update`` returns a new :class:`ThrottleParams` when one is offered (every
-    ``publish_every_s`` at most, and only with enough informative data), otherwise ``None``.
+    ``update`` returns a new :class:`ThrottleParams` when one is offered (every ``publish_every_s``
+    at most, and only with enough informative data), otherwise ``None``.  It runs the pure
+    functions of this module with NumPy and skips the ones that would change nothing (a refused
+    row, a sample between publications), so its numbers are those of :func:`step`.
     """
 
     def __init__(self, prior: ThrottleParams, settings: OnlineSettings = OnlineSettings()):
-        self.settings = s = settings
+        self.settings = settings
         self.prior = prior
-        self.kernel = Kernel.make(s.M, s.dt)
-        self._span = max(2, s.M // 2)
-        W = self.kernel.width
-        self._nbuf = W + 2 * self._span
-        self._th = np.zeros(self._nbuf)
-        self._u = np.zeros(self._nbuf)
-        self._count = 0
-        self._state = rls_init(prior_vector(prior), s.prior_rel_std)
-        self._P0diag = np.diag(np.linalg.inv(self._state.R0)).copy()
-        self._published = prior_vector(prior)
-        self._since_publish = 0
-        self._rows_at_publish = 0
-        self._publish_every = max(int(round(s.publish_every_s / s.dt)), 1)
-        self._lh = (float(prior.theta_lh_minus), float(prior.theta_lh_plus))
-        self._band = (self._lh[0] - s.band_margin, self._lh[1] + s.band_margin)
-        stop_margin = math.radians(0.3)
-        self._stops = (float(prior.theta_min) + stop_margin, float(prior.theta_max) - stop_margin)
-        self.rejected = 0
+        self.constants = build_constants(prior, settings)
+        self.state = init_state(self.constants, np)
 
-    # ------------------------------------------------------------------ per sample
     def update(self, u: float, theta: float) -> ThrottleParams | None:
         """Take the duty u [%] applied from this sample on and the angle θ [rad] measured now."""
+        c = self.constants
+        st = self._shift(float(u), float(theta))
+        if st.count >= c.nbuf:
+            row = regression_row(c, st, np)
+            if row.ok:
+                st = update_row(c, st, row, np)
+            else:
+                st = st._replace(rejected=st.rejected + 1)
+        out = None
+        if st.since_publish >= c.publish_every:
+            st, publish = close_block(c, st, np)
+            if publish:
+                out = params_of(c, st.published)
+        self.state = st
+        return out
+
+    def _shift(self, u: float, theta: float) -> OnlineState:
+        """:func:`shift` in place (no arithmetic: the same values, without the array copies)."""
+        st = self.state
         if not (math.isfinite(u) and math.isfinite(theta)):
-            raise OnlineError(f"u and theta must be finite, got u={u!r}, theta={theta!r}")
-        th, uu = self._th, self._u
+            return st._replace(count=np.int64(0), gaps=st.gaps + 1, since_publish=st.since_publish + 1)
+        th, uu = st.theta, st.u
         th[:-1] = th[1:]
         uu[:-1] = uu[1:]
         th[-1] = theta
         uu[-1] = u
-        self._count += 1
-        if self._count >= self._nbuf:
-            phi, y = self._row()
-            if phi is not None:
-                self._state = rls_update(self._state, phi, y, self.settings.forgetting, self.settings.sigma_eq)
-            else:
-                self.rejected += 1
-        self._since_publish += 1
-        if self._since_publish >= self._publish_every:
-            self._since_publish = 0
-            return self._offer()
-        return None
-
-    def _row(self) -> tuple[np.ndarray | None, float]:
-        sp, k = self._span, self.kernel
-        th = self._th
-        # Direction over the kernel window (W samples, each by a ±span central difference).
-        d = (th[2 * sp:] - th[: -2 * sp]) / (2 * sp * self.settings.dt)
-        om_min = self.settings.omega_min
-        if d.min() > om_min:
-            sign = 1.0
-        elif d.max() < -om_min:
-            sign = -1.0
-        else:
-            return None, 0.0
-        w = th[sp: sp + k.width]
-        lo, hi = float(w.min()), float(w.max())
-        if lo <= self._stops[0] or hi >= self._stops[1] or not (hi < self._band[0] or lo > self._band[1]):
-            return None, 0.0
-        cols = spring_columns(w, *self._lh)
-        phi = np.empty(7)
-        phi[0] = k.w2 @ w
-        phi[1] = k.w1 @ w
-        phi[2] = sign
-        phi[3:] = k.w0 @ cols
-        y = float(k.wu @ self._u[sp: sp + k.width])
-        return phi, y
-
-    # ------------------------------------------------------------------ results
-    def _offer(self) -> ThrottleParams | None:
-        s = self.settings
-        st = self._state
-        if st.rows - self._rows_at_publish < s.min_rows:
-            return None
-        self._rows_at_publish = st.rows
-        var = np.diag(np.linalg.inv(st.R))
-        ok = var < s.identified_ratio * self._P0diag
-        if not ok.any():
-            return None
-        target = np.where(ok, np.maximum(st.p, _LOWER), self._published)
-        step = s.blend * (target - self._published)
-        limit = s.max_step * np.maximum(np.abs(self._published), 1e-6)
-        new = self._published + np.clip(step, -limit, limit)
-        if np.allclose(new, self._published, rtol=1e-9, atol=0.0):
-            return None
-        self._published = new
-        return self._params(new)
-
-    def _params(self, v: np.ndarray) -> ThrottleParams:
-        pr = self.prior
-        n = NormalisedParams(*[float(x) for x in v], theta_lh_minus=float(pr.theta_lh_minus),
-                             theta_lh_plus=float(pr.theta_lh_plus), theta_min=float(pr.theta_min),
-                             theta_max=float(pr.theta_max))
-        return ThrottleParams.from_normalised(n, float(pr.K))
+        return st._replace(count=st.count + 1, since_publish=st.since_publish + 1)
 
     @property
     def estimate(self) -> dict[str, float]:
-        """The current (unblended) estimate of the normalised figures."""
-        return dict(zip(NAMES, (float(x) for x in np.maximum(self._state.p, _LOWER))))
+        """The current (unblended) estimate, figure name → value (order :data:`FIGURES`)."""
+        return dict(zip(FIGURES, (float(x) for x in estimate(self.constants, self.state, np))))
 
     @property
     def std(self) -> dict[str, float]:
-        """Standard deviations of the estimate (from P = R⁻¹, scaled by σ² in the update)."""
-        var = np.diag(np.linalg.inv(self._state.R))
-        return dict(zip(NAMES, (float(math.sqrt(v)) for v in var)))
+        """Standard deviations of the estimate (the measured equation-error scale inside)."""
+        return dict(zip(FIGURES, (float(x) for x in std(self.state, np))))
 
     @property
     def excitation(self) -> dict[str, float]:
-        """How much the data have informed each figure: prior variance / current variance [-].
-
-        1 means nothing learnt (the direction was never excited); a figure is published once this
-        exceeds 1/identified_ratio (20 by default).  A closed loop that only ever moves the plate
-        one way above limp-home, for instance, leaves T_c/K and the spring intercept confounded and
-        their ratios low: the monitor of spec ch. 6's closed-loop identifiability.
-        """
-        var = np.diag(np.linalg.inv(self._state.R))
-        return dict(zip(NAMES, (float(v) for v in self._P0diag / var)))
+        """Prior variance / current variance per figure [-]: 1 = nothing learnt; a figure is
+        published once this exceeds 1/identified_ratio (20 by default)."""
+        var = np.diag(np.linalg.inv(self.state.R))
+        return dict(zip(FIGURES, (float(v) for v in self.constants.P0diag / var)))
 
     @property
     def published(self) -> ThrottleParams:
         """The parameters last offered (the prior before the first offer)."""
-        return self._params(self._published)
+        return params_of(self.constants, self.state.published)
 
     @property
     def rows(self) -> int:
         """Accepted regression rows so far."""
-        return self._state.rows
+        return int(self.state.rows)
 
     @property
-    def state(self) -> RLSState:
-        return self._state
+    def outliers(self) -> int:
+        """Moving rows the innovation gate refused."""
+        return int(self.state.outliers)
+
+    @property
+    def rejected(self) -> int:
+        """Full-buffer samples the motion/stop gate refused."""
+        return int(self.state.rejected)
+
+    @property
+    def noise_scale(self) -> float:
+        """The measured equation-error scale s [%]."""
+        return float(np.exp(self.state.log_s))

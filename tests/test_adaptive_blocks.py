@@ -10,10 +10,11 @@ import numpy as np
 import pytest
 
 import benchmarks.loop.closed_loop as cl
-from benchmarks.loop.closed_loop import Adaptation, LoopInputs, LoopSettings, run_loops
+from benchmarks.loop.closed_loop import LoopInputs, LoopSettings, run_loops
 from benchmarks.loop.coupled import close_task_block, throttle_task
 from identification.experiment import simulate_closed_loop, wltc_like_reference
 from identification.online_jax import jax_adaptation
+from mpc_throttle.control.base import Estimator
 from mpc_throttle._jax import jax, jnp
 from mpc_throttle.control.catalog import jax_law as make_law
 from mpc_throttle.model.params import ThrottleParams
@@ -106,7 +107,7 @@ def test_a_chunk_that_is_not_a_multiple_of_the_period_falls_back_to_per_step(est
     inputs = LoopInputs(*(None if a is None else np.asarray(a)[:, :n] for a in loop_inputs))
     res = run_loops(make_law("pid", NEW, DT), NEW, PLANTS, PLANTS, inputs, LoopSettings(chunk=1234), estimator)
     assert not calls and np.all(np.isfinite(res.u))
-    assert Adaptation(estimator.init, estimator.step).period is None  # no block form: per step
+    assert isinstance(estimator, Estimator)  # the one estimator shape (structural)
 
 
 def test_coupled_throttle_loop_in_blocks_gives_the_per_step_angles(estimator):

@@ -1,145 +1,210 @@
-"""Online RLS with forgetting and excitation gate: aging, long constant references, agreement with batch."""
+"""The online estimator (whole identifiable set, limp-home edges included): NumPy form, behaviour.
+
+References: the true parameters of simulated throttles (closed loop through the limp-home band on
+the exact plant with seeded sensor noise), the NumPy form against the JAX form sample for sample,
+the block form against the per-step form, and the module's stated invariants (a refused row, a
+gap or an hour at rest changes nothing).
+"""
 
 import math
-import subprocess
-import sys
 
 import numpy as np
 import pytest
 
-from identification.batch_ls import solve_regression
+from identification import online as core
 from identification.experiment import simulate_closed_loop, wltc_like_reference
-from identification.online import OnlineError, OnlineEstimator, OnlineSettings, prior_vector, rls_init, rls_update
-from identification.regressors import NAMES, build_regression
-from mpc_throttle.model import ThrottleParams, preset
+from identification.online import FIGURES, OnlineError, OnlineEstimator, OnlineSettings
+from identification.online_jax import OnlineJaxError, jax_adaptation, online_estimator
+from identification.regressors import Kernel
+from mpc_throttle._jax import jax, jnp
+from mpc_throttle.control.base import Estimator
+from mpc_throttle.model.fleet import sample_fleet
+from mpc_throttle.model.presets import preset
 
-T_SWITCH = 20.0
+DT = 0.002
+NEW = preset("new")
+S0 = OnlineSettings(sensor_age_s=0.0)  # the experiment's closed loop samples the angle at the instant
+
+
+def _shifted(p, dlh_deg=-0.8, width=0.85):
+    """A throttle unlike the prior: band shifted down and narrower, springs and friction changed."""
+    lo = p.theta_lh_minus + math.radians(dlh_deg)
+    hi = lo + width * (p.theta_lh_plus - p.theta_lh_minus)
+    return p.replace(theta_lh_minus=lo, theta_lh_plus=hi, J=1.15 * p.J, K_fv=1.15 * p.K_fv, T_c=1.2 * p.T_c,
+                     m_lh_plus=1.1 * p.m_lh_plus, k_plus=0.9 * p.k_plus)
+
+
+def _log(truth, seconds, seed):
+    """Closed loop on a WLTC-like reference that dips through the limp-home band to idle."""
+    r = wltc_like_reference(seconds, DT, seed=seed, lo_deg=4.0, hi_deg=35.0)
+    return simulate_closed_loop(truth, r, DT, seed=100 + seed, prior=NEW)
 
 
 @pytest.fixture(scope="module")
-def aging_log():
-    """WLTC-like reference; the plant changes from ``new`` to ``aged_350k`` at 20 s."""
-    r = wltc_like_reference(T_SWITCH + 35.0, 0.002, seed=2)
-    return simulate_closed_loop(preset("new"), r, seed=4, switch=(T_SWITCH, preset("aged_350k")))
+def logs():
+    return {seed: (_shifted(NEW), _log(_shifted(NEW), 120.0, seed)) for seed in (1, 2)}
 
 
-def _run(est, log, every=250):
-    times, ests, pubs = [], [], []
-    for k in range(len(log)):
-        out = est.update(float(log.u_pct[k]), float(log.theta_rad[k]))
-        if out is not None:
-            assert isinstance(out, ThrottleParams)
-            pubs.append((k * log.dt, out))
-        if k % every == 0:
-            times.append(k * log.dt)
-            ests.append(np.array([est.estimate[n] for n in NAMES]))
-    return np.array(times), np.array(ests), pubs
+def _run_jax(est, u, y):
+    def body(e, x):
+        e, _, pub = est.step(e, x[0], x[1])
+        return e, pub
+    return jax.jit(lambda a, b: jax.lax.scan(body, est.init, (a, b)))(jnp.asarray(u), jnp.asarray(y))
 
 
-def test_tracks_aging_within_30_s(aging_log):
-    est = OnlineEstimator(preset("new"))
-    t, e, pubs = _run(est, aging_log)
-    new, aged = prior_vector(preset("new")), prior_vector(preset("aged_350k"))
-    i_tc = NAMES.index("T_c_K")
-    before = (t > 10.0) & (t < T_SWITCH)
-    assert np.all(np.abs(e[before, i_tc] / new[i_tc] - 1) < 0.05)
-    after = t >= T_SWITCH + 30.0
-    assert after.any()
-    assert np.all(np.abs(e[after, i_tc] / aged[i_tc] - 1) < 0.05)
-    # the excitation monitor: WLTC-like driving informs the dynamic and upper-spring figures,
-    # never the lower spring (the plate stays above limp-home)
-    ex = est.excitation
-    assert min(ex[n] for n in ("J_K", "K_fv_K", "T_c_K", "m_lh_plus_K", "k_plus_K")) > 20
-    assert ex["k_minus_K"] == pytest.approx(1.0) and ex["m_lh_minus_K"] == pytest.approx(1.0)
-    # the other dynamic figures follow too
-    for name in ("J_K", "K_fv_K"):
-        i = NAMES.index(name)
-        assert abs(e[-1, i] / aged[i] - 1) < 0.10, name
-    # the offers move gradually (≤ max_step per offer) and end near the aged throttle
-    tc = [p.T_c / p.K for _, p in pubs]
-    steps = np.abs(np.diff(tc)) / np.array(tc[:-1])
-    assert steps.max() <= est.settings.max_step + 1e-9
-    assert abs(tc[-1] / aged[i_tc] - 1) < 0.05
-    # the offers keep the prior's K, limp-home edges and stops (only the fitted figures change)
-    last = pubs[-1][1]
-    assert last.K == preset("new").K and last.theta_lh_plus == preset("new").theta_lh_plus
+def test_shifted_duty_kernel_is_the_kernel_at_zero_age():
+    ker = Kernel.make(6, DT)
+    wu = core.shifted_duty_weights(6, DT, 0.0)
+    # the same weights; this one also integrates the kernel's last sliver of support (the duty held
+    # from one sample before the window, lag ∈ (M·dt, (M+1)·dt]), which Kernel.wu leaves out
+    np.testing.assert_allclose(wu[1:] / wu[1:].sum(), ker.wu, rtol=1e-12)
+    assert 0 < wu[0] < 2e-4
+    # an age shifts weight onto the earlier duty; the weights stay a unit-sum average
+    wa = core.shifted_duty_weights(6, DT, 0.0012)
+    assert wa[0] > 0 and wa.sum() == pytest.approx(1.0)
 
 
-def test_constant_reference_for_ten_minutes_neither_drifts_nor_winds_up():
-    r = np.full(300_000, math.radians(30.0))
-    log = simulate_closed_loop(preset("new"), r, seed=8)
-    est = OnlineEstimator(preset("new"))
-    P0 = np.diag(np.linalg.inv(est.state.R0))
-    _, e, pubs = _run(est, log, every=5000)
-    truth = prior_vector(preset("new"))
-    assert np.all(np.isfinite(e))
-    assert np.max(np.abs(e / truth - 1)) < 0.03  # no drift from noise or stick-slip hunting
-    P = np.diag(np.linalg.inv(est.state.R))
-    assert np.all(P <= P0 * (1 + 1e-9))  # covariance bounded by the prior's (no wind-up)
-    assert est.rejected > 0.99 * len(log)  # the gate kept nearly everything out
-    # the excitation monitor: at most the brief start-up transient informed anything
-    assert min(est.excitation.values()) >= 1.0 - 1e-9
-    for _, p in pubs:
-        assert abs(p.T_c / preset("new").T_c - 1) < 0.03
+@pytest.mark.parametrize("seed", [1, 2])
+def test_learns_the_figures_of_a_throttle_unlike_its_prior(logs, seed):
+    """J/K, K_fv/K, T_c/K, m_lh+/K and k+/K within 5 % after 2 min, from a prior 15–20 % off; the
+    excitation monitor calls them identified.  (The limp-home edges are estimated too, but not yet
+    reliably: see docs/identification.md.)"""
+    truth, log = logs[seed]
+    est = online_estimator(NEW, S0)
+    fin, _ = _run_jax(est, log.u_pct, log.theta_rad)
+    q = np.asarray(core.estimate(est.constants, fin))
+    t = truth.to_vector(FIGURES)
+    prior = NEW.to_vector(FIGURES)
+    upper = [0, 1, 2, 4, 6]
+    assert np.all(np.abs(prior[upper] / t[upper] - 1) > 0.08)
+    np.testing.assert_array_less(np.abs(q[upper] / t[upper] - 1), 0.05)
+    var = np.diag(np.linalg.inv(np.asarray(fin.R)))
+    assert (var < S0.identified_ratio * est.constants.P0diag)[upper].all()
 
 
-def test_online_rows_equal_batch_rows_and_rls_equals_least_squares(aging_log):
-    """Cross-implementation: the per-sample rows are the batch rows; with λ = 1 and a vanishing
-    prior the recursive estimate is the least-squares solution of those rows."""
-    log = aging_log.slice(0.0, T_SWITCH)
-    s = OnlineSettings(forgetting=1.0, prior_rel_std=1e4, M=6)
-    prior = preset("new")
-    est = OnlineEstimator(prior, s)
-    rows = []
-    orig = est._row
+def test_numpy_and_jax_agree_sample_for_sample(logs):
+    truth, log = logs[1]
+    n = 15000
+    u, y = log.u_pct[:n], log.theta_rad[:n]
+    np_est = OnlineEstimator(NEW, S0)
+    est = online_estimator(NEW, S0)
+    step = jax.jit(est.step)
+    st = est.init
+    for k in range(n):
+        out = np_est.update(float(u[k]), float(y[k]))
+        st, params, pub = step(st, u[k], y[k])
+        assert bool(pub) == (out is not None), k
+        if k % 500 == 0 or out is not None:
+            np.testing.assert_allclose(np.asarray(st.q), np_est.state.q, rtol=1e-9, atol=1e-12)
+            np.testing.assert_allclose(np.asarray(st.published), np_est.state.published, rtol=1e-9, atol=1e-12)
+    assert int(st.rows) == np_est.rows > 1000
+    np.testing.assert_allclose(np.asarray(st.R), np_est.state.R, rtol=1e-8)
 
-    def spy():
-        phi, y = orig()
-        if phi is not None:
-            rows.append((phi.copy(), y))
-        return phi, y
 
-    est._row = spy
-    for k in range(len(log)):
+def test_block_form_gives_the_per_step_numbers(logs):
+    _, log = logs[2]
+    est = online_estimator(NEW, S0)
+    B = est.period
+    n = (len(log.u_pct) // B) * B
+    u, y = jnp.asarray(log.u_pct[:n]), jnp.asarray(log.theta_rad[:n])
+    ref, pubs_ref = _run_jax(est, u, y)
+
+    def block(e, x):
+        e, rows = jax.lax.scan(lambda ee, xx: est.sample(ee, xx[0], xx[1]), e, x)
+        e, _, pub = est.close(e, rows)
+        return e, pub
+
+    got, pubs = jax.jit(lambda a, b: jax.lax.scan(block, est.init, (a.reshape(-1, B), b.reshape(-1, B))))(u, y)
+    np.testing.assert_array_equal(np.asarray(pubs), np.asarray(pubs_ref).reshape(-1, B)[:, -1])
+    for name in ("q", "published", "R", "log_s"):
+        np.testing.assert_allclose(np.asarray(getattr(got, name)), np.asarray(getattr(ref, name)), rtol=1e-9,
+                                   atol=1e-12, err_msg=name)
+    assert int(got.rows) == int(ref.rows) and int(got.rejected) == int(ref.rejected)
+
+
+def test_an_hour_at_rest_changes_nothing():
+    """A plate held still for an hour (noise only): no rows, the estimate and R stay put."""
+    est = online_estimator(NEW, S0)
+    n = int(3600.0 / DT)
+    rng = np.random.default_rng(3)
+    y = 0.3 + math.radians(0.004) * rng.standard_normal(n)
+    u = np.full(n, 20.0)
+    fin, pubs = _run_jax(est, u, y)
+    assert int(fin.rows) == 0 and not np.asarray(pubs).any()
+    np.testing.assert_array_equal(np.asarray(fin.q), np.asarray(est.init.q))
+    np.testing.assert_array_equal(np.asarray(fin.R), np.asarray(est.init.R))
+
+
+def _published_after(est, u, y):
+    fin, _ = _run_jax(est, u, y)
+    return np.asarray(fin.published), fin
+
+
+@pytest.mark.parametrize("seed", [1, 2])
+def test_noise_burst_and_held_dropout_do_not_move_the_estimate(logs, seed):
+    """0.1° RMS noise for 2 s, or the angle held for 5 s, in the middle of the drive: J/K and the
+    figures of the upper spring move < 5 % against the clean run."""
+    _, log = logs[seed]
+    est = online_estimator(NEW, S0)
+    u, y = log.u_pct, log.theta_rad
+    k0 = len(y) // 2
+    clean, _ = _published_after(est, u, y)
+    burst = y.copy()
+    burst[k0:k0 + 1000] += math.radians(0.1) * np.random.default_rng(seed).standard_normal(1000)
+    held = y.copy()
+    held[k0:k0 + 2500] = y[k0 - 1]
+    for corrupted in (burst, held):
+        got, fin = _published_after(est, u, corrupted)
+        assert abs(got[0] / clean[0] - 1) < 0.05
+        upper = [0, 1, 2, 4, 6]
+        np.testing.assert_array_less(np.abs(got[upper] / clean[upper] - 1), 0.05)
+
+
+def test_a_gap_restarts_the_buffer_and_moves_nothing(logs):
+    _, log = logs[1]
+    est = OnlineEstimator(NEW, S0)
+    for k in range(3000):
         est.update(float(log.u_pct[k]), float(log.theta_rad[k]))
-    band = (prior.theta_lh_minus - s.band_margin, prior.theta_lh_plus + s.band_margin)
-    reg = build_regression(log.theta_rad, log.u_pct, log.dt, prior.theta_lh_minus, prior.theta_lh_plus, M=6,
-                           omega_min=s.omega_min, theta_limits=(prior.theta_min, prior.theta_max),
-                           exclude_band=band)
-    Phi = np.array([r[0] for r in rows])
-    y = np.array([r[1] for r in rows])
-    assert Phi.shape == reg.Phi.shape
-    np.testing.assert_allclose(Phi, reg.Phi, rtol=1e-9, atol=1e-9)
-    np.testing.assert_allclose(y, reg.y, rtol=1e-9, atol=1e-9)
-    ls = np.linalg.lstsq(reg.Phi, reg.y, rcond=None)[0]
-    identified = [i for i, n in enumerate(NAMES) if n not in ("m_lh_minus_K", "k_minus_K")]
-    np.testing.assert_allclose(est.state.p[identified], ls[identified], rtol=1e-5)
-    # and the batch solver with a negligible prior agrees as well
-    p_b, *_ = solve_regression(reg, prior_vector(prior), np.full(7, 1e6), None, 1)
-    np.testing.assert_allclose(p_b[identified], ls[identified], rtol=1e-6)
+    before = est.state.q.copy(), est.rows
+    est.update(float("nan"), 0.2)
+    assert est.state.count == 0 and est.state.gaps == 1
+    for k in range(3000, 3000 + est.constants.nbuf - 1):
+        est.update(float(log.u_pct[k]), float(log.theta_rad[k]))
+    np.testing.assert_array_equal(est.state.q, before[0])
+    assert est.rows == before[1]
 
 
-def test_rls_update_is_pure():
-    s = rls_init(np.ones(7), 0.5)
-    phi = np.arange(7.0)
-    a = rls_update(s, phi, 3.0, 0.99, 0.1)
-    b = rls_update(s, phi, 3.0, 0.99, 0.1)
-    np.testing.assert_array_equal(a.p, b.p)
-    np.testing.assert_array_equal(s.p, np.ones(7))  # input untouched
-    assert a.rows == 1
+def test_vmaps_over_a_fleet():
+    """One estimator, a batch of throttles' logs under vmap: each lane as when run alone."""
+    fleet = sample_fleet(3, 4)
+    logs = [_log(p, 10.0, seed=i) for i, p in enumerate(fleet.members)]
+    U = np.stack([lg.u_pct for lg in logs])
+    Y = np.stack([lg.theta_rad for lg in logs])
+    est = online_estimator(NEW, S0)
+
+    def run(us, ys):
+        return jax.lax.scan(lambda e, x: est.step(e, x[0], x[1])[::2], est.init, (us, ys))[0].q
+
+    batched = np.asarray(jax.jit(jax.vmap(run))(jnp.asarray(U), jnp.asarray(Y)))
+    for i in range(3):
+        np.testing.assert_allclose(batched[i], np.asarray(jax.jit(run)(U[i], Y[i])), rtol=1e-10)
 
 
-def test_bad_settings_and_inputs():
-    with pytest.raises(OnlineError, match="forgetting"):
+def test_is_an_estimator_and_publishes_throttle_params():
+    est = jax_adaptation(NEW, DT, S0)
+    assert isinstance(est, Estimator)
+    _, params, pub = est.step(est.init, jnp.asarray(10.0), jnp.asarray(0.3))
+    assert not bool(pub) and float(params.K) == NEW.K
+
+
+def test_bad_input_is_a_clear_error():
+    with pytest.raises(OnlineError, match="invalid online settings"):
         OnlineSettings(forgetting=1.5)
-    est = OnlineEstimator(preset("new"))
-    with pytest.raises(OnlineError, match="finite"):
-        est.update(float("nan"), 0.2)
-
-
-def test_online_path_does_not_load_the_jax_model():
-    code = ("import sys, identification.online, identification.logs; "
-            "bad = [m for m in ('mpc_throttle._jax', 'mpc_throttle.model.plant', 'mpc_throttle.model.smooth') "
-            "if m in sys.modules]; print(bad); sys.exit(1 if bad else 0)")
-    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
-    assert res.returncode == 0, res.stdout + res.stderr
+    with pytest.raises(OnlineError, match="invalid online settings"):
+        OnlineSettings(sensor_age_s=0.003)
+    with pytest.raises(OnlineJaxError, match="settings.dt"):
+        jax_adaptation(NEW, 0.001, OnlineSettings(dt=0.002))
+    with pytest.raises(OnlineError, match="batch"):
+        OnlineEstimator(sample_fleet(2, 0).stacked)
+    with pytest.raises(OnlineError, match="default sensor age"):
+        OnlineEstimator(NEW, OnlineSettings(dt=0.001))

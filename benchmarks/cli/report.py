@@ -39,9 +39,13 @@ def _rows(results: list[LaneResult]) -> list[dict[str, Any]]:
     for r in results:
         row = {"cycle": r.cycle, "throttle": r.throttle, "controller": r.controller, **r.metrics}
         if r.trace is not None and "published" in r.trace and len(r.trace["published"]):
-            from identification.regressors import NAMES
+            from mpc_throttle.model.params import IDENTIFIABLE
 
-            row.update({f"identified_{k}": float(v) for k, v in zip(NAMES, r.trace["published"][-1])})
+            for k, v in zip(IDENTIFIABLE, r.trace["published"][-1]):
+                if k.startswith("theta_"):
+                    row[f"identified_{k}_deg"] = float(np.degrees(v))
+                else:
+                    row[f"identified_{k}"] = float(v)
         rows.append(row)
     return rows
 
@@ -173,7 +177,6 @@ def plot_identified(out: Path, results: list[LaneResult], throttles: dict[str, A
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from mpc_throttle.model.params import NormalisedParams, ThrottleParams
     from mpc_throttle.model.static_map import static_map
 
     files = []
@@ -186,10 +189,7 @@ def plot_identified(out: Path, results: list[LaneResult], throttles: dict[str, A
         truth = throttles[res.throttle]
 
         def params_of(vec):
-            n = NormalisedParams(*[float(v) for v in vec], theta_lh_minus=float(calib.theta_lh_minus),
-                                 theta_lh_plus=float(calib.theta_lh_plus), theta_min=float(calib.theta_min),
-                                 theta_max=float(calib.theta_max))
-            return ThrottleParams.from_normalised(n, float(calib.K))
+            return calib.with_vector([float(v) for v in vec])
 
         pub, t = tr["published"], tr["published_t"]
         grid = np.linspace(truth.theta_min, truth.theta_max, 600)

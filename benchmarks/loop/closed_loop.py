@@ -16,7 +16,6 @@ from typing import Any, NamedTuple
 import numpy as np
 
 from benchmarks.loop.kernel import (
-    Adaptation,
     LoopSettings,
     close_block,
     control_period,
@@ -24,10 +23,11 @@ from benchmarks.loop.kernel import (
     run_chunked,
 )
 from mpc_throttle._jax import jax, jnp
+from mpc_throttle.control.base import Estimator
 from mpc_throttle.model.params import ThrottleParams
 from mpc_throttle.model.plant import PlantState, pack
 
-__all__ = ["LoopSettings", "LoopInputs", "LoopResult", "run_loops", "interpolate_params", "Adaptation"]
+__all__ = ["LoopSettings", "LoopInputs", "LoopResult", "run_loops", "interpolate_params"]
 
 
 class LoopInputs(NamedTuple):
@@ -63,7 +63,7 @@ def run_loops(
     p_b: ThrottleParams,
     inputs: LoopInputs,
     settings: LoopSettings = LoopSettings(),
-    adapt: Adaptation | None = None,
+    adapt: Estimator | None = None,
     progress: Callable[[int], None] | None = None,
     per_step: bool = False,
     theta0: Any = None,
@@ -75,9 +75,9 @@ def run_loops(
     default r[0]), and the first reading is that angle.  ``progress(k)`` is called with the number
     of periods done in each lane after every chunk.
 
-    With an ``adapt`` that has the block form (:class:`Adaptation`) and a chunk (``settings.chunk``,
+    With an ``adapt`` that has the block form (:class:`mpc_throttle.control.base.Estimator`) and a chunk (``settings.chunk``,
     or the run's length if shorter) that is a multiple of its ``period``, the loop runs in
-    publication blocks (:class:`.kernel.Adaptation`): the same numbers as the per-step form, several times
+    publication blocks (:func:`.kernel.close_block`): the same numbers as the per-step form, several times
     faster.  Otherwise, or with ``per_step=True`` (the reference for tests and benchmarks), the
     estimator's ``step`` runs every period.
     """

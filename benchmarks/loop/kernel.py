@@ -9,7 +9,7 @@ Every closed-loop run of the benchmarks stands on the two pieces here:
       plant: u_k held over [t_k, t_k+1] (ZOH), ``substeps`` exact substeps (packed parameters)
       y_k+1 = measure(θ(t_k+1 − age))      both potentiometers → ADS1115 codes + noise → mean
 
-  with an optional online estimator (:class:`Adaptation`) whose publications reach the law's
+  with an optional online estimator (:class:`mpc_throttle.control.base.Estimator`) whose publications reach the law's
   bumpless ``set_params``.  The sensor sample is taken ``age_substeps`` substeps before the next
   control instant (1.2 ms by default: the mean conversion age of an ADS1115 in continuous mode at
   860 SPS, :func:`mpc_throttle.model.sensors.conversion_age`); ``ideal_sensor`` reads the exact
@@ -30,17 +30,17 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any, NamedTuple
+from typing import Any
 
 import numpy as np
 
 from mpc_throttle._jax import jax, jnp
-from mpc_throttle.model.params import ThrottleParams
+from mpc_throttle.control.base import Estimator
 from mpc_throttle.model.plant import PlantState, step_packed
 from mpc_throttle.model.sensors import ADS1115, DEFAULT_SENSORS, SensorPair, measure_angle
 from mpc_throttle.model.timing import CONTROL_PERIOD_S
 
-__all__ = ["LoopSettings", "Adaptation", "has_block_form", "plant_period", "control_period", "run_chunked",
+__all__ = ["LoopSettings", "has_block_form", "plant_period", "control_period", "run_chunked",
            "strong_types"]
 
 
@@ -78,30 +78,8 @@ class LoopSettings:
             raise ValueError(f"dt must be a control period in (0, 0.1] s, got {self.dt!r}")
 
 
-class Adaptation(NamedTuple):
-    """An online estimator inside the loop: ``step(est, u, y) -> (est, params, publish)``.
-
-    ``init`` is the estimator's state; ``step`` returns (new state, proposed ThrottleParams, a
-    boolean "publish now"); the loop passes published parameters to ``law.set_params``.
-
-    Optional block form (:class:`identification.online_jax.JaxEstimator` has it): the estimator
-    publishes only at the last sample of every block of ``period`` samples counted from the start;
-    ``sample(est, u, y) -> (est, row)`` is its per-sample part and ``close(est, rows) -> (est,
-    params, publish)`` finishes a block (rows stacked over the block).  With it the loop runs
-    blocks: ``period`` control periods, then one ``close`` and at most one ``law.set_params``.
-    The per-step form applies a publication after ``law.step`` of the block's last period, so it
-    first acts at the next period, the first of the next block: both forms give the same numbers.
-    """
-
-    init: Any
-    step: Callable[[Any, Any, Any], tuple[Any, ThrottleParams, Any]]
-    period: int | None = None
-    sample: Callable[[Any, Any, Any], tuple[Any, Any]] | None = None
-    close: Callable[[Any, Any], tuple[Any, ThrottleParams, Any]] | None = None
-
-
 def has_block_form(adapt: Any) -> bool:
-    """The estimator has ``period``, ``sample`` and ``close`` (see :class:`Adaptation`)."""
+    """The estimator has ``period``, ``sample`` and ``close`` (see :class:`mpc_throttle.control.base.Estimator`)."""
     return (adapt is not None and getattr(adapt, "period", None) is not None
             and getattr(adapt, "sample", None) is not None and getattr(adapt, "close", None) is not None)
 
@@ -119,7 +97,7 @@ def plant_period(s: LoopSettings, c: jax.Array, x: PlantState, u: Any, nz: Any) 
     return x1, y_next
 
 
-def control_period(law: Any, s: LoopSettings, adapt: Adaptation | None = None, block: bool = False):
+def control_period(law: Any, s: LoopSettings, adapt: Estimator | None = None, block: bool = False):
     """One control period: ``period(cstate, est, x, y, c, r, nz[, target]) -> (cstate, est, x1, y1, u, row)``.
 
     ``c``: the plant's packed parameters (:func:`mpc_throttle.model.plant.pack`) for this period;
@@ -146,7 +124,7 @@ def control_period(law: Any, s: LoopSettings, adapt: Adaptation | None = None, b
     return period
 
 
-def close_block(law: Any, adapt: Adaptation):
+def close_block(law: Any, adapt: Estimator):
     """After a block of ``adapt.period`` periods: ``close(cstate, est, rows) -> (cstate, est)``, the
     estimator's RLS and offer on the block's rows and at most one ``law.set_params``."""
 

@@ -12,15 +12,20 @@ and, through :class:`ControllerRunner`, in the Pi loop.  Where a law keeps a sec
 implementation for the Pi (no JAX on the target), a test shows both agree step by step.
 
 Angles are in radians and u in percent duty, saturated to [−100, 100].
+
+An *estimator* (:class:`Estimator`) is the other half of an adaptive loop: it watches (u, y) and
+publishes parameters that reach the law through ``set_params``.  The protocol is structural, so
+``identification`` implements it without importing this package.
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import Any, Protocol, runtime_checkable
 
 from ..model.params import ThrottleParams
 
-__all__ = ["ControllerLaw", "ControllerRunner", "U_MAX"]
+__all__ = ["ControllerLaw", "ControllerRunner", "Estimator", "U_MAX"]
 
 U_MAX = 100.0
 
@@ -42,6 +47,33 @@ class ControllerLaw(Protocol):
     def set_params(self, state: Any, params: ThrottleParams) -> Any:
         """Take new parameters (e.g. from an estimator) without a bump in u."""
         ...
+
+
+@runtime_checkable
+class Estimator(Protocol):
+    """An online estimator as values and pure functions (jit/scan/vmap-compatible).
+
+    Per-step form, every control period, after the law's step:
+
+        state, params, publish = est.step(state, u, y)    # u [%] applied from now on, y [rad] now
+
+    ``params`` is the :class:`ThrottleParams` published so far (the new one when ``publish``);
+    a loop passes it to ``law.set_params`` when ``publish`` is true.
+
+    Block form (same numbers, cheaper under ``vmap``): publications fall only on the last sample of
+    every block of ``period`` samples counted from the start, so a loop may run
+
+        state, row = est.sample(state, u, y)              # each of the block's ``period`` samples
+        state, params, publish = est.close(state, rows)   # rows stacked over the block
+
+    ``init`` is the state at the prior (a pytree; batch it with ``jax.vmap`` for a fleet).
+    """
+
+    init: Any
+    period: int
+    step: Callable[[Any, Any, Any], tuple[Any, ThrottleParams, Any]]
+    sample: Callable[[Any, Any, Any], tuple[Any, Any]]
+    close: Callable[[Any, Any], tuple[Any, ThrottleParams, Any]]
 
 
 class ControllerRunner:

@@ -25,7 +25,7 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["ThrottleParams", "NormalisedParams", "ParameterError", "FIELD_UNITS", "register_pytree"]
+__all__ = ["ThrottleParams", "NormalisedParams", "ParameterError", "FIELD_UNITS", "register_pytree", "IDENTIFIABLE"]
 
 
 class ParameterError(ValueError):
@@ -47,6 +47,18 @@ FIELD_UNITS: dict[str, tuple[str, str]] = {
     "theta_min": ("rad", "closed end stop"),
     "theta_max": ("rad", "open end stop"),
 }
+
+#: The figures identifiable from (u, θ) data, in the order of the estimators' parameter vectors:
+#: torques and J over K (:class:`NormalisedParams` names) and the limp-home edges [rad].
+IDENTIFIABLE = ("J_K", "K_fv_K", "T_c_K", "m_lh_minus_K", "m_lh_plus_K", "k_minus_K", "k_plus_K",
+                "theta_lh_minus", "theta_lh_plus")
+
+#: NormalisedParams name → (ThrottleParams field, divided by K in the normalised view).
+_NORMALISED_FIELD = {"J_K": ("J", True), "K_fv_K": ("K_fv", True), "T_c_K": ("T_c", True),
+                     "m_lh_minus_K": ("m_lh_minus", True), "m_lh_plus_K": ("m_lh_plus", True),
+                     "k_minus_K": ("k_minus", True), "k_plus_K": ("k_plus", True),
+                     "theta_lh_minus": ("theta_lh_minus", False), "theta_lh_plus": ("theta_lh_plus", False),
+                     "theta_min": ("theta_min", False), "theta_max": ("theta_max", False)}
 
 _POSITIVE = ("J", "K", "K_fv")
 _NONNEGATIVE = ("T_c", "m_lh_minus", "m_lh_plus", "k_minus", "k_plus")
@@ -296,6 +308,33 @@ class ThrottleParams:
             theta_min=n.theta_min,
             theta_max=n.theta_max,
         )
+
+    def to_vector(self, names: tuple[str, ...] = IDENTIFIABLE, xp: Any = np) -> Any:
+        """The normalised figures ``names`` (default :data:`IDENTIFIABLE`) as one vector.
+
+        Torques and J are divided by K, angles are in rad; ``xp`` = ``jax.numpy`` for traced fields.
+        """
+        out = []
+        for n in names:
+            if n not in _NORMALISED_FIELD:
+                raise ParameterError(f"unknown normalised figure {n!r}; the names are {list(_NORMALISED_FIELD)}")
+            field, scaled = _NORMALISED_FIELD[n]
+            v = getattr(self, field)
+            out.append(v / self.K if scaled else v)
+        return xp.stack([xp.asarray(v, dtype=float) for v in out])
+
+    def with_vector(self, v: Any, names: tuple[str, ...] = IDENTIFIABLE) -> ThrottleParams:
+        """A copy whose figures ``names`` are set from the normalised vector ``v`` (inverse of
+        :meth:`to_vector`); K and every figure not named are kept exactly."""
+        if len(names) != len(v):
+            raise ParameterError(f"with_vector got {len(v)} values for {len(names)} names {list(names)}")
+        changes = {}
+        for i, n in enumerate(names):
+            if n not in _NORMALISED_FIELD:
+                raise ParameterError(f"unknown normalised figure {n!r}; the names are {list(_NORMALISED_FIELD)}")
+            field, scaled = _NORMALISED_FIELD[n]
+            changes[field] = v[i] * self.K if scaled else v[i]
+        return dataclasses.replace(self, **changes)
 
     def describe(self) -> str:
         """A table of the values with units, in degrees where an angle reads better that way."""
