@@ -122,9 +122,10 @@ class OnlineSettings:
         omega_min: speed [rad/s] above which the plate counts as moving.
         angle_noise: σ of the measured angle [rad]; None = the default sensor chain
             (:func:`default_angle_noise`).  Sets the initial equation-error scale only.
-        sensor_age_s: age of the angle sample at the control instant [s], < dt; None = the mean
-            conversion age of the default chain's ADS1115 in continuous mode at 860 SPS (1/860 s;
-            the benchmark loop samples 1.2 ms early).
+        sensor_age_s: age of the angle sample at the control instant [s], at most (span − 1)·dt
+            (span = max(2, M//2): 4 ms at the defaults).  0 = sampled at the instant (the Pi loop's
+            simulated hardware, the identification experiments); an ADS1115 read in continuous mode
+            at 860 SPS is ~1/860 s old, the benchmark loop's sample 1.2 ms.
         huber_k: Huber threshold on |z| [-] (2: 95 %+ efficiency on Gaussian rows).
         scale_rate: α of the log-scale quantile tracking per moving row [-].
         stop_margin: rows within this of an end stop are skipped [rad].
@@ -144,7 +145,7 @@ class OnlineSettings:
     prior_angle_std: float = math.radians(2.0)
     omega_min: float = 0.03
     angle_noise: float | None = None
-    sensor_age_s: float | None = None
+    sensor_age_s: float = 0.0
     innovation_gate: float = 5.0
     huber_k: float = 2.0
     scale_rate: float = 0.002
@@ -168,8 +169,7 @@ class OnlineSettings:
             "prior_angle_std": fin(self.prior_angle_std) and self.prior_angle_std > 0,
             "omega_min": fin(self.omega_min) and self.omega_min > 0,
             "angle_noise": self.angle_noise is None or (fin(self.angle_noise) and self.angle_noise > 0),
-            "sensor_age_s": self.sensor_age_s is None
-            or (fin(self.sensor_age_s) and 0.0 <= self.sensor_age_s < self.dt),
+            "sensor_age_s": fin(self.sensor_age_s) and self.sensor_age_s >= 0.0,
             "innovation_gate": isinstance(self.innovation_gate, (int, float)) and self.innovation_gate > 1.0,
             "huber_k": fin(self.huber_k) and self.huber_k > 0,
             "scale_rate": fin(self.scale_rate) and 0.0 <= self.scale_rate < 1.0,
@@ -203,7 +203,7 @@ class OnlineConstants(NamedTuple):
     w0: np.ndarray
     w1: np.ndarray
     w2: np.ndarray
-    wu: np.ndarray  # (W + 1,): duties at buffer indices span−1 … span+W−1 (sensor age shift)
+    wu: np.ndarray  # (span + W,): duties at buffer indices 0 … span+W−1 (sensor age shift)
     d_scale: float
     omega_min: float
     stop_lo: float
@@ -275,12 +275,13 @@ class Row(NamedTuple):
     ok: Any
 
 
-def shifted_duty_weights(M: int, dt: float, tau: float) -> np.ndarray:
+def shifted_duty_weights(M: int, dt: float, tau: float, before: int = 1) -> np.ndarray:
     """ZOH duty weights of the kernel (1 − (s/T)²)⁴, T = (M+1)·dt, against angles sampled τ early.
 
     The angle at buffer index j is θ(t_j − τ); the duty of index i acts over [t_i, t_i + dt), i.e.
     at lags (l_i − τ − dt, l_i − τ] of the window centred on the angle sample's time.  Indices
-    −1 … 2M relative to the window (W + 1 weights; the first is 0 when τ = 0).
+    −before … 2M relative to the window (W + before weights); the kernel's support is covered for
+    τ ≤ (before − 1)·dt.
     """
     T = (M + 1) * dt
     xg, wg = np.polynomial.legendre.leggauss(8)
@@ -289,7 +290,7 @@ def shifted_duty_weights(M: int, dt: float, tau: float) -> np.ndarray:
         z = 1.0 - (x / T) ** 2
         return np.where(np.abs(x) < T, z**4, 0.0)
 
-    idx = np.arange(-1, 2 * M + 1)
+    idx = np.arange(-before, 2 * M + 1)
     lag = (M - idx) * dt - tau  # upper end of each duty's lag interval
     wu = np.empty(idx.size)
     for j, b in enumerate(lag):
@@ -301,18 +302,6 @@ def shifted_duty_weights(M: int, dt: float, tau: float) -> np.ndarray:
         x = 0.5 * (bb - a) * xg + 0.5 * (a + bb)
         wu[j] = 0.5 * (bb - a) * float(np.dot(wg, g(x)))
     return wu / wu.sum()
-
-
-def _sensor_age(s: OnlineSettings) -> float:
-    if s.sensor_age_s is not None:
-        return float(s.sensor_age_s)
-    from mpc_throttle.model.sensors import conversion_age
-
-    age = conversion_age(860)[1]
-    if age >= s.dt:
-        raise OnlineError(f"the default sensor age {age * 1e3:.3f} ms is not below dt = {s.dt * 1e3:.3f} ms: "
-                          "give OnlineSettings(sensor_age_s=...) for this loop")
-    return age
 
 
 def build_constants(prior: ThrottleParams, settings: OnlineSettings = OnlineSettings()) -> OnlineConstants:
@@ -331,6 +320,10 @@ def build_constants(prior: ThrottleParams, settings: OnlineSettings = OnlineSett
     q0 = np.asarray(prior.to_vector(FIGURES), dtype=float)
     scale = np.r_[np.maximum(np.abs(q0[:_NP]), 1e-3) * s.prior_rel_std, s.prior_angle_std, s.prior_angle_std]
     R0 = np.diag(1.0 / scale**2)
+    age = float(s.sensor_age_s)
+    if age > (sp - 1) * s.dt * (1 + 1e-12):
+        raise OnlineError(f"sensor_age_s = {age * 1e3:.3f} ms exceeds (span − 1)·dt = {(sp - 1) * s.dt * 1e3:.3f} ms, "
+                          "the duty history the buffer keeps; raise M or shorten the sensor path")
     th_min, th_max = float(prior.theta_min), float(prior.theta_max)
     noise = default_angle_noise() if s.angle_noise is None else float(s.angle_noise)
     a = q0[0] * ker.w2 + q0[1] * ker.w1
@@ -340,7 +333,7 @@ def build_constants(prior: ThrottleParams, settings: OnlineSettings = OnlineSett
     step_abs = np.r_[np.zeros(_NP), s.max_angle_step, s.max_angle_step]
     return OnlineConstants(
         M=s.M, W=W, span=sp, nbuf=W + 2 * sp, publish_every=max(int(round(s.publish_every_s / s.dt)), 1),
-        w0=ker.w0, w1=ker.w1, w2=ker.w2, wu=shifted_duty_weights(s.M, s.dt, _sensor_age(s)), d_scale=2 * sp * s.dt,
+        w0=ker.w0, w1=ker.w1, w2=ker.w2, wu=shifted_duty_weights(s.M, s.dt, age, before=sp), d_scale=2 * sp * s.dt,
         omega_min=s.omega_min, stop_lo=th_min + s.stop_margin, stop_hi=th_max - s.stop_margin,
         edge_lo=float(lower[_IA]), edge_hi=float(upper[_IB]), min_band=s.min_band, R0=R0,
         P0diag=np.diag(np.linalg.inv(R0)).copy(), q0=q0, lower=lower, upper=upper, step_limit_abs=step_abs,
@@ -406,12 +399,15 @@ def regression_row(c: OnlineConstants, st: OnlineState, xp: Any = np) -> Row:
     sp, W = c.span, c.W
     th = st.theta
     d = (th[2 * sp:] - th[:-2 * sp]) / c.d_scale
-    pos = xp.min(d) > c.omega_min
-    neg = xp.max(d) < -c.omega_min
+    # every sample must also differ from the one before, in the sliding direction: an exactly
+    # repeated reading (a stale conversion, a held dropout) is not a sliding plate
+    step1 = th[1:] - th[:-1]
+    pos = (xp.min(d) > c.omega_min) & (xp.min(step1) > 0.0)
+    neg = (xp.max(d) < -c.omega_min) & (xp.max(step1) < 0.0)
     w = th[sp: sp + W]
     clear = (xp.min(w) > c.stop_lo) & (xp.max(w) < c.stop_hi)
     sign = xp.where(pos, 1.0, -1.0)
-    y = c.wu @ st.u[sp - 1: sp + W]
+    y = c.wu @ st.u[: sp + W]
     return Row(w, c.w2 @ w, c.w1 @ w, sign, y, (pos | neg) & clear & (st.count >= c.nbuf))
 
 

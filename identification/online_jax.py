@@ -23,6 +23,7 @@ every sample (under ``vmap`` a ``lax.cond`` evaluates both branches).
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable
 from typing import Any, NamedTuple
 
@@ -97,11 +98,14 @@ def online_estimator(prior: ThrottleParams, settings: OnlineSettings | None = No
 
 
 def jax_adaptation(prior: ThrottleParams, dt: float = CONTROL_PERIOD_S,
-                   settings: OnlineSettings | None = None) -> OnlineJax:
-    """:func:`online_estimator` for a loop of period ``dt`` [s] (``settings.dt`` must equal it)."""
+                   settings: OnlineSettings | None = None, sensor_age_s: float | None = None) -> OnlineJax:
+    """:func:`online_estimator` for a loop of period ``dt`` [s] (``settings.dt`` must equal it) whose
+    angle sample is ``sensor_age_s`` old at the control instant (default: ``settings``' value)."""
     if settings is None:
         settings = OnlineSettings(dt=float(dt))
-    elif not isinstance(settings, OnlineSettings):
+    if sensor_age_s is not None and isinstance(settings, OnlineSettings):
+        settings = dataclasses.replace(settings, sensor_age_s=float(sensor_age_s))
+    if not isinstance(settings, OnlineSettings):
         raise OnlineJaxError(f"settings must be an OnlineSettings, got {type(settings).__name__}")
     elif settings.dt != dt:
         raise OnlineJaxError(f"settings.dt = {settings.dt!r} s but dt = {dt!r} s: pass dt=settings.dt "

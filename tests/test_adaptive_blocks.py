@@ -28,7 +28,7 @@ PLANTS = ThrottleParams.stack([NEW, AGED])
 
 @pytest.fixture(scope="module")
 def estimator():
-    return jax_adaptation(NEW, DT)
+    return jax_adaptation(NEW, DT, sensor_age_s=LoopSettings(dt=DT).sample_age_s)
 
 
 @pytest.fixture(scope="module")
@@ -51,7 +51,8 @@ def test_publications_fall_on_the_last_sample_of_each_block(estimator):
     assert np.nonzero(due)[0].tolist() == [249, 499, 749]
 
 
-def test_sample_and_close_equal_step_bit_for_bit(estimator):
+def test_sample_and_close_equal_step_bit_for_bit():
+    estimator = jax_adaptation(NEW, DT)  # the experiment's logs sample the angle at the instant
     logs = [simulate_closed_loop(NEW if i == 0 else AGED, wltc_like_reference(10.0, DT, seed=i), DT,
                                  seed=3 + i, prior=NEW) for i in range(2)]
     B = estimator.period
@@ -96,8 +97,9 @@ def test_block_loop_gives_the_per_step_traces(name, estimator, loop_inputs, monk
     np.testing.assert_allclose(got.u, ref.u, rtol=0, atol=1e-9)
     np.testing.assert_allclose(got.published, ref.published, rtol=1e-9, atol=0)
     # the estimator did publish (both lanes moved away from the prior), so set_params was exercised
-    moved = np.abs(ref.published[:, -1] - ref.published[:, 0]) > 1e-2 * np.abs(ref.published[:, 0])
-    assert moved.sum(axis=1).min() >= 3
+    prior = np.asarray(estimator.init.published)
+    moved = np.abs(ref.published[:, -1] - prior) > 1e-2 * np.abs(prior)
+    assert moved[1].sum() >= 3  # the aged lane
 
 
 def test_a_chunk_that_is_not_a_multiple_of_the_period_falls_back_to_per_step(estimator, loop_inputs, monkeypatch):

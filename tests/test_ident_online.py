@@ -201,10 +201,10 @@ def test_bad_input_is_a_clear_error():
     with pytest.raises(OnlineError, match="invalid online settings"):
         OnlineSettings(forgetting=1.5)
     with pytest.raises(OnlineError, match="invalid online settings"):
-        OnlineSettings(sensor_age_s=0.003)
+        OnlineSettings(sensor_age_s=-0.001)
+    with pytest.raises(OnlineError, match="exceeds"):
+        OnlineEstimator(NEW, OnlineSettings(sensor_age_s=0.0045))
     with pytest.raises(OnlineJaxError, match="settings.dt"):
         jax_adaptation(NEW, 0.001, OnlineSettings(dt=0.002))
     with pytest.raises(OnlineError, match="batch"):
         OnlineEstimator(sample_fleet(2, 0).stacked)
-    with pytest.raises(OnlineError, match="default sensor age"):
-        OnlineEstimator(NEW, OnlineSettings(dt=0.001))

@@ -75,7 +75,7 @@ def run_loops(
     default r[0]), and the first reading is that angle.  ``progress(k)`` is called with the number
     of periods done in each lane after every chunk.
 
-    With an ``adapt`` that has the block form (:class:`mpc_throttle.control.base.Estimator`) and a chunk (``settings.chunk``,
+    With an ``adapt`` (:class:`mpc_throttle.control.base.Estimator`) and a chunk (``settings.chunk``,
     or the run's length if shorter) that is a multiple of its ``period``, the loop runs in
     publication blocks (:func:`.kernel.close_block`): the same numbers as the per-step form, several times
     faster.  Otherwise, or with ``per_step=True`` (the reference for tests and benchmarks), the

@@ -281,13 +281,13 @@ def run_shard(task: ShardTask) -> dict[str, Any]:
     p_plant = ThrottleParams.stack(plants)
     p_ctrl = p_plant if task.way == "oracle" else ThrottleParams.stack([task.calibration] * len(lanes))
     adapt = None
+    loop_settings = LoopSettings(dt=dt, substeps=cfg.substeps)
     if adaptive:
         from identification.online_jax import jax_adaptation
 
-        adapt = jax_adaptation(task.calibration, dt=dt)
+        adapt = jax_adaptation(task.calibration, dt=dt, sensor_age_s=loop_settings.sample_age_s)
     t0 = time.perf_counter()
-    res = run_loops(law, p_ctrl, p_plant, p_plant, LoopInputs(R, 0.0, N, target),
-                    LoopSettings(dt=dt, substeps=cfg.substeps), adapt)
+    res = run_loops(law, p_ctrl, p_plant, p_plant, LoopInputs(R, 0.0, N, target), loop_settings, adapt)
     t_cycles = time.perf_counter() - t0
 
     records = []

@@ -67,6 +67,11 @@ class LoopSettings:
     sensors: SensorPair = DEFAULT_SENSORS
     chunk: int = 5000
 
+    @property
+    def sample_age_s(self) -> float:
+        """Age of the angle sample at the control instant [s] (what an online estimator corrects for)."""
+        return self.dt * self.age_substeps / self.substeps
+
     def __post_init__(self) -> None:
         if not (isinstance(self.substeps, int) and self.substeps >= 1):
             raise ValueError(f"substeps must be a positive int, got {self.substeps!r}")

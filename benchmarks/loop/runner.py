@@ -120,7 +120,7 @@ def run_matrix(cfg: BenchConfig, progress: bool = True) -> tuple[list[LaneResult
         if cfg.adaptive and key != baseline:
             from identification.online_jax import jax_adaptation
 
-            adapt = jax_adaptation(calib, dt=dt)
+            adapt = jax_adaptation(calib, dt=dt, sensor_age_s=settings.sample_age_s)
         bar.set_postfix_str(key)
         done = [0]
 
