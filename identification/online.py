@@ -62,7 +62,8 @@ travel with a band at least ``min_band`` wide.
 
 **Publication** every ``publish_every_s``, if ``min_rows`` rows came in since the last offer:
 figures whose variance diag(R⁻¹) fell below ``identified_ratio``·prior variance (excitation per
-figure) move ``blend`` of the way to the estimate (projected on the physical box), at most
+figure; an edge, and m_lh−/K, only once the spring slope beyond it is identified as well) move
+``blend`` of the way to the estimate (projected on the physical box), at most
 ``max_step`` relative (``max_angle_step`` for the edges) per offer; the others keep their value.
 The published uncertainty is sqrt(diag(R⁻¹)) with the measured s (:func:`std`).  Published
 parameters keep the prior's K and end stops (``ThrottleParams.with_vector``).
@@ -399,11 +400,8 @@ def regression_row(c: OnlineConstants, st: OnlineState, xp: Any = np) -> Row:
     sp, W = c.span, c.W
     th = st.theta
     d = (th[2 * sp:] - th[:-2 * sp]) / c.d_scale
-    # every sample must also differ from the one before, in the sliding direction: an exactly
-    # repeated reading (a stale conversion, a held dropout) is not a sliding plate
-    step1 = th[1:] - th[:-1]
-    pos = (xp.min(d) > c.omega_min) & (xp.min(step1) > 0.0)
-    neg = (xp.max(d) < -c.omega_min) & (xp.max(step1) < 0.0)
+    pos = xp.min(d) > c.omega_min
+    neg = xp.max(d) < -c.omega_min
     w = th[sp: sp + W]
     clear = (xp.min(w) > c.stop_lo) & (xp.max(w) < c.stop_hi)
     sign = xp.where(pos, 1.0, -1.0)
@@ -457,6 +455,10 @@ def close_block(c: OnlineConstants, st: OnlineState, xp: Any = np) -> tuple[Onli
     var = xp.diag(xp.linalg.inv(st.R))
     enough = st.rows - st.rows_at_publish >= c.min_rows
     ok = var < c.identified_ratio * c.P0diag
+    # A kink is located by the slopes on both of its sides: the lower edge and the torque at it
+    # (m_lh−/K, which slides with the edge along the band's line) are published only once the
+    # slope below the band (k−/K) is identified too, the upper edge only with k+/K.
+    ok = xp.stack([ok[0], ok[1], ok[2], ok[3] & ok[5], ok[4], ok[5], ok[6], ok[_IA] & ok[5], ok[_IB] & ok[6]])
     pub = st.published
     target = xp.where(ok, xp.clip(st.q, c.lower, c.upper), pub)
     limit = xp.where(c.step_limit_abs > 0, c.step_limit_abs, c.max_step * xp.maximum(xp.abs(pub), 1e-6))

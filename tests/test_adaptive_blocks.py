@@ -14,8 +14,8 @@ from benchmarks.loop.closed_loop import LoopInputs, LoopSettings, run_loops
 from benchmarks.loop.coupled import close_task_block, throttle_task
 from identification.experiment import simulate_closed_loop, wltc_like_reference
 from identification.online_jax import jax_adaptation
-from mpc_throttle.control.base import Estimator
 from mpc_throttle._jax import jax, jnp
+from mpc_throttle.control.base import Estimator
 from mpc_throttle.control.catalog import jax_law as make_law
 from mpc_throttle.model.params import ThrottleParams
 from mpc_throttle.model.plant import PlantState, pack
