@@ -15,7 +15,7 @@ from mpc_throttle.control.catalog import CATALOG, jax_law, loop_names, parse_con
 from mpc_throttle.model.timing import CONTROL_PERIOD_S
 
 __all__ = ["add_run", "add_list", "add_sensitivity", "cmd_run", "cmd_list", "cmd_sensitivity", "findings",
-           "deploy_compute_times", "driveability_matrix"]
+           "deploy_compute_times", "driveability_matrix", "step_suite_rows"]
 
 
 def add_run(sub: argparse._SubParsersAction) -> None:
@@ -48,6 +48,8 @@ def add_run(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", default="bench_out", help="output directory (default: bench_out)")
     p.add_argument("--json", default=None, help="also write the results JSON to this file")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument("--no-cache", action="store_true",
+                   help="do not use JAX's persistent compilation cache (in the user's cache directory)")
     p.set_defaults(func=cmd_run)
 
 
@@ -118,7 +120,7 @@ def deploy_compute_times(names: list[str], p_ctrl, trace: dict[str, np.ndarray],
     return out
 
 
-def driveability_matrix(cycles: list[str], controllers: list[str], throttles: dict[str, Any], p_ctrl,
+def driveability_matrix(cycles: list[Any], controllers: list[str], throttles: dict[str, Any], p_ctrl,
                         seed: int, progress: bool, adaptive: bool = False, ref_rate_deg_s: float | None = None,
                         tuning: dict[str, dict[str, Any]] | None = None
                         ) -> dict[tuple[str, str, str], dict[str, float]]:
@@ -129,7 +131,7 @@ def driveability_matrix(cycles: list[str], controllers: list[str], throttles: di
     from benchmarks.vehicle.cycles import cycle
     from benchmarks.vehicle.drive_sim import ChainSettings
     s = ChainSettings.for_throttle(p_ctrl)
-    cyc = [cycle(c) for c in cycles]
+    cyc = [c if not isinstance(c, str) else cycle(c) for c in cycles]
     keys = loop_names(controllers)
     if adaptive:
         controllers = [*controllers, "pid-fixed"]
@@ -202,17 +204,24 @@ def findings(summary: dict[str, dict[tuple[str, str], float]], throttles: list[s
 
 
 def cmd_run(args: argparse.Namespace) -> int:
-    from benchmarks.cli.report import plot_identified, summary_table, write_csv, write_json, write_plots, write_report
-    from benchmarks.loop.runner import DEFAULT_CYCLES, BenchConfig, run_matrix
-    from benchmarks.vehicle.cycles import cycle
+    from benchmarks.cli.report import (
+        SCHEMA_VERSION,
+        plot_identified,
+        steps_markdown,
+        summary_table,
+        write_csv,
+        write_json,
+        write_plots,
+        write_report,
+        write_steps_csv,
+    )
+    from benchmarks.loop.kernel import use_compilation_cache
+    from benchmarks.loop.runner import DEFAULT_CYCLES, BenchConfig, named_cycles, named_throttles, run_matrix
     from mpc_throttle.model.presets import load_throttle
 
     t_start = time.perf_counter()
+    stages: dict[str, float] = {}
     controllers = parse_controllers(args.controllers)
-    cycles = [cycle(c).name if not str(c).lower().endswith(".csv") else str(c) for c in (args.cycles or DEFAULT_CYCLES)]
-    throttle_names = args.throttles or ["new", "aged_350k"]
-    throttles = {t: load_throttle(t) for t in throttle_names}
-    calib = load_throttle(args.calibration)
     if args.seconds is not None and not args.seconds > 1.0:
         raise BenchInputError(f"--seconds must be > 1 s, got {args.seconds!r}")
     if not (math.isfinite(args.ref_rate) and args.ref_rate >= 0):
@@ -223,12 +232,26 @@ def cmd_run(args: argparse.Namespace) -> int:
 
         tuned_name, tuned = load_tuning(args.tuning)
         tuning = {tuned_name: tuned}
-    cfg = BenchConfig(cycles=tuple(cycles), controllers=tuple(controllers), throttles=tuple(throttle_names),
+    out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise BenchInputError(f"--out {args.out!r} is a file; give a directory (it is created if missing)")
+    if args.json and Path(args.json).is_dir():
+        raise BenchInputError(f"--json {args.json!r} is a directory; give a file path")
+    cache = use_compilation_cache(not args.no_cache)
+    cycle_specs = tuple(str(c) for c in (args.cycles or DEFAULT_CYCLES))
+    throttle_specs = tuple(args.throttles or ["new", "aged_350k"])
+    cycles = named_cycles(cycle_specs)  # one name per input, derived once (a clear error on a clash)
+    throttles = named_throttles(throttle_specs)
+    calib = load_throttle(args.calibration)
+    cfg = BenchConfig(cycles=cycle_specs, controllers=tuple(controllers), throttles=throttle_specs,
                       calibration=args.calibration, scenario=args.scenario, adaptive=args.adaptive == "on",
                       seed=args.seed, max_seconds=args.seconds, ref_rate_deg_s=args.ref_rate, tuning=tuning)
-    out = Path(args.out)
+    stages["load_s"] = time.perf_counter() - t_start
     out.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
     results, info = run_matrix(cfg, progress=not args.quiet)
+    stages["closed_loop_s"] = time.perf_counter() - t0 - info["wall_s"]["references"]
+    stages["load_s"] += info["wall_s"]["references"]
 
     summary: dict[str, dict[tuple[str, str], float]] = {"rms_deg": {}, "rms_settled_deg": {}, "rms_ecu_deg": {}}
     for (c, th) in dict.fromkeys((r.controller, r.throttle) for r in results):
@@ -236,64 +259,96 @@ def cmd_run(args: argparse.Namespace) -> int:
         for key, table in summary.items():
             table[(c, th)] = math.sqrt(float(np.mean([r.metrics[key] ** 2 for r in rs])))
 
-    extra: dict[str, Any] = {}
+    extra: dict[str, Any] = {"schema_version": SCHEMA_VERSION, "compilation_cache": cache}
     extra_cols: dict[tuple[str, str], dict[str, str]] = {}
+    t0 = time.perf_counter()
     compute = deploy_compute_times(controllers, calib, results[0].trace)
+    stages["pi_compute_s"] = time.perf_counter() - t0
     extra["compute_us_per_step"] = compute
     for (c, th) in summary["rms_deg"]:
         extra_cols[(c, th)] = {"Pi µs": f"{compute.get(c, float('nan')):.0f}"}
 
     if not args.no_driveability and args.seconds is None:
-        drive = driveability_matrix(cycles, controllers, throttles, calib, args.seed, not args.quiet,
-                                    adaptive=cfg.adaptive, ref_rate_deg_s=cfg.ref_rate_deg_s, tuning=tuning)
+        t0 = time.perf_counter()
+        drive = driveability_matrix(list(cycles.values()), controllers, throttles, calib, args.seed,
+                                    not args.quiet, adaptive=cfg.adaptive, ref_rate_deg_s=cfg.ref_rate_deg_s,
+                                    tuning=tuning)
+        stages["driveability_s"] = time.perf_counter() - t0
         for r in results:
             r.metrics.update({f"drive_{k}": v for k, v in drive[(r.cycle, r.controller, r.throttle)].items()})
         for (c, th) in summary["rms_deg"]:
             ds = [drive[(cy, c, th)] for cy in cycles]
             extra_cols[(c, th)]["v RMS km/h"] = f"{np.mean([d['speed_rms_kmh'] for d in ds]):.3f}"
-            extra_cols[(c, th)]["band %"] = f"{100 * np.mean([d['band_coupled'] for d in ds]):.2f}"
+            extra_cols[(c, th)]["T RMS N·m"] = f"{np.mean([d['torque_rms_nm'] for d in ds]):.2f}"
+            extra_cols[(c, th)]["tip-in ms"] = f"{np.nanmean([d['tipin_delay_ms'] for d in ds]):.1f}"
 
     sections: dict[str, str] = {}
+    step_rows: list[dict[str, Any]] = []
     if not args.no_steps:
-        sections["Step suite (ideal sensor, rest-to-rest moves)"] = _step_suite_text(controllers, calib, throttles,
-                                                                                     tuning)
-        extra["step_suite"] = sections["Step suite (ideal sensor, rest-to-rest moves)"]
+        t0 = time.perf_counter()
+        step_rows = step_suite_rows(controllers, args.calibration, calib, throttles, tuning)
+        stages["steps_s"] = time.perf_counter() - t0
+        sections["Step suite (ideal sensor, rest-to-rest moves)"] = steps_markdown(step_rows)
+    extra["steps"] = step_rows
 
-    info["total_wall_s"] = time.perf_counter() - t_start
-    table = summary_table(results, extra_cols)
-    write_json(out / "results.json", results, info, extra)
-    if args.json:
-        write_json(Path(args.json), results, info, extra)
-    write_csv(out / "results.csv", results)
+    t0 = time.perf_counter()
     plots = write_plots(out, results, 1.0 / cfg.rate_hz)
     if cfg.adaptive:
         plots += plot_identified(out, results, throttles, calib)
-    notes = findings(summary, throttle_names, args.calibration)
+    stages["plots_s"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    table = summary_table(results, extra_cols)
+    notes = findings(summary, list(throttles), args.calibration)
+    info["stages_s"] = stages
+    info["total_wall_s"] = time.perf_counter() - t_start
+    write_csv(out / "results.csv", results)
+    if step_rows:
+        write_steps_csv(out / "steps.csv", step_rows)
     write_report(out / "report.md", results, info, plots, table, notes, sections)
-    sim = info["simulated_s_per_controller"]
+    stages["report_s"] = time.perf_counter() - t0
+    info["total_wall_s"] = time.perf_counter() - t_start
+    write_json(out / "results.json", results, info, extra)
+    if args.json:
+        write_json(Path(args.json), results, info, extra)
     print()
     print(table)
     print()
     for line in notes:
         print("- " + line)
-    print(f"\nwall time {info['total_wall_s']:.1f} s for {len(info['real_time_factor'])} closed-loop "
-          f"batches of {info['lanes']} lanes ({sim:.0f} s simulated each): "
-          + ", ".join(f"{k} {v:,.0f}x" for k, v in info["real_time_factor"].items()) + " real time")
-    print(f"wrote {out / 'results.json'}, {out / 'results.csv'}, {out / 'report.md'} and {len(plots)} plots")
+    print(f"\nwall time {info['total_wall_s']:.1f} s; closed loops over {info['lanes']} lanes "
+          f"({info['simulated_s_per_controller']:.0f} s simulated per controller): "
+          + ", ".join(f"{k} {v['real_time_factor']:,.0f}x" for k, v in info["controllers"].items())
+          + " real time (controllers sharing a JAX loop share its figure)")
+    print("stages: " + ", ".join(f"{k[:-2]} {v:.1f} s" for k, v in stages.items()))
+    written = ["results.json", "results.csv", *(["steps.csv"] if step_rows else []), "report.md"]
+    print(f"wrote {', '.join(str(out / w) for w in written)} and {len(plots)} plots")
     return 0
 
 
-def _step_suite_text(controllers: list[str], calib, throttles: dict[str, Any],
-                     tuning: dict[str, dict[str, Any]] | None = None) -> str:
-    from benchmarks.loop.steps import run_step_suite
+def step_suite_rows(controllers: list[str], calibration_name: str, calib, throttles: dict[str, Any],
+                    tuning: dict[str, dict[str, Any]] | None = None) -> list[dict[str, Any]]:
+    """The step suite as rows, one per (controller, throttle, move), for every controller asked for.
 
-    parts = []
+    Controllers that share a JAX loop (mpc and empc: the same QP) share one run and its rows (the
+    ``loop`` field says which); each loop runs all throttles in one vmapped batch.
+    """
+    from benchmarks.loop.steps import run_step_suites
+
+    by_loop = {}
     for key in loop_names(controllers):
         law = jax_law(key, calib, settings=(tuning or {}).get(key))
-        for th_name, plant in throttles.items():
-            res = run_step_suite(law, calib, plant_params=plant, law_name=key, plant_name=th_name)
-            parts.append(res.table())
-    return "```\n" + "\n\n".join(parts) + "\n```"
+        by_loop[key] = run_step_suites(law, calib, throttles, law_name=key)
+    rows = []
+    for name in controllers:
+        key = CATALOG[name].loop
+        for th, res in by_loop[key].items():
+            for m in res.metrics:
+                rows.append({"controller": name, "loop": key, "throttle": th, "calibration": calibration_name,
+                             "move": m.case.name, "t_settle_ms": 1e3 * m.settle_s, "t_opt_ms": 1e3 * m.t_opt_s,
+                             "ratio": m.ratio, "overshoot_deg": m.overshoot_deg, "sse_deg": m.sse_deg,
+                             "cycle_deg": m.cycle_deg, "effort_pct": m.effort, "reversals": m.reversals,
+                             "ramp_err_deg": m.ramp_err_deg, "stable": bool(m.stable)})
+    return rows
 
 
 def add_sensitivity(sub: argparse._SubParsersAction) -> None:

@@ -16,7 +16,67 @@ import numpy as np
 from benchmarks.loop.metrics import METRIC_UNITS, busiest_window
 from benchmarks.loop.runner import LaneResult
 
-__all__ = ["versions", "write_json", "write_csv", "summary_table", "write_plots", "write_report", "plot_identified"]
+__all__ = ["versions", "write_json", "write_csv", "summary_table", "write_plots", "write_report", "plot_identified",
+           "SCHEMA_VERSION", "steps_markdown", "write_steps_csv", "STEP_FIELDS"]
+
+#: Version of the layout of results.json / results.csv / steps.csv (docs/benchmarks.md describes
+#: every field); bumped when a field changes meaning or goes away.
+SCHEMA_VERSION = 2
+
+#: The step rows' fields, in column order (steps.csv; results.json "steps").
+STEP_FIELDS = ("controller", "loop", "throttle", "calibration", "move", "t_settle_ms", "t_opt_ms", "ratio",
+               "overshoot_deg", "sse_deg", "cycle_deg", "effort_pct", "reversals", "ramp_err_deg", "stable")
+
+
+def _write_atomic(path: Path, text: str) -> None:
+    """Write to a temporary file beside ``path`` and rename it into place."""
+    import os
+    import tempfile
+
+    fd, tmp = tempfile.mkstemp(dir=path.parent if str(path.parent) else ".", prefix=path.name, suffix=".tmp")
+    try:
+        with os.fdopen(fd, "w", newline="") as fh:
+            fh.write(text)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def _safe(name: str) -> str:
+    """A name as part of a file name (no path separators or odd characters)."""
+    import re
+
+    return re.sub(r"[^A-Za-z0-9_.+-]", "_", name)
+
+
+def steps_markdown(rows: list[dict[str, Any]]) -> str:
+    """The step rows as a Markdown table (rendered from the rows, nothing else)."""
+    cols = (("controller", "controller", "{}"), ("throttle", "throttle", "{}"), ("move", "move", "{}"),
+            ("t_settle_ms", "settle ms", "{:.1f}"), ("t_opt_ms", "opt ms", "{:.1f}"), ("ratio", "ratio", "{:.2f}"),
+            ("overshoot_deg", "overshoot °", "{:.3f}"), ("sse_deg", "sse °", "{:.3f}"),
+            ("cycle_deg", "cycle °", "{:.3f}"), ("effort_pct", "|u| %", "{:.1f}"), ("reversals", "rev", "{}"),
+            ("ramp_err_deg", "ramp err °", "{:.3f}"))
+    head = "| " + " | ".join(c[1] for c in cols) + " |"
+    sep = "|" + "|".join("---" if i < 3 else "---:" for i in range(len(cols))) + "|"
+
+    def cell(fmt, v):
+        return "–" if isinstance(v, float) and not math.isfinite(v) else fmt.format(v)
+
+    body = ["| " + " | ".join(cell(f, r[k]) for k, _, f in cols) + " |" for r in rows]
+    return "\n".join([head, sep, *body])
+
+
+def write_steps_csv(path: Path, rows: list[dict[str, Any]]) -> None:
+    """steps.csv: one row per (controller, throttle, move), the fields of :data:`STEP_FIELDS`."""
+    import io
+
+    buf = io.StringIO()
+    w = csv.DictWriter(buf, fieldnames=list(STEP_FIELDS))
+    w.writeheader()
+    w.writerows(rows)
+    _write_atomic(path, buf.getvalue())
 
 _TABLE_COLS = (("rms_deg", "RMS °", "{:.3f}"), ("rms_settled_deg", "settled RMS °", "{:.4f}"),
                ("rms_ecu_deg", "RMS vs ECU °", "{:.3f}"), ("p99_deg", "p99 °", "{:.3f}"),
@@ -52,18 +112,33 @@ def _rows(results: list[LaneResult]) -> list[dict[str, Any]]:
 
 def write_json(path: Path, results: list[LaneResult], info: dict[str, Any],
                extra: dict[str, Any] | None = None) -> None:
-    doc = {"versions": versions(), "units": METRIC_UNITS, **info, "results": _rows(results)}
+    from benchmarks.vehicle.driveability import DRIVE_UNITS
+
+    units = {**METRIC_UNITS, **{f"drive_{k}": v for k, v in DRIVE_UNITS.items()}}
+    doc = {"schema_version": SCHEMA_VERSION, "versions": versions(), "units": units, **info,
+           "results": _rows(results)}
     if extra:
         doc.update(extra)
-    path.write_text(json.dumps(doc, indent=2, default=float) + "\n")
+    _write_atomic(path, json.dumps(doc, indent=2, default=_json_default) + "\n")
+
+
+def _json_default(v: Any) -> Any:
+    if isinstance(v, (np.integer,)):
+        return int(v)
+    if isinstance(v, (np.bool_,)):
+        return bool(v)
+    return float(v)
 
 
 def write_csv(path: Path, results: list[LaneResult]) -> None:
+    import io
+
     rows = _rows(results)
-    with open(path, "w", newline="") as fh:
-        w = csv.DictWriter(fh, fieldnames=list(rows[0]))
-        w.writeheader()
-        w.writerows(rows)
+    buf = io.StringIO()
+    w = csv.DictWriter(buf, fieldnames=list(dict.fromkeys(k for r in rows for k in r)))
+    w.writeheader()
+    w.writerows(rows)
+    _write_atomic(path, buf.getvalue())
 
 
 def _by(results: list[LaneResult]) -> dict[tuple[str, str], list[LaneResult]]:
@@ -133,7 +208,7 @@ def write_plots(out: Path, results: list[LaneResult], dt: float) -> list[str]:
             ax.legend(fontsize=8, ncol=3)
             ax.grid(alpha=0.3)
             fig.tight_layout()
-            name = f"window_{first.cycle}_{th}.png"
+            name = f"window_{_safe(first.cycle)}_{_safe(th)}.png"
             fig.savefig(out / name)
             plt.close(fig)
             files.append(name)
@@ -220,7 +295,7 @@ def plot_identified(out: Path, results: list[LaneResult], throttles: dict[str, A
         a2.legend(fontsize=7)
         a2.grid(alpha=0.3)
         fig.tight_layout()
-        name = f"identified_{res.throttle}.png"
+        name = f"identified_{_safe(res.throttle)}.png"
         fig.savefig(out / name)
         plt.close(fig)
         files.append(name)
@@ -233,7 +308,8 @@ def write_report(path: Path, results: list[LaneResult], info: dict[str, Any], pl
     lines = [
         "# mpc-throttle benchmark report",
         "",
-        f"Cycles: {', '.join(cfg['cycles'])}; throttles: {', '.join(cfg['throttles'])}; controllers: "
+        f"Cycles: {', '.join(info['names']['cycles'])}; throttles: {', '.join(info['names']['throttles'])}; "
+        "controllers: "
         f"{', '.join(cfg['controllers'])}; calibration (the parameters the controllers start from): "
         f"`{cfg['calibration']}`; scenario: `{cfg['scenario']}`; adaptation: {'on' if cfg['adaptive'] else 'off'}; "
         f"seed {cfg['seed']}; {cfg['rate_hz']:.0f} Hz control, {cfg['rate_hz'] * cfg['substeps'] / 1e3:.0f} kHz "
@@ -261,6 +337,12 @@ def write_report(path: Path, results: list[LaneResult], info: dict[str, Any], pl
         lines += [f"## {title}", "", body, ""]
     lines += ["## Plots", ""] + [f"![{p}]({p})" for p in plots] + [""]
     wall = info.get("wall_s", {})
-    lines += ["## Run", "", f"Wall time: {info.get('total_wall_s', sum(wall.values())):.1f} s; "
-              f"per controller: " + ", ".join(f"{k} {v:.1f} s" for k, v in wall.items()), ""]
-    path.write_text("\n".join(lines))
+    lines += ["## Run", "", f"Wall time: {info.get('total_wall_s', sum(wall.values())):.1f} s; stages: "
+              + ", ".join(f"{k[:-2]} {v:.1f} s" for k, v in info.get("stages_s", {}).items()) + ".", "",
+              "| controller | JAX loop | wall s | simulated s | real-time factor |", "|---|---|---:|---:|---:|"]
+    lines += [f"| {c} | {d['loop']} | {d['wall_s']:.1f} | {d['simulated_s']:.0f} | {d['real_time_factor']:,.0f} |"
+              for c, d in info.get("controllers", {}).items()]
+    lines += ["", "Controllers that share a JAX loop (mpc and empc: the same QP) share its wall time and "
+              "real-time factor; the lanes (cycles × throttles) of one loop run vmapped together, so they "
+              "share it too.", ""]
+    _write_atomic(path, "\n".join(lines))

@@ -10,22 +10,25 @@ parameter updates to the controller's bumpless ``set_params``.
 
 from __future__ import annotations
 
+import os
 import time
 from dataclasses import asdict, dataclass, field
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from benchmarks.loop.closed_loop import LoopInputs, LoopSettings, run_loops
 from benchmarks.loop.metrics import tracking_metrics
-from benchmarks.loop.scenarios import scenario_target, scenario_weights
+from benchmarks.loop.scenarios import BenchInputError, scenario_target, scenario_weights
+from benchmarks.vehicle.cycles import DriveCycle, cycle
 from mpc_throttle.control.catalog import CATALOG, controller, jax_law, loop_names
 from mpc_throttle.control.setpoint import DEFAULT_REF_RATE_DEG_S
 from mpc_throttle.model.params import ThrottleParams
 from mpc_throttle.model.presets import load_throttle
 from mpc_throttle.model.timing import CONTROL_RATE_HZ
 
-__all__ = ["BenchConfig", "LaneResult", "run_matrix", "DEFAULT_CYCLES"]
+__all__ = ["BenchConfig", "LaneResult", "run_matrix", "DEFAULT_CYCLES", "named_cycles", "named_throttles", "input_name"]
 
 DEFAULT_CYCLES = ("nedc", "wltc3b", "ftp75", "hwfet", "us06")
 
@@ -59,14 +62,45 @@ class LaneResult:
     trace: dict[str, np.ndarray] | None = field(default=None, repr=False)
 
 
+def _unique(names: list[str], specs: tuple[str, ...], what: str, option: str) -> None:
+    seen: dict[str, str] = {}
+    for name, spec in zip(names, specs):
+        if name in seen:
+            raise BenchInputError(f"two {what} have the name {name!r} ({seen[name]!r} and {spec!r}): results, "
+                                  f"plots and tables are keyed by it; rename one file or give it once ({option})")
+        seen[name] = spec
+
+
+def input_name(spec: str) -> str:
+    """The name results are keyed by: a built-in name or preset as given, a file by its stem."""
+    s = str(spec)
+    return Path(s).stem if s.lower().endswith((".csv", ".json")) or os.sep in s or "/" in s else s
+
+
+def named_cycles(specs: tuple[str, ...]) -> dict[str, DriveCycle]:
+    """The cycles by their names (built-in names, or file stems), read once; a clear error when two
+    share a name."""
+    cycles = [cycle(s) for s in specs]
+    _unique([c.name for c in cycles], specs, "cycles", "--cycle")
+    return {c.name: c for c in cycles}
+
+
+def named_throttles(specs: tuple[str, ...]) -> dict[str, ThrottleParams]:
+    """The throttles by their names (presets as given, files by stem), read once; a clear error when
+    two share a name."""
+    names = [input_name(s) for s in specs]
+    _unique(names, specs, "throttles", "--throttle")
+    return {n: load_throttle(s) for n, s in zip(names, specs)}
+
+
 def _references(cfg: BenchConfig) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
     """(shaped, raw): the throttle task's reference per cycle, and the ECU's α_ref it came from."""
     from benchmarks.vehicle.reference import reference_trace
     from mpc_throttle.control.setpoint import shape_reference
 
     refs, raw = {}, {}
-    for name in cfg.cycles:
-        tr = reference_trace(name, rate_hz=cfg.rate_hz)
+    for name, c in named_cycles(cfg.cycles).items():
+        tr = reference_trace(c, rate_hz=cfg.rate_hz)
         r = np.asarray(tr.alpha_ref, dtype=float)
         if cfg.max_seconds is not None:
             r = r[: int(round(cfg.max_seconds * cfg.rate_hz))]
@@ -81,15 +115,16 @@ def run_matrix(cfg: BenchConfig, progress: bool = True) -> tuple[list[LaneResult
 
     dt = 1.0 / cfg.rate_hz
     calib = load_throttle(cfg.calibration)
-    throttles = {name: load_throttle(name) for name in cfg.throttles}
+    throttles = named_throttles(cfg.throttles)
+    cycle_names = list(named_cycles(cfg.cycles))
     t0 = time.perf_counter()
     refs, raw_refs = _references(cfg)
     t_ref = time.perf_counter() - t0
-    lanes = [(c, th) for c in cfg.cycles for th in cfg.throttles]
+    lanes = [(c, th) for c in cycle_names for th in throttles]
     lengths = np.array([len(refs[c]) for c, _ in lanes])
     n = int(lengths.max())
     rng = np.random.default_rng(cfg.seed)
-    noise_by_cycle = {c: rng.standard_normal((n, 2)) for c in cfg.cycles}
+    noise_by_cycle = {c: rng.standard_normal((n, 2)) for c in cycle_names}
     R = np.stack([np.r_[refs[c], np.full(n - len(refs[c]), refs[c][-1])] for c, _ in lanes])
     # what the setpoint limit heads to: the preview of laws that take it (at the limit they assume)
     A = np.stack([np.r_[raw_refs[c], np.full(n - len(raw_refs[c]), raw_refs[c][-1])] for c, _ in lanes])
@@ -148,11 +183,20 @@ def run_matrix(cfg: BenchConfig, progress: bool = True) -> tuple[list[LaneResult
                     trace["published"] = res.published[i][keep]
                     trace["published_t"] = res.published_k[keep] * dt
             results.append(LaneResult(c, th, name, metrics, trace))
+    per_ctrl = {}
+    for name in [*cfg.controllers, *([baseline] if baseline else [])]:
+        key = name if name == baseline else CATALOG[name].loop
+        sharing = [c for c in cfg.controllers if CATALOG[c].loop == key] if name != baseline else [name]
+        per_ctrl[name] = {"loop": key, "wall_s": timing[key], "simulated_s": sim_seconds,
+                          "real_time_factor": sim_seconds / timing[key], "lanes": len(lanes),
+                          "shared_with": [c for c in sharing if c != name]}
     info = {
         "config": asdict(cfg),
+        "names": {"cycles": cycle_names, "throttles": list(throttles)},
         "wall_s": {"references": t_ref, **{f"loop_{k}": v for k, v in timing.items()}},
         "simulated_s_per_controller": sim_seconds,
         "real_time_factor": {k: sim_seconds / v for k, v in timing.items()},
+        "controllers": per_ctrl,
         "lanes": len(lanes),
     }
     return results, info

@@ -44,6 +44,7 @@ __all__ = [
     "StepSuiteError",
     "time_optimal_move",
     "run_step_suite",
+    "run_step_suites",
     "SETTLE_BAND_DEG",
 ]
 
@@ -327,19 +328,8 @@ def run_step_suite(
              else np.zeros((len(cases), n_max, 2)))
 
     if backend == "jax":
-        from benchmarks.loop.closed_loop import LoopInputs, run_loops
-        from benchmarks.loop.kernel import LoopSettings
-
-        # the kernel's loop with a fresh reading of the angle at each control instant (no
-        # conversion age) through the sensor chain, or the exact angle
-        ls = LoopSettings(dt=float(dt), substeps=int(substeps), age_substeps=0, noise=bool(sensors),
-                          ideal_sensor=not sensors, chunk=n_max + 1)
-        # run_loops gives θ at each control instant, the suite's samples are at the period ends:
-        # one more period (reference held), and θ shifted by one
-        r1 = np.concatenate([refs, refs[:, -1:]], axis=1)
-        n1 = np.concatenate([noise, noise[:, -1:]], axis=1)
-        res = run_loops(law, params, plant, plant, LoopInputs(r1, np.zeros_like(r1), n1), ls, theta0=theta0s)
-        ys, us = res.theta[:, 1:], res.u[:, :-1]
+        ys, us = _jax_moves(law, params, [plant], refs, theta0s, noise, dt, substeps, sensors)
+        ys, us = ys[0], us[0]
     else:
         from mpc_throttle.model.plant_py import step_py
         from mpc_throttle.model.sensors import measure_angle
@@ -359,6 +349,10 @@ def run_step_suite(
                 y = float(measure_angle(th, noise[i, k])) if sensors else th
                 ys[i, k], us[i, k] = th, u
 
+    return _result(law, law_name, plant_name, plant, cases, t, refs, ys, us, n_pre, dt)
+
+
+def _result(law, law_name, plant_name, plant, cases, t, refs, ys, us, n_pre, dt) -> StepSuiteResult:
     metrics, traces = [], []
     for i, c in enumerate(cases):
         n = n_pre + int(round(c.duration_s / dt))
@@ -366,3 +360,47 @@ def run_step_suite(
         metrics.append(_metrics(c, t[:n], refs[i, :n], ys[i, :n], us[i, :n], t_opt))
         traces.append({"t": t[:n], "r": refs[i, :n], "y": ys[i, :n], "u": us[i, :n]})
     return StepSuiteResult(law_name or getattr(law, "name", type(law).__name__), plant_name, metrics, traces)
+
+
+def _jax_moves(law, params, plants, refs, theta0s, noise, dt, substeps, sensors):
+    """The moves on every plant in one vmapped kernel run (lanes = plants × moves); returns
+    (θ, u) of shape (plants, moves, n) with θ at the end of each period."""
+    from benchmarks.loop.closed_loop import LoopInputs, run_loops
+    from benchmarks.loop.kernel import LoopSettings
+
+    m, n = refs.shape
+    # the kernel's loop with a fresh reading of the angle at each control instant (no conversion
+    # age) through the sensor chain, or the exact angle
+    ls = LoopSettings(dt=float(dt), substeps=int(substeps), age_substeps=0, noise=bool(sensors),
+                      ideal_sensor=not sensors, chunk=n + 1)
+    # run_loops gives θ at each control instant, the suite's samples are at the period ends: one
+    # more period (reference held), and θ shifted by one
+    r1 = np.tile(np.concatenate([refs, refs[:, -1:]], axis=1), (len(plants), 1))
+    n1 = np.tile(np.concatenate([noise, noise[:, -1:]], axis=1), (len(plants), 1, 1))
+    P = plants[0] if len(plants) == 1 else ThrottleParams.stack([p for p in plants for _ in range(m)])
+    res = run_loops(law, params, P, P, LoopInputs(r1, np.zeros_like(r1), n1), ls,
+                    theta0=np.tile(theta0s, len(plants)))
+    return res.theta[:, 1:].reshape(len(plants), m, n), res.u[:, :-1].reshape(len(plants), m, n)
+
+
+def run_step_suites(law: Any, params: ThrottleParams, plants: dict[str, ThrottleParams], *,
+                    cases: tuple[StepCase, ...] = STEP_SUITE, dt: float = CONTROL_PERIOD_S, substeps: int = 10,
+                    law_name: str | None = None, sensors: bool = False, noise_seed: int = 0
+                    ) -> dict[str, StepSuiteResult]:
+    """:func:`run_step_suite` (JAX back-end, no warm-up) on several plants in one compiled, vmapped
+    run: the law built from ``params`` on each plant of ``plants`` (name → parameters)."""
+    if not plants:
+        raise StepSuiteError("give at least one plant")
+    if not cases:
+        raise StepSuiteError("give at least one StepCase")
+    n_pre = int(round(PRE_ROLL_S / dt))
+    n_max = n_pre + max(int(round(c.duration_s / dt)) for c in cases)
+    t = (np.arange(n_max) - n_pre + 1) * dt
+    refs = np.stack([c.reference((np.arange(n_max) - n_pre) * dt) for c in cases])
+    theta0s = np.array([c.start_deg * _DEG for c in cases])
+    noise = (np.random.default_rng(noise_seed).standard_normal((len(cases), n_max, 2)) if sensors
+             else np.zeros((len(cases), n_max, 2)))
+    names = list(plants)
+    ys, us = _jax_moves(law, params, [plants[k] for k in names], refs, theta0s, noise, dt, substeps, sensors)
+    return {k: _result(law, law_name, k, plants[k], cases, t, refs, ys[j], us[j], n_pre, dt)
+            for j, k in enumerate(names)}
