@@ -51,7 +51,6 @@ __all__ = [
     "encode_command",
     "encode_fault",
     "decode_payload",
-    "Telemetry",
     "PAYLOAD_FORMATS",
     "LINE_BYTES_PER_S",
 ]
@@ -129,12 +128,6 @@ class Frame(NamedTuple):
     type: int
     seq: int
     payload: bytes
-
-
-class Telemetry(NamedTuple):
-    angle_pct: float
-    u_pct: float
-    status: int
 
 
 def encode(msg_type: int, seq: int, payload: bytes = b"") -> bytes:

@@ -13,11 +13,9 @@ import os
 from dataclasses import dataclass, field, fields
 from typing import Any
 
-import numpy as np
-
 from mpc_throttle.model.params import NormalisedParams, ThrottleParams
 
-__all__ = ["IdentResult", "NORMALISED_UNITS", "normalised_from", "relative_errors", "lstsq_cov"]
+__all__ = ["IdentResult", "NORMALISED_UNITS", "normalised_from", "relative_errors"]
 
 #: Unit of each normalised figure (torques over K are in % duty).
 NORMALISED_UNITS = {
@@ -61,12 +59,6 @@ class IdentResult:
     def params(self) -> ThrottleParams:
         """Absolute parameters with K held at :attr:`K`."""
         return ThrottleParams.from_normalised(self.normalised, self.K)
-
-    def with_K(self, K: float) -> IdentResult:
-        """The same result with another motor gain [N·m/%]."""
-        if not (isinstance(K, (int, float)) and K > 0 and math.isfinite(K)):
-            raise ValueError(f"K must be a positive number of N·m/%, got {K!r}")
-        return IdentResult(self.method, self.normalised, self.std, self.identified, float(K), self.diagnostics)
 
     def figure(self, name: str) -> float:
         return float(getattr(self.normalised, name))
@@ -124,15 +116,3 @@ def relative_errors(result: IdentResult, truth: ThrottleParams) -> dict[str, flo
         v = result.figure(name)
         out[name] = v - ref if NORMALISED_UNITS[name] == "rad" else (v - ref) / ref
     return out
-
-
-def lstsq_cov(Phi: np.ndarray, resid: np.ndarray, weights: np.ndarray | None = None,
-              correlation: float = 1.0, ridge: np.ndarray | None = None) -> np.ndarray:
-    """Covariance of an LS estimate: σ̂²·(ΦᵀWΦ + ridge)⁻¹·correlation (σ̂² from the residuals)."""
-    w = np.ones(len(resid)) if weights is None else weights
-    dof = max(len(resid) - Phi.shape[1], 1)
-    s2 = float(np.sum(w * resid**2) / dof)
-    A = Phi.T @ (Phi * w[:, None])
-    if ridge is not None:
-        A = A + ridge * s2
-    return s2 * correlation * np.linalg.inv(A)

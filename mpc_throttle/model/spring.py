@@ -20,7 +20,7 @@ import numpy as np
 
 from .params import ThrottleParams
 
-__all__ = ["spring_torque", "spring_torque_scalar", "spring_slope", "inverse_spring"]
+__all__ = ["spring_torque", "spring_torque_scalar", "inverse_spring"]
 
 
 def spring_torque(p: ThrottleParams, theta: Any, xp: Any = np) -> Any:
@@ -39,13 +39,6 @@ def spring_torque_scalar(p: ThrottleParams, theta: float) -> float:
         return -p.m_lh_minus - p.k_minus * (p.theta_lh_minus - theta)
     return -p.m_lh_minus + (p.m_lh_plus + p.m_lh_minus) * (theta - p.theta_lh_minus) / (
         p.theta_lh_plus - p.theta_lh_minus
-    )
-
-
-def spring_slope(p: ThrottleParams, theta: Any, xp: Any = np) -> Any:
-    """dT_s/dθ [N·m/rad]: k- below, the limp-home slope inside, k+ above the region."""
-    return xp.where(
-        theta > p.theta_lh_plus, p.k_plus, xp.where(theta < p.theta_lh_minus, p.k_minus, p.k_lh)
     )
 
 
