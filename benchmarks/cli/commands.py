@@ -204,6 +204,7 @@ def findings(summary: dict[str, dict[tuple[str, str], float]], throttles: list[s
 
 
 def cmd_run(args: argparse.Namespace) -> int:
+    from benchmarks.cache import use_compilation_cache
     from benchmarks.cli.report import (
         SCHEMA_VERSION,
         plot_identified,
@@ -215,7 +216,6 @@ def cmd_run(args: argparse.Namespace) -> int:
         write_report,
         write_steps_csv,
     )
-    from benchmarks.loop.kernel import use_compilation_cache
     from benchmarks.loop.runner import DEFAULT_CYCLES, BenchConfig, named_cycles, named_throttles, run_matrix
     from mpc_throttle.model.presets import load_throttle
 

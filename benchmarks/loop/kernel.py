@@ -41,7 +41,7 @@ from mpc_throttle.model.sensors import ADS1115, DEFAULT_SENSORS, SensorPair, mea
 from mpc_throttle.model.timing import CONTROL_PERIOD_S
 
 __all__ = ["LoopSettings", "has_block_form", "plant_period", "control_period", "run_chunked",
-           "strong_types", "use_compilation_cache"]
+           "strong_types"]
 
 
 @dataclass(frozen=True)
@@ -252,21 +252,3 @@ def run_chunked(
     outs = jax.tree.map(lambda a: a[:, :n] if batched else a[:n], outs)
     return carry, outs
 
-
-def use_compilation_cache(enabled: bool = True) -> str | None:
-    """Turn JAX's persistent compilation cache on (in the user's cache directory:
-    ``$MPC_THROTTLE_CACHE``, else ``$XDG_CACHE_HOME/mpc-throttle``, else ``~/.cache/mpc-throttle``,
-    subfolder ``jax``), so a second run of the same matrix loads its compiled loops instead of
-    compiling them; returns the directory (None when ``enabled`` is False).  Every compiled function
-    is kept (no minimum compile time or size): the loops of a run are few and each is worth it.
-    """
-    if not enabled:
-        return None
-    from benchmarks.vehicle.reference import cache_dir
-
-    path = cache_dir() / "jax"
-    path.mkdir(parents=True, exist_ok=True)
-    jax.config.update("jax_compilation_cache_dir", str(path))
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
-    jax.config.update("jax_persistent_cache_min_entry_size_bytes", -1)
-    return str(path)

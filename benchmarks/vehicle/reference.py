@@ -30,6 +30,7 @@ from typing import NamedTuple
 
 import numpy as np
 
+from benchmarks.cache import cache_dir
 from benchmarks.vehicle.cycles import DriveCycle, cycle
 from mpc_throttle.model.timing import CONTROL_RATE_HZ
 
@@ -44,16 +45,6 @@ class ReferenceTrace(NamedTuple):
 
     t: np.ndarray
     alpha_ref: np.ndarray
-
-
-def cache_dir() -> Path:
-    """Where traces are kept (see the module doc for the order of the environment variables)."""
-    env = os.environ.get("MPC_THROTTLE_CACHE")
-    if env:
-        return Path(env)
-    xdg = os.environ.get("XDG_CACHE_HOME")
-    base = Path(xdg) if xdg else Path.home() / ".cache"
-    return base / "mpc-throttle"
 
 
 def _check_rate(rate_hz: float, method: str) -> None:
