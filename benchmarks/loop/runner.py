@@ -150,6 +150,7 @@ def run_matrix(cfg: BenchConfig, progress: bool = True) -> tuple[list[LaneResult
     per_run: dict[str, Any] = {}
     for key in runs:
         name = "pid" if key == baseline else key
+        t1 = time.perf_counter()  # a controller's time includes building its law (the explicit table)
         law = jax_law(name, calib, dt, settings=(cfg.tuning or {}).get(name))
         adapt = None
         if cfg.adaptive and key != baseline:
@@ -163,7 +164,6 @@ def run_matrix(cfg: BenchConfig, progress: bool = True) -> tuple[list[LaneResult
             bar.update(k - done[0])
             done[0] = k
 
-        t1 = time.perf_counter()
         target = A if preview_ok and controller("pid" if key == baseline else key).preview else None
         per_run[key] = run_loops(law, p_c, p_a, p_b, LoopInputs(R, W, N, target), settings, adapt, tick)
         timing[key] = time.perf_counter() - t1
