@@ -123,7 +123,7 @@ def test_params_and_presets_do_not_import_each_other():
     assert not [m for m in mods if m.endswith("presets")], mods
 
 
-_TIME_NAMES = ("dt", "period", "rate", "hz")
+_TIME_NAMES = ("dt", "period", "hz")  # "rate" alone is too wide: a forgetting rate is not a period
 
 
 def _is_time_name(name: str) -> bool:
