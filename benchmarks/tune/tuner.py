@@ -25,7 +25,8 @@ from .cost import CostSettings, TuneBatch, fleet_cost, hand_norms, member_terms
 from .smooth_loop import SmoothLoop, pad_windows
 from .space import PIDSpace
 
-__all__ = ["cycle_windows", "build_batch", "TuneResult", "tune", "loss_and_grad", "validate", "STEP_MOVES"]
+__all__ = ["cycle_windows", "build_batch", "TuneResult", "tune", "loss_and_grad", "loss_value", "tune_nelder_mead",
+           "validate", "STEP_MOVES"]
 
 #: step moves of the cost (start, end) [°]: across limp-home, small, medium, large (step suite)
 STEP_MOVES: tuple[tuple[float, float], ...] = ((5.0, 15.0), (20.0, 21.0), (30.0, 60.0), (10.0, 80.0))
@@ -102,12 +103,15 @@ class TuneResult:
     terms_tuned: dict[str, np.ndarray]
     norms: dict[str, float]
     settings: dict[str, Any] = field(default_factory=dict)
+    #: (wall time [s], best z so far) after each evaluation
+    path: list[tuple[float, np.ndarray]] = field(default_factory=list)
 
 
 def tune(space: PIDSpace, batch: TuneBatch, s: SmoothLoop = SmoothLoop(), cs: CostSettings = CostSettings(),
          iters: int = 30, lr: float = 0.05, z0: np.ndarray | None = None,
-         progress: Callable[[int, float], None] | None = None) -> TuneResult:
-    """Adam (optax) on the fleet cost, gradient by ``jax.grad`` through the smooth loop."""
+         progress: Callable[[int, float], None] | None = None, budget_s: float | None = None) -> TuneResult:
+    """Adam (optax) on the fleet cost, gradient by ``jax.grad`` through the smooth loop; stops
+    after ``iters`` steps or when ``budget_s`` of wall time (compile included) is spent."""
     import optax
 
     if not (isinstance(iters, int) and iters >= 0):
@@ -122,7 +126,7 @@ def tune(space: PIDSpace, batch: TuneBatch, s: SmoothLoop = SmoothLoop(), cs: Co
     nj = {k: jnp.asarray(np.float64(v)) for k, v in norms.items()}
     opt = optax.adam(lr)
     state = opt.init(z)
-    history, wall = [], []
+    history, wall, path = [], [], []
     best_z, best_v, best_terms = np.asarray(z), math.inf, terms_hand
     for it in range(iters + 1):
         (v, (_, terms)), g = vg(z, batch, nj)
@@ -133,12 +137,13 @@ def tune(space: PIDSpace, batch: TuneBatch, s: SmoothLoop = SmoothLoop(), cs: Co
             progress(it, v)
         if math.isfinite(v) and v < best_v:
             best_v, best_z, best_terms = v, np.asarray(z), terms
-        if it == iters or not np.all(np.isfinite(np.asarray(g))):
+        path.append((wall[-1], best_z))
+        if it == iters or not np.all(np.isfinite(np.asarray(g))) or (budget_s is not None and wall[-1] > budget_s):
             break
         upd, state = opt.update(g, state, z)
         z = optax.apply_updates(z, upd)
     terms_tuned = jax.tree.map(np.asarray, best_terms)
-    return TuneResult(best_z, history, wall, terms_hand, terms_tuned, norms, space.settings_json(best_z))
+    return TuneResult(best_z, history, wall, terms_hand, terms_tuned, norms, space.settings_json(best_z), path)
 
 
 def _unit_norms() -> dict[str, Any]:
@@ -195,3 +200,58 @@ def validate(settings: dict[str, dict[str, Any]], members: list[ThrottleParams],
                      "median_rms_deg": float(np.median(rms)), "worst_rms_deg": float(np.max(rms)),
                      "median_settled_deg": float(np.median(rms_s)), "worst_settled_deg": float(np.max(rms_s))}
     return out
+
+
+class _Budget(Exception):
+    """The derivative-free baseline's wall-time budget is spent."""
+
+
+def loss_value(space: PIDSpace, s: SmoothLoop = SmoothLoop(), cs: CostSettings = CostSettings()):
+    """``f(z, batch, norms) -> cost``, jitted, without the gradient (what a derivative-free method pays)."""
+
+    def loss(z, b, norms):
+        return fleet_cost(member_terms(space.law(z, s.dt), b, s, cs), norms, cs)[0]
+
+    return jax.jit(loss)
+
+
+def tune_nelder_mead(space: PIDSpace, batch: TuneBatch, s: SmoothLoop = SmoothLoop(),
+                     cs: CostSettings = CostSettings(), budget_s: float = 60.0, max_evals: int = 10_000,
+                     norms: dict[str, float] | None = None) -> TuneResult:
+    """The derivative-free baseline: scipy's Nelder–Mead on the same cost from the same start
+    (z = 0, initial simplex steps 0.1 in z: a 10 % change of each gain), stopped when ``budget_s``
+    of wall time (compile included, as for :func:`tune`) or ``max_evals`` is spent.  ``history``
+    holds the best cost so far after each evaluation."""
+    from scipy.optimize import minimize
+
+    f = loss_value(space, s, cs)
+    t0 = time.perf_counter()
+    if norms is None:
+        terms_hand = jax.tree.map(np.asarray, jax.jit(lambda z, b: member_terms(space.law(z, s.dt), b, s, cs))(
+            jnp.asarray(space.zero()), batch))
+        norms = hand_norms(terms_hand)
+    else:
+        terms_hand = {}
+    nj = {k: jnp.asarray(np.float64(v)) for k, v in norms.items()}
+    history, wall, path = [], [], []
+    best = [math.inf, space.zero()]
+
+    def obj(z):
+        if wall and (wall[-1] > budget_s or len(history) >= max_evals):
+            raise _Budget
+        v = float(f(jnp.asarray(z, dtype=float), batch, nj))
+        if math.isfinite(v) and v < best[0]:
+            best[0], best[1] = v, np.array(z, dtype=float)
+        history.append(best[0])
+        wall.append(time.perf_counter() - t0)
+        path.append((wall[-1], best[1]))
+        return v if math.isfinite(v) else 1e30
+
+    z0 = space.zero()
+    simplex = np.vstack([z0] + [z0 + 0.1 * np.eye(space.size)[i] for i in range(space.size)])
+    try:
+        minimize(obj, z0, method="Nelder-Mead", options={"initial_simplex": simplex, "maxfev": max_evals,
+                                                         "xatol": 1e-4, "fatol": 1e-6})
+    except _Budget:
+        pass
+    return TuneResult(best[1], history, wall, terms_hand, {}, norms, space.settings_json(best[1]), path)
