@@ -123,7 +123,7 @@ def test_dask_local_cluster_gives_the_in_process_figures():
 
     cfg = dict(n=2, seed=7, controllers=("str",), max_seconds=2.0)
     here = run_fleet(FleetConfig(**cfg, shard_size=2))
-    with LocalCluster(n_workers=2, threads_per_worker=1, processes=False, dashboard_address=None) as cluster, \
+    with LocalCluster(n_workers=2, threads_per_worker=1, processes=False, dashboard_address=":0") as cluster, \
             Client(cluster) as client:
         there = run_fleet(FleetConfig(**cfg, shard_size=1), client=client)
     a, b = _figures(here), _figures(there)

@@ -246,7 +246,7 @@ def open_client(spec: str) -> tuple[Any, Any]:
             workers = 0
         if workers < 1:
             raise FleetInputError(f"--scheduler {spec!r}: give local or local:N with N ≥ 1 workers")
-        cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=False, dashboard_address=None)
+        cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=False, dashboard_address=":0")
         return Client(cluster), cluster
     if "://" not in spec and ":" not in spec:
         raise FleetInputError(f"--scheduler {spec!r}: expected none, local[:N] or a scheduler address "
