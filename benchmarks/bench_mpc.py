@@ -87,6 +87,65 @@ def _time_calls(fn, P: np.ndarray) -> list[int]:
     return out
 
 
+# Timing inside C: the generated law called through a function pointer, each call timed with
+# clock_gettime (≈ 20 ns of it in the figure), with no Python between the calls: what the C runtime
+# on the Pi pays per period (the ctypes figures add Python's per-call cost and the copy of p).
+_HARNESS = r"""
+#include <time.h>
+typedef double (*empc_fn)(const double *, int *);
+typedef int (*osqp_fn)(const double *, double *);
+static long long now_ns(void) {
+  struct timespec t;
+  clock_gettime(CLOCK_MONOTONIC, &t);
+  return (long long)t.tv_sec * 1000000000LL + t.tv_nsec;
+}
+void time_empc(void *fn, const double *P, int n, int npar, long long *ns, double *w) {
+  empc_fn f = (empc_fn)fn;
+  int k, region = 0;
+  for (k = 0; k < n; ++k) {
+    long long t0 = now_ns();
+    w[k] = f(P + (long)k * npar, &region);
+    ns[k] = now_ns() - t0;
+  }
+}
+void time_osqp(void *fn, const double *P, int n, int npar, long long *ns, double *z, int nz) {
+  osqp_fn f = (osqp_fn)fn;
+  int k;
+  for (k = 0; k < n; ++k) {
+    long long t0 = now_ns();
+    f(P + (long)k * npar, z + (long)k * nz);
+    ns[k] = now_ns() - t0;
+  }
+}
+"""
+
+
+def _in_c(folder: str, library, symbol: str, P: np.ndarray, nz: int = 0) -> list[int]:
+    """Per-call times [ns] of ``symbol`` of ``library`` (a ctypes CDLL) over the rows of P, timed in C."""
+    import ctypes
+    import os
+
+    from mpc_throttle.codegen.build import compile_shared, load_library
+
+    src = os.path.join(folder, "harness.c")
+    with open(src, "w", encoding="utf-8") as fh:
+        fh.write(_HARNESS)
+    h = load_library(compile_shared([src], os.path.join(folder, "libharness.so")))
+    P = np.ascontiguousarray(P, dtype=float)
+    ns = np.zeros(len(P), dtype=np.int64)
+    fn = ctypes.cast(getattr(library, symbol), ctypes.c_void_p)
+    dp = ctypes.POINTER(ctypes.c_double)
+    lp = ctypes.POINTER(ctypes.c_longlong)
+    if nz:
+        out = np.zeros((len(P), nz))
+        h.time_osqp(fn, P.ctypes.data_as(dp), len(P), P.shape[1], ns.ctypes.data_as(lp),
+                    out.ctypes.data_as(dp), nz)
+    else:
+        out = np.zeros(len(P))
+        h.time_empc(fn, P.ctypes.data_as(dp), len(P), P.shape[1], ns.ctypes.data_as(lp), out.ctypes.data_as(dp))
+    return [int(v) for v in ns]
+
+
 def _jax_cycle(params, table, es: ExplicitSettings, ref: np.ndarray, lanes: int = 0) -> tuple[float, float, float]:
     """(wall time [s], compile + first run [s], cycle length [s]) of the JAX closed loop."""
     from mpc_throttle._jax import jax, jnp
@@ -198,6 +257,8 @@ def main(argv: list[str] | None = None) -> None:
         print(f"  explicit law, NumPy      {_stats(_time_calls(np_eval, P))}")
         c_emp.evaluate(P[0], 0)
         print(f"  explicit law C, ctypes   {_stats(_time_calls(c_emp.evaluate, P))}")
+        print(f"  generated OSQP C, in C   {_stats(_in_c(tmp, c_osqp.library, 'thr_mpc_solve', P, py.form.nz))}")
+        print(f"  explicit law C, in C     {_stats(_in_c(tmp, c_emp.library, 'thr_empc_eval', P))}")
         worst = max(abs(c_osqp.solve(p)[0][0] - evaluate(table, p)[0]) for p in P[:: max(len(P) // 500, 1)])
         print(f"  generated OSQP vs explicit C: max |Δw₀| = {worst:.2e} % on 500 of the states")
 

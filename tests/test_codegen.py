@@ -127,6 +127,24 @@ def test_explicit_c_takes_a_new_table_without_recompiling(tmp_path):
     assert moved > 1e-3  # it really is the other table
 
 
+def test_explicit_c_refuses_a_table_with_more_facets_than_it_was_emitted_for(tmp_path):
+    from mpc_throttle.control.mpc import ExplicitSettings, build_explicit
+
+    small = ExplicitSettings(mpc=MPCSettings(blocks=(2, 4, 8)), n_check=2000)
+    law = build_explicit(preset("new"), small)
+    c = ExplicitC(build_explicit_c(law, tmp_path))
+    # the same law with 300 more (redundant) facets on every region: 0.01·ξ₀ ≤ 2
+    extra = np.zeros((law.n_regions, 300, law.n_par))
+    extra[:, :, 0] = 0.01
+    big = law._replace(A=np.concatenate([law.A, extra], axis=1),
+                       b=np.concatenate([law.b, np.full((law.n_regions, 300), 2.0)], axis=1))
+    assert evaluate(big, np.zeros(law.n_par))[0] == evaluate(law, np.zeros(law.n_par))[0]
+    with pytest.raises(CodegenError, match="facets"):
+        c.set_table(big)
+    for pv in seeded_points(preset("new"), small.mpc, build_qp(preset("new"), small.mpc), 200, 26)[0]:
+        assert abs(c.evaluate(pv)[0] - evaluate(law, pv)[0]) < 1e-6  # the table in use was kept
+
+
 def test_explicit_c_step_runs_the_same_loop_as_python(tmp_path):
     p = preset("aged_350k")
     table = cached_explicit(preset("new"))

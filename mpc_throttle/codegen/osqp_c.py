@@ -208,6 +208,11 @@ class OSQPC:
         self._z = np.zeros(self.nz)
         self._pp, self._zp = as_double_ptr(self._p), as_double_ptr(self._z)
 
+    @property
+    def library(self) -> ctypes.CDLL:
+        """The loaded shared library (for callers that time or call its C entry points directly)."""
+        return self._lib
+
     def solve(self, p) -> tuple[np.ndarray, int]:
         """(z, OSQP status_val) for the parameter p (1 = solved)."""
         self._p[:] = p
