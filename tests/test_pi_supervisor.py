@@ -25,13 +25,14 @@ from mpc_throttle.model.sensors import DEFAULT_SENSORS, Calibration
 
 P_NEW = preset("new")
 DEG = math.pi / 180
+NEW_LH_DEG = math.degrees(P_NEW.theta_lh_minus)
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
 @pytest.fixture(scope="module")
 def built(tmp_path_factory):
     out = {}
-    for c in ("pid", "mpc"):
+    for c in ("pid", "mpc", "mpc-daqp", "empc"):
         out[c] = prepare_runtime(c, P_NEW, tmp_path_factory.mktemp(f"sup-{c}"))
     return out
 
@@ -44,11 +45,11 @@ def _cfg(controller, realtime=False, **kw):
     return R.make_config(controller, P_NEW, Calibration.of(DEFAULT_SENSORS), safety, **kw)
 
 
-def _in_process(lib, controller, new=None, k_swap=None, seconds=0.8):
+def _in_process(lib, controller, new=None, k_swap=None, seconds=0.8, plant=None, **kw):
     blk = R.SharedBlock(lib)
     inject = [] if new is None else [(k_swap - 1, "param_publish", 0, 0.0)]
-    blk.init(_cfg(controller, sim_virtual=True, sim_seed=5, n_cycles=int(round(seconds / 0.002)), inject=inject),
-             R.pack_params(controller, P_NEW))
+    blk.init(_cfg(controller, sim_virtual=True, sim_seed=5, n_cycles=int(round(seconds / 0.002)), inject=inject,
+                  sim_params=plant, **kw), R.pack_params(controller, P_NEW))
     if new is not None:
         blk.stage_params(R.pack_params(controller, new))
     assert blk.run() == 0
@@ -99,6 +100,36 @@ def test_a_pid_parameter_swap_in_the_c_loop_is_bumpless(built, swap):
     u0, _ = _in_process(lib, "pid")
     u1, _ = _in_process(lib, "pid", new, k_swap)
     assert abs(u1[k_swap] - u0[k_swap]) <= 0.5, (u1[k_swap], u0[k_swap])
+
+
+@pytest.mark.parametrize("controller", ["mpc", "mpc-daqp", "empc"])
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_an_mpc_parameter_swap_in_the_c_loop_is_bumpless(built, controller, seed):
+    """A seeded fleet throttle run by the C loop's MPC built for ``new``; the supervisor's double
+    buffer swaps in the throttle's true parameters at a seeded cycle of a hold (the plate at its
+    reference).  At the swap cycle the duty differs from the run without the swap by ≤ 0.5
+    percentage points, although the compensation moves by more (MPC.set_params: the disturbance
+    estimate and the last input beyond the compensation are rebased at the last (r, θ̂))."""
+    from mpc_throttle.control.compensation import compensation
+    from mpc_throttle.control.mpc import MPCSettings
+    from mpc_throttle.model.fleet import sample_fleet
+
+    lib = R.load_library(built[controller][1])
+    rng = np.random.default_rng(seed)
+    moved = 0
+    for truth in sample_fleet(2, seed).members:
+        deg = float(rng.choice([NEW_LH_DEG - 2.5, NEW_LH_DEG + 1.5, 25.0, 40.0]))
+        ref = R.reference_schedule(f"hold:{deg}")
+        k_swap = K0 + int(rng.integers(0, 150))
+        u0, _ = _in_process(lib, controller, plant=truth, reference=ref)
+        u1, st = _in_process(lib, controller, truth, k_swap, plant=truth, reference=ref)
+        assert st["param_swaps"] == 1 and st["param_swap_cycle"] == k_swap and st["fault"] == 0
+        assert np.all(u1[:k_swap] == u0[:k_swap])
+        assert abs(u1[k_swap] - u0[k_swap]) <= 0.5, (deg, k_swap, u1[k_swap], u0[k_swap])
+        comp = MPCSettings().compensation
+        r = deg * DEG
+        moved += abs(compensation(truth, r, r, comp) - compensation(P_NEW, r, r, comp)) > 0.5
+    assert moved >= 1  # the swap moves the compensation by more than the tolerance
 
 
 def _wait(pred, timeout, step=0.0005):

@@ -288,6 +288,22 @@ def _pid_functions(law: Any) -> list[Any]:
             ca.Function("thr_pid_comp", [th, r, y], [compensation(p, r, y, law.comp, xm)])]
 
 
+def _rebase_function(settings: Any) -> Any:
+    """CasADi Function of the MPC's bumpless rebase (mpc.rebase_disturbance), traced from Python:
+    thr_rebase(xhat[3], v_prev, r_prev, theta_old[12], theta_new[12]) -> (xhat_new[3], v_prev_new)."""
+    import casadi as ca
+
+    from mpc_throttle.control.mpc import rebase_disturbance
+
+    xm = _casadi_math()
+    xhat, v_prev, r = ca.SX.sym("xhat", 3), ca.SX.sym("v_prev"), ca.SX.sym("r_prev")
+    old, new = ca.SX.sym("theta_old", len(FIELD_UNITS)), ca.SX.sym("theta_new", len(FIELD_UNITS))
+    x2, v2 = rebase_disturbance(_symbolic_params(old), _symbolic_params(new), settings,
+                                (xhat[0], xhat[1], xhat[2]), v_prev, r, xm)
+    return ca.Function("thr_rebase", [xhat, v_prev, r, old, new], [ca.vertcat(*x2), v2],
+                       ["xhat", "v_prev", "r_prev", "theta_old", "theta_new"], ["xhat_new", "v_prev_new"])
+
+
 def _casadi_file(functions: list[Any], name: str, folder: Path) -> None:
     import casadi as ca
 
@@ -314,7 +330,7 @@ def generate_sources(controller: str, params: ThrottleParams, folder: str | os.P
         from mpc_throttle.control.mpc import build_qp
 
         s = _mpc_settings(controller, law)
-        _casadi_file([prep_function(s)], "thr_prep", out)
+        _casadi_file([prep_function(s), _rebase_function(s)], "thr_prep", out)
         form = build_qp(params, s)
         defs += [f"#define NZ {form.nz}", f"#define NC {form.m}", f"#define NPAR {form.F.shape[1]}",
                  f"#define NPV {int(np.asarray(form.preview).size)}"]

@@ -6,8 +6,9 @@
  *   RT_CTRL_EMPC - the explicit law of mpc_throttle.codegen.explicit_c (thr_empc_eval).
  * Then u = sat(w0 + c), or the saturated LQR tail law when a solve fails (MPC.step), and
  * v_prev = u - u_c.  set_params: new QP matrices (OSQP/DAQP), new observer, and the disturbance
- * estimate rebased by the change of the spring feed-forward at the estimated angle
- * (mpc.rebase_disturbance), so u does not jump. */
+ * estimate and v_prev rebased by the change of the compensation at the last (r, estimated angle):
+ * d + delta, v_prev - delta (thr_rebase, CasADi-generated from mpc.rebase_disturbance), so neither
+ * the QP's offset c = u_c - d nor its previous net input v_prev + d jumps, and u does not. */
 #include <math.h>
 #include <string.h>
 
@@ -47,7 +48,7 @@
 #define N_PS (OFF_PV + NPV)
 
 static double ps_cur[N_PS];
-static double xhat[3], v_prev;
+static double xhat[3], v_prev, r_prev; /* r_prev: the last period's reference [rad] */
 static int region;
 static long n_fallback;
 static double w_buf[WMAX];
@@ -114,21 +115,6 @@ int ctrl_kind(void) { return RT_CTRL_KIND; }
 int ctrl_n_params(void) { return N_PS; }
 long ctrl_fallbacks(void) { return n_fallback; }
 
-static double spring_ff(const double *t, double th) {
-  /* T_s(th)/K (spec eq. 6), in the order of mpc_throttle.model.spring.spring_torque */
-  double ts;
-  const double J = t[0], K = t[1];
-  const double lhm = t[4], lhp = t[5], mm = t[6], mp = t[7], km = t[8], kp = t[9];
-  (void)J;
-  if (th > lhp)
-    ts = mp + kp * (th - lhp);
-  else if (th < lhm)
-    ts = -mm - km * (lhm - th);
-  else
-    ts = -mm + ((mp + mm) / (lhp - lhm)) * (th - lhm);
-  return ts / K;
-}
-
 static int load_form(const double *ps) {
 #if RT_CTRL_KIND == 2
   return thr_mpc_update(ps + OFF_PX, ps + OFF_AX, ps + OFF_F, ps + OFF_F0, ps + OFF_W, ps + OFF_S) ? -1 : 0;
@@ -142,14 +128,16 @@ static int load_form(const double *ps) {
 
 int ctrl_init(const double *ps, double y0, double r0) {
   int a, r, iw, w;
-  (void)r0;
   thr_prep_work(&a, &r, &iw, &w);
+  if (a > 8 || r > 4 || iw > WMAX || w > WMAX) return -2;
+  thr_rebase_work(&a, &r, &iw, &w);
   if (a > 8 || r > 4 || iw > WMAX || w > WMAX) return -2;
   memcpy(ps_cur, ps, sizeof(double) * (size_t)ctrl_n_params());
   if (load_form(ps_cur)) return -1;
   xhat[0] = y0;
   xhat[1] = xhat[2] = 0.0;
   v_prev = 0.0;
+  r_prev = r0;
   region = 0;
   return 0;
 }
@@ -218,15 +206,31 @@ int ctrl_step(double r, double y, double *u) {
   }
   memcpy(xhat, xn, sizeof xhat);
   v_prev = *u - u_c;
+  r_prev = r;
   return 0;
 }
 
+/* 0 swapped; -1 refused (a non-finite value or rebase: the old set stays in use); -2 the new QP
+   form failed to load and the old one could not be restored (the law is unusable: a fault). */
 int ctrl_set_params(const double *ps) {
-  double delta = spring_ff(ps, xhat[0]) - spring_ff(ps_cur, xhat[0]);
-  if (!isfinite(delta)) return -1;
-  if (load_form(ps)) return -1;
-  memcpy(ps_cur, ps, sizeof(double) * (size_t)ctrl_n_params());
-  xhat[2] -= delta;
+  const double *arg[5];
+  double *res_[2], xn[3], vn;
+  int i, n = ctrl_n_params();
+  for (i = 0; i < n; ++i)
+    if (!isfinite(ps[i])) return -1;
+  arg[0] = xhat;
+  arg[1] = &v_prev;
+  arg[2] = &r_prev;
+  arg[3] = ps_cur; /* the parameters in use (theta first) */
+  arg[4] = ps;
+  res_[0] = xn;
+  res_[1] = &vn;
+  if (thr_rebase(arg, res_, iw_buf, w_buf, 0)) return -1;
+  if (!isfinite(xn[0]) || !isfinite(xn[1]) || !isfinite(xn[2]) || !isfinite(vn)) return -1;
+  if (load_form(ps)) return load_form(ps_cur) ? -2 : -1;
+  memcpy(ps_cur, ps, sizeof(double) * (size_t)n);
+  memcpy(xhat, xn, sizeof xhat);
+  v_prev = vn;
 #if RT_CTRL_KIND == 4
   region = 0;
 #endif

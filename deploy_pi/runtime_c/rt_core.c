@@ -280,13 +280,18 @@ static void swap_params(rt_loop *L, int64_t k) {
   rt_shm *S = L->S;
   uint32_t seq = atomic_load_explicit(&S->param_seq, memory_order_acquire);
   uint32_t active;
+  int rc;
   if (seq == atomic_load_explicit(&S->param_applied, memory_order_relaxed)) return;
   active = atomic_load_explicit(&S->param_active, memory_order_relaxed) ^ 1u;
-  /* a set the law refuses (non-finite) leaves the old one in use, as the Python loop does */
-  if (!L->initialised || ctrl_set_params(S->params[active]) == 0) {
+  /* a set the law refuses (non-finite) leaves the old one in use, as the Python loop does; a law
+     that lost its QP form on the way (-2) latches OUTPUT: nothing it computes reaches the motor */
+  rc = L->initialised ? ctrl_set_params(S->params[active]) : 0;
+  if (rc == 0) {
     memcpy(L->ps, S->params[active], sizeof L->ps);
     atomic_fetch_add(&S->param_swaps, 1);
     S->param_swap_cycle = k;
+  } else if (rc < -1) {
+    safety_trip(&L->safety, RT_F_OUTPUT, k, (double)k * L->c->period_s, NAN);
   }
   atomic_store_explicit(&S->param_active, active, memory_order_release);
   atomic_store_explicit(&S->param_applied, seq, memory_order_release);

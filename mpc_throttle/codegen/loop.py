@@ -74,7 +74,7 @@ def explicit_c_step(law: ExplicitMPC, c: ExplicitC) -> StepFn:
                                    None if target is None else float(target), PY)
         w0, k = c.evaluate(p, state.region)
         u = min(max(w0 + p[P_C], -U_MAX), U_MAX)
-        return state._replace(xhat=xhat, v_prev=u - u_c, region=k), u
+        return state._replace(xhat=xhat, v_prev=u - u_c, r_prev=float(r), region=k), u
 
     return step
 
@@ -99,6 +99,6 @@ def full_c_step(law: ExplicitMPC, prep: CasadiPrep, c: ExplicitC) -> StepFn:
         xhat, p, u_c = prep(state.xhat, state.v_prev, float(r), float(y), target)
         w0, k = c.evaluate(p, state.region)
         u = min(max(w0 + p[P_C], -U_MAX), U_MAX)
-        return state._replace(xhat=xhat, v_prev=u - u_c, region=k), u
+        return state._replace(xhat=xhat, v_prev=u - u_c, r_prev=float(r), region=k), u
 
     return step

@@ -58,6 +58,7 @@ class ExplicitState(NamedTuple):
     observer: ObserverModel
     xhat: tuple[float, float, float]
     v_prev: float
+    r_prev: float  # last reference [rad] (set_params rebases the compensation there)
     region: int
     preview: PreviewMap  # the parameter map's preview tables, of the table's QP
 
@@ -85,7 +86,7 @@ class ExplicitMPC:
             except TypeError:  # unhashable (array-valued) parameters: build without the memo
                 table = build_explicit(params, self.settings)
         obs = build_observer(params, self.settings.mpc)
-        return ExplicitState(params, table, obs, (float(y0), 0.0, 0.0), 0.0, 0,
+        return ExplicitState(params, table, obs, (float(y0), 0.0, 0.0), 0.0, float(r0), 0,
                              preview_map(table.preview, self.settings.mpc, PY))
 
     def step(self, state: ExplicitState, r: float, y: float,
@@ -98,7 +99,7 @@ class ExplicitMPC:
                                    None if target is None else float(target))
         w0, k = evaluate(state.table, np.array(p), state.region)
         u = min(max(w0 + p[P_C], -U_MAX), U_MAX)
-        return state._replace(xhat=xhat, v_prev=u - u_c, region=k), u
+        return state._replace(xhat=xhat, v_prev=u - u_c, r_prev=float(r), region=k), u
 
     def set_params(self, state: ExplicitState, params: ThrottleParams) -> ExplicitState:
         table = state.table
@@ -111,8 +112,9 @@ class ExplicitMPC:
         """New parameters (and optionally a new table) without a bump (see ``MPC.set_params``)."""
         obs = build_observer(params, self.settings.mpc)
         table = state.table if table is None else table
-        return state._replace(params=params, observer=obs, table=table,
-                              xhat=rebase_disturbance(state.params, params, state.xhat), region=0,
+        xhat, v_prev = rebase_disturbance(state.params, params, self.settings.mpc, state.xhat, state.v_prev,
+                                          state.r_prev)
+        return state._replace(params=params, observer=obs, table=table, xhat=xhat, v_prev=v_prev, region=0,
                               preview=preview_map(table.preview, self.settings.mpc, PY))
 
 

@@ -128,6 +128,7 @@ class JaxMPCState(NamedTuple):
     obs_L: jax.Array
     xhat: jax.Array  # (θ̂, ω̂, d̂)
     v_prev: jax.Array
+    r_prev: jax.Array  # last reference [rad] (set_params rebases the compensation there)
     region: jax.Array
 
 
@@ -164,7 +165,7 @@ class ExplicitMPCJax:
         obs = self._observer()
         return JaxMPCState(params, jax_table(self.law, self.settings), obs.phi, obs.gamma, obs.L,
                            jnp.stack([jnp.asarray(y0, dtype=float), jnp.asarray(0.0), jnp.asarray(0.0)]),
-                           jnp.asarray(0.0), jnp.asarray(0, dtype=jnp.int32))
+                           jnp.asarray(0.0), jnp.asarray(r0, dtype=float), jnp.asarray(0, dtype=jnp.int32))
 
     def _observer(self, params: ThrottleParams | None = None) -> _Obs:
         if params is None:
@@ -187,13 +188,15 @@ class ExplicitMPCJax:
         pv = jnp.stack([jnp.asarray(v, dtype=float) for v in p])
         w0, k = evaluate_jax(state.table, pv, state.region, search_always, self.batched)
         u = jnp.clip(w0 + p[P_C], -U_MAX, U_MAX)
-        return state._replace(xhat=jnp.stack(xhat), v_prev=u - u_c, region=k), u
+        return state._replace(xhat=jnp.stack(xhat), v_prev=u - u_c, r_prev=jnp.asarray(r, dtype=float), region=k), u
 
     def set_params(self, state: JaxMPCState, params: ThrottleParams) -> JaxMPCState:
         """New parameters: compensation at once (traceable); outside ``jit``, a drift past the
         threshold rebuilds the table and observer (use :class:`.explicit.BackgroundRecompute` in a loop)."""
-        xhat = rebase_disturbance(state.params, params, (state.xhat[0], state.xhat[1], state.xhat[2]), jnp)
-        state = state._replace(params=params, xhat=jnp.stack(xhat))
+        xhat, v_prev = rebase_disturbance(state.params, params, self.settings.mpc,
+                                          (state.xhat[0], state.xhat[1], state.xhat[2]), state.v_prev,
+                                          state.r_prev, jnp)
+        state = state._replace(params=params, xhat=jnp.stack(xhat), v_prev=jnp.asarray(v_prev))
         leaves = jax.tree_util.tree_leaves(params)
         concrete = all(isinstance(v, (float, int, np.ndarray, np.floating)) for v in leaves)
         built_for = state.table.ratios

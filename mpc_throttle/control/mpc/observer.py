@@ -19,8 +19,8 @@ import numpy as np
 import scipy.linalg
 
 from ...model.params import ThrottleParams
-from ..compensation import PY, feedforward
-from .qp import MPCSettings, compensated_model
+from ..compensation import PY, compensation
+from .qp import MPCSettings, clip_reference, compensated_model
 
 __all__ = ["ObserverModel", "build_observer", "observe", "rebase_disturbance"]
 
@@ -63,12 +63,25 @@ def observe(obs: ObserverModel, xhat: Any, v_prev: Any, y: Any) -> tuple[Any, An
     return th_p + L[0] * innov, om_p + L[1] * innov, d + L[2] * innov
 
 
-def rebase_disturbance(old: ThrottleParams, new: ThrottleParams, xhat: Any, xp: Any = PY) -> Any:
-    """x̂ with d̂ shifted by the change of the spring feed-forward at θ̂, so u does not jump.
+def rebase_disturbance(old: ThrottleParams, new: ThrottleParams, settings: MPCSettings, xhat: Any,
+                       v_prev: Any, r: Any, xp: Any = PY) -> tuple[tuple[Any, Any, Any], Any]:
+    """(x̂, v_prev) rebased to new parameters so that neither the net input nor u jumps.
 
-    The estimate d̂ has absorbed the old compensation's error; the new feed-forward corrects
-    part of it, so that part leaves d̂ (the next u is then the same as with the old parameters).
+    The plate sees u − T(θ, ω)/K: with u = u_c + v it sees v + d, d the compensation's error (the
+    part of the spring and friction torque that u_c misses) that d̂ estimates.  New parameters change
+    the compensation at the last reference r and estimate θ̂ (where the last period evaluated it) by
+    Δ = u_c,new(r, θ̂) − u_c,old(r, θ̂) (spring feed-forward of spec eq. 6 and eq. 11 friction).  The
+    new u_c carries Δ that the old d̂ already held, so d̂ + Δ, and the QP's offset c = u_c − d̂
+    (u = w₀ + c) keeps its value.  The QP's previous net input w₋₁ = v_prev + d̂ and the observer's
+    prediction Γ·(v_prev + d̂) keep theirs when v_prev, the last input beyond the compensation
+    (u − u_c), takes the new u_c: v_prev − Δ.  The next u then differs from the run without a change
+    only through the new prediction model (and through the next period's move of θ̂ and r).
+
+    ``r`` is the period's reference before clipping [rad]; each parameter set clips it to its own
+    soft limits, as the period did.
     """
     th, om, d = xhat
-    delta = feedforward(new, th, xp) - feedforward(old, th, xp)
-    return (th, om, d - delta)
+    comp = settings.compensation
+    delta = (compensation(new, clip_reference(new, settings, r, xp), th, comp, xp)
+             - compensation(old, clip_reference(old, settings, r, xp), th, comp, xp))
+    return (th, om, d + delta), v_prev - delta

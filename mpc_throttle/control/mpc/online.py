@@ -97,6 +97,7 @@ class MPCState(NamedTuple):
     observer: ObserverModel
     xhat: tuple[float, float, float]  # θ̂ [rad], ω̂ [rad/s], d̂ [%]
     v_prev: float  # last input beyond the compensation [%]
+    r_prev: float  # last reference [rad] (where the compensation was evaluated: set_params rebases there)
     u_prev: float  # last applied input [%]
     n_fallback: int
     n_steps: int
@@ -125,7 +126,7 @@ class MPC:
         form = build_qp(params, self.settings)
         obs = build_observer(params, self.settings)
         xhat = (float(y0), 0.0, 0.0)
-        return MPCState(params, form, obs, xhat, 0.0, 0.0, 0, 0, OSQPSolver(form, self.settings),
+        return MPCState(params, form, obs, xhat, 0.0, float(r0), 0.0, 0, 0, OSQPSolver(form, self.settings),
                         preview_map(form.preview, self.settings, PY))
 
     def step(self, state: MPCState, r: float, y: float, target: float | None = None) -> tuple[MPCState, float]:
@@ -144,19 +145,21 @@ class MPC:
         else:
             u = float(fallback_input(state.form, p))
         return state._replace(
-            xhat=xhat, v_prev=u - u_c, u_prev=u, n_fallback=state.n_fallback + (not ok),
+            xhat=xhat, v_prev=u - u_c, r_prev=float(r), u_prev=u, n_fallback=state.n_fallback + (not ok),
             n_steps=state.n_steps + 1,
         ), u
 
     def set_params(self, state: MPCState, params: ThrottleParams) -> MPCState:
         """New parameters: compensation at once, QP matrices updated in place (no re-setup).
 
-        Bumpless: the disturbance estimate d̂ is rebased by the change of the spring feed-forward
-        at θ̂ (:func:`rebase_disturbance`), so the net torque, and with it u, does not jump.
+        Bumpless: the disturbance estimate d̂ and the last input beyond the compensation are rebased
+        by the change of the compensation at the last (r, θ̂) (:func:`rebase_disturbance`), so the
+        net torque the law commands, and with it u, does not jump.
         """
         form = build_qp(params, self.settings)
         obs = build_observer(params, self.settings)
         state.solver.update_form(form)
+        xhat, v_prev = rebase_disturbance(state.params, params, self.settings, state.xhat, state.v_prev,
+                                          state.r_prev)
         return state._replace(params=params, form=form, observer=obs,
-                              preview=preview_map(form.preview, self.settings, PY),
-                              xhat=rebase_disturbance(state.params, params, state.xhat))
+                              preview=preview_map(form.preview, self.settings, PY), xhat=xhat, v_prev=v_prev)
