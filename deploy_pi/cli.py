@@ -33,9 +33,11 @@ def make_law(name: str, c_library: str | None = None) -> Any:
     with ``c_library`` (the bundle's compiled ``lib/libthr_mpc.so``) solves its QP in the generated C."""
     from mpc_throttle.control.catalog import UnknownControllerError, pi_law
 
-    if name == "mpc" and c_library:
+    if c_library is not None:
         from .compiled import GeneratedMPC
 
+        if name != "mpc":
+            raise SystemExit(f"deploy-pi: a generated MPC library is for the controller 'mpc', not {name!r}")
         return GeneratedMPC(c_library)
     try:
         return pi_law(name)
@@ -74,7 +76,7 @@ def _cmd_run(a: argparse.Namespace) -> int:
     import dataclasses
 
     from .link import PiLink, open_pty_pair
-    from .runtime import LoopConfig, build_loop
+    from .runtime import LoopConfig, LoopConfigError, build_loop
 
     cfg, base = LoopConfig(), None
     if a.config:
@@ -98,6 +100,10 @@ def _cmd_run(a: argparse.Namespace) -> int:
     from .runtime_c.launch import resolve_runtime, run_c_loop
 
     c_law = resolve_runtime(cfg)
+    if c_law is not None and a.c_library:
+        raise LoopConfigError(f"--c-library is the Python loop's generated OSQP library; the C runtime (--runtime "
+                              f"{cfg.runtime} for {cfg.controller!r}) builds its own law: add --runtime python "
+                              "to use the library, or drop --c-library")
     if c_law is not None:  # the C runtime under the Python supervisor
         try:
             return run_c_loop(cfg, base, c_law, sim=a.sim, seed=a.seed, duration_s=a.duration, link=link)
@@ -396,6 +402,7 @@ def _input_errors() -> tuple[type[BaseException], ...]:
     from mpc_throttle.model.params import ParameterError
 
     from .ads1115 import ADCConfigError, HardwareUnavailable
+    from .compiled import GeneratedLibraryError
     from .deploy import DeployError
     from .hbridge import BridgeError
     from .host import HILError
@@ -405,8 +412,8 @@ def _input_errors() -> tuple[type[BaseException], ...]:
     from .runtime_c import RuntimeError_ as CRuntimeError
     from .safety import SafetyError
 
-    return (ParameterError, LoopConfigError, LoopError, SafetyError, LinkError, DeployError, HILError,
-            UnknownControllerError, ADCConfigError, HardwareUnavailable, BridgeError, OSError, CRuntimeError)
+    return (GeneratedLibraryError, ParameterError, LoopConfigError, LoopError, SafetyError, LinkError, DeployError,
+            HILError, UnknownControllerError, ADCConfigError, HardwareUnavailable, BridgeError, OSError, CRuntimeError)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -14,21 +14,35 @@ from typing import Any
 
 from mpc_throttle.model.params import ThrottleParams
 
-__all__ = ["GeneratedMPC", "build_generated_mpc"]
+__all__ = ["GeneratedMPC", "GeneratedLibraryError", "build_generated_mpc"]
+
+_HOW = ("expected a bundle's lib/libthr_mpc.so (deploy-pi build --controller mpc, compiled on the target by "
+        "deploy-pi push); rebuild it, or drop --c-library (loop.json: c_library) for OSQP in Python")
+
+
+class GeneratedLibraryError(ValueError):
+    """The generated MPC library is missing or is not one (the message says what came and how to fix it)."""
 
 
 class GeneratedMPC:
     """The online MPC law on the generated OSQP library (path to ``libthr_mpc.so``)."""
 
     def __init__(self, library: str | os.PathLike[str], prefix: str = "thr_", law: Any = None):
+        from mpc_throttle.codegen.build import CodegenError
         from mpc_throttle.codegen.osqp_c import OSQPC
         from mpc_throttle.control.mpc import MPC
 
-        if not os.path.exists(library):
-            raise FileNotFoundError(f"no generated MPC library at {library}: build it with deploy-pi build "
-                                    "--controller mpc and push (the target compiles it), or use --controller mpc")
+        path = os.fspath(library)
+        if not os.path.isfile(path):
+            what = "a directory" if os.path.isdir(path) else "no such file"
+            raise GeneratedLibraryError(f"c_library {path!r}: {what}; {_HOW}")
+        try:
+            self.c = OSQPC(path, prefix)
+        except (CodegenError, OSError, AttributeError) as exc:
+            cause = " ".join(str(exc).split()).rsplit(": ", 1)[-1][:80]  # the loader's reason, not the path again
+            raise GeneratedLibraryError(f"c_library {path!r} cannot be loaded as the generated MPC ({cause}); "
+                                        f"{_HOW}") from None
         self.law = MPC() if law is None else law
-        self.c = OSQPC(library, prefix)
         self.name = f"{self.law.name} (generated OSQP C)"
 
     def init(self, params: ThrottleParams, y0: float, r0: float) -> Any:

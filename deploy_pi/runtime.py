@@ -361,11 +361,16 @@ def _catalogue_law(c: LoopConfig, base: Path | None) -> Any:
     """The catalogue's deployable law; ``mpc`` on the bundle's compiled OSQP C when it is there."""
     from mpc_throttle.control.catalog import pi_law
 
-    lib = _resolve(c.c_library, base)
-    if c.controller == "mpc" and lib and os.path.exists(lib):
-        from .compiled import GeneratedMPC
+    if c.c_library is not None:  # given: used, or a clear error (never a silent fallback to Python OSQP)
+        if c.controller != "mpc":
+            raise LoopConfigError(f"c_library is the generated OSQP library of the online MPC (controller 'mpc'), "
+                                  f"the controller is {c.controller!r}: drop --c-library (loop.json: c_library)")
+        from .compiled import GeneratedLibraryError, GeneratedMPC
 
-        return GeneratedMPC(lib)
+        try:
+            return GeneratedMPC(_resolve(c.c_library, base))
+        except GeneratedLibraryError as exc:
+            raise LoopConfigError(str(exc)) from None
     try:
         return pi_law(c.controller)
     except ImportError as exc:

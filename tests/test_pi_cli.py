@@ -52,3 +52,22 @@ def test_calibrate_sim_writes_params(tmp_path, capsys):
     # K is held at the prior's (new) value: compare what is identifiable, T_c/K
     assert float(got.T_c / got.K) == pytest.approx(float(true.T_c / true.K), rel=0.05)
     assert "wrote" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("case", ["missing", "directory", "not_a_library", "wrong_controller", "c_runtime"])
+def test_a_c_library_that_cannot_be_used_exits_2_with_one_line(tmp_path, capsys, case):
+    """--c-library is used or refused: never a silent fall-back to the Python OSQP."""
+    lib = {"missing": tmp_path / "libthr_mpc.so", "directory": tmp_path,
+           "not_a_library": tmp_path / "text.so"}.get(case, tmp_path / "text.so")
+    (tmp_path / "text.so").write_text("not a shared library\n")
+    args = ["run", "--sim", "--duration", "0.2", "--controller", "pid" if case == "wrong_controller" else "mpc",
+            "--c-library", str(lib), "--log", str(tmp_path / "run.csv")]
+    if case != "c_runtime":
+        args += ["--runtime", "python"]
+    assert main(args) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "Traceback" not in err
+    expect = {"missing": "no such file", "directory": "a directory", "not_a_library": "cannot be loaded",
+              "wrong_controller": "controller 'mpc'", "c_runtime": "--runtime python"}[case]
+    assert expect in err and "--c-library" in err, err
+    assert not (tmp_path / "run.csv").exists()  # refused before the loop ran

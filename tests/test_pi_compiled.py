@@ -6,7 +6,7 @@ import shutil
 import numpy as np
 import pytest
 
-from deploy_pi.compiled import GeneratedMPC, build_generated_mpc
+from deploy_pi.compiled import GeneratedLibraryError, GeneratedMPC, build_generated_mpc
 from mpc_throttle import MPC
 from mpc_throttle.model.plant_py import step_py
 from mpc_throttle.model.presets import preset
@@ -32,5 +32,5 @@ def test_generated_mpc_matches_the_python_law_in_closed_loop(tmp_path):
     us_c, us_py = np.array(us_c), np.array(us_py)
     assert np.max(np.abs(us_c - us_py)) < 1e-3  # same QP solution (both polished to the active set)
     assert abs(math.degrees(th) - 5.0) < 1.0
-    with pytest.raises(FileNotFoundError, match="deploy-pi build"):
+    with pytest.raises(GeneratedLibraryError, match="deploy-pi build"):
         GeneratedMPC(tmp_path / "missing.so")
