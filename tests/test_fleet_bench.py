@@ -182,3 +182,12 @@ def test_cli_writes_json_csv_plot_and_prints_the_tables(tmp_path, capsys):
     assert len(rows) == 1 + 3 * 2 and rows[0].startswith("controller,way,member")
     assert (out / "fleet.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert not [p for p in out.iterdir() if p.name.endswith(".tmp")]
+    # what each adaptive controller holds at the end, one params JSON per controller and member,
+    # readable as --calibration (load_throttle is what --calibration calls)
+    from mpc_throttle.model.params import ThrottleParams
+    from mpc_throttle.model.presets import load_throttle
+
+    assert doc["adapted_params"] == ["adapted/pid_member0.json", "adapted/pid_member1.json"]
+    for rec in doc["records"]["pid"]["adaptive"]:
+        f = out / "adapted" / f"pid_member{rec['member']}.json"
+        assert ThrottleParams.from_json(f).as_dict() == rec["held"] == load_throttle(str(f)).as_dict()

@@ -206,10 +206,15 @@ def findings(summary: dict[str, dict[tuple[str, str], float]], throttles: list[s
 def cmd_run(args: argparse.Namespace) -> int:
     from benchmarks.cache import use_compilation_cache
     from benchmarks.cli.report import (
+        ADAPTED_DIR,
         SCHEMA_VERSION,
+        adapted_names,
+        adapted_params,
+        check_adapted_dir,
         plot_identified,
         steps_markdown,
         summary_table,
+        write_adapted,
         write_csv,
         write_json,
         write_plots,
@@ -243,6 +248,8 @@ def cmd_run(args: argparse.Namespace) -> int:
     cycles = named_cycles(cycle_specs)  # one name per input, derived once (a clear error on a clash)
     throttles = named_throttles(throttle_specs)
     calib = load_throttle(args.calibration)
+    adapted_files = adapted_names(controllers, list(throttles), list(cycles)) if args.adaptive == "on" else {}
+    adapted_dir = check_adapted_dir(out, list(adapted_files.values()))
     cfg = BenchConfig(cycles=cycle_specs, controllers=tuple(controllers), throttles=throttle_specs,
                       calibration=args.calibration, scenario=args.scenario, adaptive=args.adaptive == "on",
                       seed=args.seed, max_seconds=args.seconds, ref_rate_deg_s=args.ref_rate, tuning=tuning)
@@ -307,6 +314,14 @@ def cmd_run(args: argparse.Namespace) -> int:
     write_report(out / "report.md", results, info, plots, table, notes, sections)
     stages["report_s"] = time.perf_counter() - t0
     info["total_wall_s"] = time.perf_counter() - t_start
+    if cfg.adaptive:  # the parameters each adaptive controller holds at the end: reusable as --calibration
+        held, listing = adapted_params(results, calib), []
+        for (c, th, cy), p in held.items():
+            row = {"controller": c, "throttle": th, "cycle": cy}
+            row.update({"error": p} if isinstance(p, str) else {"file": f"{ADAPTED_DIR}/{adapted_files[(c, th, cy)]}"})
+            listing.append(row)
+        write_adapted(adapted_dir, {adapted_files[k]: p for k, p in held.items() if not isinstance(p, str)})
+        extra["adapted_params"] = listing
     write_json(out / "results.json", results, info, extra)
     if args.json:
         write_json(Path(args.json), results, info, extra)
@@ -321,6 +336,8 @@ def cmd_run(args: argparse.Namespace) -> int:
           + " real time (controllers sharing a JAX loop share its figure)")
     print("stages: " + ", ".join(f"{k[:-2]} {v:.1f} s" for k, v in stages.items()))
     written = ["results.json", "results.csv", *(["steps.csv"] if step_rows else []), "report.md"]
+    if cfg.adaptive:
+        written.append(f"{ADAPTED_DIR}/ ({sum('file' in r for r in extra['adapted_params'])} params JSON)")
     print(f"wrote {', '.join(str(out / w) for w in written)} and {len(plots)} plots")
     return 0
 

@@ -13,14 +13,14 @@ import io
 import json
 import math
 import os
-import tempfile
 from pathlib import Path
 from typing import Any
 
 from benchmarks.loop.fleet import WAYS, FleetConfig, FleetInputError
+from mpc_throttle.model.files import write_bytes_atomic
 
 __all__ = ["add_fleet", "cmd_fleet", "fleet_tables", "open_client", "check_outputs", "csv_text", "plot_png",
-           "OUTPUT_NAMES"]
+           "OUTPUT_NAMES", "held_params"]
 
 OUTPUT_NAMES = ("fleet.json", "fleet.csv", "fleet.png")
 
@@ -78,19 +78,18 @@ def check_outputs(out: Path) -> list[Path]:
     return paths
 
 
-def _write_atomic(path: Path, data: bytes) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes it 0600; an output is as readable as any file made here
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+def held_params(doc: dict[str, Any], names: dict[tuple[str, int], str]) -> dict[str, Any]:
+    """{file name: ThrottleParams} of what each adaptive controller holds at the end of its cycles
+    (the fleet records' ``held``; controllers sharing a JAX loop hold the same)."""
+    from mpc_throttle.control.catalog import CATALOG
+    from mpc_throttle.model.params import ThrottleParams
+
+    out = {}
+    for (c, i), name in names.items():
+        for rec in doc["records"].get(CATALOG[c].loop, {}).get("adaptive", []):
+            if rec["member"] == i and "held" in rec:
+                out[name] = ThrottleParams.from_dict(rec["held"], source=f"the held parameters of {c}, member {i}")
+    return out
 
 
 def _finite(x: Any) -> Any:
@@ -261,6 +260,7 @@ def open_client(spec: str) -> tuple[Any, Any]:
 def cmd_fleet(args: argparse.Namespace) -> int:
     import time
 
+    from benchmarks.cli.report import check_adapted_dir, member_adapted_names, write_adapted
     from benchmarks.loop.fleet import run_fleet
     from benchmarks.vehicle.cycles import cycle
     from mpc_throttle.control.catalog import parse_controllers
@@ -274,6 +274,8 @@ def cmd_fleet(args: argparse.Namespace) -> int:
                       shard_size=args.shard_size, steps=not args.no_steps)
     out = Path(args.out)
     paths = check_outputs(out)
+    adapted = member_adapted_names(controllers, cfg.n)
+    adapted_dir = check_adapted_dir(out, list(adapted.values()))
     client, cluster = open_client(args.scheduler)
     t0 = time.perf_counter()
 
@@ -294,10 +296,13 @@ def cmd_fleet(args: argparse.Namespace) -> int:
     text = csv_text(doc)
     doc["wall_s"]["outputs"] = time.perf_counter() - t1
     doc["wall_s"]["total"] += doc["wall_s"]["outputs"]
-    _write_atomic(paths[0], (json.dumps(_finite(doc), indent=1, allow_nan=False) + "\n").encode())
-    _write_atomic(paths[1], text.encode())
-    _write_atomic(paths[2], png)
+    held = held_params(doc, adapted)
+    doc["adapted_params"] = [f"{adapted_dir.name}/{name}" for name in held]
+    write_bytes_atomic(paths[0], (json.dumps(_finite(doc), indent=1, allow_nan=False) + "\n").encode())
+    write_bytes_atomic(paths[1], text.encode())
+    write_bytes_atomic(paths[2], png)
+    n_held = len(write_adapted(adapted_dir, held))
     print()
     print(fleet_tables(doc))
-    print(f"wrote {', '.join(str(p) for p in paths)}")
+    print(f"wrote {', '.join(str(p) for p in paths)} and {n_held} params JSON in {adapted_dir}")
     return 0

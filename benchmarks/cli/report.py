@@ -15,9 +15,11 @@ import numpy as np
 
 from benchmarks.loop.metrics import METRIC_UNITS, busiest_window
 from benchmarks.loop.runner import LaneResult
+from mpc_throttle.model.files import OutputPathError, write_bytes_atomic
 
 __all__ = ["versions", "write_json", "write_csv", "summary_table", "write_plots", "write_report", "plot_identified",
-           "SCHEMA_VERSION", "steps_markdown", "write_steps_csv", "STEP_FIELDS"]
+           "SCHEMA_VERSION", "steps_markdown", "write_steps_csv", "STEP_FIELDS", "ADAPTED_DIR", "adapted_params",
+           "adapted_names", "member_adapted_names", "check_adapted_dir", "write_adapted"]
 
 #: Version of the layout of results.json / results.csv / steps.csv (docs/benchmarks.md describes
 #: every field); bumped when a field changes meaning or goes away.
@@ -29,19 +31,78 @@ STEP_FIELDS = ("controller", "loop", "throttle", "calibration", "move", "t_settl
 
 
 def _write_atomic(path: Path, text: str) -> None:
-    """Write to a temporary file beside ``path`` and rename it into place."""
-    import os
-    import tempfile
+    """Write UTF-8 text to a temporary file beside ``path`` and rename it into place."""
+    write_bytes_atomic(path, text.encode("utf-8"))
 
-    fd, tmp = tempfile.mkstemp(dir=path.parent if str(path.parent) else ".", prefix=path.name, suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w", newline="") as fh:
-            fh.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+
+#: The folder (inside ``--out``) of the parameters each adaptive controller holds at the end of a
+#: run: one params JSON per controller and throttle, readable by ``--calibration`` (what an ECU keeps).
+ADAPTED_DIR = "adapted"
+
+
+def adapted_names(controllers: list[str], throttles: list[str], cycles: list[str]) -> dict[tuple[str, str, str], str]:
+    """(controller, throttle, cycle) → its file name in :data:`ADAPTED_DIR`:
+    ``<controller>_<throttle>.json``, with ``_<cycle>`` when the run has several cycles (each cycle's
+    lane adapts from the calibration on its own)."""
+    out: dict[tuple[str, str, str], str] = {}
+    for c in controllers:
+        for th in throttles:
+            for cy in cycles:
+                out[(c, th, cy)] = f"{_safe(c)}_{_safe(th)}" + (f"_{_safe(cy)}" if len(cycles) > 1 else "") + ".json"
+    seen: dict[str, tuple[str, str, str]] = {}
+    for key, name in out.items():
+        if name in seen:
+            raise OutputPathError(f"{seen[name]} and {key} would both write {ADAPTED_DIR}/{name} (names reduced to "
+                                  "letters, digits and _.+-): rename a throttle or cycle file")
+        seen[name] = key
+    return out
+
+
+def member_adapted_names(controllers: list[str], n: int) -> dict[tuple[str, int], str]:
+    """(controller, fleet member) → its file name in :data:`ADAPTED_DIR`: ``<controller>_member<i>.json``."""
+    width = len(str(max(n - 1, 0)))
+    return {(c, i): f"{_safe(c)}_member{i:0{width}d}.json" for c in controllers for i in range(n)}
+
+
+def check_adapted_dir(out: Path, names: list[str]) -> Path:
+    """``out/adapted`` and its files checked before anything is written (a folder, or a name nothing
+    else holds; no file name taken by a folder)."""
+    d = out / ADAPTED_DIR
+    if d.exists() and not d.is_dir():
+        raise OutputPathError(f"{str(d)!r} exists and is not a folder; the adapted parameter files go there: "
+                              "move it away or choose another --out")
+    for name in names:
+        if (d / name).exists() and not (d / name).is_file():
+            raise OutputPathError(f"{str(d / name)!r} exists and is not a file; move it away or choose another --out")
+    return d
+
+
+def adapted_params(results: list[LaneResult], calib: Any) -> dict[tuple[str, str, str], Any]:
+    """(controller, throttle, cycle) → the parameters the adaptive controller holds at the end of
+    that lane: the calibration with the estimator's last published figures (what the law was given,
+    :meth:`ThrottleParams.with_vector`), or the reason there are none as a string."""
+    from mpc_throttle.model.params import IDENTIFIABLE, ParameterError
+
+    out: dict[tuple[str, str, str], Any] = {}
+    for r in results:
+        tr = r.trace
+        if tr is None or "published" not in tr or not len(tr["published"]):
+            continue
+        try:
+            out[(r.controller, r.throttle, r.cycle)] = calib.with_vector(
+                [float(v) for v in tr["published"][-1]], IDENTIFIABLE)
+        except ParameterError as exc:
+            out[(r.controller, r.throttle, r.cycle)] = f"not a valid parameter set: {exc}"
+    return out
+
+
+def write_adapted(folder: Path, files: dict[str, Any]) -> list[str]:
+    """Write ``{file name: ThrottleParams}`` into ``folder`` (created), each temp file + rename;
+    returns the names written."""
+    folder.mkdir(parents=True, exist_ok=True)
+    for name, p in files.items():
+        write_bytes_atomic(folder / name, p.to_json().encode("utf-8"))
+    return list(files)
 
 
 def _safe(name: str) -> str:
@@ -269,10 +330,11 @@ def plot_identified(out: Path, results: list[LaneResult], throttles: dict[str, A
         pub, t = tr["published"], tr["published_t"]
         grid = np.linspace(truth.theta_min, truth.theta_max, 600)
         fig, (a1, a2) = plt.subplots(1, 2, figsize=(12, 4.6), dpi=110)
-        for p, style, label in ((truth, "k-", f"true ({res.throttle})"), (calib, "--", "calibration")):
+        for p, style, colour, label in ((truth, "-", "k", f"true ({res.throttle})"),
+                                        (calib, "--", "0.55", "calibration")):
             up, down = static_map(p, grid)
-            a1.plot(up, np.degrees(grid), style, lw=1.4, color="k" if style == "k-" else "0.55", label=label)
-            a1.plot(down, np.degrees(grid), style, lw=1.4, color="k" if style == "k-" else "0.55")
+            a1.plot(up, np.degrees(grid), style, lw=1.4, color=colour, label=label)
+            a1.plot(down, np.degrees(grid), style, lw=1.4, color=colour)
         picks = sorted({0, len(pub) // 2, len(pub) - 1})
         for j, idx in enumerate(picks):
             up, down = static_map(params_of(pub[idx]), grid)

@@ -14,7 +14,8 @@ import tempfile
 from collections.abc import Iterator
 from pathlib import Path
 
-__all__ = ["OutputPathError", "check_output_path", "check_output_paths", "atomic_output", "write_text_atomic"]
+__all__ = ["OutputPathError", "check_output_path", "check_output_paths", "atomic_output", "write_text_atomic",
+           "write_bytes_atomic"]
 
 
 class OutputPathError(ValueError):
@@ -72,3 +73,10 @@ def write_text_atomic(path: str | os.PathLike[str], text: str) -> None:
     """Write ``text`` (UTF-8) to ``path`` through a temporary file and a rename."""
     with atomic_output(path) as tmp, open(tmp, "w", encoding="utf-8") as fh:
         fh.write(text)
+
+
+def write_bytes_atomic(path: str | os.PathLike[str], data: bytes) -> None:
+    """Write ``data`` to ``path`` through a temporary file and a rename (text: encode it first, so
+    its line endings are written exactly as given)."""
+    with atomic_output(path) as tmp, open(tmp, "wb") as fh:
+        fh.write(data)
