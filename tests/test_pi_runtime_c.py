@@ -10,7 +10,7 @@ import random
 
 import numpy as np
 import pytest
-from test_pi_safety import K0, Harness, NaNAfter, RaisesAfter
+from pi_faults import K0, Harness, NaNAfter, RaisesAfter, glitch, i2c_fail
 
 from deploy_pi import runtime_c as R
 from deploy_pi.loop import ControlLoop, LoopSettings
@@ -161,40 +161,10 @@ def _override(i, volts_fn):
     return lambda h: h.rig.sim.sensor_override.__setitem__(i, volts_fn(h))
 
 
-def _glitch_py(kind, k0, cycles):
-    def inject(h, k):
-        sim = h.rig.sim
-        if k == k0 - 1 or (cycles is None and k >= k0 - 1):
-            if kind == "open":
-                sim.sensor_override[0] = 0.0
-            elif kind == "rail":
-                sim.sensor_override[0] = 5.0
-            else:
-                sim.sensor_override[1] = sim.sensors.second.volts(sim.theta + 6 * DEG)
-        elif cycles is not None and k == k0 - 1 + cycles:
-            sim.sensor_override.clear()
-    return inject
-
-
 def _glitch_c(kind, k0, cycles):
     first = {"open": (k0 - 1, "sensor_volts", 0, 0.0), "rail": (k0 - 1, "sensor_volts", 0, 5.0),
              "disagree": (k0 - 1, "sensor_offset", 1, 6 * DEG)}[kind]
     return [first] + ([] if cycles is None else [(k0 - 1 + cycles, "sensor_restore", 0, 0.0)])
-
-
-def _i2c_fail(times):
-    def inject(h, k):
-        if k == K0 - 1:
-            real = h.rig.bus.read_i2c_block_data
-            left = [times]
-
-            def flaky(*a, **kw):
-                if times is None or left[0] > 0:
-                    left[0] -= 1
-                    raise OSError(121, "Remote I/O error")
-                return real(*a, **kw)
-            h.rig.bus.read_i2c_block_data = flaky
-    return inject
 
 
 def _drift_py(v, t_start):
@@ -223,9 +193,9 @@ CASES = {
     "raises": (dict(law=RaisesAfter(K0)), [(K0 - 1, "ctrl_error", 0, 0.0)], 0.8, None),
     "overrun": (dict(inject=lambda h, k: _set(h, k, K0 - 1, lambda h: setattr(h.clock, "t", h.clock.t + 0.010))),
                 [(K0 - 1, "clock_jump", 0, 0.010)], 0.8, None),
-    "i2c": (dict(inject=_i2c_fail(None)), [(K0 - 1, "i2c_fail", 0, 0.0)], 0.6, None),
-    "i2c_nack_once_retried": (dict(inject=_i2c_fail(1)), [(K0 - 1, "i2c_fail", 1, 0.0)], 0.6, None),
-    "i2c_nack_twice": (dict(inject=_i2c_fail(2)), [(K0 - 1, "i2c_fail", 2, 0.0)], 0.6, None),
+    "i2c": (dict(inject=i2c_fail(None)), [(K0 - 1, "i2c_fail", 0, 0.0)], 0.6, None),
+    "i2c_nack_once_retried": (dict(inject=i2c_fail(1)), [(K0 - 1, "i2c_fail", 1, 0.0)], 0.6, None),
+    "i2c_nack_twice": (dict(inject=i2c_fail(2)), [(K0 - 1, "i2c_fail", 2, 0.0)], 0.6, None),
     "primary_fault_only": (dict(inject=lambda h, k: (_set(h, k, K0 - 1, lambda h: setattr(h, "ref_deg", 70.0)),
                                                      _set(h, k, K0 + 200, _override(0, lambda h: 0.0)))),
                            [(K0 - 1, "reference", 0, 70 * DEG), (K0 + 200, "sensor_volts", 0, 0.0)], 2.0, None),
@@ -234,9 +204,9 @@ CASES = {
     "drift": (dict(inject=_drift_py(0.1 * DEG, 0.4)), [(199, "sensor_drift", 1, 0.1 * DEG)], 20.4, None),
 }
 for _kind in ("open", "rail", "disagree"):
-    CASES[f"glitch_{_kind}_one_cycle"] = (dict(inject=_glitch_py(_kind, K0, 1)), _glitch_c(_kind, K0, 1), 0.7, None)
+    CASES[f"glitch_{_kind}_one_cycle"] = (dict(inject=glitch(_kind, K0, 1)), _glitch_c(_kind, K0, 1), 0.7, None)
     CASES[f"glitch_{_kind}_held_during_a_move"] = (
-        dict(inject=_glitch_py(_kind, K0, None), ref_deg=lambda t: 30.0 if t < 0.3 else 60.0),
+        dict(inject=glitch(_kind, K0, None), ref_deg=lambda t: 30.0 if t < 0.3 else 60.0),
         _glitch_c(_kind, K0, None), 0.7, STEP_30_60)
 
 

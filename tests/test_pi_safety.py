@@ -4,74 +4,22 @@ coasts within 2 cycles, the fault latches, and only an explicit command restarts
 import math
 
 import pytest
+from pi_faults import (
+    DEG,
+    K0,
+    P_NEW,
+    Harness,
+    NaNAfter,
+    RaisesAfter,
+    check_coast_and_latch,
+    glitch,
+    i2c_fail,
+)
 
 from deploy_pi import protocol as P
-from deploy_pi.link import PiLink, open_pty_pair
 from deploy_pi.loop import ControlLoop, LoopError, LoopSettings
-from deploy_pi.runtime import LoopConfig, build_loop
 from deploy_pi.safety import Fault, SafetyError, SafetySettings
-from deploy_pi.sim import VirtualClock
 from mpc_throttle import PID
-from mpc_throttle.model.presets import preset
-
-P_NEW = preset("new")
-DEG = math.pi / 180
-
-
-
-
-class Harness:
-    def __init__(self, law=None, ref_deg=30.0, safety=SafetySettings(link_timeout_s=None), link=False,
-                 inject=None, mode="onboard"):
-        self.clock = VirtualClock()
-        self.host = None
-        self.host_decoder, self.received = P.FrameDecoder(), []
-        pi_link = None
-        if link:
-            self.host, pi_end, _ = open_pty_pair()
-            pi_link = PiLink(pi_end)
-        self.ref_deg = ref_deg
-        self.inject = inject
-        self.trace = []
-        self.rt = build_loop(
-            LoopConfig(mode=mode), sim=True, seed=5, params=P_NEW, law=PID() if law is None else law,
-            reference=lambda t: self.ref_deg(t) * DEG if callable(self.ref_deg) else self.ref_deg * DEG,
-            link=pi_link, safety=safety, spin_s=0.0, freeze_gc=False, armed=True, clock=self.clock,
-            sleep=self.clock.sleep, on_cycle=self._on_cycle)
-        self.rig, self.monitor, self.loop = self.rt.rig, self.rt.monitor, self.rt.loop
-
-    def _on_cycle(self, loop, k):
-        g = self.rig.gpio
-        self.trace.append((k, loop.coasting, int(self.monitor.latched), g.u, g.pins.get(17, 0), g.pins.get(18, 0),
-                           g.pins.get(27, 0)))
-        if self.host is not None:
-            self.received += self.host_decoder.feed(self.host.read())
-        if self.inject is not None:
-            self.inject(self, k)
-
-    def run(self, seconds):
-        return self.loop.run(seconds)
-
-    def first_coast_after(self, k0):
-        for k, coasting, _latched, u, in1, _, in2 in self.trace:
-            if k >= k0 and coasting:
-                assert u == 0.0 and in1 == 0 and in2 == 0  # the bridge really lets go
-                return k
-        return None
-
-
-K0 = 200  # injection cycle (0.4 s: the plate is at its reference by then)
-
-
-def _check_coast_and_latch(h, fault, k_detect):
-    k = h.first_coast_after(K0)
-    assert k is not None and k - k_detect <= 1, f"coasted at {k}, fault at {k_detect}"
-    assert h.monitor.latched & fault
-    rep = [r for r in h.monitor.reports if r.fault & fault][0]
-    assert rep.cycle - k_detect <= 1
-    # latched: still coasting at the end although the cause may have gone
-    assert all(c for kk, c, *_ in h.trace if kk >= k)
-    return rep
 
 
 def test_fault_free_run_holds_the_reference_and_never_coasts():
@@ -88,7 +36,7 @@ def test_sensor_disagreement():
             h.rig.sim.sensor_override[1] = pot.volts(h.rig.sim.theta + 6 * DEG)
     h = Harness(inject=inject)
     h.run(0.8)
-    rep = _check_coast_and_latch(h, Fault.SENSOR_DISAGREE, K0 + 1)
+    rep = check_coast_and_latch(h, Fault.SENSOR_DISAGREE, K0 + 1)
     assert "disagree" in rep.detail
 
 
@@ -98,7 +46,7 @@ def test_open_sensor():
             h.rig.sim.sensor_override[0] = 0.0  # wiper open, pulled down
     h = Harness(inject=inject)
     h.run(0.8)
-    _check_coast_and_latch(h, Fault.SENSOR1_RANGE, K0 + 1)
+    check_coast_and_latch(h, Fault.SENSOR1_RANGE, K0 + 1)
 
 
 def test_stuck_plate():
@@ -111,7 +59,7 @@ def test_stuck_plate():
     window = int(round(SafetySettings().stuck_time_s / 0.002))
     rep = [r for r in h.monitor.reports if r.fault & Fault.STUCK]
     assert rep and K0 <= rep[0].cycle <= K0 + window + 5
-    _check_coast_and_latch(h, Fault.STUCK, rep[0].cycle)
+    check_coast_and_latch(h, Fault.STUCK, rep[0].cycle)
     assert h.monitor.reports[0].fault == Fault.STUCK  # detected before the slower tracking window
 
 
@@ -124,28 +72,10 @@ def test_free_plate_on_the_same_step_is_not_stuck():
     assert h.monitor.ok and abs(h.rig.sim.theta / DEG - 70.0) < 1.0
 
 
-class NaNAfter:
-    name = "nan-after"
-
-    def __init__(self, k0):
-        self.pid, self.k0 = PID(), k0
-
-    def init(self, params, y0, r0):
-        return (0, self.pid.init_py(params, y0, r0))
-
-    def step(self, state, r, y):
-        n, s = state
-        s, u = self.pid.step_py(s, r, y)
-        return (n + 1, s), (math.nan if n >= self.k0 else u)
-
-    def set_params(self, state, params):
-        return state
-
-
 def test_nan_controller_output():
     h = Harness(law=NaNAfter(K0))
     h.run(0.8)
-    _check_coast_and_latch(h, Fault.OUTPUT, K0)
+    check_coast_and_latch(h, Fault.OUTPUT, K0)
 
 
 def test_overrun():
@@ -216,14 +146,9 @@ def test_remote_io_stale_pwm_is_not_held():
 
 
 def test_i2c_failure():
-    def inject(h, k):
-        if k == K0 - 1:
-            def fail(*a, **kw):
-                raise OSError(121, "Remote I/O error")
-            h.rig.bus.read_i2c_block_data = fail
-    h = Harness(inject=inject)
+    h = Harness(inject=i2c_fail())
     h.run(0.6)
-    _check_coast_and_latch(h, Fault.ADC, K0)
+    check_coast_and_latch(h, Fault.ADC, K0)
 
 
 def test_parameter_updates_over_the_link():
@@ -246,40 +171,14 @@ def test_parameter_updates_over_the_link():
     assert beats[:1] == [0]
 
 
-class RaisesAfter(NaNAfter):
-    def step(self, state, r, y):
-        n, s = state
-        if n >= self.k0:
-            raise FloatingPointError("QP solver diverged")
-        s, u = self.pid.step_py(s, r, y)
-        return (n + 1, s), u
-
-
 def test_a_controller_that_raises_faults_instead_of_killing_the_loop():
     h = Harness(law=RaisesAfter(K0))
     h.run(0.8)
-    rep = _check_coast_and_latch(h, Fault.OUTPUT, K0)
+    rep = check_coast_and_latch(h, Fault.OUTPUT, K0)
     assert "FloatingPointError" in rep.detail and h.trace[-1][0] > K0 + 100  # the loop ran on
 
 
 # ---------------------------------------------------------------- suspect samples (issue 13, point 1)
-def _glitch(kind, k0, cycles=1):
-    """An injection: sensor 1 open (0 V), sensor 1 at the 5 V rail, or sensor 2 reading 6° more,
-    for the reads of cycles k0 … k0+cycles−1 (None: from k0 on, never cleared)."""
-    def inject(h, k):
-        sim = h.rig.sim
-        if k == k0 - 1 or (cycles is None and k >= k0 - 1):
-            if kind == "open":
-                sim.sensor_override[0] = 0.0
-            elif kind == "rail":
-                sim.sensor_override[0] = 5.0
-            else:
-                sim.sensor_override[1] = sim.sensors.second.volts(sim.theta + 6 * DEG)
-        elif cycles is not None and k == k0 - 1 + cycles:
-            sim.sensor_override.clear()
-    return inject
-
-
 GLITCHES = ["open", "rail", "disagree"]
 
 
@@ -311,7 +210,7 @@ def _duties(h):
 
 @pytest.mark.parametrize("kind", GLITCHES)
 def test_a_sensor_fault_never_puts_more_than_the_last_good_duty_on_the_motor(kind):
-    h = Harness(inject=_glitch(kind, K0, cycles=None), ref_deg=lambda t: 30.0 if t < 0.3 else 60.0)
+    h = Harness(inject=glitch(kind, K0, cycles=None), ref_deg=lambda t: 30.0 if t < 0.3 else 60.0)
     h.run(0.7)
     u = _duties(h)
     last_good = u[K0 - 1]
@@ -325,7 +224,7 @@ def test_a_sensor_fault_never_puts_more_than_the_last_good_duty_on_the_motor(kin
 def test_a_one_cycle_glitch_at_rest_moves_the_plate_less_than_a_tenth_of_a_degree(kind):
     free = Harness()
     free.run(0.7)
-    h = Harness(inject=_glitch(kind, K0))
+    h = Harness(inject=glitch(kind, K0))
     h.run(0.7)
     assert h.monitor.ok  # one sample is not a fault
     u = _duties(h)
@@ -357,18 +256,18 @@ def test_a_one_cycle_glitch_during_a_move_departs_no_more_than_holding_the_last_
         return h
 
     free, hold = run(), run(law=HoldAt([K0]))
-    glitch = run(inject=_glitch(kind, K0))
-    assert glitch.monitor.ok
+    glitched = run(inject=glitch(kind, K0))
+    assert glitched.monitor.ok
     dev_hold = max(abs(a - b) for a, b in zip(_theta_trace(hold), _theta_trace(free)))
-    dev_glitch = max(abs(a - b) for a, b in zip(_theta_trace(glitch), _theta_trace(free)))
+    dev_glitch = max(abs(a - b) for a, b in zip(_theta_trace(glitched), _theta_trace(free)))
     assert dev_glitch <= dev_hold + 1e-4 * DEG, (math.degrees(dev_glitch), math.degrees(dev_hold))
-    u = _duties(glitch)
+    u = _duties(glitched)
     assert u[K0] == pytest.approx(u[K0 - 1])  # the last good duty, held
 
 
 def test_clear_faults_while_a_sensor_is_still_bad_never_drives():
     def inject(h, k):
-        _glitch("open", K0, cycles=None)(h, k)
+        glitch("open", K0, cycles=None)(h, k)
         if k in (K0 + 50, K0 + 100, K0 + 150):
             h.host.write(P.encode_command(k, P.Command.CLEAR_FAULTS))
         h.host.write(P.encode_reference(k, 100 * 30.0 / 85.0))
@@ -429,7 +328,7 @@ class Misbehaves(NaNAfter):
 def test_any_law_exception_or_a_none_output_latches_an_output_fault(what):
     h = Harness(law=Misbehaves(K0, what), link=True, safety=SafetySettings(link_timeout_s=None))
     stats = h.run(0.8)
-    rep = _check_coast_and_latch(h, Fault.OUTPUT, K0)
+    rep = check_coast_and_latch(h, Fault.OUTPUT, K0)
     assert (what.__name__ if what else "None") in rep.detail
     assert stats.cycles == 400 and stats.faults & Fault.OUTPUT  # the loop ran on and says so
     faults = [P.decode_payload(f) for f in h.received if f.type == P.MsgType.FAULT]
@@ -442,7 +341,7 @@ def test_a_short_i2c_read_is_an_adc_fault():
             h.rig.bus.read_i2c_block_data = lambda *a, **kw: [0x12]  # 1 byte instead of 2
     h = Harness(inject=inject)
     stats = h.run(0.6)
-    rep = _check_coast_and_latch(h, Fault.ADC, K0)
+    rep = check_coast_and_latch(h, Fault.ADC, K0)
     assert "ValueError" in rep.detail and stats.cycles == 300
 
 
@@ -500,26 +399,12 @@ def test_only_the_primary_fault_latches_while_coasting():
 
 
 def test_one_i2c_nack_is_retried_in_the_cycle_two_latch():
-    def nack(times):
-        def inject(h, k):
-            if k == K0 - 1:
-                real = h.rig.bus.read_i2c_block_data
-                left = [times]
-
-                def flaky(*a, **kw):
-                    if left[0] > 0:
-                        left[0] -= 1
-                        raise OSError(121, "Remote I/O error")
-                    return real(*a, **kw)
-                h.rig.bus.read_i2c_block_data = flaky
-        return inject
-
-    h = Harness(inject=nack(1))
+    h = Harness(inject=i2c_fail(1))
     stats = h.run(0.6)
     assert h.monitor.ok and stats.adc_retries == 1
-    h = Harness(inject=nack(2))
+    h = Harness(inject=i2c_fail(2))
     h.run(0.6)
-    _check_coast_and_latch(h, Fault.ADC, K0)
+    check_coast_and_latch(h, Fault.ADC, K0)
 
 
 # ---------------------------------------------------------------- slow drift (point 6)

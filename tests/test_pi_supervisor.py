@@ -14,7 +14,7 @@ import time
 
 import numpy as np
 import pytest
-from test_pi_safety import K0, Harness
+from pi_faults import K0, Harness
 
 from deploy_pi import runtime_c as R
 from deploy_pi.safety import SafetySettings

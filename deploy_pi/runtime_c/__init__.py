@@ -6,6 +6,7 @@ The loop's C (this folder, shipped as package data) is one small program, ``thro
   heartbeats, status, log and command rings, the double-buffered parameter block);
 * ``hal.h`` — the hardware seam, with ``hal_sim.c`` (the exact plant, ADS1115 codes, bridge pins)
   and ``hal_linux.c`` (i2c-dev ``I2C_RDWR``, sysfs PWM on GPIO18, GPIO17/27 by the uAPI v2);
+* ``hal_options.c`` — the options both back-ends start from (the Pi wiring);
 * ``safety.c`` — deploy_pi/safety.py's monitor; ``rt_core.c`` — one cycle of deploy_pi/loop.py;
   ``loop.c`` — absolute deadlines; ``main.c`` — the program, signals, SCHED_FIFO, mlockall;
 * ``ctrl_pid.c`` / ``ctrl_mpc.c`` — the law around its generated C; ``daqp/`` — DAQP 0.11.0's C
@@ -63,7 +64,7 @@ RT_REF_N = 64
 RT_NINJECT = 16
 RT_PARAM_N = 1024
 
-_CORE = ("rt_core.c", "safety.c", "loop.c")
+_CORE = ("rt_core.c", "safety.c", "loop.c", "hal_options.c")
 _CFLAGS = ("-O2", "-std=c11", "-Wall", "-Wextra", "-Werror")
 
 

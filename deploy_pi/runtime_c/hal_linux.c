@@ -37,19 +37,6 @@ static struct {
 
 const char *hal_error(void) { return hw.err; }
 
-void hal_default_options(hal_options *o) {
-  o->i2c_dev = "/dev/i2c-1";
-  o->gpiochip = "/dev/gpiochip0";
-  o->pwmchip = 0;
-  o->pwm_channel = 0;
-  o->pwm_hz = 20000.0;
-  o->addr1 = 0x48;
-  o->addr2 = 0x49;
-  o->rate_sps = 860;
-  o->in1 = 17;
-  o->in2 = 27;
-}
-
 uint64_t hal_now_ns(void) { return rt_now_ns(); }
 
 void hal_sleep_until_ns(uint64_t t_ns) {
