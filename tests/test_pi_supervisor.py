@@ -69,7 +69,7 @@ SWAPS = [(preset("aged_350k"), K0), (preset("hot"), K0 + 37), (preset("cold"), K
          _static_change(1), _static_change(2), _static_change(3)]
 
 
-@pytest.mark.parametrize("controller,law,tol", [("pid", PID(), 1e-9), ("mpc", MPC(), 1e-4)])
+@pytest.mark.parametrize("controller,law,tol", [("pid", PID(), 1e-9), ("mpc", MPC(), 1e-4), ("mpc-daqp", MPC(), 1e-4)])
 @pytest.mark.parametrize("swap", range(len(SWAPS)))
 def test_a_parameter_swap_follows_the_python_set_params(built, controller, law, tol, swap):
     """New parameters swapped in through the double buffer at a cycle boundary: the C follows the
