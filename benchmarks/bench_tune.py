@@ -20,7 +20,7 @@ import numpy as np
 
 
 def main(argv: list[str] | None = None) -> int:
-    from benchmarks.tune.cost import CostSettings, hand_norms
+    from benchmarks.tune.cost import NORMED, CostSettings, hand_norms
     from benchmarks.tune.smooth_loop import SmoothLoop
     from benchmarks.tune.space import PIDSpace
     from benchmarks.tune.tuner import build_batch, cycle_windows, loss_and_grad, tune, tune_nelder_mead
@@ -48,7 +48,7 @@ def main(argv: list[str] | None = None) -> int:
 
     t0 = time.perf_counter()
     vg = loss_and_grad(sp, s, cs)  # the held-out evaluation (outside both budgets)
-    one = {k: jnp.asarray(np.float64(1.0)) for k in ("track", "activity", "reversals", "settle")}
+    one = {k: jnp.asarray(np.float64(1.0)) for k in NORMED}
     held_norms = {k: jnp.asarray(np.float64(v)) for k, v in
                   hand_norms(vg(jnp.asarray(sp.zero()), held, one)[0][1][1]).items()}
 

@@ -6,7 +6,7 @@ import math
 import numpy as np
 import pytest
 
-from benchmarks.tune.cost import CostSettings
+from benchmarks.tune.cost import NORMED, CostSettings
 from benchmarks.tune.smooth_loop import SmoothLoop
 from benchmarks.tune.space import PIDSpace
 from benchmarks.tune.tuner import build_batch, loss_and_grad
@@ -45,7 +45,7 @@ def test_gradient_matches_central_differences(seed):
                         step_moves=((20.0, 21.0),), step_after_s=0.1)
     space = PIDSpace()
     vg = _VG
-    norms = {k: jnp.asarray(np.float64(1.0)) for k in ("track", "activity", "reversals", "settle")}
+    norms = {k: jnp.asarray(np.float64(1.0)) for k in NORMED}
     z = np.random.default_rng(seed).normal(0.0, 0.2, space.size)
     (_, _), g = vg(jnp.asarray(z), batch, norms)
     g = np.asarray(g)

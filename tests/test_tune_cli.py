@@ -34,7 +34,7 @@ def test_tuning_file_reaches_both_builders(tmp_path):
 
 @pytest.mark.parametrize("doc, words", [
     ({"format": "other", "controller": "pid", "settings": {}}, "not a tuning file"),
-    ({"format": TUNING_FORMAT, "controller": "mpc", "settings": {}}, "no tuned settings"),
+    ({"format": TUNING_FORMAT, "controller": "str", "settings": {}}, "no tuned settings"),
     ({"format": TUNING_FORMAT, "controller": "pid", "settings": {"kp": 1.0}}, "unknown pid setting"),
     ({"format": TUNING_FORMAT, "controller": "pid", "settings": {"gain_scale": [1, 0, 1]}}, "gain_scale"),
     ({"format": TUNING_FORMAT, "controller": "pid", "settings": {"derivative_n": "ten"}}, "must be numbers"),
@@ -67,3 +67,14 @@ def test_cli_bad_input_exits_2_with_one_line(argv, tmp_path):
     lines = [ln for ln in res.stderr.splitlines() if ln.strip()]
     assert len(lines) == 1 and "Traceback" not in res.stderr, res.stderr
     assert list(tmp_path.iterdir()) == []
+
+
+def test_mpc_tuning_reaches_every_mpc_builder(tmp_path):
+    st = {"q_theta": 3.0e4, "r_du": 1.0e-4, "sigma_d": 0.3}
+    _write(tmp_path / "m.json", {"format": TUNING_FORMAT, "controller": "mpc", "settings": st})
+    name, kw = load_tuning(tmp_path / "m.json")
+    assert name == "mpc"
+    assert pi_law("mpc", settings=kw).settings.q_theta == 3.0e4
+    assert pi_law("empc", settings=kw).settings.mpc.r_du == 1.0e-4
+    with pytest.raises(TuningFileError, match="r_u"):
+        pi_law("mpc", settings={"r_u": -1.0})

@@ -2,10 +2,15 @@
 
 For member i of the tuning fleet (its own true parameters; the law built from the calibration):
 
-    J_i = w_t·T_i/T⁰ + w_a·A_i/A⁰ + w_r·V_i/V⁰ + w_s·S_i/S⁰ + w_o·O_i + w_ρ·P_i
+    J_i = w_t·T_i/T⁰ + w_e·E_i/E⁰ + w_a·A_i/A⁰ + w_r·V_i/V⁰ + w_s·S_i/S⁰ + w_o·O_i/O⁰ + w_ρ·P_i
 
 * T: tracking, the mean of (θ − r)² [deg²] over the member's cycle windows, r the shaped reference
   (the throttle task's setpoint limit, :mod:`mpc_throttle.control.setpoint`);
+* E: settled tracking, the mean of (θ − r)² [deg²] over the samples where the reference is still
+  (:func:`benchmarks.loop.metrics.settled_mask`: it spanned < 1° over the last 0.15 s), the
+  validation's settled RMS squared.  T is dominated by the ramps (the lag behind a reference moving
+  at the setpoint limit), E by what the integrator and the friction compensation leave at rest: a
+  tuner that trades one for the other must pay for it;
 * A: control activity, the mean of (Δu)² [%²] (smoothness of the duty);
 * V: reversals [1/s], smoothed: mean over k of relu(−tanh(Δu_k/δ)·tanh(Δu_k−1/δ))/dt, δ = 1 %
   (the metrics' threshold, :func:`benchmarks.loop.metrics.tracking_metrics`): → the count of sign
@@ -14,13 +19,16 @@ For member i of the tuning fleet (its own true parameters; the law built from th
   ∫ t·(θ − θ_end)² dt after each step (ITSE; a late settle weighs by its time);
 * O: overshoot, (max(0, d·(θ − θ_end)) / o_tol)² with the smooth maximum over time
   (log-sum-exp at 0.01°) and o_tol = 0.1°, the step suite's settle band; d the step's direction;
-* P: the stability bound, Σ over the three scheduled gain sets of relu(ρ − ρ_max)²/(1 − ρ_max)²,
+* P: the stability bound (PID; the MPC's DARE terminal weight makes its nominal loop stable for
+  every positive weight, P = 0 there), Σ over the three scheduled gain sets of relu(ρ − ρ_max)²/(1 − ρ_max)²,
   ρ the spectral radius of the linearised closed loop (:func:`pid_closed_loop`) and
   ρ_max = exp(−ω_min·dt), ω_min = 5 rad/s: every mode of the linear loop decays at least as fast
   as τ = 0.2 s, a fifth of a step suite move.
 
-T⁰, A⁰, V⁰, S⁰ are the fleet means of the hand tuning's terms (so J = w_t + w_a + w_r + w_s + …
-at the hand rule, and each weight is the relative price of its term).  The fleet's cost is the
+T⁰, E⁰, A⁰, V⁰, S⁰, O⁰ are the fleet means of the hand tuning's terms (so J = Σ weights at the
+hand rule, and each weight is the relative price of its term).  The overshoot is normalised too:
+unnormalised, the hand rule's (0.2–0.4° on the 30→60° move, (o/0.1°)² ≈ 7–14) made it the largest
+term, and the tuner bought step overshoot with tracking and settled error (docs/tuning.md).  The fleet's cost is the
 mean of J_i, or CVaR_β: the mean of the worst ⌈(1 − β)·M⌉ members.
 """
 
@@ -41,11 +49,14 @@ __all__ = ["CostWeights", "CostSettings", "TuneBatch", "pid_closed_loop", "spect
            "fleet_cost", "hand_norms", "TERMS"]
 
 _DEG = 180.0 / math.pi
-TERMS = ("track", "activity", "reversals", "settle", "overshoot", "stability")
+#: the terms normalised by the hand tuning's fleet means
+NORMED = ("track", "settled", "activity", "reversals", "settle", "overshoot")
+TERMS = ("track", "settled", "activity", "reversals", "settle", "overshoot", "stability")
 
 
 class CostWeights(NamedTuple):
     track: float = 1.0
+    settled: float = 1.0
     activity: float = 0.05
     reversals: float = 0.1
     settle: float = 0.3
@@ -81,6 +92,7 @@ class TuneBatch(NamedTuple):
     r: Any
     target: Any
     mask: Any
+    settled: Any
     step_r: Any
     step_mask: Any
     step_t: Any
@@ -132,6 +144,8 @@ def member_terms(law: Any, batch: TuneBatch, s: SmoothLoop, cs: CostSettings) ->
     m = jnp.broadcast_to(batch.mask, theta.shape)
     e2 = ((theta - batch.r[None]) * _DEG) ** 2
     track = jnp.sum(m * e2, axis=(1, 2)) / jnp.sum(m, axis=(1, 2))
+    ms = jnp.broadcast_to(batch.settled, theta.shape)
+    settled = jnp.sum(ms * e2, axis=(1, 2)) / jnp.maximum(jnp.sum(ms, axis=(1, 2)), 1.0)
     du = jnp.diff(u, axis=-1)
     md = m[..., 1:]
     activity = jnp.sum(md * du ** 2, axis=(1, 2)) / jnp.sum(md, axis=(1, 2))
@@ -161,17 +175,21 @@ def member_terms(law: Any, batch: TuneBatch, s: SmoothLoop, cs: CostSettings) ->
         rho = jnp.stack([spectral_radius(pid_closed_loop(law, pc, pp, gi, s)) for gi in g])
         return jnp.sum(jax.nn.relu(rho - rho_max) ** 2) / (1.0 - rho_max) ** 2, jnp.max(rho)
 
-    stability, rho = jax.vmap(stab)(batch.p_ctrl, batch.p_plant)
-    return {"track": track, "activity": activity, "reversals": reversals, "settle": settle,
+    if hasattr(law, "gains"):  # the PID's scheduled gain sets
+        stability, rho = jax.vmap(stab)(batch.p_ctrl, batch.p_plant)
+    else:  # the MPC: its DARE terminal weight makes the nominal loop stable for any positive weights
+        stability = rho = jnp.zeros_like(track)
+    return {"track": track, "settled": settled, "activity": activity, "reversals": reversals, "settle": settle,
             "overshoot": overshoot, "stability": stability, "rho": rho}
 
 
 def fleet_cost(terms: dict[str, Any], norms: dict[str, float], cs: CostSettings) -> tuple[Any, Any]:
     """(the fleet's cost, J_i per member) from :func:`member_terms` and the hand tuning's means."""
     w = cs.weights
-    j = (w.track * terms["track"] / norms["track"] + w.activity * terms["activity"] / norms["activity"]
+    j = (w.track * terms["track"] / norms["track"] + w.settled * terms["settled"] / norms["settled"]
+         + w.activity * terms["activity"] / norms["activity"]
          + w.reversals * terms["reversals"] / norms["reversals"] + w.settle * terms["settle"] / norms["settle"]
-         + w.overshoot * terms["overshoot"] + w.stability * terms["stability"])
+         + w.overshoot * terms["overshoot"] / norms["overshoot"] + w.stability * terms["stability"])
     if cs.risk == "mean":
         return jnp.mean(j), j
     if cs.risk == "cvar":
@@ -183,4 +201,4 @@ def fleet_cost(terms: dict[str, Any], norms: dict[str, float], cs: CostSettings)
 def hand_norms(terms: dict[str, Any]) -> dict[str, float]:
     """The hand tuning's fleet means of the normalised terms (floored: a term that is zero at the
     hand rule is priced per unit instead)."""
-    return {k: float(max(np.mean(np.asarray(terms[k])), 1e-12)) for k in ("track", "activity", "reversals", "settle")}
+    return {k: float(max(np.mean(np.asarray(terms[k])), 1e-12)) for k in NORMED}

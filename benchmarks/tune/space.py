@@ -12,6 +12,17 @@ near enough that the linearised loop stays the loop the rule was derived for), a
 (ds/dz = s at z = 0), so a gradient step is a relative change of the gain.  The gains still follow
 each throttle's J, K, K_fv through the pole placement: the tuner moves the factors, not numbers
 of one throttle.
+
+**MPC** (:class:`benchmarks.tune.mpc_law.QPMPC`, the QP of :mod:`mpc_throttle.control.mpc.qp`),
+six parameters, each a factor on the hand setting (:class:`~mpc_throttle.control.mpc.MPCSettings`
+defaults):
+
+    v = v⁰·exp(L·tanh(z/L)),  L = ln 10,   v ∈ {q_θ, q_ω, r_u, r_Δ, σ_ω, σ_d}
+
+so every weight stays positive and within a decade of the hand setting (the DARE needs q_θ,
+r_u > 0; the observer's gain depends on the ratios σ_ω/σ_θ and σ_d/σ_θ, σ_θ the sensor's noise,
+fixed).  The weights' scale is free (the QP's solution is the same for all weights times a
+constant), so q_θ and r_u together fix only their ratio: the tuner may move both.
 """
 
 from __future__ import annotations
@@ -24,7 +35,7 @@ import numpy as np
 
 from mpc_throttle._jax import jnp
 
-__all__ = ["PIDSpace", "SPACES", "space"]
+__all__ = ["PIDSpace", "MPCSpace", "SPACES", "space"]
 
 
 def _bounded_log(z: Any, half_width: float) -> Any:
@@ -82,11 +93,55 @@ class PIDSpace:
         return PID(dt=dt, **self.settings(z))
 
 
-SPACES = {"pid": PIDSpace()}
+@dataclass(frozen=True)
+class MPCSpace:
+    """The MPC's tuned settings, z ∈ ℝ⁶ (see the module docstring for the map)."""
+
+    half_width: float = math.log(10.0)
+    controller: str = "mpc"
+    names: tuple[str, ...] = ("z_q_theta", "z_q_omega", "z_r_u", "z_r_du", "z_sigma_omega", "z_sigma_d")
+
+    @property
+    def size(self) -> int:
+        return 6
+
+    def hand(self) -> dict[str, float]:
+        """The hand settings (:class:`mpc_throttle.control.mpc.MPCSettings` defaults)."""
+        from mpc_throttle.control.mpc import MPCSettings
+
+        from .mpc_law import WEIGHTS
+
+        d = MPCSettings()
+        return {k: float(getattr(d, k)) for k in WEIGHTS}
+
+    def zero(self) -> np.ndarray:
+        return np.zeros(self.size)
+
+    def settings(self, z: Any) -> dict[str, Any]:
+        s = _bounded_log(z, self.half_width)
+        return {k: v0 * s[i] for i, (k, v0) in enumerate(self.hand().items())}
+
+    def settings_json(self, z: Any) -> dict[str, Any]:
+        st = self.settings(jnp.asarray(np.asarray(z, dtype=float)))
+        return {k: float(v) for k, v in st.items()}
+
+    def from_settings(self, settings: dict[str, Any]) -> np.ndarray:
+        h = self.hand()
+        return np.array([_bounded_log_inv(float(settings.get(k, v0)) / v0, self.half_width) for k, v0 in h.items()])
+
+    def law(self, z: Any, dt: float) -> Any:
+        from mpc_throttle.control.mpc import MPCSettings
+
+        from .mpc_law import QPMPC
+
+        return QPMPC(self.settings(z), MPCSettings(dt=dt))
 
 
-def space(controller: str) -> PIDSpace:
-    """The tuned space of a controller family (``pid``)."""
+SPACES = {"pid": PIDSpace(), "mpc": MPCSpace()}
+
+
+def space(controller: str) -> PIDSpace | MPCSpace:
+    """The tuned space of a controller family (``pid``, ``mpc``)."""
     sp = SPACES.get(str(controller).strip().lower())
     if sp is None:
         raise ValueError(f"no tuned space for controller {controller!r}; the tuner has {', '.join(SPACES)} "

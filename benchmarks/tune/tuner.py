@@ -21,12 +21,12 @@ from mpc_throttle._jax import jax, jnp
 from mpc_throttle.control.setpoint import DEFAULT_REF_RATE_DEG_S, shape_reference
 from mpc_throttle.model.params import ThrottleParams
 
-from .cost import CostSettings, TuneBatch, fleet_cost, hand_norms, member_terms
+from .cost import NORMED, CostSettings, TuneBatch, fleet_cost, hand_norms, member_terms
 from .smooth_loop import SmoothLoop, pad_windows
 from .space import PIDSpace
 
 __all__ = ["cycle_windows", "build_batch", "TuneResult", "tune", "loss_and_grad", "loss_value", "tune_nelder_mead",
-           "validate", "STEP_MOVES"]
+           "validate", "ExactRunner", "Minibatch", "STEP_MOVES"]
 
 #: step moves of the cost (start, end) [°]: across limp-home, small, medium, large (step suite)
 STEP_MOVES: tuple[tuple[float, float], ...] = ((5.0, 15.0), (20.0, 21.0), (30.0, 60.0), (10.0, 80.0))
@@ -38,20 +38,31 @@ def cycle_windows(cycles: list[str], seconds: float | None, dt: float,
                   ref_rate_deg_s: float = DEFAULT_REF_RATE_DEG_S) -> tuple[np.ndarray, np.ndarray, list[int]]:
     """(shaped r, raw α_ref, lengths): the busiest ``seconds`` of each cycle (whole cycle: None),
     as (W, n) arrays padded by holding the last sample."""
-    from benchmarks.loop.metrics import busiest_window
     from benchmarks.vehicle.reference import reference_trace
 
     rs, as_ = [], []
     for name in cycles:
         a = np.asarray(reference_trace(name, rate_hz=1.0 / dt).alpha_ref, dtype=float)
         r = shape_reference(a, ref_rate_deg_s, dt)
-        sl = busiest_window(r, seconds, dt) if seconds is not None else slice(0, len(r))
+        sl = _busiest(r, seconds, dt) if seconds is not None else slice(0, len(r))
         rs.append(r[sl])
         as_.append(a[sl])
     n = max(len(r) for r in rs)
     R = np.stack([np.r_[r, np.full(n - len(r), r[-1])] for r in rs])
     A = np.stack([np.r_[a, np.full(n - len(a), a[-1])] for a in as_])
     return R, A, [len(r) for r in rs]
+
+
+def _busiest(r: np.ndarray, seconds: float, dt: float) -> slice:
+    """:func:`benchmarks.loop.metrics.busiest_window` (the stretch of ``seconds`` in which the
+    reference moves most, Σ|Δr|, first of the ties) by a running sum: O(n), where the convolution
+    is O(n·window) (a 300 s window of a 30 min cycle at 500 Hz: 10¹¹ operations)."""
+    win = min(max(int(round(seconds / dt)), 1), len(r))
+    if len(r) <= win:
+        return slice(0, win)
+    c = np.concatenate([[0.0], np.cumsum(np.abs(np.diff(r, prepend=r[0])))])
+    k = int(np.argmax(c[win:] - c[:-win]))
+    return slice(k, k + win)
 
 
 def _step_data(s: SmoothLoop, moves: tuple[tuple[float, float], ...], after_s: float) -> dict[str, np.ndarray]:
@@ -77,18 +88,57 @@ def build_batch(members: list[ThrottleParams], calibration: ThrottleParams | Non
     M = len(members)
     if M == 0:
         raise ValueError("the tuning fleet is empty")
+    from benchmarks.loop.metrics import settled_mask
+
     rp, mask = pad_windows(r, s.chunk)
     tp, _ = pad_windows(target, s.chunk)
     for i, n in enumerate(lengths):
         mask[i, n:] = 0.0
+    settled = mask * np.stack([settled_mask(w, s.dt) for w in rp])
     pc = ThrottleParams.stack(members if calibration is None else [calibration] * M)
     pp = ThrottleParams.stack(members)
     cast = jax.tree.map(lambda a: jnp.asarray(a, dtype=float), (pc, pp))
     if not step_moves:
         raise ValueError("give at least one step move (start, end) [°]")
     st = _step_data(s, tuple(step_moves), float(step_after_s))
-    return TuneBatch(cast[0], cast[1], jnp.asarray(rp), jnp.asarray(tp), jnp.asarray(mask),
+    return TuneBatch(cast[0], cast[1], jnp.asarray(rp), jnp.asarray(tp), jnp.asarray(mask), jnp.asarray(settled),
                      **{k: jnp.asarray(v) for k, v in st.items()})
+
+
+class Minibatch:
+    """Stochastic minibatches of a tuning problem: each draw takes ``members`` throttles of the
+    fleet (without replacement) and, from every cycle window, a random stretch of ``seconds``.
+    A stretch starts with the plate at rest on the reference (the loop's own start, a warm start
+    by the reference), and its first ``burn_in_s`` are left out of the cost (the start transient
+    of a plate put at rest on a moving reference is the start's, not the law's).  Shapes are the
+    same at every draw: one compile serves the whole run."""
+
+    def __init__(self, full: TuneBatch, lengths: list[int], s: SmoothLoop, members: int, seconds: float,
+                 seed: int = 0, burn_in_s: float = 0.2):
+        M = int(np.shape(jax.tree.leaves(full.p_plant)[0])[0])
+        n_sub = -(-int(round(seconds / s.dt)) // s.chunk) * s.chunk
+        n_min = min(lengths)
+        if not (1 <= members <= M):
+            raise ValueError(f"a minibatch takes 1…{M} members of the fleet, got {members!r}")
+        if n_sub > n_min:
+            raise ValueError(f"a minibatch stretch of {seconds:g} s is longer than the shortest window "
+                             f"({n_min * s.dt:g} s)")
+        if not 0 <= burn_in_s < 0.5 * n_sub * s.dt:
+            raise ValueError(f"burn_in_s must be in [0, half the stretch), got {burn_in_s!r}")
+        self.full, self.lengths, self.members, self.n_sub = full, list(lengths), int(members), n_sub
+        self.rng = np.random.default_rng(seed)
+        self.burn = int(round(burn_in_s / s.dt))
+        self._np = {k: np.asarray(getattr(full, k)) for k in ("r", "target", "mask", "settled")}
+
+    def draw(self) -> TuneBatch:
+        M = int(np.shape(jax.tree.leaves(self.full.p_plant)[0])[0])
+        idx = np.sort(self.rng.choice(M, self.members, replace=False))
+        starts = [int(self.rng.integers(0, n - self.n_sub + 1)) for n in self.lengths]
+        cut = {k: np.stack([a[w, k0:k0 + self.n_sub] for w, k0 in enumerate(starts)]) for k, a in self._np.items()}
+        cut["mask"][:, :self.burn] = 0.0
+        cut["settled"] = cut["settled"] * cut["mask"]
+        sub = jax.tree.map(lambda a: a[jnp.asarray(idx)], (self.full.p_ctrl, self.full.p_plant))
+        return self.full._replace(p_ctrl=sub[0], p_plant=sub[1], **{k: jnp.asarray(v) for k, v in cut.items()})
 
 
 @dataclass
@@ -107,35 +157,48 @@ class TuneResult:
     path: list[tuple[float, np.ndarray]] = field(default_factory=list)
 
 
-def tune(space: PIDSpace, batch: TuneBatch, s: SmoothLoop = SmoothLoop(), cs: CostSettings = CostSettings(),
-         iters: int = 30, lr: float = 0.05, z0: np.ndarray | None = None,
-         progress: Callable[[int, float], None] | None = None, budget_s: float | None = None) -> TuneResult:
+def tune(space: PIDSpace, batch: TuneBatch | Minibatch, s: SmoothLoop = SmoothLoop(),
+         cs: CostSettings = CostSettings(), iters: int = 30, lr: float = 0.05, z0: np.ndarray | None = None,
+         progress: Callable[[int, float], None] | None = None, budget_s: float | None = None,
+         norm_draws: int = 4) -> TuneResult:
     """Adam (optax) on the fleet cost, gradient by ``jax.grad`` through the smooth loop; stops
-    after ``iters`` steps or when ``budget_s`` of wall time (compile included) is spent."""
+    after ``iters`` steps or when ``budget_s`` of wall time (compile included) is spent.
+
+    On a whole :class:`TuneBatch` the result is the best iterate.  On a :class:`Minibatch` every
+    step draws a new minibatch (stochastic gradient); the norms are the hand rule's means over
+    ``norm_draws`` draws, the history holds each step's minibatch cost (noisy), and the result is
+    the average of the iterates over the last half of the run (Polyak–Ruppert averaging: the
+    noise of the last iterate averages out, the mean converges at the optimal rate)."""
     import optax
 
     if not (isinstance(iters, int) and iters >= 0):
         raise ValueError(f"iters must be a non-negative integer, got {iters!r}")
+    stochastic = isinstance(batch, Minibatch)
+    draw = batch.draw if stochastic else (lambda: batch)
     vg = loss_and_grad(space, s, cs)
     z = jnp.asarray(space.zero() if z0 is None else z0, dtype=float)
     t0 = time.perf_counter()
-    # the first call (the hand rule, unit norms) gives the norms: one compile serves every call
-    _, (_, terms_hand) = vg(jnp.asarray(space.zero()), batch, _unit_norms())[0]
-    terms_hand = jax.tree.map(np.asarray, terms_hand)
+    # the hand rule with unit norms gives the norms: one compile serves every call
+    hand = [jax.tree.map(np.asarray, vg(jnp.asarray(space.zero()), draw(), _unit_norms())[0][1][1])
+            for _ in range(max(1, norm_draws) if stochastic else 1)]
+    terms_hand = {k: np.concatenate([h[k] for h in hand]) for k in hand[0]}
     norms = hand_norms(terms_hand)
     nj = {k: jnp.asarray(np.float64(v)) for k, v in norms.items()}
     opt = optax.adam(lr)
     state = opt.init(z)
-    history, wall, path = [], [], []
+    history, wall, path, zs = [], [], [], []
     best_z, best_v, best_terms = np.asarray(z), math.inf, terms_hand
     for it in range(iters + 1):
-        (v, (_, terms)), g = vg(z, batch, nj)
+        (v, (_, terms)), g = vg(z, draw(), nj)
         v = float(v)
         history.append(v)
         wall.append(time.perf_counter() - t0)
+        zs.append(np.asarray(z))
         if progress is not None:
             progress(it, v)
-        if math.isfinite(v) and v < best_v:
+        if stochastic:
+            best_z, best_terms = np.mean(zs[len(zs) // 2:], axis=0), terms
+        elif math.isfinite(v) and v < best_v:
             best_v, best_z, best_terms = v, np.asarray(z), terms
         path.append((wall[-1], best_z))
         if it == iters or not np.all(np.isfinite(np.asarray(g))) or (budget_s is not None and wall[-1] > budget_s):
@@ -147,7 +210,7 @@ def tune(space: PIDSpace, batch: TuneBatch, s: SmoothLoop = SmoothLoop(), cs: Co
 
 
 def _unit_norms() -> dict[str, Any]:
-    return {k: jnp.asarray(np.float64(1.0)) for k in ("track", "activity", "reversals", "settle")}
+    return {k: jnp.asarray(np.float64(1.0)) for k in NORMED}
 
 
 def loss_and_grad(space: PIDSpace, s: SmoothLoop = SmoothLoop(), cs: CostSettings = CostSettings()):
@@ -162,38 +225,85 @@ def loss_and_grad(space: PIDSpace, s: SmoothLoop = SmoothLoop(), cs: CostSetting
     return jax.jit(jax.value_and_grad(loss, has_aux=True))
 
 
-def validate(settings: dict[str, dict[str, Any]], members: list[ThrottleParams], calibration: ThrottleParams | None,
-             r: np.ndarray, target: np.ndarray, lengths: list[int], seed: int, dt: float) -> dict[str, dict[str, Any]]:
-    """Each named PID settings on the exact plant with the sensor chain (the kernel) over every
-    member × window: per member the plain and settled RMS [°] over all its windows, with the
-    median and worst member."""
-    from benchmarks.loop.closed_loop import LoopInputs, LoopSettings, run_loops
-    from benchmarks.loop.metrics import settled_mask
-    from mpc_throttle.control.pid import PID
+class ExactRunner:
+    """The exact plant with the sensor chain (the kernel's :func:`~benchmarks.loop.kernel.control_period`
+    and :func:`~benchmarks.loop.kernel.run_chunked`) for a family's law, with the tuned z an
+    *argument* of the compiled chunk (the scan's ``consts``), not a constant folded into it: the
+    hand rule and every tuned iterate run on one compile per batch shape."""
 
+    def __init__(self, space: Any, dt: float, chunk: int = 5000):
+        from benchmarks.loop.kernel import LoopSettings
+
+        self.space, self.dt = space, float(dt)
+        self.loop = LoopSettings(dt=self.dt, chunk=chunk)
+        self._compiled: dict[tuple, dict] = {}
+        self._init = jax.jit(jax.vmap(self._init_lane, in_axes=(None, 0, 0, 0)))
+
+    def _init_lane(self, z, pc, pt, r0):
+        from mpc_throttle.model.plant import PlantState, pack
+
+        law = self.space.law(z, self.dt)
+        x0 = PlantState(jnp.asarray(r0, dtype=float), jnp.asarray(0.0))
+        return (x0, law.init(pc, r0, r0), jnp.asarray(r0, dtype=float), pack(pt))
+
+    def __call__(self, z: Any, p_ctrl: ThrottleParams, p_true: ThrottleParams, r: np.ndarray, target: np.ndarray,
+                 noise: np.ndarray) -> np.ndarray:
+        """θ (lanes, n) [rad] of every lane (p_ctrl, p_true batched per lane; r, target (lanes, n);
+        noise (lanes, n, 2) standard normal, common to every z)."""
+        from benchmarks.loop.kernel import control_period, run_chunked
+
+        z = jnp.asarray(np.asarray(z, dtype=float))
+        carry = self._init(z, p_ctrl, p_true, jnp.asarray(r[:, 0]))
+        sp, dt, loop = self.space, self.dt, self.loop
+
+        def body(c, xs, zc):
+            x, cs, y, prm = c
+            rk, nz, tk = xs
+            period = control_period(sp.law(zc, dt), loop)
+            cs, _, x1, y1, _u, _ = period(cs, jnp.asarray(0.0), x, y, prm, rk, nz, tk)
+            return (x1, cs, y1, prm), x.theta
+
+        key = (r.shape, min(loop.chunk, r.shape[1]))
+        comp = self._compiled.setdefault(key, {})
+        _, theta = run_chunked(body, carry, (r, noise, target), z, chunk=min(loop.chunk, r.shape[1]),
+                               compiled=comp)
+        return np.asarray(theta)
+
+
+def validate(settings: dict[str, Any], members: list[ThrottleParams], calibration: ThrottleParams | None,
+             r: np.ndarray, target: np.ndarray, lengths: list[int], seed: int, dt: float,
+             space: Any = None, runner: ExactRunner | None = None) -> dict[str, dict[str, Any]]:
+    """Each named tuning (z of ``space``, or a settings dict its ``from_settings`` inverts; {}:
+    the hand rule) on the exact plant with the sensor chain over every member × window: per member
+    the plain and settled RMS [°] over all its windows, with the median and worst member.  The
+    noise is seeded by ``seed`` and the same for every tuning (common random numbers)."""
+    from benchmarks.loop.metrics import settled_mask
+
+    from .space import space as space_of
+
+    sp = space_of("pid") if space is None else space
+    run = ExactRunner(sp, dt) if runner is None else runner
     M, W = len(members), r.shape[0]
     lanes = [(i, w) for i in range(M) for w in range(W)]
     R = np.stack([r[w] for _, w in lanes])
     A = np.stack([target[w] for _, w in lanes])
     noise = np.random.default_rng(seed).standard_normal((len(lanes), r.shape[1], 2))
-    p_true = ThrottleParams.stack([members[i] for i, _ in lanes])
-    p_c = p_true if calibration is None else ThrottleParams.stack([calibration] * len(lanes))
+    cast = lambda p: jax.tree.map(lambda a: jnp.asarray(a, dtype=float), p)  # noqa: E731
+    p_true = cast(ThrottleParams.stack([members[i] for i, _ in lanes]))
+    p_c = p_true if calibration is None else cast(ThrottleParams.stack([calibration] * len(lanes)))
+    masks = [settled_mask(R[j, :lengths[w]], dt) for j, (_, w) in enumerate(lanes)]
     out: dict[str, dict[str, Any]] = {}
     for name, st in settings.items():
-        law = PID(dt=dt, **{k: (tuple(v) if isinstance(v, list) else v) for k, v in st.items()})
-        res = run_loops(law, p_c, p_true, p_true, LoopInputs(R, np.zeros_like(R), noise, A), LoopSettings(dt=dt))
-        e2 = np.zeros(M)
-        n_all = np.zeros(M)
-        es2 = np.zeros(M)
-        ns = np.zeros(M)
+        z = st if isinstance(st, np.ndarray) else (sp.from_settings(st) if st else sp.zero())
+        theta = run(z, p_c, p_true, R, A, noise)
+        e2, n_all, es2, ns = np.zeros(M), np.zeros(M), np.zeros(M), np.zeros(M)
         for j, (i, w) in enumerate(lanes):
             n = lengths[w]
-            e = np.degrees(res.theta[j, :n] - R[j, :n])
-            sm = settled_mask(R[j, :n], dt)
+            e = np.degrees(theta[j, :n] - R[j, :n])
             e2[i] += np.sum(e ** 2)
             n_all[i] += n
-            es2[i] += np.sum(e[sm] ** 2)
-            ns[i] += np.count_nonzero(sm)
+            es2[i] += np.sum(e[masks[j]] ** 2)
+            ns[i] += np.count_nonzero(masks[j])
         rms = np.sqrt(e2 / n_all)
         rms_s = np.sqrt(es2 / np.maximum(ns, 1))
         out[name] = {"rms_deg": rms, "rms_settled_deg": rms_s,

@@ -33,7 +33,9 @@ __all__ = ["ControllerSpec", "CATALOG", "UnknownControllerError", "controller", 
 #: the ``format`` of a tuning file (written by ``throttle-bench tune``)
 TUNING_FORMAT = "mpc-throttle tuning 1"
 #: the settings a tuning file may give, per controller (keyword arguments of its law)
-TUNABLE: dict[str, tuple[str, ...]] = {"pid": ("gain_scale", "derivative_n")}
+_MPC_TUNABLE = ("q_theta", "q_omega", "r_u", "r_du", "sigma_omega", "sigma_d")
+TUNABLE: dict[str, tuple[str, ...]] = {"pid": ("gain_scale", "derivative_n"), "mpc": _MPC_TUNABLE,
+                                       "empc": _MPC_TUNABLE}
 
 
 class UnknownControllerError(ValueError):
@@ -117,22 +119,32 @@ def _mrac_pi(dt: float) -> Any:
     return MRAC(dt=dt)
 
 
-def _mpc_jax(p: ThrottleParams, dt: float) -> Any:
-    from .mpc import ExplicitMPCJax, ExplicitSettings, MPCSettings
+def _mpc_settings(dt: float, settings: dict[str, Any] | None, name: str) -> Any:
+    from .mpc import MPCError, MPCSettings
 
-    return ExplicitMPCJax.from_params(p, ExplicitSettings(mpc=MPCSettings(dt=dt)))
-
-
-def _mpc_pi(dt: float) -> Any:
-    from .mpc import MPC, MPCSettings
-
-    return MPC(MPCSettings(dt=dt))
+    kw = check_settings(name, settings) if settings else {}
+    try:
+        return MPCSettings(dt=dt, **kw)
+    except MPCError as exc:
+        raise TuningFileError(f"MPC settings: {exc}") from None
 
 
-def _empc_pi(dt: float) -> Any:
-    from .mpc import ExplicitMPC, ExplicitSettings, MPCSettings
+def _mpc_jax(p: ThrottleParams, dt: float, settings: dict[str, Any] | None = None) -> Any:
+    from .mpc import ExplicitMPCJax, ExplicitSettings
 
-    return ExplicitMPC(ExplicitSettings(mpc=MPCSettings(dt=dt)))
+    return ExplicitMPCJax.from_params(p, ExplicitSettings(mpc=_mpc_settings(dt, settings, "mpc")))
+
+
+def _mpc_pi(dt: float, settings: dict[str, Any] | None = None) -> Any:
+    from .mpc import MPC
+
+    return MPC(_mpc_settings(dt, settings, "mpc"))
+
+
+def _empc_pi(dt: float, settings: dict[str, Any] | None = None) -> Any:
+    from .mpc import ExplicitMPC, ExplicitSettings
+
+    return ExplicitMPC(ExplicitSettings(mpc=_mpc_settings(dt, settings, "empc")))
 
 
 CATALOG: dict[str, ControllerSpec] = {s.name: s for s in (
