@@ -31,7 +31,7 @@ class TuneInputError(ValueError):
 def add_tune(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("tune", help="tune a controller over a seeded fleet by gradient; validate held out",
                        description=__doc__.splitlines()[0])
-    p.add_argument("--controller", default="pid", help="controller family to tune (pid)")
+    p.add_argument("--controller", default="pid", help="controller family to tune (pid, mpc)")
     p.add_argument("--fleet", type=int, default=32, help="throttles in the tuning fleet (default 32)")
     p.add_argument("--seed", type=int, default=1, help="seed of the tuning fleet (default 1)")
     p.add_argument("--validate-seed", type=int, default=None, help="seed of the held-out fleet (default seed + 1)")
@@ -43,13 +43,22 @@ def add_tune(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--seconds", type=float, default=300.0, help="busiest window of each tuning cycle [s] (300)")
     p.add_argument("--validate-seconds", type=float, default=60.0,
                    help="busiest window of each cycle in the validation runs [s] (60)")
-    p.add_argument("--iters", type=int, default=30, help="optimiser iterations (default 30)")
+    p.add_argument("--iters", type=int, default=60, help="optimiser iterations (default 60)")
+    p.add_argument("--batch-members", type=int, default=8,
+                   help="throttles per minibatch (default 8; 0: the whole fleet every iteration)")
+    p.add_argument("--batch-seconds", type=float, default=10.0,
+                   help="stretch of each cycle window per minibatch [s] (default 10; 0: the whole window)")
+    p.add_argument("--method", choices=("gradient", "nelder-mead"), default="gradient",
+                   help="gradient (Adam through the loop, default: it reached the lower held-out cost in "
+                        "bench_tune) or nelder-mead (the derivative-free baseline on the same cost)")
+    p.add_argument("--budget", type=float, default=None,
+                   help="wall-time budget of the tuning [s] (default: none for the gradient; 600 for nelder-mead)")
     p.add_argument("--lr", type=float, default=0.05, help="Adam step size in the unconstrained space (0.05)")
     p.add_argument("--risk", choices=("mean", "cvar"), default="mean", help="fleet aggregate of the cost")
     p.add_argument("--calibration", default="new", metavar="PRESET|FILE.json",
                    help="parameters the controller is built from (default new, as in run)")
     p.add_argument("--noise-seed", type=int, default=0, help="sensor noise of the validation runs (default 0)")
-    p.add_argument("--out", default="tuning-pid.json", help="tuned settings JSON (default tuning-pid.json)")
+    p.add_argument("--out", default=None, help="tuned settings JSON (default tuning-CONTROLLER.json)")
     p.add_argument("--plot", default=None, help="cost-over-iterations PNG (default: beside --out, -cost.png)")
     p.add_argument("--table", default=None, help="before/after table, Markdown (default: beside --out, -table.md)")
     p.add_argument("--no-steps", action="store_true", help="skip the step suite of the validation")
@@ -80,13 +89,22 @@ def _check(args: argparse.Namespace) -> dict[str, Any]:
         raise TuneInputError(f"--iters must be in [0, 10000], got {args.iters}")
     if not (math.isfinite(args.lr) and 0 < args.lr <= 1.0):
         raise TuneInputError(f"--lr must be in (0, 1], got {args.lr!r}")
+    if not (0 <= args.batch_members <= 4096):
+        raise TuneInputError(f"--batch-members must be in [0, 4096] (0: the whole fleet), got {args.batch_members}")
+    if args.batch_members > args.fleet:
+        raise TuneInputError(f"--batch-members {args.batch_members} is more than the fleet's {args.fleet} throttles")
+    bs = args.batch_seconds
+    if not (math.isfinite(bs) and (bs == 0 or 1.0 <= bs <= args.seconds)):
+        raise TuneInputError(f"--batch-seconds must be 0 (the whole window) or in [1, --seconds], got {bs!r}")
+    if args.budget is not None and not (math.isfinite(args.budget) and args.budget > 0):
+        raise TuneInputError(f"--budget must be a wall time > 0 s, got {args.budget!r}")
     cycles = [cycle(c).name for c in (args.cycles or ["wltc3b", "us06"])]
     held = args.validate_cycles or [c for c in DEFAULT_CYCLES if c not in cycles]
     held = [cycle(c).name for c in held]
     if not held:
         raise TuneInputError(f"no held-out cycle: every benchmark cycle is tuned on; give --validate-cycle "
                              f"(built in: {', '.join(list_cycles())})")
-    out = Path(args.out)
+    out = Path(args.out if args.out else f"tuning-{name}.json")
     plot = Path(args.plot) if args.plot else out.with_name(out.stem + "-cost.png")
     table = Path(args.table) if args.table else out.with_name(out.stem + "-table.md")
     if len({out.resolve(), plot.resolve(), table.resolve()}) < 3:
@@ -107,6 +125,10 @@ def _plain(x: Any) -> Any:
     return [_plain(v) for v in np.asarray(x)]
 
 
+def _fmt(v: Any) -> str:
+    return ", ".join(f"{x:.4g}" for x in v) if isinstance(v, (list, tuple)) else f"{v:.4g}"
+
+
 def _pct(before: float, after: float) -> str:
     return f"{100.0 * (after / before - 1.0):+.1f} %" if before > 0 else "n/a"
 
@@ -115,7 +137,15 @@ def cmd_tune(args: argparse.Namespace) -> int:
     from benchmarks.tune.cost import CostSettings
     from benchmarks.tune.smooth_loop import SmoothLoop
     from benchmarks.tune.space import space
-    from benchmarks.tune.tuner import build_batch, cycle_windows, tune, validate
+    from benchmarks.tune.tuner import (
+        ExactRunner,
+        Minibatch,
+        build_batch,
+        cycle_windows,
+        tune,
+        tune_nelder_mead,
+        validate,
+    )
     from mpc_throttle.control.catalog import TUNING_FORMAT
     from mpc_throttle.model.files import atomic_output, write_text_atomic
     from mpc_throttle.model.fleet import sample_fleet
@@ -124,28 +154,40 @@ def cmd_tune(args: argparse.Namespace) -> int:
     say = (lambda *_: None) if args.quiet else (lambda text: print(text, flush=True))
     t0 = time.perf_counter()
     sp = space(c["controller"])
-    s = SmoothLoop(chunk=250 if args.seconds < 60 else 500)
+    s = SmoothLoop(chunk=250)
     cs = CostSettings(risk=args.risk)
     calib = c["calibration"]
     fleet = sample_fleet(args.fleet, args.seed)
     R, A, L = cycle_windows(c["cycles"], args.seconds, s.dt)
     batch = build_batch(fleet.members, calib, R, A, L, s)
-    say(f"tuning {c['controller']} on {args.fleet} throttles (seed {args.seed}), {', '.join(c['cycles'])}, "
-        f"busiest {args.seconds:g} s each; {args.iters} iterations")
-    res = tune(sp, batch, s, cs, iters=args.iters, lr=args.lr,
-               progress=lambda it, v: say(f"  iteration {it:3d}  cost {v:.5f}  ({time.perf_counter() - t0:.0f} s)"))
+    mb = args.batch_members or args.fleet
+    mbs = args.batch_seconds or min(L) * s.dt
+    stochastic = args.batch_members not in (0, args.fleet) or args.batch_seconds not in (0.0, args.seconds)
+    data = Minibatch(batch, L, s, mb, min(mbs, min(L) * s.dt), seed=args.seed) if stochastic else batch
+    how = (f"minibatches of {mb} throttles × {mbs:g} s" if stochastic else "the whole batch")
+    say(f"tuning {c['controller']} ({args.method}) on {args.fleet} throttles (seed {args.seed}), "
+        f"{', '.join(c['cycles'])}, busiest {args.seconds:g} s each, {how}; {args.iters} iterations")
+
+    def progress(it, v):
+        say(f"  iteration {it:3d}  cost {v:.5f}  ({time.perf_counter() - t0:.0f} s)")
+
+    if args.method == "gradient":
+        res = tune(sp, data, s, cs, iters=args.iters, lr=args.lr, progress=progress, budget_s=args.budget)
+    else:
+        res = tune_nelder_mead(sp, data, s, cs, budget_s=args.budget or 600.0)
     t_tune = time.perf_counter() - t0
     settings = {"hand": {}, "tuned": res.settings}
 
-    say("validating on the exact plant with the sensor chain")
+    say(f"tuned in {t_tune:.0f} s; validating on the exact plant with the sensor chain")
+    runner = ExactRunner(sp, s.dt)
     vfleet = sample_fleet(c["validate_fleet"], c["validate_seed"])
     Rt, At, Lt = cycle_windows(c["cycles"], args.validate_seconds, s.dt)
     Rh, Ah, Lh = cycle_windows(c["held"], args.validate_seconds, s.dt)
     sets = {
         f"tuning fleet (seed {args.seed}), tuning cycles": validate(settings, fleet.members, calib, Rt, At, Lt,
-                                                                   args.noise_seed, s.dt),
+                                                                   args.noise_seed, s.dt, sp, runner),
         f"held-out fleet (seed {c['validate_seed']}), held-out cycles ({', '.join(c['held'])})":
-            validate(settings, vfleet.members, calib, Rh, Ah, Lh, args.noise_seed, s.dt),
+            validate(settings, vfleet.members, calib, Rh, Ah, Lh, args.noise_seed, s.dt, sp, runner),
     }
     steps: dict[str, list[tuple[str, float, float]]] = {}
     if not args.no_steps:
@@ -159,14 +201,13 @@ def cmd_tune(args: argparse.Namespace) -> int:
         steps = ratios
     t_all = time.perf_counter() - t0
 
-    smooth_gain = 1.0 - min(res.history) / res.history[0]
     lines = [f"# {c['controller']} tuned over a fleet ({TUNING_FORMAT})", "",
              f"Tuned on {args.fleet} throttles of fleet seed {args.seed}, busiest {args.seconds:g} s of "
-             f"{', '.join(c['cycles'])}; {len(res.history) - 1} Adam iterations, {t_tune:.0f} s "
-             f"(all, with validation: {t_all:.0f} s). Cost on the smooth model: {res.history[0]:.4f} → "
-             f"{min(res.history):.4f} ({100 * smooth_gain:.1f} % lower).", "",
-             f"Settings: gain_scale = {', '.join(f'{v:.4f}' for v in res.settings['gain_scale'])}, "
-             f"derivative_n = {res.settings['derivative_n']:.3f}.", "",
+             f"{', '.join(c['cycles'])} ({how}); {len(res.history) - 1} "
+             f"{'Adam iterations' if args.method == 'gradient' else 'Nelder–Mead evaluations'}, {t_tune:.0f} s "
+             f"(all, with validation: {t_all:.0f} s). Cost on the smooth model: first {res.history[0]:.4f}, "
+             f"last {res.history[-1]:.4f}{' (minibatch costs: noisy)' if stochastic else ''}.", "",
+             "Settings: " + ", ".join(f"{k} = {_fmt(v)}" for k, v in res.settings.items()) + ".", "",
              "Exact plant with the sensor chain, busiest "
              f"{args.validate_seconds:g} s of each cycle, per member RMS over its cycles [°]:", "",
              "| set | figure | hand | tuned | change |", "|---|---|---|---|---|"]
@@ -186,6 +227,7 @@ def cmd_tune(args: argparse.Namespace) -> int:
     doc = {"format": TUNING_FORMAT, "controller": c["controller"], "settings": res.settings,
            "tuned_on": {"fleet": args.fleet, "seed": args.seed, "cycles": c["cycles"], "seconds": args.seconds,
                         "iterations": len(res.history) - 1, "lr": args.lr, "risk": args.risk,
+                        "method": args.method, "batch_members": mb, "batch_seconds": mbs if stochastic else None,
                         "calibration": args.calibration, "z": [float(v) for v in res.z]},
            "cost_history": res.history,
            "validation": {label: {name: {k: _plain(x) for k, x in figs.items()} for name, figs in v.items()}
@@ -198,7 +240,7 @@ def cmd_tune(args: argparse.Namespace) -> int:
 
     fig, ax = plt.subplots(figsize=(6, 3.5))
     ax.plot(np.arange(len(res.history)), res.history, marker="o", ms=3)
-    ax.set_xlabel("iteration")
+    ax.set_xlabel("iteration" if args.method == "gradient" else "evaluation")
     ax.set_ylabel("fleet cost (hand rule = Σ weights)")
     ax.set_title(f"{c['controller']}: {args.fleet} throttles, {', '.join(c['cycles'])}")
     ax.grid(alpha=0.3)

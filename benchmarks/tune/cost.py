@@ -2,7 +2,7 @@
 
 For member i of the tuning fleet (its own true parameters; the law built from the calibration):
 
-    J_i = w_t·T_i/T⁰ + w_e·E_i/E⁰ + w_a·A_i/A⁰ + w_r·V_i/V⁰ + w_s·S_i/S⁰ + w_o·O_i/O⁰ + w_ρ·P_i
+    J_i = w_t·T_i/T⁰ + w_e·E_i/E⁰ + w_a·A_i/A⁰ + w_r·V_i/V⁰ + w_s·S_i/S⁰ + w_o·O_i/O⁰ + w_g·G_i + w_ρ·P_i
 
 * T: tracking, the mean of (θ − r)² [deg²] over the member's cycle windows, r the shaped reference
   (the throttle task's setpoint limit, :mod:`mpc_throttle.control.setpoint`);
@@ -16,19 +16,27 @@ For member i of the tuning fleet (its own true parameters; the law built from th
   (the metrics' threshold, :func:`benchmarks.loop.metrics.tracking_metrics`): → the count of sign
   changes of Δu larger than δ per second as δ → 0;
 * S: the settle-time surrogate on the step moves, the time-weighted squared error
-  ∫ t·(θ − θ_end)² dt after each step (ITSE; a late settle weighs by its time);
+  ∫ t·(θ − θ_end)² dt after each step (ITSE; a late settle weighs by its time), per move j;
 * O: overshoot, (max(0, d·(θ − θ_end)) / o_tol)² with the smooth maximum over time
   (log-sum-exp at 0.01°) and o_tol = 0.1°, the step suite's settle band; d the step's direction;
+  per move j;
+* G: the step guard, mean_j relu(S_j/S⁰_j − 1)² + relu(O_j/O⁰_j − 1)²: zero while no move settles
+  or overshoots worse than with the hand rule, steep beyond (the issue's "no step-suite ratio
+  worse": a bound, where S and O are prices);
 * P: the stability bound (PID; the MPC's DARE terminal weight makes its nominal loop stable for
   every positive weight, P = 0 there), Σ over the three scheduled gain sets of relu(ρ − ρ_max)²/(1 − ρ_max)²,
   ρ the spectral radius of the linearised closed loop (:func:`pid_closed_loop`) and
   ρ_max = exp(−ω_min·dt), ω_min = 5 rad/s: every mode of the linear loop decays at least as fast
   as τ = 0.2 s, a fifth of a step suite move.
 
-T⁰, E⁰, A⁰, V⁰, S⁰, O⁰ are the fleet means of the hand tuning's terms (so J = Σ weights at the
-hand rule, and each weight is the relative price of its term).  The overshoot is normalised too:
-unnormalised, the hand rule's (0.2–0.4° on the 30→60° move, (o/0.1°)² ≈ 7–14) made it the largest
-term, and the tuner bought step overshoot with tracking and settled error (docs/tuning.md).  The fleet's cost is the
+T⁰, E⁰, A⁰, V⁰ are the fleet means of the hand tuning's terms (so J = Σ weights at the hand rule,
+and each weight is the relative price of its term).  S and O are normalised *per move* and
+averaged over the moves, S/S⁰ = mean_j S_j/S⁰_j, O/O⁰ = mean_j O_j/max(O⁰_j, 1) (1: an overshoot
+of o_tol): the step suite judges every move by its own settle time, and with one normaliser for
+all moves the large moves (whose ITSE is 10³× a 1° move's) decided alone, so the tuner raised K_I
+until the small moves rang (measured: 9→11° and 20→21° settle ×3; docs/tuning.md).  Unnormalised,
+the overshoot (0.2–0.4° on the 30→60° move, (o/0.1°)² ≈ 7–14) was the largest term and the tuner
+bought it with tracking and settled error.  The fleet's cost is the
 mean of J_i, or CVaR_β: the mean of the worst ⌈(1 − β)·M⌉ members.
 """
 
@@ -59,8 +67,9 @@ class CostWeights(NamedTuple):
     settled: float = 1.0
     activity: float = 0.05
     reversals: float = 0.1
-    settle: float = 0.3
-    overshoot: float = 0.1
+    settle: float = 1.0
+    overshoot: float = 0.3
+    step_guard: float = 10.0
     stability: float = 100.0
 
 
@@ -161,12 +170,12 @@ def member_terms(law: Any, batch: TuneBatch, s: SmoothLoop, cs: CostSettings) ->
     th_s = jax.vmap(per_step, in_axes=(0, 0, None, None))(batch.p_ctrl, batch.p_plant, batch.step_r,
                                                            batch.step_theta0)  # (M, S, n_s)
     es = (th_s - batch.step_end[None, :, None]) * _DEG
-    settle = jnp.sum(batch.step_mask * batch.step_t * es ** 2, axis=(1, 2)) * s.dt
+    settle = jnp.sum(batch.step_mask * batch.step_t * es ** 2, axis=2) * s.dt  # (M, S)
     over = batch.step_dir[None, :, None] * es
     k = 100.0  # 1/deg: log-sum-exp at 0.01°
     big = jnp.where(batch.step_mask > 0, k * over, -1e9)
     smooth_max = jax.nn.logsumexp(big, axis=-1) / k
-    overshoot = jnp.sum(jax.nn.relu(smooth_max) ** 2, axis=-1) / cs.overshoot_tol_deg ** 2
+    overshoot = jax.nn.relu(smooth_max) ** 2 / cs.overshoot_tol_deg ** 2  # (M, S)
 
     rho_max = math.exp(-cs.omega_min * s.dt)
 
@@ -188,8 +197,11 @@ def fleet_cost(terms: dict[str, Any], norms: dict[str, float], cs: CostSettings)
     w = cs.weights
     j = (w.track * terms["track"] / norms["track"] + w.settled * terms["settled"] / norms["settled"]
          + w.activity * terms["activity"] / norms["activity"]
-         + w.reversals * terms["reversals"] / norms["reversals"] + w.settle * terms["settle"] / norms["settle"]
-         + w.overshoot * terms["overshoot"] / norms["overshoot"] + w.stability * terms["stability"])
+         + w.reversals * terms["reversals"] / norms["reversals"]
+         + w.settle * jnp.mean(terms["settle"] / norms["settle"], axis=-1)
+         + w.overshoot * jnp.mean(terms["overshoot"] / norms["overshoot"], axis=-1) + w.stability * terms["stability"]
+         + w.step_guard * jnp.mean(jax.nn.relu(terms["settle"] / norms["settle"] - 1.0) ** 2
+                                   + jax.nn.relu(terms["overshoot"] / norms["overshoot"] - 1.0) ** 2, axis=-1))
     if cs.risk == "mean":
         return jnp.mean(j), j
     if cs.risk == "cvar":
@@ -198,7 +210,15 @@ def fleet_cost(terms: dict[str, Any], norms: dict[str, float], cs: CostSettings)
     raise ValueError(f"risk must be 'mean' or 'cvar', got {cs.risk!r}")
 
 
-def hand_norms(terms: dict[str, Any]) -> dict[str, float]:
-    """The hand tuning's fleet means of the normalised terms (floored: a term that is zero at the
-    hand rule is priced per unit instead)."""
-    return {k: float(max(np.mean(np.asarray(terms[k])), 1e-12)) for k in NORMED}
+def hand_norms(terms: dict[str, Any]) -> dict[str, Any]:
+    """The hand tuning's fleet means of the normalised terms: floats, per-move arrays for the step
+    terms (floored: a term that is zero at the hand rule is priced per unit instead, the overshoot
+    per o_tol)."""
+    out: dict[str, Any] = {}
+    for k in NORMED:
+        v = np.asarray(terms[k], dtype=float)
+        if k in ("settle", "overshoot"):
+            out[k] = np.maximum(np.mean(v, axis=0), 1.0 if k == "overshoot" else 1e-12)
+        else:
+            out[k] = float(max(np.mean(v), 1e-12))
+    return out

@@ -23,13 +23,12 @@ from mpc_throttle.model.params import ThrottleParams
 
 from .cost import NORMED, CostSettings, TuneBatch, fleet_cost, hand_norms, member_terms
 from .smooth_loop import SmoothLoop, pad_windows
-from .space import PIDSpace
 
 __all__ = ["cycle_windows", "build_batch", "TuneResult", "tune", "loss_and_grad", "loss_value", "tune_nelder_mead",
-           "validate", "ExactRunner", "Minibatch", "STEP_MOVES"]
+           "validate", "ExactRunner", "Minibatch", "STEP_MOVES", "unit_norms"]
 
 #: step moves of the cost (start, end) [°]: across limp-home, small, medium, large (step suite)
-STEP_MOVES: tuple[tuple[float, float], ...] = ((5.0, 15.0), (20.0, 21.0), (30.0, 60.0), (10.0, 80.0))
+STEP_MOVES: tuple[tuple[float, float], ...] = ((5.0, 15.0), (9.0, 11.0), (20.0, 21.0), (30.0, 60.0), (10.0, 80.0))
 STEP_PRE_S = 0.05  #: rest before a move [s]
 STEP_AFTER_S = 0.45  #: time after it [s]
 
@@ -157,7 +156,7 @@ class TuneResult:
     path: list[tuple[float, np.ndarray]] = field(default_factory=list)
 
 
-def tune(space: PIDSpace, batch: TuneBatch | Minibatch, s: SmoothLoop = SmoothLoop(),
+def tune(space: Any, batch: TuneBatch | Minibatch, s: SmoothLoop = SmoothLoop(),
          cs: CostSettings = CostSettings(), iters: int = 30, lr: float = 0.05, z0: np.ndarray | None = None,
          progress: Callable[[int, float], None] | None = None, budget_s: float | None = None,
          norm_draws: int = 4) -> TuneResult:
@@ -175,15 +174,16 @@ def tune(space: PIDSpace, batch: TuneBatch | Minibatch, s: SmoothLoop = SmoothLo
         raise ValueError(f"iters must be a non-negative integer, got {iters!r}")
     stochastic = isinstance(batch, Minibatch)
     draw = batch.draw if stochastic else (lambda: batch)
+    n_moves = int((batch.full if stochastic else batch).step_end.shape[0])
     vg = loss_and_grad(space, s, cs)
     z = jnp.asarray(space.zero() if z0 is None else z0, dtype=float)
     t0 = time.perf_counter()
     # the hand rule with unit norms gives the norms: one compile serves every call
-    hand = [jax.tree.map(np.asarray, vg(jnp.asarray(space.zero()), draw(), _unit_norms())[0][1][1])
+    hand = [jax.tree.map(np.asarray, vg(jnp.asarray(space.zero()), draw(), unit_norms(n_moves))[0][1][1])
             for _ in range(max(1, norm_draws) if stochastic else 1)]
     terms_hand = {k: np.concatenate([h[k] for h in hand]) for k in hand[0]}
     norms = hand_norms(terms_hand)
-    nj = {k: jnp.asarray(np.float64(v)) for k, v in norms.items()}
+    nj = _jnorms(norms)
     opt = optax.adam(lr)
     state = opt.init(z)
     history, wall, path, zs = [], [], [], []
@@ -209,11 +209,17 @@ def tune(space: PIDSpace, batch: TuneBatch | Minibatch, s: SmoothLoop = SmoothLo
     return TuneResult(best_z, history, wall, terms_hand, terms_tuned, norms, space.settings_json(best_z), path)
 
 
-def _unit_norms() -> dict[str, Any]:
-    return {k: jnp.asarray(np.float64(1.0)) for k in NORMED}
+def unit_norms(n_moves: int) -> dict[str, Any]:
+    """Norms of 1 (the raw terms), shaped as :func:`.cost.hand_norms`'s (per move for the step
+    terms), so that the call that measures the hand rule and the tuning's calls share one compile."""
+    return {k: jnp.ones(n_moves) if k in ("settle", "overshoot") else jnp.asarray(np.float64(1.0)) for k in NORMED}
 
 
-def loss_and_grad(space: PIDSpace, s: SmoothLoop = SmoothLoop(), cs: CostSettings = CostSettings()):
+def _jnorms(norms: dict[str, Any]) -> dict[str, Any]:
+    return {k: jnp.asarray(np.asarray(v, dtype=np.float64)) for k, v in norms.items()}
+
+
+def loss_and_grad(space: Any, s: SmoothLoop = SmoothLoop(), cs: CostSettings = CostSettings()):
     """``f(z, batch, norms) -> ((cost, (J_i, terms)), dcost/dz)``, jitted: ``jax.value_and_grad``
     through the smooth closed loop (norms: the hand tuning's term means, :func:`.cost.hand_norms`)."""
 
@@ -316,7 +322,7 @@ class _Budget(Exception):
     """The derivative-free baseline's wall-time budget is spent."""
 
 
-def loss_value(space: PIDSpace, s: SmoothLoop = SmoothLoop(), cs: CostSettings = CostSettings()):
+def loss_value(space: Any, s: SmoothLoop = SmoothLoop(), cs: CostSettings = CostSettings()):
     """``f(z, batch, norms) -> cost``, jitted, without the gradient (what a derivative-free method pays)."""
 
     def loss(z, b, norms):
@@ -325,7 +331,7 @@ def loss_value(space: PIDSpace, s: SmoothLoop = SmoothLoop(), cs: CostSettings =
     return jax.jit(loss)
 
 
-def tune_nelder_mead(space: PIDSpace, batch: TuneBatch, s: SmoothLoop = SmoothLoop(),
+def tune_nelder_mead(space: Any, batch: TuneBatch | Minibatch, s: SmoothLoop = SmoothLoop(),
                      cs: CostSettings = CostSettings(), budget_s: float = 60.0, max_evals: int = 10_000,
                      norms: dict[str, float] | None = None) -> TuneResult:
     """The derivative-free baseline: scipy's Nelder–Mead on the same cost from the same start
@@ -334,6 +340,8 @@ def tune_nelder_mead(space: PIDSpace, batch: TuneBatch, s: SmoothLoop = SmoothLo
     holds the best cost so far after each evaluation."""
     from scipy.optimize import minimize
 
+    if isinstance(batch, Minibatch):  # a derivative-free search needs one deterministic function: one draw
+        batch = batch.draw()
     f = loss_value(space, s, cs)
     t0 = time.perf_counter()
     if norms is None:
@@ -342,7 +350,7 @@ def tune_nelder_mead(space: PIDSpace, batch: TuneBatch, s: SmoothLoop = SmoothLo
         norms = hand_norms(terms_hand)
     else:
         terms_hand = {}
-    nj = {k: jnp.asarray(np.float64(v)) for k, v in norms.items()}
+    nj = _jnorms(norms)
     history, wall, path = [], [], []
     best = [math.inf, space.zero()]
 
