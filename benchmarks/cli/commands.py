@@ -11,7 +11,7 @@ from typing import Any
 import numpy as np
 
 from benchmarks.loop.scenarios import SCENARIOS, BenchInputError
-from mpc_throttle.control.catalog import CATALOG, jax_law, loop_names, parse_controllers
+from mpc_throttle.control.catalog import CATALOG, controller, jax_law, loop_names, parse_controllers
 from mpc_throttle.model.timing import CONTROL_PERIOD_S
 
 __all__ = ["add_run", "add_list", "add_sensitivity", "cmd_run", "cmd_list", "cmd_sensitivity", "findings",
@@ -100,6 +100,7 @@ def deploy_compute_times(names: list[str], p_ctrl, trace: dict[str, np.ndarray],
     PID/STR/MRAC run their plain-float ``step_py``; ``mpc`` is online OSQP from Python (500 steps:
     each is a solve), ``empc`` the explicit law's point location in Python.
     """
+    from mpc_throttle.control.catalog import explicit_table
     from mpc_throttle.control.mpc import MPC, ExplicitMPC
     from mpc_throttle.control.mrac import MRAC
     from mpc_throttle.control.pid import PID
@@ -114,9 +115,14 @@ def deploy_compute_times(names: list[str], p_ctrl, trace: dict[str, np.ndarray],
             law = py_forms[name]()
             out[name] = _time_py(law.step_py, law.init_py(p_ctrl, y[0], r[0]), r, y)
         else:
-            law = MPC() if name == "mpc" else ExplicitMPC()
             m = 500 if name == "mpc" else n
-            out[name] = _time_py(law.step, law.init(p_ctrl, y[0], r[0]), r[:m], y[:m])
+            if name == "mpc":
+                law = MPC()
+                state = law.init(p_ctrl, y[0], r[0])
+            else:  # the table from the catalogue's store (on disk in a benchmark run), not built again
+                law = ExplicitMPC()
+                state = law.init(p_ctrl, y[0], r[0], table=explicit_table(p_ctrl, law.settings))
+            out[name] = _time_py(law.step, state, r[:m], y[:m])
     return out
 
 
@@ -130,6 +136,8 @@ def driveability_matrix(cycles: list[Any], controllers: list[str], throttles: di
     from benchmarks.loop.coupled import coupled_runs
     from benchmarks.vehicle.cycles import cycle
     from benchmarks.vehicle.drive_sim import ChainSettings
+    from mpc_throttle.control.setpoint import DEFAULT_REF_RATE_DEG_S
+
     s = ChainSettings.for_throttle(p_ctrl)
     cyc = [c if not isinstance(c, str) else cycle(c) for c in cycles]
     keys = loop_names(controllers)
@@ -150,8 +158,12 @@ def driveability_matrix(cycles: list[Any], controllers: list[str], throttles: di
             adapt = jax_adaptation(p_ctrl)
         law = jax_law("pid" if key == "pid-fixed" else key, p_ctrl,
                       settings=(tuning or {}).get("pid" if key == "pid-fixed" else key))
+        # the preview as in the cycle runs: laws that take it, at the limit they assume
+        preview = (controller("pid" if key == "pid-fixed" else key).preview
+                   and ref_rate_deg_s == DEFAULT_REF_RATE_DEG_S)
         res = coupled_runs(law, p_ctrl, cyc, throttles, s, seed=seed, ideal_cache=cache,
-                           progress=lambda: bar.update(1), adapt=adapt, ref_rate_deg_s=ref_rate_deg_s)
+                           progress=lambda: bar.update(1), adapt=adapt, ref_rate_deg_s=ref_rate_deg_s,
+                           preview=preview)
         for name in controllers:
             if (key if name == "pid-fixed" else CATALOG[name].loop) == key:
                 for (cy, th), d in res.items():
@@ -204,7 +216,7 @@ def findings(summary: dict[str, dict[tuple[str, str], float]], throttles: list[s
 
 
 def cmd_run(args: argparse.Namespace) -> int:
-    from benchmarks.cache import use_compilation_cache
+    from benchmarks.cache import use_compilation_cache, use_table_cache
     from benchmarks.cli.report import (
         ADAPTED_DIR,
         SCHEMA_VERSION,
@@ -242,7 +254,15 @@ def cmd_run(args: argparse.Namespace) -> int:
         raise BenchInputError(f"--out {args.out!r} is a file; give a directory (it is created if missing)")
     if args.json and Path(args.json).is_dir():
         raise BenchInputError(f"--json {args.json!r} is a directory; give a file path")
+    if args.json and Path(args.json).resolve().parent != out.resolve():  # (--out is created below)
+        from mpc_throttle.model.files import OutputPathError, check_output_path
+
+        try:
+            check_output_path(args.json, "--json")
+        except OutputPathError as exc:
+            raise BenchInputError(str(exc)) from None
     cache = use_compilation_cache(not args.no_cache)
+    tables = use_table_cache(not args.no_cache)
     cycle_specs = tuple(str(c) for c in (args.cycles or DEFAULT_CYCLES))
     throttle_specs = tuple(args.throttles or ["new", "aged_350k"])
     cycles = named_cycles(cycle_specs)  # one name per input, derived once (a clear error on a clash)
@@ -266,7 +286,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         for key, table in summary.items():
             table[(c, th)] = math.sqrt(float(np.mean([r.metrics[key] ** 2 for r in rs])))
 
-    extra: dict[str, Any] = {"schema_version": SCHEMA_VERSION, "compilation_cache": cache}
+    extra: dict[str, Any] = {"schema_version": SCHEMA_VERSION, "compilation_cache": cache, "table_cache": tables}
     extra_cols: dict[tuple[str, str], dict[str, str]] = {}
     t0 = time.perf_counter()
     compute = deploy_compute_times(controllers, calib, results[0].trace)
@@ -354,7 +374,7 @@ def step_suite_rows(controllers: list[str], calibration_name: str, calib, thrott
     by_loop = {}
     for key in loop_names(controllers):
         law = jax_law(key, calib, settings=(tuning or {}).get(key))
-        by_loop[key] = run_step_suites(law, calib, throttles, law_name=key)
+        by_loop[key] = run_step_suites(law, calib, throttles, law_name=key, preview=controller(key).preview)
     rows = []
     for name in controllers:
         key = CATALOG[name].loop
@@ -414,6 +434,8 @@ def cmd_sensitivity(args: argparse.Namespace) -> int:
     doc = {"calibration": args.calibration, "cycle": args.cycle, "seconds": args.seconds,
            "ref_rate_deg_s": args.ref_rate, "values": {k: v.tolist() for k, v in res.values.items()},
            "metrics": res.metrics}
-    (out / "sensitivity.json").write_text(json.dumps(doc, indent=2) + "\n")
+    from mpc_throttle.model.files import write_text_atomic
+
+    write_text_atomic(out / "sensitivity.json", json.dumps(doc, indent=2) + "\n")
     print(f"wrote {out / 'sensitivity.png'} and {out / 'sensitivity.json'} ({time.perf_counter() - t0:.0f} s)")
     return 0

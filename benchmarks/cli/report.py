@@ -105,6 +105,14 @@ def write_adapted(folder: Path, files: dict[str, Any]) -> list[str]:
     return list(files)
 
 
+def _save_figure(fig: Any, path: Path) -> None:
+    """``fig.savefig`` through a temporary file renamed into place."""
+    from mpc_throttle.model.files import atomic_output
+
+    with atomic_output(path) as tmp:
+        fig.savefig(tmp)
+
+
 def _safe(name: str) -> str:
     """A name as part of a file name (no path separators or odd characters)."""
     import re
@@ -270,7 +278,7 @@ def write_plots(out: Path, results: list[LaneResult], dt: float) -> list[str]:
             ax.grid(alpha=0.3)
             fig.tight_layout()
             name = f"window_{_safe(first.cycle)}_{_safe(th)}.png"
-            fig.savefig(out / name)
+            _save_figure(fig, out / name)
             plt.close(fig)
             files.append(name)
         fig, ax = plt.subplots(figsize=(9, 4.5), dpi=110)
@@ -284,7 +292,7 @@ def write_plots(out: Path, results: list[LaneResult], dt: float) -> list[str]:
         ax.set_title("Tracking error distribution over all cycles", fontsize=10)
         ax.grid(alpha=0.3, axis="y")
         fig.tight_layout()
-        fig.savefig(out / "error_distribution.png")
+        _save_figure(fig, out / "error_distribution.png")
         plt.close(fig)
         files.append("error_distribution.png")
     groups = _by(results)
@@ -300,7 +308,7 @@ def write_plots(out: Path, results: list[LaneResult], dt: float) -> list[str]:
         ax.grid(alpha=0.3, axis="y")
     fig.suptitle("Summary over all cycles (blue: new, red: other throttles)", fontsize=10)
     fig.tight_layout()
-    fig.savefig(out / "summary.png")
+    _save_figure(fig, out / "summary.png")
     plt.close(fig)
     files.append("summary.png")
     return files
@@ -358,7 +366,7 @@ def plot_identified(out: Path, results: list[LaneResult], throttles: dict[str, A
         a2.grid(alpha=0.3)
         fig.tight_layout()
         name = f"identified_{_safe(res.throttle)}.png"
-        fig.savefig(out / name)
+        _save_figure(fig, out / name)
         plt.close(fig)
         files.append(name)
     return files

@@ -20,6 +20,7 @@ from benchmarks.loop.kernel import (
     close_block,
     control_period,
     has_block_form,
+    init_lanes,
     run_chunked,
 )
 from mpc_throttle._jax import jax, jnp
@@ -129,7 +130,7 @@ def run_loops(
         prm = (pa_, pb_) if drift else pack(pa_)
         return (x0, law.init(pc_, t0, r0), est0, jnp.asarray(t0, dtype=float), prm)
 
-    carry = jax.jit(jax.vmap(init_lane))(pc, pa, pb, jnp.asarray(r[:, 0]), jnp.asarray(th0))
+    carry = init_lanes(init_lane, pc, pa, pb, jnp.asarray(r[:, 0]), jnp.asarray(th0))
     published, published_k = [], []
 
     def watch(c, k):  # the estimator's published figures after each chunk

@@ -42,7 +42,7 @@ __all__ = ["coupled_runs", "throttle_task", "close_task_block", "run_lanes", "la
 
 
 def throttle_task(law, ls: LoopSettings, adapt: Any = None, block: bool = False,
-                  ref_rate_deg_s: float | None = None) -> Callable[[Any], Callable]:
+                  ref_rate_deg_s: float | None = None, preview: bool = False) -> Callable[[Any], Callable]:
     """The throttle task inside the drive chain: ``make(noise) -> loop_step(carry, alpha_ref)``.
 
     ``loop_step`` is a drive-chain :class:`~benchmarks.vehicle.drive_sim.ThrottleLoop` step at the
@@ -55,8 +55,11 @@ def throttle_task(law, ls: LoopSettings, adapt: Any = None, block: bool = False,
     the carry (est is then ``(estimator state, rows of one block)``); :func:`close_task_block`
     finishes the block after its last period.  ``ref_rate_deg_s``: the setpoint gradient limit
     (:func:`mpc_throttle.control.setpoint.shape_reference`); None or 0: the raw α_ref.
+    ``preview``: the law's step also gets ``target=`` the ECU's α_ref, the value the setpoint limit
+    heads to (laws with the catalogue's ``preview``, as in the cycle runs).
     """
     period = control_period(law, ls, adapt, block=block)
+    tgt: tuple = ()
     B = int(adapt.period) if block else 0
     lim = math.radians(ref_rate_deg_s) * ls.dt if ref_rate_deg_s else None
 
@@ -67,13 +70,14 @@ def throttle_task(law, ls: LoopSettings, adapt: Any = None, block: bool = False,
             cs, x, y, c, k, est, r_prev = carry
             r = alpha_ref if lim is None else shape_step(r_prev, alpha_ref, lim)
             nz = jax.lax.dynamic_index_in_dim(noise, k % n, keepdims=False)
+            tk = (alpha_ref,) if preview else tgt
             if block:
                 e, rows = est
-                cs, e, x1, y1, _u, row = period(cs, e, x, y, c, r, nz)
+                cs, e, x1, y1, _u, row = period(cs, e, x, y, c, r, nz, *tk)
                 rows = jax.tree.map(lambda buf, v: jax.lax.dynamic_update_index_in_dim(buf, v, k % B, 0), rows, row)
                 est = (e, rows)
             else:
-                cs, est, x1, y1, _u, _ = period(cs, est, x, y, c, r, nz)
+                cs, est, x1, y1, _u, _ = period(cs, est, x, y, c, r, nz, *tk)
             return (cs, x1, y1, c, k + 1, est, r), x1.theta
 
         return loop_step
@@ -160,6 +164,7 @@ def coupled_runs(
     adapt: Any = None,
     per_step: bool = False,
     ref_rate_deg_s: float | None = None,
+    preview: bool = False,
 ) -> dict[tuple[str, str], dict[str, float]]:
     """Driveability figures per (cycle name, throttle name) for one controller law.
 
@@ -169,7 +174,8 @@ def coupled_runs(
     chunk (the same numbers, faster), else (or with ``per_step``) its ``step`` every period.
     ``ref_rate_deg_s``: the throttle task's setpoint gradient limit (None/0: the raw α_ref); the
     ideal-throttle run it is compared with follows the raw α_ref, so the figures include what the
-    limit costs the driver.
+    limit costs the driver.  ``preview``: the law also gets the ECU's α_ref as ``target=`` (the
+    value the setpoint limit heads to; laws with the catalogue's ``preview``, at the default limit).
     """
     ts, cols = lane_inputs(cycles, settings)
     if ideal_cache is None or "ideal" not in ideal_cache:
@@ -201,7 +207,7 @@ def coupled_runs(
                 jnp.asarray(0, dtype=jnp.int32), est, jnp.asarray(theta0))
 
     carries = jax.vmap(init)(P)
-    make = throttle_task(law, loop_settings, adapt, block=bool(b), ref_rate_deg_s=ref_rate_deg_s)
+    make = throttle_task(law, loop_settings, adapt, block=bool(b), ref_rate_deg_s=ref_rate_deg_s, preview=preview)
     res = run_lanes(settings, make, carries, lane_cols, noise, progress,
                     block=(b, close_task_block(law, adapt)) if b else None)
     out = {}

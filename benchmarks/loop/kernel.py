@@ -41,7 +41,7 @@ from mpc_throttle.model.sensors import ADS1115, DEFAULT_SENSORS, SensorPair, mea
 from mpc_throttle.model.timing import CONTROL_PERIOD_S
 
 __all__ = ["LoopSettings", "has_block_form", "plant_period", "control_period", "run_chunked",
-           "strong_types"]
+           "strong_types", "init_lanes", "SHARED_MIN_SIZE"]
 
 
 @dataclass(frozen=True)
@@ -207,6 +207,7 @@ def run_chunked(
     xs = jax.tree.map(lambda a: _pad_time(np.asarray(a), n_pad, axis), xs)
 
     run = (compiled or {}).get("run")
+    shared = (compiled or {}).get("shared")
     if run is None:
         if block is None:
             def scan_chunk(c, x, k):
@@ -223,11 +224,20 @@ def run_chunked(
                 c, out = jax.lax.scan(lambda cc, xx: one_block(cc, xx, k), c, xb)
                 return c, jax.tree.map(lambda a: a.reshape(chunk, *a.shape[2:]), out)
 
-        fn = jax.vmap(scan_chunk, in_axes=(0, 0, None)) if batched else scan_chunk
+        shared = _shared_leaves(scan_chunk, carry, xs, consts, chunk) if batched else None
+        if shared is None:
+            fn = jax.vmap(scan_chunk, in_axes=(0, 0, None)) if batched else scan_chunk
+        else:
+            axes = jax.tree.unflatten(jax.tree.structure(carry), [None if s_ else 0 for s_ in shared])
+            fn = jax.vmap(scan_chunk, in_axes=(axes, 0, None), out_axes=(axes, 0))
         run = jax.jit(fn)
         if compiled is not None:
-            compiled["run"] = run
+            compiled["run"], compiled["shared"] = run, shared
 
+    lanes = int(np.shape(leaves[0])[0]) if batched else 0
+    if shared is not None:  # one copy of the lane-invariant leaves (e.g. an explicit MPC table)
+        flat, tdef = jax.tree.flatten(carry)
+        carry = jax.tree.unflatten(tdef, [a[0] if s_ else a for a, s_ in zip(flat, shared)])
     carry = strong_types(carry)
     outs: Any = None
     for j in range(n_chunks):
@@ -250,5 +260,63 @@ def run_chunked(
         if progress is not None:
             progress(min((j + 1) * chunk, n))
     outs = jax.tree.map(lambda a: a[:, :n] if batched else a[:n], outs)
+    if shared is not None:  # the lane axis back, as a view (no copies)
+        flat, tdef = jax.tree.flatten(carry)
+        carry = jax.tree.unflatten(tdef, [np.broadcast_to(np.asarray(a), (lanes, *np.shape(a))) if s_ else a
+                                          for a, s_ in zip(flat, shared)])
     return carry, outs
+
+
+def init_lanes(fn: Callable[..., Any], *args: Any) -> Any:
+    """``jax.vmap(fn)(*args)`` (lane axis first), with every large output leaf that does not depend
+    on the lane (e.g. the explicit MPC table a law's ``init`` puts in its state) computed once and
+    returned as a broadcast NumPy view, not copied into every lane (:func:`run_chunked` keeps such
+    leaves once, too)."""
+    flat_s, tdef = jax.tree.flatten(jax.eval_shape(jax.vmap(fn), *args))
+    cand = [int(np.prod(a.shape[1:])) >= SHARED_MIN_SIZE for a in flat_s]
+    if any(cand):
+        axes = jax.tree.unflatten(tdef, [None if c else 0 for c in cand])
+        try:
+            out = jax.jit(jax.vmap(fn, out_axes=axes))(*args)
+        except ValueError:
+            out = None
+        if out is not None:
+            lanes = flat_s[0].shape[0]
+            return jax.tree.unflatten(tdef, [np.broadcast_to(np.asarray(a), (lanes, *np.shape(a))) if c else a
+                                             for a, c in zip(jax.tree.leaves(out), cand)])
+    return jax.jit(jax.vmap(fn))(*args)
+
+
+#: a carry leaf this large per lane (elements) is kept once for all lanes when it is the same in
+#: every lane and the step passes it through (an explicit MPC table is ~10⁵ elements, a law's
+#: dynamic state tens)
+SHARED_MIN_SIZE = 4096
+
+
+def _shared_leaves(scan_chunk, carry, xs, consts, chunk) -> list[bool] | None:
+    """Which carry leaves to keep unbatched: large ones, equal in every lane, that the step leaves
+    unbatched (checked by tracing the vmapped chunk with them unbatched); None if there are none.
+
+    A table of thousands of numbers copied into each of hundreds of lanes costs memory and time
+    for nothing; a leaf that the step changes lane by lane cannot be shared (the trace fails, and
+    every leaf stays batched)."""
+    flat, tdef = jax.tree.flatten(carry)
+    shared = []
+    for a in flat:
+        big = np.ndim(a) >= 1 and int(np.prod(np.shape(a)[1:])) >= SHARED_MIN_SIZE
+        if big and isinstance(a, np.ndarray) and a.strides[0] == 0:
+            shared.append(True)  # a broadcast view (:func:`init_lanes`): one copy by construction
+        else:
+            shared.append(bool(big and np.all(np.asarray(a) == np.asarray(a)[:1])))
+    if not any(shared):
+        return None
+    axes = jax.tree.unflatten(tdef, [None if s_ else 0 for s_ in shared])
+    c1 = jax.tree.unflatten(tdef, [jax.ShapeDtypeStruct(np.shape(a)[1:] if s_ else np.shape(a), jnp.result_type(a))
+                                   for a, s_ in zip(flat, shared)])
+    x1 = jax.tree.map(lambda a: jax.ShapeDtypeStruct((np.shape(a)[0], chunk, *np.shape(a)[2:]), a.dtype), xs)
+    try:
+        jax.eval_shape(jax.vmap(scan_chunk, in_axes=(axes, 0, None), out_axes=(axes, 0)), c1, x1, consts)
+    except ValueError:
+        return None
+    return shared
 

@@ -362,9 +362,11 @@ def _result(law, law_name, plant_name, plant, cases, t, refs, ys, us, n_pre, dt)
     return StepSuiteResult(law_name or getattr(law, "name", type(law).__name__), plant_name, metrics, traces)
 
 
-def _jax_moves(law, params, plants, refs, theta0s, noise, dt, substeps, sensors):
+def _jax_moves(law, params, plants, refs, theta0s, noise, dt, substeps, sensors, preview=False):
     """The moves on every plant in one vmapped kernel run (lanes = plants × moves); returns
-    (θ, u) of shape (plants, moves, n) with θ at the end of each period."""
+    (θ, u) of shape (plants, moves, n) with θ at the end of each period.  ``preview``: the law's
+    step gets ``target=`` the move's reference (the suite's reference is not rate-limited, so what
+    a setpoint limit would head to is the reference itself)."""
     from benchmarks.loop.closed_loop import LoopInputs, run_loops
     from benchmarks.loop.kernel import LoopSettings
 
@@ -378,17 +380,18 @@ def _jax_moves(law, params, plants, refs, theta0s, noise, dt, substeps, sensors)
     r1 = np.tile(np.concatenate([refs, refs[:, -1:]], axis=1), (len(plants), 1))
     n1 = np.tile(np.concatenate([noise, noise[:, -1:]], axis=1), (len(plants), 1, 1))
     P = plants[0] if len(plants) == 1 else ThrottleParams.stack([p for p in plants for _ in range(m)])
-    res = run_loops(law, params, P, P, LoopInputs(r1, np.zeros_like(r1), n1), ls,
+    res = run_loops(law, params, P, P, LoopInputs(r1, np.zeros_like(r1), n1, r1 if preview else None), ls,
                     theta0=np.tile(theta0s, len(plants)))
     return res.theta[:, 1:].reshape(len(plants), m, n), res.u[:, :-1].reshape(len(plants), m, n)
 
 
 def run_step_suites(law: Any, params: ThrottleParams, plants: dict[str, ThrottleParams], *,
                     cases: tuple[StepCase, ...] = STEP_SUITE, dt: float = CONTROL_PERIOD_S, substeps: int = 10,
-                    law_name: str | None = None, sensors: bool = False, noise_seed: int = 0
-                    ) -> dict[str, StepSuiteResult]:
+                    law_name: str | None = None, sensors: bool = False, noise_seed: int = 0,
+                    preview: bool = False) -> dict[str, StepSuiteResult]:
     """:func:`run_step_suite` (JAX back-end, no warm-up) on several plants in one compiled, vmapped
-    run: the law built from ``params`` on each plant of ``plants`` (name → parameters)."""
+    run: the law built from ``params`` on each plant of ``plants`` (name → parameters).
+    ``preview``: pass the reference as ``target=`` too (laws with the catalogue's ``preview``)."""
     if not plants:
         raise StepSuiteError("give at least one plant")
     if not cases:
@@ -401,6 +404,7 @@ def run_step_suites(law: Any, params: ThrottleParams, plants: dict[str, Throttle
     noise = (np.random.default_rng(noise_seed).standard_normal((len(cases), n_max, 2)) if sensors
              else np.zeros((len(cases), n_max, 2)))
     names = list(plants)
-    ys, us = _jax_moves(law, params, [plants[k] for k in names], refs, theta0s, noise, dt, substeps, sensors)
+    ys, us = _jax_moves(law, params, [plants[k] for k in names], refs, theta0s, noise, dt, substeps, sensors,
+                        preview)
     return {k: _result(law, law_name, k, plants[k], cases, t, refs, ys[j], us[j], n_pre, dt)
             for j, k in enumerate(names)}

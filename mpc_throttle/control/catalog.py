@@ -28,7 +28,7 @@ from mpc_throttle.model.timing import CONTROL_PERIOD_S
 
 __all__ = ["ControllerSpec", "CATALOG", "UnknownControllerError", "controller", "controller_names",
            "parse_controllers", "jax_law", "pi_law", "loop_names", "TuningFileError", "TUNING_FORMAT",
-           "TUNABLE", "check_settings", "load_tuning"]
+           "TUNABLE", "check_settings", "load_tuning", "explicit_table", "set_table_store"]
 
 #: the ``format`` of a tuning file (written by ``throttle-bench tune``)
 TUNING_FORMAT = "mpc-throttle tuning 1"
@@ -129,10 +129,33 @@ def _mpc_settings(dt: float, settings: dict[str, Any] | None, name: str) -> Any:
         raise TuningFileError(f"MPC settings: {exc}") from None
 
 
+#: where explicit tables come from: ``store(params, settings) -> ExplicitLaw``, or None for the
+#: in-process memo (:func:`mpc_throttle.control.mpc.cached_explicit`); the benchmarks install an
+#: on-disk store (``benchmarks.cache.use_table_cache``).
+_TABLE_STORE: Callable[[ThrottleParams, Any], Any] | None = None
+
+
+def set_table_store(store: Callable[[ThrottleParams, Any], Any] | None) -> None:
+    """Use ``store(params, ExplicitSettings) -> ExplicitLaw`` for every explicit table the
+    catalogue's builders need (None: build, memoised in this process)."""
+    global _TABLE_STORE
+    _TABLE_STORE = store
+
+
+def explicit_table(p: ThrottleParams, settings: Any = None) -> Any:
+    """The explicit MPC table for the calibration ``p`` and ``ExplicitSettings`` (default: the
+    catalogue's, at the loop period), from the installed store or built (memoised)."""
+    from .mpc import ExplicitSettings, cached_explicit
+
+    es = ExplicitSettings() if settings is None else settings
+    return cached_explicit(p, es) if _TABLE_STORE is None else _TABLE_STORE(p, es)
+
+
 def _mpc_jax(p: ThrottleParams, dt: float, settings: dict[str, Any] | None = None) -> Any:
     from .mpc import ExplicitMPCJax, ExplicitSettings
 
-    return ExplicitMPCJax.from_params(p, ExplicitSettings(mpc=_mpc_settings(dt, settings, "mpc")))
+    es = ExplicitSettings(mpc=_mpc_settings(dt, settings, "mpc"))
+    return ExplicitMPCJax(explicit_table(p, es), es)
 
 
 def _mpc_pi(dt: float, settings: dict[str, Any] | None = None) -> Any:
