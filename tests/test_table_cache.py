@@ -34,7 +34,8 @@ def test_round_trip_and_key(tmp_path, settings):
     loaded = TableStore(tmp_path)(p, settings)  # a new process: read from disk
     _same(loaded, built)
     assert TableStore.key(p, settings) != TableStore.key(load_throttle("aged_350k"), settings)
-    assert TableStore.key(p, settings) != TableStore.key(p, ExplicitSettings(mpc=MPCSettings(blocks=(1, 1, 3), preview=False), n_check=2000))
+    other = ExplicitSettings(mpc=MPCSettings(blocks=(1, 1, 3), preview=False), n_check=2000)
+    assert TableStore.key(p, settings) != TableStore.key(p, other)
 
 
 def test_damaged_file_is_rebuilt(tmp_path, settings):

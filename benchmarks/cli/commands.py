@@ -43,6 +43,9 @@ def add_run(sub: argparse._SubParsersAction) -> None:
                    help="setpoint gradient limit of the throttle task on the ECU's α_ref "
                         f"(default {DEFAULT_REF_RATE_DEG_S:g} °/s; 0: track the raw α_ref)")
     p.add_argument("--seconds", type=float, default=None, help="cut every cycle to this many seconds")
+    p.add_argument("--serial", action="store_true",
+                   help="do not split the cycle runs in time (each lane one sequential run: slower, see "
+                        "docs/benchmarks.md)")
     p.add_argument("--no-driveability", action="store_true", help="skip the coupled vehicle runs")
     p.add_argument("--no-steps", action="store_true", help="skip the step suite")
     p.add_argument("--out", default="bench_out", help="output directory (default: bench_out)")
@@ -233,10 +236,12 @@ def cmd_run(args: argparse.Namespace) -> int:
         write_report,
         write_steps_csv,
     )
+    from benchmarks.loop.kernel import COMPILE_SECONDS
     from benchmarks.loop.runner import DEFAULT_CYCLES, BenchConfig, named_cycles, named_throttles, run_matrix
     from mpc_throttle.model.presets import load_throttle
 
     t_start = time.perf_counter()
+    compile0 = COMPILE_SECONDS[0]
     stages: dict[str, float] = {}
     controllers = parse_controllers(args.controllers)
     if args.seconds is not None and not args.seconds > 1.0:
@@ -272,7 +277,8 @@ def cmd_run(args: argparse.Namespace) -> int:
     adapted_dir = check_adapted_dir(out, list(adapted_files.values()))
     cfg = BenchConfig(cycles=cycle_specs, controllers=tuple(controllers), throttles=throttle_specs,
                       calibration=args.calibration, scenario=args.scenario, adaptive=args.adaptive == "on",
-                      seed=args.seed, max_seconds=args.seconds, ref_rate_deg_s=args.ref_rate, tuning=tuning)
+                      seed=args.seed, max_seconds=args.seconds, ref_rate_deg_s=args.ref_rate, tuning=tuning,
+                      split=not args.serial)
     stages["load_s"] = time.perf_counter() - t_start
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
@@ -326,6 +332,8 @@ def cmd_run(args: argparse.Namespace) -> int:
     t0 = time.perf_counter()
     table = summary_table(results, extra_cols)
     notes = findings(summary, list(throttles), args.calibration)
+    # compiling (or loading from the cache) the chunked scans: part of the stages above, shown apart
+    stages["compile_s"] = COMPILE_SECONDS[0] - compile0
     info["stages_s"] = stages
     info["total_wall_s"] = time.perf_counter() - t_start
     write_csv(out / "results.csv", results)

@@ -259,6 +259,7 @@ def run_shard(task: ShardTask) -> dict[str, Any]:
     """
     from benchmarks.loop.closed_loop import LoopInputs, LoopSettings, run_loops
     from benchmarks.loop.metrics import tracking_metrics
+    from benchmarks.loop.split import run_split
     from benchmarks.loop.steps import run_step_suite
 
     cfg = task.config
@@ -287,7 +288,11 @@ def run_shard(task: ShardTask) -> dict[str, Any]:
 
         adapt = jax_adaptation(task.calibration, dt=dt, sensor_age_s=loop_settings.sample_age_s)
     t0 = time.perf_counter()
-    res = run_loops(law, p_ctrl, p_plant, p_plant, LoopInputs(R, 0.0, N, target), loop_settings, adapt)
+    if adaptive:
+        res = run_loops(law, p_ctrl, p_plant, p_plant, LoopInputs(R, 0.0, N, target), loop_settings, adapt)
+    else:  # no adaptation in the loop (laws frozen): split in time, segments per lane (benchmarks.loop.split)
+        res, _ = run_split(law, p_ctrl, p_plant, p_plant, LoopInputs(R, 0.0, N, target),
+                           [lengths[c] for _, _, c in lanes], loop_settings)
     t_cycles = time.perf_counter() - t0
 
     records = []

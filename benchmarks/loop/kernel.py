@@ -28,6 +28,7 @@ compiled function, so one compile serves every throttle.
 
 from __future__ import annotations
 
+import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
@@ -41,7 +42,7 @@ from mpc_throttle.model.sensors import ADS1115, DEFAULT_SENSORS, SensorPair, mea
 from mpc_throttle.model.timing import CONTROL_PERIOD_S
 
 __all__ = ["LoopSettings", "has_block_form", "plant_period", "control_period", "run_chunked",
-           "strong_types", "init_lanes", "SHARED_MIN_SIZE"]
+           "strong_types", "init_lanes", "SHARED_MIN_SIZE", "COMPILE_SECONDS"]
 
 
 @dataclass(frozen=True)
@@ -239,11 +240,19 @@ def run_chunked(
         flat, tdef = jax.tree.flatten(carry)
         carry = jax.tree.unflatten(tdef, [a[0] if s_ else a for a, s_ in zip(flat, shared)])
     carry = strong_types(carry)
+    exe = (compiled or {}).get("exe")
+    if exe is None:  # compile (or load from the persistent cache) ahead of the first chunk, timed
+        t0 = time.perf_counter()
+        x0 = jax.tree.map(lambda a: jnp.asarray(a[:, :chunk] if batched else a[:chunk]), xs)
+        exe = run.lower(carry, x0, consts).compile()
+        COMPILE_SECONDS[0] += time.perf_counter() - t0
+        if compiled is not None:
+            compiled["exe"] = exe
     outs: Any = None
     for j in range(n_chunks):
         sl = slice(j * chunk, (j + 1) * chunk)
         x = jax.tree.map(lambda a, sl=sl: jnp.asarray(a[:, sl] if batched else a[sl]), xs)
-        carry, out = run(carry, x, consts)
+        carry, out = exe(carry, x, consts)
         out = jax.tree.map(np.asarray, out)
         if outs is None:
             outs = jax.tree.map(lambda a: np.empty((*a.shape[:axis], n_pad, *a.shape[axis + 1:]), a.dtype), out)
@@ -285,6 +294,11 @@ def init_lanes(fn: Callable[..., Any], *args: Any) -> Any:
             return jax.tree.unflatten(tdef, [np.broadcast_to(np.asarray(a), (lanes, *np.shape(a))) if c else a
                                              for a, c in zip(jax.tree.leaves(out), cand)])
     return jax.jit(jax.vmap(fn))(*args)
+
+
+#: seconds spent compiling the chunked scans (or loading them from JAX's persistent cache) in this
+#: process, accumulated by :func:`run_chunked` (what ``throttle-bench run`` reports as compile_s)
+COMPILE_SECONDS = [0.0]
 
 
 #: a carry leaf this large per lane (elements) is kept once for all lanes when it is the same in

@@ -21,6 +21,7 @@ import numpy as np
 from benchmarks.loop.closed_loop import LoopInputs, LoopSettings, run_loops
 from benchmarks.loop.metrics import tracking_metrics
 from benchmarks.loop.scenarios import BenchInputError, scenario_target, scenario_weights
+from benchmarks.loop.split import run_split, splittable
 from benchmarks.vehicle.cycles import DriveCycle, cycle
 from mpc_throttle.control.catalog import CATALOG, controller, jax_law, loop_names
 from mpc_throttle.control.setpoint import DEFAULT_REF_RATE_DEG_S
@@ -49,6 +50,8 @@ class BenchConfig:
     max_seconds: float | None = None  # cut every cycle to this length (quick runs, tests)
     ref_rate_deg_s: float = DEFAULT_REF_RATE_DEG_S  # setpoint gradient limit of the throttle task (0: none)
     keep_traces: bool = True
+    #: split every run of a law without long memory in time (:mod:`.split`; False: the unsplit run)
+    split: bool = True
     #: tuned settings per controller (a tuning file's, :func:`mpc_throttle.control.catalog.load_tuning`)
     tuning: dict[str, dict[str, Any]] | None = None
 
@@ -148,6 +151,7 @@ def run_matrix(cfg: BenchConfig, progress: bool = True) -> tuple[list[LaneResult
     bar = tqdm(total=len(runs) * n, unit="step", unit_scale=True, disable=not progress,
                desc="closed loops", dynamic_ncols=True)
     per_run: dict[str, Any] = {}
+    split_info: dict[str, Any] = {}
     for key in runs:
         name = "pid" if key == baseline else key
         t1 = time.perf_counter()  # a controller's time includes building its law (the explicit table)
@@ -165,7 +169,12 @@ def run_matrix(cfg: BenchConfig, progress: bool = True) -> tuple[list[LaneResult
             done[0] = k
 
         target = A if preview_ok and controller("pid" if key == baseline else key).preview else None
-        per_run[key] = run_loops(law, p_c, p_a, p_b, LoopInputs(R, W, N, target), settings, adapt, tick)
+        if cfg.split and splittable(name, adapt):
+            per_run[key], split_info[key] = run_split(law, p_c, p_a, p_b, LoopInputs(R, W, N, target), lengths,
+                                                      settings)
+            tick(n)
+        else:
+            per_run[key] = run_loops(law, p_c, p_a, p_b, LoopInputs(R, W, N, target), settings, adapt, tick)
         timing[key] = time.perf_counter() - t1
     bar.close()
     for name in [*cfg.controllers, *([baseline] if baseline else [])]:
@@ -189,7 +198,8 @@ def run_matrix(cfg: BenchConfig, progress: bool = True) -> tuple[list[LaneResult
         sharing = [c for c in cfg.controllers if CATALOG[c].loop == key] if name != baseline else [name]
         per_ctrl[name] = {"loop": key, "wall_s": timing[key], "simulated_s": sim_seconds,
                           "real_time_factor": sim_seconds / timing[key], "lanes": len(lanes),
-                          "shared_with": [c for c in sharing if c != name]}
+                          "shared_with": [c for c in sharing if c != name],
+                          "split": split_info[key].as_dict() if key in split_info else None}
     info = {
         "config": asdict(cfg),
         "names": {"cycles": cycle_names, "throttles": list(throttles)},

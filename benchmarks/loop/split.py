@@ -18,19 +18,23 @@ state below the sensor's resolution: two runs of the same loop from different st
 by about an ADC step in θ and by a fraction of the friction band in the integrator for tens of
 seconds (until a saturation or an end stop merges them), although the start-up transient is gone
 within about a second.  So the stitched run is another realisation of the same closed loop on the
-same inputs; its figures agree with the unsplit run's to within a small fraction of their
-seed-to-seed spread (tests/test_split.py states and checks the tolerance).  The junction figures
+same inputs; its figures agree with the unsplit run's as a second realisation would, within
+3·√2 of their seed-to-seed standard deviation plus 1e-3 relative (tests/test_split.py).  The junction figures
 (:class:`SplitInfo`) report, for every run, how far each segment's warm-up ended from the run
 before it.  Runs whose state carries a long memory (an online estimator; laws that adapt by
-themselves) are not split (:func:`splittable`), and ``split=None`` gives the unsplit run.
+themselves) are not split (:func:`splittable`); :func:`.closed_loop.run_loops` is the unsplit run.
 
-Sizes: the warm-up is :data:`WARMUP_S` (twice the measured ≈ 1 s in which the deviation of a loop
-started at rest falls to its floor, for every controller of the catalogue; the step suite's settle
-times are 0.1–0.3 s).  The number of lanes L minimises the run's cost (N/L + W)·(o + c·L) for N
-lane-periods of work, W warm-up periods, o the per-period overhead and c the per-lane cost:
-L* = √(N·o / (W·c)), with o/c = :data:`OVERHEAD_LANES` (measured on this kernel), and each segment
-at least :data:`MIN_SEG_WARMUPS` warm-ups long, so the warm-up costs at most 1/:data:`MIN_SEG_WARMUPS`
-of the work.
+Sizes: the warm-up is :data:`WARMUP_S`, 10 s.  The start-up transient of a loop started at rest
+is gone within about 1 s (the step suite's settle times are 0.1–0.3 s), but its slowest state, the
+integral action charging to the friction and spring error of an aged throttle, takes several
+seconds (measured: the PID's integrator still 0.05 % off after 5 s); with a 2 s warm-up the
+stitched PID run's u RMS was 1.9 % off the unsplit run's, with 10 s 0.12 %.  A segment is
+:data:`MIN_SEG_WARMUPS` warm-ups long (50 s), so the warm-up costs a fifth of the work more; the
+segment length is fixed (not sized to the run), so a lane's figures depend on that lane alone,
+whatever else runs beside it (another cycle, a fleet shard of another size).  For the default
+matrix (6.8 M lane-periods) that is 283 lanes, about the √(N·o/(W·c)) ≈ 300 that minimises
+(N/L + W)·(o + c·L), the cost of N lane-periods over L lanes with W warm-up periods, o the
+per-period overhead and c the per-lane cost (o/c ≈ 64 lanes, measured on the PID loop here).
 """
 
 from __future__ import annotations
@@ -45,21 +49,18 @@ from benchmarks.loop.closed_loop import LoopInputs, LoopResult, run_loops
 from benchmarks.loop.kernel import LoopSettings
 
 __all__ = ["SplitSettings", "SplitInfo", "plan_segments", "run_split", "splittable", "WARMUP_S",
-           "OVERHEAD_LANES", "MIN_SEG_WARMUPS"]
+           "MIN_SEG_WARMUPS"]
 
 #: warm-up before each segment [s] (see the module doc)
-WARMUP_S = 2.0
-#: the kernel's per-period overhead in lanes' worth of work (o/c; measured on this machine: ~36 µs
-#: a period against ~0.5 µs a lane-period for the PID loop)
-OVERHEAD_LANES = 64.0
+WARMUP_S = 10.0
 #: a segment is at least this many warm-ups long
 MIN_SEG_WARMUPS = 5
 
 
 @dataclass(frozen=True)
 class SplitSettings:
-    """How to split: ``warmup_s`` [s] before each segment; ``segment_s`` [s] fixed, or None to size
-    the segments for the run (see the module doc)."""
+    """How to split: ``warmup_s`` [s] before each segment; ``segment_s`` [s] (None:
+    :data:`MIN_SEG_WARMUPS` warm-ups; see the module doc)."""
 
     warmup_s: float = WARMUP_S
     segment_s: float | None = None
@@ -96,22 +97,20 @@ class SplitInfo:
         return dict(self.__dict__)
 
 
-def splittable(name: str, adapt: Any) -> bool:
+def splittable(name: str, adapt: Any, frozen: bool = False) -> bool:
     """A run of catalogue controller ``name`` may be split: no online estimator, and a law that does
-    not adapt by itself (the entry's ``adaptive``): their states remember the whole run."""
+    not adapt by itself (the entry's ``adaptive``, unless ``frozen``: its adaptation off): their
+    states remember the whole run."""
     from mpc_throttle.control.catalog import controller
 
-    return adapt is None and not controller(name).adaptive
+    return adapt is None and (frozen or not controller(name).adaptive)
 
 
 def plan_segments(lengths: np.ndarray, dt: float, settings: SplitSettings) -> tuple[int, int]:
-    """(segment, warm-up) lengths in periods for lanes of ``lengths`` periods (see the module doc)."""
+    """(segment, warm-up) lengths in periods (see the module doc); a segment is never longer than
+    the longest lane."""
     warm = max(1, int(round(settings.warmup_s / dt)))
-    if settings.segment_s is not None:
-        return max(warm, int(round(settings.segment_s / dt))), warm
-    work = float(np.sum(lengths))
-    lanes = math.sqrt(work * OVERHEAD_LANES / warm)
-    seg = max(MIN_SEG_WARMUPS * warm, int(math.ceil(work / max(lanes, 1.0))))
+    seg = MIN_SEG_WARMUPS * warm if settings.segment_s is None else max(warm, int(round(settings.segment_s / dt)))
     return min(seg, int(np.max(lengths))), warm
 
 
