@@ -117,7 +117,12 @@ def run_lanes(s: ChainSettings, make_step: Callable[[Any], Callable], init_carri
     carry after each (b must divide the chunk length).  Returns speed, T_e, v_ref (lanes, n).
     """
     keep = ("speed", "T_e", "v_ref")
-    x0 = jax.vmap(lambda c: initial_state(s, ThrottleLoop(c, None)))(init_carries)
+    # the chain at rest in every lane, around each lane's throttle-loop carry (kept as given: leaves
+    # shared by all lanes stay one copy)
+    lanes = int(np.shape(jax.tree.leaves(init_carries)[0])[0])
+    rest = initial_state(s, ThrottleLoop(None, None))._replace(loop=None)
+    x0 = jax.tree.map(lambda a: jnp.broadcast_to(jnp.asarray(a), (lanes, *jnp.shape(a))), rest)._replace(
+        loop=init_carries)
 
     def body(x, i, nz):
         x, out = chain_step(s, make_step(nz), x, i)
@@ -217,3 +222,4 @@ def coupled_runs(
         ide = {k: v[i, :m] for k, v in ideal.items()}
         out[(cycles[i].name, th)] = drive_figures(cycles[i], ts[i], ide, run, settings.rate_hz)
     return out
+

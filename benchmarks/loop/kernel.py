@@ -280,20 +280,24 @@ def init_lanes(fn: Callable[..., Any], *args: Any) -> Any:
     """``jax.vmap(fn)(*args)`` (lane axis first), with every large output leaf that does not depend
     on the lane (e.g. the explicit MPC table a law's ``init`` puts in its state) computed once and
     returned as a broadcast NumPy view, not copied into every lane (:func:`run_chunked` keeps such
-    leaves once, too)."""
-    flat_s, tdef = jax.tree.flatten(jax.eval_shape(jax.vmap(fn), *args))
+    leaves once, too).  Input leaves that are such views go in unbatched."""
+    flat_a, tdef_a = jax.tree.flatten(args)
+    view = [isinstance(a, np.ndarray) and a.ndim >= 1 and a.strides[0] == 0 and a.shape[0] > 1 for a in flat_a]
+    in_axes = tuple(jax.tree.unflatten(tdef_a, [None if v else 0 for v in view]))
+    args = tuple(jax.tree.unflatten(tdef_a, [a[0] if v else a for a, v in zip(flat_a, view)]))
+    flat_s, tdef = jax.tree.flatten(jax.eval_shape(jax.vmap(fn, in_axes=in_axes), *args))
     cand = [int(np.prod(a.shape[1:])) >= SHARED_MIN_SIZE for a in flat_s]
     if any(cand):
         axes = jax.tree.unflatten(tdef, [None if c else 0 for c in cand])
         try:
-            out = jax.jit(jax.vmap(fn, out_axes=axes))(*args)
+            out = jax.jit(jax.vmap(fn, in_axes=in_axes, out_axes=axes))(*args)
         except ValueError:
             out = None
         if out is not None:
             lanes = flat_s[0].shape[0]
             return jax.tree.unflatten(tdef, [np.broadcast_to(np.asarray(a), (lanes, *np.shape(a))) if c else a
                                              for a, c in zip(jax.tree.leaves(out), cand)])
-    return jax.jit(jax.vmap(fn))(*args)
+    return jax.jit(jax.vmap(fn, in_axes=in_axes))(*args)
 
 
 #: seconds spent compiling the chunked scans (or loading them from JAX's persistent cache) in this
