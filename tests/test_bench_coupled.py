@@ -57,3 +57,43 @@ def test_setpoint_limit_in_the_chain_is_the_benchmark_shaping():
     np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=0, atol=1e-12)
     unshaped = jax.jit(lambda c, a: jax.lax.scan(raw, c, a)[1])(carry, jnp.asarray(alpha))
     assert np.max(np.abs(np.asarray(unshaped) - np.asarray(got))) > 0.1  # the limit did act
+
+
+class _RecordsTarget:
+    """A law whose state is the last ``target`` it was given (−1 without one); u = 0."""
+
+    def init(self, p, y0, r0):
+        import jax.numpy as jnp
+
+        return jnp.asarray(-1.0)
+
+    def step(self, state, r, y, target=None):
+        import jax.numpy as jnp
+
+        return (jnp.asarray(-1.0) if target is None else jnp.asarray(target, dtype=float)), jnp.asarray(0.0)
+
+    def set_params(self, state, p):
+        return state
+
+
+@pytest.mark.parametrize("preview", [False, True])
+def test_throttle_task_passes_the_ecu_reference_as_the_preview_target(preview):
+    """The coupled runs give laws with the catalogue's preview the ECU's α_ref as ``target=`` (the
+    value the setpoint limit heads to), as the cycle runs do; without it they get (r, y) only."""
+    import jax.numpy as jnp
+
+    from benchmarks.loop.coupled import throttle_task
+    from benchmarks.loop.kernel import LoopSettings
+    from mpc_throttle.model.plant import PlantState, pack
+    from mpc_throttle.model.presets import load_throttle
+
+    p = load_throttle("new")
+    step = throttle_task(_RecordsTarget(), LoopSettings(), ref_rate_deg_s=400.0, preview=preview)(
+        jnp.zeros((10, 2)))
+    th0 = 0.2
+    carry = (jnp.asarray(-1.0), PlantState(jnp.asarray(th0), jnp.asarray(0.0)), jnp.asarray(th0), pack(p),
+             jnp.asarray(0, dtype=jnp.int32), jnp.asarray(0.0), jnp.asarray(th0))
+    alpha = 0.9  # far above: the shaped r moves by one rate-limited step, the target is α itself
+    carry, _ = step(carry, jnp.asarray(alpha))
+    assert float(carry[0]) == (alpha if preview else -1.0)
+    assert float(carry[6]) < alpha  # r, the shaped reference, is not the target
