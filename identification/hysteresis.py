@@ -45,12 +45,14 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.special import ndtr
 
 from mpc_throttle.model.params import ThrottleParams
 from mpc_throttle.model.presets import preset
 
 from .logs import Log
 from .regressors import (
+    NAMES,
     Regression,
     RegressionError,
     build_regression_pieces,
@@ -80,6 +82,11 @@ class HysteresisSettings:
         huber: Huber threshold in residual scales [-].
         iterations: classification passes [-].
         min_rows: rows a region needs for its line [-].
+        joint: report the joint fit of the continuous spring (eq. 6) with the edges as parameters
+            on every sliding sample (the six lines give its start); ``False``: the six lines' figures.
+        joint_M: kernel half-width of the joint fit [samples] (40 ↔ ±80 ms: its windows may cross
+            an edge, so it can be wider than ``M``, and the θ'' noise falls as M^-2.5; 25 and 40
+            were compared on fleet throttles, docs/identification.md).
     """
 
     M: int = 25
@@ -89,6 +96,8 @@ class HysteresisSettings:
     huber: float = 2.5
     iterations: int = 8
     min_rows: int = 15
+    joint: bool = True
+    joint_M: int = 40
 
 
 @dataclass(frozen=True)
@@ -307,6 +316,171 @@ def _derive(used, coef, ndyn, lh_old):
     return out, lines, (A2, B2, A3, B3), th_m
 
 
+# ------------------------------------------------------------------ the joint fit (final stage)
+
+_INV_SQRT_2PI = 1.0 / math.sqrt(2.0 * math.pi)
+
+
+def _hinge(x: np.ndarray, sigma: float) -> np.ndarray:
+    """max(x, 0) with its angle-noise bias removed to second order (corrected score).
+
+    A hinge of a noisy angle is biased near its kink: E[max(x + v, 0)] = h_σ(x) = x·Φ(x/σ) + σ·φ(x/σ)
+    for v ~ N(0, σ²).  2·max(x, 0) − h_σ(x) has the expectation 2h_σ − h_{σ√2}, whose difference
+    from max(x, 0) integrates to zero in its first two moments, so the kinks fitted on noisy angles
+    are not pulled apart (the band does not look wider than it is).
+    """
+    r = np.maximum(x, 0.0)
+    if sigma <= 0:
+        return r
+    z = x / sigma
+    return 2.0 * r - (x * ndtr(z) + sigma * _INV_SQRT_2PI * np.exp(-0.5 * z * z))
+
+
+def _spring_cols(th: np.ndarray, a: float, b: float, sigma: float) -> np.ndarray:
+    """The four spring regressors of eq. 6 (as :func:`.regressors.spring_columns`) on noisy angles."""
+    ra, rb = _hinge(th - a, sigma), _hinge(th - b, sigma)
+    w = b - a
+    c = np.empty(np.shape(th) + (4,))
+    c[..., 0] = -1.0 + (ra - rb) / w
+    c[..., 1] = (ra - rb) / w
+    c[..., 2] = (th - a) - ra
+    c[..., 3] = rb
+    return c
+
+
+def _spring_slopes(th: np.ndarray, a: float, b: float) -> np.ndarray:
+    """d c/dθ of the four spring regressors (how angle noise enters them)."""
+    d = np.zeros(np.shape(th) + (4,))
+    up, lo = th > b, th < a
+    mid = ~(up | lo)
+    d[..., 0] = np.where(mid, 1.0 / (b - a), 0.0)
+    d[..., 1] = d[..., 0]
+    d[..., 2] = np.where(lo, 1.0, 0.0)
+    d[..., 3] = np.where(up, 1.0, 0.0)
+    return d
+
+
+@dataclass(frozen=True)
+class _Joint:
+    values: dict[str, float]
+    cov: np.ndarray            # (9, 9) over NAMES + (θ_lh-, θ_lh+)
+    rows: int
+    residual_rms: float
+    M: int
+
+
+def _joint_fit(segs: list[Log], pr: ThrottleParams, s: HysteresisSettings, plan: _DetectorPlan, dt: float,
+               lh0: tuple[float, float], n_log: int) -> _Joint:
+    """Eq. 5–7 with the continuous piecewise-linear spring of eq. 6 on every sliding sample, the
+    limp-home edges as parameters (variable projection), errors in variables from the measured noise.
+
+    * rows: the six-line method's motion detector (a row needs the plate sliding one way over its
+      kernel window and a detector span either side); a window may cross an edge, because the
+      spring columns are filtered sample by sample (exact for the piecewise-linear spring);
+    * weights: each row's residual variance from the angle noise, σ²‖(J/K)·w2 + (K_fv/K)·w1 +
+      T_s'(θ)/K·w0‖² (the effective-variance method; rows in the steep band are noisier), times Huber;
+    * bias compensation: the noise Gram of the θ'', θ' and spring columns (their cross terms
+      included: the same angle noise enters all three) is subtracted from the normal equations, and
+      the edges minimise the compensated cost (the plain residual prefers a band that the noise has
+      widened);
+    * std: Gauss–Newton over the seven figures and both edges, with the row correlation of the kernel.
+    """
+    from scipy.optimize import minimize
+
+    M = int(s.joint_M)
+    limits = (float(pr.theta_min), float(pr.theta_max))
+    reg = build_regression_pieces(pieces(segs), dt, lh0[0], lh0[1], M=M, theta_limits=limits, span=plan.span,
+                                  detector="slope", omega_min=plan.omega_min, settle=plan.span)
+    if len(reg.y) < 6 * s.min_rows:
+        raise RegressionError(f"only {len(reg.y)} sliding samples for the joint spring fit")
+    full = np.full(n_log, np.nan)
+    for seg in segs:
+        full[np.asarray(seg.extra["sample"], dtype=int)] = seg.theta_rad
+    TW = full[reg.index[:, None] + np.arange(-M, M + 1)[None, :]]
+    ker = reg.kernel
+    w0, w1, w2 = ker.w0, ker.w1, ker.w2
+    base, y = reg.Phi[:, :3], reg.y
+    sig = float(plan.sigma)
+    s2 = sig**2
+    reach = 4.0 * sig  # a window this close to an edge is filtered sample by sample
+
+    def build(a, b):
+        C = _spring_cols(reg.theta, a, b, 0.0)
+        mixed = (((reg.theta_lo <= a + reach) & (reg.theta_hi >= a - reach))
+                 | ((reg.theta_lo <= b + reach) & (reg.theta_hi >= b - reach)))
+        if mixed.any():
+            C[mixed] = np.tensordot(_spring_cols(TW[mixed], a, b, sig), w0, axes=(1, 0))
+        return np.column_stack([base, C]), _spring_slopes(reg.theta, a, b), mixed
+
+    def gram(w, D, mixed, a, b):
+        G = np.zeros((7, 7))
+        G[0, 0] = s2 * float(w2 @ w2) * w.sum()
+        G[1, 1] = s2 * float(w1 @ w1) * w.sum()
+        Dm = _spring_slopes(TW[mixed], a, b)
+        one = ~mixed
+        L = w[one] @ D[one]
+        S = np.tensordot(w[mixed], Dm, axes=(0, 0))  # (W, 4)
+        G[0, 3:] = s2 * (float(w2 @ w0) * L + (w2 * w0) @ S)
+        G[1, 3:] = s2 * (float(w1 @ w0) * L + (w1 * w0) @ S)
+        G[3:, 0], G[3:, 1] = G[0, 3:], G[1, 3:]
+        Z = (Dm * (np.sqrt(w[mixed])[:, None, None] * w0[None, :, None])).reshape(-1, 4)
+        Do = D[one] * np.sqrt(w[one])[:, None]
+        G[3:, 3:] = s2 * (float(w0 @ w0) * (Do.T @ Do) + Z.T @ Z)
+        return G
+
+    def row_variance(p, D, mixed, a, b):
+        lin = p[0] * w2 + p[1] * w1
+        slope = D @ p[3:]
+        v = s2 * (float(lin @ lin) + 2.0 * slope * float(lin @ w0) + slope**2 * float(w0 @ w0))
+        if mixed.any():
+            Lm = lin[None, :] + (_spring_slopes(TW[mixed], a, b) @ p[3:]) * w0[None, :]
+            v[mixed] = s2 * np.sum(Lm * Lm, axis=1)
+        return np.maximum(v, 1e-30)
+
+    def solve(a, b, iterations, w=None):
+        X, D, mixed = build(a, b)
+        sc = np.maximum(np.sqrt(np.mean(X**2, axis=0)), 1e-12)
+        Xs = X / sc
+        w = np.ones(len(y)) if w is None else w
+        for it in range(iterations):
+            A = Xs.T @ (Xs * w[:, None]) - gram(w, D, mixed, a, b) / np.outer(sc, sc)
+            p = np.linalg.solve(A, Xs.T @ (w * y)) / sc
+            r = y - X @ p
+            if it == iterations - 1 and iterations == 1:
+                break
+            ww = 1.0 / row_variance(p, D, mixed, a, b) if s2 > 0 else np.ones(len(y))
+            z = r * np.sqrt(ww)
+            scale = max(1.4826 * float(np.median(np.abs(z))), 1e-30)
+            q = np.abs(z) / (s.huber * scale)
+            w = ww * np.where(q <= 1.0, 1.0, 1.0 / np.maximum(q, 1e-12))
+            w = w / np.mean(w)
+        cost = float(np.sum(w * r**2)) - float(p @ gram(w, D, mixed, a, b) @ p)
+        return p, cost, w, X, D, mixed
+
+    _, cost0, w, *_ = solve(*lh0, 8)
+    step = math.radians(0.01)
+    # the edges are settled when the cost moves by less than 0.01 of one row's residual variance
+    # (a change of 0.005 in the log-likelihood) or they move by less than 0.0005°
+    opt = minimize(lambda z: solve(lh0[0] + z[0] * step, lh0[1] + z[1] * step, 1, w)[1], np.zeros(2),
+                   method="Nelder-Mead",
+                   options={"xatol": 0.05, "fatol": 0.01 * abs(cost0) / len(y),
+                            "initial_simplex": [[0, 0], [1, 0], [0, 1]]})
+    a, b = lh0[0] + opt.x[0] * step, lh0[1] + opt.x[1] * step
+    p, _, w, X, D, mixed = solve(a, b, 8)
+    h = math.radians(1e-4)
+    Xa = (build(a + h, b)[0] - build(a - h, b)[0]) @ p / (2 * h)
+    Xb = (build(a, b + h)[0] - build(a, b - h)[0]) @ p / (2 * h)
+    Jm = np.column_stack([X, Xa, Xb])
+    G = np.zeros((9, 9))
+    G[:7, :7] = gram(w, D, mixed, a, b)
+    r = y - X @ p
+    s2r = float(np.sum(w * r**2)) / max(len(y) - 9, 1)
+    cov = s2r * _corr_len(reg) * np.linalg.inv(Jm.T @ (Jm * w[:, None]) - G)
+    values = dict(zip(NAMES, map(float, p)))
+    values["theta_lh_minus"], values["theta_lh_plus"] = float(a), float(b)
+    return _Joint(values, cov, int(len(y)), float(np.sqrt(np.mean(r**2))), M)
+
+
 def fit_hysteresis(log: Log, prior: ThrottleParams | None = None, *, K: float | None = None,
                    settings: HysteresisSettings = HysteresisSettings()) -> IdentResult:
     """The spec's six-region hysteresis method on a (slow) open-loop triangular sweep log.
@@ -352,6 +526,19 @@ def fit_hysteresis(log: Log, prior: ThrottleParams | None = None, *, K: float | 
     std = np.sqrt(np.maximum(np.diag(J @ cov @ J.T), 0.0))
     values = {n: float(v) for n, v in zip(names, base)}
     stds = {k: float(v) for k, v in zip(names, std)}
+    six_line = dict(values)
+    joint = None
+    if s.joint and s.dynamic and "k_minus_K" in values:
+        joint = _joint_fit(segs, pr, s, plan, dt, (float(lh[0]), float(lh[1])), len(screening.log))
+        jn = list(NAMES) + ["theta_lh_minus", "theta_lh_plus"]
+        jsd = np.sqrt(np.maximum(np.diag(joint.cov), 0.0))
+        values = dict(joint.values)
+        stds = {k: float(v) for k, v in zip(jn, jsd)}
+    # a spring or friction figure the log leaves within 3σ of zero is not determined by it
+    weak = [k for k in values if not k.startswith("theta") and k not in ("J_K", "K_fv_K")
+            and not abs(values[k]) > 3.0 * stds.get(k, math.inf)]
+    for k in weak:
+        del values[k], stds[k]
     # The dynamic terms are by-products: a sweep carries little acceleration, so J/K (and K_fv/K
     # for very slow sweeps) may be poorly determined; report them only when their std is < 5 %.
     for k in ("J_K", "K_fv_K"):
@@ -368,15 +555,19 @@ def fit_hysteresis(log: Log, prior: ThrottleParams | None = None, *, K: float | 
     note = ""
     if missing:
         why = []
-        if "k_minus_K" in missing:
+        if "k_minus_K" not in six_line:
             why.append("the plate did not slide below limp-home in both directions (θ_lh-, m_lh-/K, k-/K)")
         if "J_K" in missing or "K_fv_K" in missing:
             why.append("a slow sweep carries too little acceleration/speed for J/K or K_fv/K (std ≥ 5 %)")
+        if weak:
+            why.append(f"{', '.join(weak)}: the sweep leaves them within 3σ of zero (e.g. the plate slid only "
+                       "briefly above or below limp-home: a larger sweep amplitude reaches further)")
         note = f"{', '.join(missing)}: not identifiable from this log: " + "; ".join(why)
     diag = {"fit": hfit, "residual_rms_pct": sigma, "rows": int(sum(rows.values())), "kernel_M": s.M,
             "dynamic": s.dynamic, "angle_noise_deg": math.degrees(plan.sigma),
             "detector_window_s": 2 * plan.span * dt, "segments": len(segs), **screening.summary(),
-            "estimated": estimated, "not_identified": note,
+            "estimated": estimated, "not_identified": note, "six_line": six_line,
+            "joint_rows": joint.rows if joint else 0, "joint_kernel_M": joint.M if joint else 0,
             "theta_lh_deg": math.degrees(0.5 * (n.theta_lh_minus + n.theta_lh_plus))}
     return IdentResult("hysteresis", n, stds, tuple(names),
                        float(pr.K if K is None else K), diag)

@@ -312,8 +312,9 @@ def build_regression_pieces(pieces: list[tuple[np.ndarray, np.ndarray, int]], dt
     """
     regs, offs = [], []
     width = 2 * int(kwargs.get("M", 8)) + 1
+    need = width + 4 + 2 * max(int(kwargs.get("settle", 0)), 0)  # a row needs its settle margins too
     for th, u, off in pieces:
-        if np.asarray(th).size < width + 4:
+        if np.asarray(th).size < need:
             continue
         regs.append(build_regression(th, u, dt, theta_lh_minus, theta_lh_plus, **kwargs))
         offs.append(int(off))

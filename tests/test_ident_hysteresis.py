@@ -50,9 +50,13 @@ def test_hysteresis_recovers_the_static_figures(sweeps, name):
         assert abs(e) * scale <= 5 * res.std[k] + 0.003 * scale, k
     fit = res.diagnostics["fit"]
     assert isinstance(fit, HysteresisFit)
-    # spec eq. 8 and 9 from the extrapolated points
-    assert res.figure("m_lh_plus_K") == pytest.approx(0.5 * (fit.A3 + fit.B3))
-    assert res.figure("m_lh_minus_K") == pytest.approx(-0.5 * (fit.A2 + fit.B2))
+    # spec eq. 8 and 9 from the extrapolated points (the six lines, which start the joint fit)
+    six = res.diagnostics["six_line"]
+    assert six["m_lh_plus_K"] == pytest.approx(0.5 * (fit.A3 + fit.B3))
+    assert six["m_lh_minus_K"] == pytest.approx(-0.5 * (fit.A2 + fit.B2))
+    # and the joint fit reports the same preloads
+    for k in ("m_lh_plus_K", "m_lh_minus_K"):
+        assert res.figure(k) == pytest.approx(six[k], rel=0.01)
 
 
 def test_velocity_terms_matter_for_this_sweep(sweeps):
@@ -99,29 +103,47 @@ def test_a_slow_sweep_works_too():
 
 # Issue 12: a ±40 %/20 s sweep through the ADS1115 quantisation with angle noise σ before it.
 # Targets: θ_lh± within 0.1°, 0.15°, 0.3° and torque figures within 2 %, 3 %, 5 % at σ = 0.01°,
-# 0.02°, 0.05°.  k-/K is held to twice that: below limp-home a sweep gives only ≈ 0.1 s transients
-# per crossing, whose lines depend on J/K, which a sweep hardly determines (docs/identification.md).
-NOISY = {0.01: (0.1, 0.02), 0.02: (0.15, 0.03), 0.05: (0.3, 0.05)}
-NOISY_CASES = {"aged_350k": preset("aged_350k"),
-               **{f"fleet_{i}": p for i, p in enumerate(sample_fleet(2, seed=12).members)}}
+# 0.02°, 0.05°.  Rule: on 10 seeded fleet throttles (a fleet seed per σ, a noise seed per throttle),
+# every figure is identified and within its target on ≥ 9 of them (90 %).
+NOISY = {0.01: (0.1, 0.02, 31), 0.02: (0.15, 0.03, 32), 0.05: (0.3, 0.05, 33)}
+NOISY_FIGURES = ("theta_lh_minus", "theta_lh_plus", "T_c_K", "m_lh_minus_K", "m_lh_plus_K", "k_minus_K", "k_plus_K")
 
 
 @pytest.mark.parametrize("sigma_deg", list(NOISY))
-@pytest.mark.parametrize("name", list(NOISY_CASES))
-def test_noisy_sensor(name, sigma_deg):
-    truth = NOISY_CASES[name]
-    seed = 100 + int(sigma_deg * 1000) + list(NOISY_CASES).index(name)
-    log = simulate_open_loop(truth, triangle_sweep(40.0, 20.0, 2.0, 0.002), seed=seed, angle_noise_deg=sigma_deg)
+def test_noisy_sensor_on_ten_fleet_throttles(sigma_deg):
+    tol_deg, tol, fleet_seed = NOISY[sigma_deg]
+    u = triangle_sweep(40.0, 20.0, 2.0, 0.002)
+    inside = dict.fromkeys(NOISY_FIGURES, 0)
+    members = sample_fleet(10, seed=fleet_seed).members
+    for i, truth in enumerate(members):
+        log = simulate_open_loop(truth, u, seed=500 + 10 * fleet_seed + i, angle_noise_deg=sigma_deg)
+        try:
+            res = fit_hysteresis(log)
+        except RegressionError:
+            # a weak-motor unit that ±40 % does not drive through its band: a miss for every figure
+            continue
+        # the noise the method used is the one in the log
+        assert res.diagnostics["angle_noise_deg"] == pytest.approx(sigma_deg, rel=0.1)
+        err = relative_errors(res, truth)
+        for k in NOISY_FIGURES:
+            if k not in res.identified:
+                continue
+            e = abs(math.degrees(err[k])) if k.startswith("theta") else abs(err[k])
+            inside[k] += int(e <= (tol_deg if k.startswith("theta") else tol))
+    assert min(inside.values()) >= 9, inside
+
+
+def test_the_joint_fit_beats_the_six_lines_on_k_minus():
+    """Why the figures come from the joint fit: the six lines' k-/K is biased (J/K leaks into the
+    short transients below limp-home); the joint fit with the edges as parameters is not."""
+    truth = preset("aged_350k")
+    log = simulate_open_loop(truth, triangle_sweep(40.0, 20.0, 2.0, 0.002), seed=9, angle_noise_deg=None)
     res = fit_hysteresis(log)
-    err = relative_errors(res, truth)
-    tol_deg, tol = NOISY[sigma_deg]
-    for k in ("theta_lh_minus", "theta_lh_plus"):
-        assert abs(math.degrees(err[k])) < tol_deg, (k, math.degrees(err[k]))
-    for k in ("T_c_K", "m_lh_minus_K", "m_lh_plus_K", "k_plus_K"):
-        assert abs(err[k]) < tol, (k, err[k])
-    assert abs(err["k_minus_K"]) < 2 * tol
-    # the noise the method used is the one in the log
-    assert res.diagnostics["angle_noise_deg"] == pytest.approx(sigma_deg, rel=0.1)
+    six = fit_hysteresis(log, settings=HysteresisSettings(joint=False))
+    t = truth.normalised().k_minus_K
+    assert abs(res.figure("k_minus_K") / t - 1) < 0.005
+    assert abs(six.figure("k_minus_K") / t - 1) > 2 * abs(res.figure("k_minus_K") / t - 1)
+    assert res.diagnostics["six_line"]["k_minus_K"] == pytest.approx(six.figure("k_minus_K"))
 
 
 def test_noise_too_high_for_the_sweep_names_the_noise_not_the_sweep():
