@@ -6,7 +6,7 @@ Runs ``throttle-bench run`` (defaults: 5 cycles × 5 controllers × 2 throttles,
 step suite on) twice in fresh processes: *cold* with an empty JAX compilation cache (in a new
 temporary directory unless ``--cache-dir`` is given) and *warm* with the cache the cold run filled.
 Prints each run's stages (load, closed loop, Pi compute, driveability, steps, plots, report, and
-compile: the part of them spent compiling or loading the compiled scans; a cold run's load
+compile: the part of them spent tracing and compiling the scans or loading them from the cache; a cold run's load
 includes computing the cycles' α_ref traces, also cached) and each controller's
 real-time factor as results.json reports it (its simulated seconds over its wall seconds, compile
 and cache load included), with the machine's load average before and after: other processes on
@@ -40,7 +40,8 @@ def _show(label: str, wall: float, doc: dict) -> None:
     st = doc.get("stages_s", {})
     print(f"\n{label}: {wall:.1f} s wall (process), {doc['total_wall_s']:.1f} s inside the command")
     for k, v in st.items():
-        note = " (compiling or loading the compiled scans: inside the stages above)" if k == "compile_s" else ""
+        note = (" (tracing and compiling the scans, or loading them from the cache: inside the stages above)"
+                if k == "compile_s" else "")
         print(f"  {k[:-2]:<14} {v:7.1f} s{note}")
     print(f"  {'controller':<10} {'loop':<6} {'wall s':>8} {'simulated s':>12} {'real-time ×':>12}  split in time")
     for name, d in doc["controllers"].items():

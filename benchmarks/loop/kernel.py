@@ -225,29 +225,37 @@ def run_chunked(
                 c, out = jax.lax.scan(lambda cc, xx: one_block(cc, xx, k), c, xb)
                 return c, jax.tree.map(lambda a: a.reshape(chunk, *a.shape[2:]), out)
 
-        shared = _shared_leaves(scan_chunk, carry, xs, consts, chunk) if batched else None
-        if shared is None:
-            fn = jax.vmap(scan_chunk, in_axes=(0, 0, None)) if batched else scan_chunk
-        else:
+        def make(shared):
+            if shared is None:
+                return jax.jit(jax.vmap(scan_chunk, in_axes=(0, 0, None)) if batched else scan_chunk)
             axes = jax.tree.unflatten(jax.tree.structure(carry), [None if s_ else 0 for s_ in shared])
-            fn = jax.vmap(scan_chunk, in_axes=(axes, 0, None), out_axes=(axes, 0))
-        run = jax.jit(fn)
-        if compiled is not None:
-            compiled["run"], compiled["shared"] = run, shared
+            return jax.jit(jax.vmap(scan_chunk, in_axes=(axes, 0, None), out_axes=(axes, 0)))
+
+        shared = _shared_leaves(carry) if batched else None
+        run = make(shared)
 
     lanes = int(np.shape(leaves[0])[0]) if batched else 0
+    full_carry = carry
     if shared is not None:  # one copy of the lane-invariant leaves (e.g. an explicit MPC table)
         flat, tdef = jax.tree.flatten(carry)
         carry = jax.tree.unflatten(tdef, [a[0] if s_ else a for a, s_ in zip(flat, shared)])
     carry = strong_types(carry)
     exe = (compiled or {}).get("exe")
-    if exe is None:  # compile (or load from the persistent cache) ahead of the first chunk, timed
+    if exe is None:  # trace and compile (or load from the persistent cache) ahead of the first chunk, timed
         t0 = time.perf_counter()
         x0 = jax.tree.map(lambda a: jnp.asarray(a[:, :chunk] if batched else a[:chunk]), xs)
-        exe = run.lower(carry, x0, consts).compile()
+        try:
+            exe = run.lower(carry, x0, consts).compile()
+        except ValueError:
+            if shared is None:
+                raise
+            # a candidate leaf the step changes lane by lane: every leaf batched after all
+            shared, run = None, make(None)
+            carry = strong_types(jax.tree.map(jnp.asarray, full_carry))
+            exe = run.lower(carry, x0, consts).compile()
         COMPILE_SECONDS[0] += time.perf_counter() - t0
         if compiled is not None:
-            compiled["exe"] = exe
+            compiled["run"], compiled["shared"], compiled["exe"] = run, shared, exe
     outs: Any = None
     for j in range(n_chunks):
         sl = slice(j * chunk, (j + 1) * chunk)
@@ -300,8 +308,9 @@ def init_lanes(fn: Callable[..., Any], *args: Any) -> Any:
     return jax.jit(jax.vmap(fn, in_axes=in_axes))(*args)
 
 
-#: seconds spent compiling the chunked scans (or loading them from JAX's persistent cache) in this
-#: process, accumulated by :func:`run_chunked` (what ``throttle-bench run`` reports as compile_s)
+#: seconds spent tracing and compiling the chunked scans (or loading the compiled code from JAX's
+#: persistent cache: tracing happens either way) in this process, accumulated by
+#: :func:`run_chunked` (what ``throttle-bench run`` reports as compile_s)
 COMPILE_SECONDS = [0.0]
 
 
@@ -311,30 +320,17 @@ COMPILE_SECONDS = [0.0]
 SHARED_MIN_SIZE = 4096
 
 
-def _shared_leaves(scan_chunk, carry, xs, consts, chunk) -> list[bool] | None:
-    """Which carry leaves to keep unbatched: large ones, equal in every lane, that the step leaves
-    unbatched (checked by tracing the vmapped chunk with them unbatched); None if there are none.
-
-    A table of thousands of numbers copied into each of hundreds of lanes costs memory and time
-    for nothing; a leaf that the step changes lane by lane cannot be shared (the trace fails, and
-    every leaf stays batched)."""
-    flat, tdef = jax.tree.flatten(carry)
+def _shared_leaves(carry) -> list[bool] | None:
+    """Which carry leaves to keep unbatched: large ones, equal in every lane (a broadcast view, or
+    equal values); None if there are none.  A table of thousands of numbers copied into each of
+    hundreds of lanes costs memory and time for nothing.  Whether the step leaves them unbatched
+    shows when the chunk is lowered: if it does not, :func:`run_chunked` batches every leaf."""
     shared = []
-    for a in flat:
+    for a in jax.tree.leaves(carry):
         big = np.ndim(a) >= 1 and int(np.prod(np.shape(a)[1:])) >= SHARED_MIN_SIZE
         if big and isinstance(a, np.ndarray) and a.strides[0] == 0:
             shared.append(True)  # a broadcast view (:func:`init_lanes`): one copy by construction
         else:
             shared.append(bool(big and np.all(np.asarray(a) == np.asarray(a)[:1])))
-    if not any(shared):
-        return None
-    axes = jax.tree.unflatten(tdef, [None if s_ else 0 for s_ in shared])
-    c1 = jax.tree.unflatten(tdef, [jax.ShapeDtypeStruct(np.shape(a)[1:] if s_ else np.shape(a), jnp.result_type(a))
-                                   for a, s_ in zip(flat, shared)])
-    x1 = jax.tree.map(lambda a: jax.ShapeDtypeStruct((np.shape(a)[0], chunk, *np.shape(a)[2:]), a.dtype), xs)
-    try:
-        jax.eval_shape(jax.vmap(scan_chunk, in_axes=(axes, 0, None), out_axes=(axes, 0)), c1, x1, consts)
-    except ValueError:
-        return None
-    return shared
+    return shared if any(shared) else None
 
