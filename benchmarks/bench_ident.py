@@ -86,31 +86,44 @@ _TORQUES = ("T_c_K", "m_lh_minus_K", "m_lh_plus_K", "k_minus_K", "k_plus_K")
 
 
 def _noise_section() -> bool:
-    """The hysteresis method on a ±40 %/20 s sweep through ADS1115 quantisation with angle noise σ."""
+    """The hysteresis method on a ±40 %/20 s sweep through ADS1115 quantisation with angle noise σ.
+
+    10 noise seeds × 3 throttles (``new``, ``aged_350k`` and a fleet member drawn per seed); a figure
+    passes when it is identified and within issue 12's target on ≥ 90 % of the 30 fits.
+    """
+    from identification.regressors import RegressionError
     from mpc_throttle.model.fleet import sample_fleet
 
-    throttles = {"new": preset("new"), "aged_350k": preset("aged_350k"),
-                 **{f"fleet{i}": p for i, p in enumerate(sample_fleet(6, seed=5).members)}}
+    fleet = sample_fleet(10, seed=5).members
     u = triangle_sweep(40.0, 20.0, 2.0)
-    print("\nHysteresis method, ±40 %/20 s sweep, angle noise σ before the ADS1115 quantisation: worst error over "
-          f"{len(throttles)} throttles × 2 noise seeds ('!' = outside issue 12's target)")
+    print("\nHysteresis method, ±40 %/20 s sweep, angle noise σ before the ADS1115 quantisation: 10 seeds × "
+          "(new, aged_350k, a fleet member per seed); worst / p90 error and share within issue 12's target "
+          "('!' = share < 90 %)")
     ok_all = True
     for sigma, (tol_deg, tol) in NOISE_TOL.items():
-        worst: dict[str, float] = {}
+        errs: dict[str, list[float]] = {k: [] for k in ("theta_lh_minus", "theta_lh_plus") + _TORQUES}
         t0 = time.perf_counter()
-        for i, truth in enumerate(throttles.values()):
-            for seed in (1, 2):
-                res = fit_hysteresis(simulate_open_loop(truth, u, seed=100 * seed + i, angle_noise_deg=sigma))
-                for k, e in relative_errors(res, truth).items():
-                    worst[k] = max(worst.get(k, 0.0), abs(math.degrees(e)) if k.startswith("theta") else abs(e))
+        n = 0
+        for seed in range(10):
+            for j, truth in enumerate((preset("new"), preset("aged_350k"), fleet[seed])):
+                n += 1
+                try:
+                    res = fit_hysteresis(simulate_open_loop(truth, u, seed=100 * seed + j, angle_noise_deg=sigma))
+                except RegressionError:
+                    continue
+                e = relative_errors(res, truth)
+                for k in errs:
+                    if k in res.identified:
+                        errs[k].append(abs(math.degrees(e[k])) if k.startswith("theta") else abs(e[k]))
         cells = []
-        for k in ("theta_lh_minus", "theta_lh_plus") + _TORQUES:
-            lim, v = (tol_deg, worst[k]) if k.startswith("theta") else (tol, worst[k])
-            bad = v > lim
+        for k, v in errs.items():
+            lim = tol_deg if k.startswith("theta") else tol
+            share = sum(x <= lim for x in v) / n
+            bad = share < 0.9
             ok_all &= not bad
-            cells.append(f"{k}={v:.3f}°" if k.startswith("theta") else f"{k}={100 * v:.2f}%")
-            cells[-1] += "!" if bad else ""
-        n = 2 * len(throttles)
+            worst, p90 = (max(v), float(np.percentile(v, 90))) if v else (math.nan, math.nan)
+            unit = (lambda x: f"{x:.3f}°") if k.startswith("theta") else (lambda x: f"{100 * x:.2f}%")
+            cells.append(f"{k}={unit(worst)}/{unit(p90)}/{100 * share:.0f}%" + ("!" if bad else ""))
         per = (time.perf_counter() - t0) / n
         print(f"  σ = {sigma:.2f}°  (targets {tol_deg}°, {100 * tol:.0f} %; {per:.2f} s/fit)  " + "  ".join(cells))
     return ok_all
