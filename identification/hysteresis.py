@@ -134,6 +134,7 @@ class _DetectorPlan:
     band_s: float         # time the plate spends in the band per crossing [s]
     width: float          # the prior's band width the speed was computed for [rad]
     noise_limited: bool   # the span the noise asks for does not fit in the band crossing
+    prior_upper: float = math.inf  # the prior's upper limp-home edge [rad]
 
 
 def _detector_plan(log: Log, pr: ThrottleParams, s: HysteresisSettings, dt: float) -> _DetectorPlan:
@@ -157,7 +158,7 @@ def _detector_plan(log: Log, pr: ThrottleParams, s: HysteresisSettings, dt: floa
     limited = span > cap
     span = min(span, cap)
     omega_min = max(0.002, 6.0 * slope_noise(sig, span, dt))
-    return _DetectorPlan(sig, span, omega_min, omega_band, band_s, width, limited)
+    return _DetectorPlan(sig, span, omega_min, omega_band, band_s, width, limited, float(pr.theta_lh_plus))
 
 
 def _initial_kinks(reg: Regression, lo: float) -> tuple[float, float]:
@@ -200,12 +201,16 @@ def _not_enough_rows(need: str, rows: int, lh: tuple[float, float], reg: Regress
     """The error for a region without rows, naming the real cause."""
     where = f"region {need!r} has {rows} usable sliding samples (limp-home edges at " \
             f"{math.degrees(lh[0]):.2f}° and {math.degrees(lh[1]):.2f}°)"
-    reached = reg.theta.size and float(np.max(reg.theta_hi)) > lh[1] + math.radians(2.0)
+    # the edges found so far may be wrong exactly when the sweep did not reach: take the higher of
+    # them and the prior's upper edge
+    upper = max(lh[1], plan.prior_upper) if math.isfinite(plan.prior_upper) else lh[1]
+    reached = reg.theta.size and float(np.max(reg.theta_hi)) > upper + math.radians(2.0)
     if not reached:
         return RegressionError(
             f"the hysteresis method cannot fit the spring: {where}, and the plate never slid above "
-            f"{math.degrees(lh[1]) + 2.0:.1f}°; it needs a triangular sweep that drives the plate through and "
-            "above limp-home in both directions (throttle-ident experiment sweep)")
+            f"{math.degrees(upper) + 2.0:.1f}°; it needs a triangular sweep that drives the plate through and "
+            "above limp-home in both directions: a larger amplitude for a weak motor or strong friction "
+            "(throttle-ident experiment sweep)")
     return RegressionError(
         f"the hysteresis method cannot resolve the plate's slide through limp-home: {where}. The angle noise "
         f"measured from the log is {math.degrees(plan.sigma):.3f}° RMS; this sweep moves the plate through the "

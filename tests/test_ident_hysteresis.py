@@ -87,6 +87,17 @@ def test_a_sweep_that_never_leaves_limp_home_fails_clearly():
         fit_hysteresis(log)
 
 
+def test_a_weak_motor_that_the_sweep_cannot_drive_through_the_band_is_told_so():
+    """K at 55 % of ``new``: ±40 % duty no longer beats the preload plus friction above limp-home
+    ((m_lh+ + T_c)/K ≈ 40.4 %), so the plate never leaves the band upwards; the error names the sweep
+    amplitude, not the (ADC-level) noise."""
+    new = preset("new")
+    log = simulate_open_loop(new.replace(K=0.55 * new.K), triangle_sweep(40.0, 20.0, 2.0, 0.002), seed=9)
+    with pytest.raises(RegressionError, match="never slid above") as exc:
+        fit_hysteresis(log)
+    assert "larger amplitude" in str(exc.value) and "angle noise measured" not in str(exc.value)
+
+
 def test_plot_is_written(sweeps, tmp_path):
     res = fit_hysteresis(sweeps["new"])
     out = tmp_path / "fit.png"
