@@ -60,15 +60,16 @@ def test_without_the_spring_from_the_log_the_prior_spring_biases_the_dynamics():
     assert max(errs) > 0.03
 
 
-def test_std_covers_the_truth_over_noise_realisations():
+@pytest.mark.parametrize("truth", [SHIFTED, sample_fleet(1, seed=35).members[0]], ids=["shifted", "fleet"])
+def test_std_covers_the_truth_over_noise_realisations(truth):
     r = random_steps_reference(5.0, seed=7)
     hits, total = {}, 0
     for seed in range(10):
-        log = simulate_closed_loop(SHIFTED, r, prior=NEW, seed=1000 + seed)
+        log = simulate_closed_loop(truth, r, prior=NEW, seed=1000 + seed)
         res = fit_mhe(log, NEW, settings=FAST)
         total += 1
         for k in res.identified:
-            ok = abs(res.figure(k) - reference_value(res, SHIFTED, k)) <= 2.0 * res.std[k]
+            ok = abs(res.figure(k) - reference_value(res, truth, k)) <= 2.0 * res.std[k]
             hits[k] = hits.get(k, 0) + int(ok)
     assert set(hits) >= {"J_K", "K_fv_K", "T_c_K"}
     for k, h in hits.items():
