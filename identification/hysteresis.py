@@ -33,6 +33,15 @@ noisy sensor widens the window instead of hiding the band; the θ' column is bia
 that noise (errors in variables).  When the noise is too high for the sweep, the error says so with
 the measured noise, the band speed and the window it would need.
 
+**The reported figures come from a joint fit** (:func:`_joint_fit`, ``HysteresisSettings.joint``):
+eq. 5–7 with the continuous piecewise-linear spring of eq. 6 on every sliding sample, the edges as
+parameters, started from the six lines' edges.  The six lines leave k-/K biased by 2–3 % even
+without noise (below limp-home a ±40 % sweep gives only short transients, whose lines take up the
+error of J/K); continuity at the edges ties k-/K to the band instead, which makes it sensitive to
+the edge positions, so the angle noise is treated as errors in variables there (effective-variance
+weights, the noise Gram subtracted, noise-corrected hinges).  ``diagnostics["six_line"]`` keeps the
+six lines' figures.
+
 Robustness: stuck samples are never used (the plate must slide one way through the kernel
 window), samples within ``kink_margin`` of an edge are left out of the line fits (they belong to
 neither line), Huber IRLS downweights outliers, and the classification is iterated with the edges
