@@ -1,13 +1,16 @@
 """``throttle-bench tune``: tune a controller over a seeded fleet by gradient, validate it held out.
 
     throttle-bench tune --controller pid --fleet 32 --seed 1 --cycle wltc3b --cycle us06
+    throttle-bench tune --controller mpc ...
 
-tunes on fleet seed S over the busiest ``--seconds`` of each ``--cycle`` (:mod:`benchmarks.tune`),
-then runs the hand rule and the tuned settings on the exact plant with the sensor chain: on the
-tuning fleet and cycles, and held out on fleet seed ``--validate-seed`` (default S + 1) over the
-benchmark cycles not tuned on, plus the step suite on the calibration.  Writes the tuned settings
-(``--out``, the file ``throttle-bench run --tuning`` and :func:`mpc_throttle.control.catalog.
-load_tuning` read), a plot of the cost over iterations and a before/after table (Markdown).
+tunes (PID gains and filter; MPC weights and observer noise) on fleet seed S over the busiest
+``--seconds`` of each ``--cycle`` (:mod:`benchmarks.tune`; minibatches of ``--batch-members``
+throttles × ``--batch-seconds``), then runs the hand rule and the tuned settings on the exact
+plant with the sensor chain: on the tuning fleet and cycles, and held out on fleet seed
+``--validate-seed`` (default S + 1) over the benchmark cycles not tuned on, plus the step suite on
+the calibration.  Writes the tuned settings (``--out``, the file ``throttle-bench run --tuning``
+and :func:`mpc_throttle.control.catalog.load_tuning` read), a plot of the cost over iterations
+and a before/after table (Markdown).
 """
 
 from __future__ import annotations
