@@ -54,7 +54,7 @@ def _closed_loop(name: str, seconds: float, seed: int, per_step: bool):
     law = jax_law(name, calib, dt)
     marks = []
     t0 = time.perf_counter()
-    res = run_loops(law, calib, plants, plants, inputs, s, jax_adaptation(calib, dt=dt),
+    res = run_loops(law, calib, plants, plants, inputs, s, jax_adaptation(calib, dt=dt, sensor_age_s=s.sample_age_s),
                     progress=lambda k: marks.append((k, time.perf_counter())), per_step=per_step)
     wall = time.perf_counter() - t0
     if len(marks) >= 2:
@@ -66,6 +66,7 @@ def _closed_loop(name: str, seconds: float, seed: int, per_step: bool):
 
 def _coupled(name: str, cycle_name: str, seed: int, per_step: bool):
     from benchmarks.loop.coupled import coupled_runs, ideal_runs
+    from benchmarks.loop.kernel import LoopSettings
     from benchmarks.vehicle.cycles import cycle
     from benchmarks.vehicle.drive_sim import ChainSettings
     from identification.online_jax import jax_adaptation
@@ -82,7 +83,8 @@ def _coupled(name: str, cycle_name: str, seed: int, per_step: bool):
     law = jax_law(name, new)
     t0 = time.perf_counter()
     out = coupled_runs(law, new, [c], {"new": new, "aged": aged}, s, seed=seed, ideal_cache=cache,
-                       progress=lambda: marks.append(time.perf_counter()), adapt=jax_adaptation(new),
+                       progress=lambda: marks.append(time.perf_counter()),
+                       adapt=jax_adaptation(new, sensor_age_s=LoopSettings().sample_age_s),
                        per_step=per_step)
     wall = time.perf_counter() - t0
     lanes, chunk_s = 2, 60.0

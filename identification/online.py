@@ -44,7 +44,10 @@ without excitation leaves the estimate and its uncertainty where they were):
 3. innovation: z = e/√S with e = y − h(q) and S = s² + Hᵀ·R⁻¹·H (the innovation variance:
    equation noise plus parameter uncertainty).  Rows with |z| > ``innovation_gate`` are outliers
    (noise bursts, the jump at the end of a dropout) and refused; below that a Huber weight
-   min(1, k/|z|) bounds each row's pull.  s is the *measured* equation-error scale: it starts at
+   min(1, k/|z|) bounds each row's pull.  s is the *measured* equation-error scale, one per spring
+   region of the row's window centre (below, inside, above the current band: inside it the steep
+   band slope multiplies everything the rows leave out, and one scale would refuse the band's rows
+   as outliers, measured 30 % at the true parameters, just where the edges are seen): it starts at
    σ_θ·‖(J/K)·w2 + (K_fv/K)·w1‖ from the angle noise σ_θ of the sensor chain and tracks the median
    of |z| over the moving rows (stochastic quantile tracking, log s += α·(1[|z| > 0.674] − ½)),
    which one outlier moves by α/2 whatever its size, so a burst neither enters the estimate nor
@@ -60,12 +63,18 @@ R never falls below R₀ (the prior: ``prior_rel_std`` of each figure, ``prior_a
 edges), so unexcited directions cannot wind up.  After each row the edges are projected into the
 travel with a band at least ``min_band`` wide.
 
+**Uncertainty**: the sandwich covariance R⁻¹·(R₀ + G)·R⁻¹ (:func:`covariance`), G the forgotten
+sum of g·gᵀ over publication blocks, g a block's score Σ w·H·e/s²: rows share their windows and
+the model's leftovers are correlated over many rows, so R⁻¹ alone was 2–10 times too small.
+
 **Publication** every ``publish_every_s``, if ``min_rows`` rows came in since the last offer:
-figures whose variance diag(R⁻¹) fell below ``identified_ratio``·prior variance (excitation per
-figure; an edge, and m_lh−/K, only once the spring slope beyond it is identified as well) move
+figures whose variance (the sandwich's) fell below ``identified_ratio``·prior variance
+(:func:`identified`: excitation per figure; an edge and the torque at it together, and only once
+the spring slope beyond the edge is identified as well) move
 ``blend`` of the way to the estimate (projected on the physical box), at most
 ``max_step`` relative (``max_angle_step`` for the edges) per offer; the others keep their value.
-The published uncertainty is sqrt(diag(R⁻¹)) with the measured s (:func:`std`).  Published
+The published uncertainty is the sandwich's (:func:`std`); a figure not identified keeps the
+prior's value and says so (:func:`identified`).  Published
 parameters keep the prior's K and end stops (``ThrottleParams.with_vector``).
 """
 
@@ -84,7 +93,7 @@ from .regressors import NAMES, Kernel
 
 __all__ = ["OnlineSettings", "OnlineConstants", "OnlineState", "Row", "build_constants", "init_state",
            "shift", "regression_row", "linearise", "count_rejected", "update_row", "close_block", "step",
-           "estimate", "std", "shifted_duty_weights",
+           "estimate", "covariance", "std", "identified", "shifted_duty_weights",
            "OnlineEstimator", "OnlineError", "prior_vector", "default_angle_noise", "FIGURES"]
 
 #: The order of the estimate vector q (alias of ``mpc_throttle.model.params.IDENTIFIABLE``).
@@ -238,12 +247,16 @@ class OnlineState(NamedTuple):
             from those samples on.  count: valid samples in the buffer since the last gap.
         q: the estimate (order :data:`FIGURES`), unprojected torque figures.  R: information
             matrix (9×9).
-        log_s: log of the measured equation-error scale s [%].
+        log_s: log of the measured equation-error scale s [%] of rows below, inside and above the
+            limp-home band (3,).
         rows: accepted rows.  rejected: full-buffer samples the motion/stop gate refused.
         outliers: moving rows the innovation gate refused.  gaps: non-finite samples.
         rows_at_publish: ``rows`` at the last offer that had enough data.
         since_publish: samples since the last publication instant.
         published: the figures last published (the prior's at first).
+        g: the score Σ w·H·e/s² of the rows accepted since the last publication instant (9,).
+        G: Σ over past publication blocks of g·gᵀ, forgotten as R is (9×9): the measured
+            covariance of the scores, for the sandwich covariance (:func:`covariance`).
     """
 
     theta: Any
@@ -259,6 +272,8 @@ class OnlineState(NamedTuple):
     rows_at_publish: Any
     since_publish: Any
     published: Any
+    g: Any
+    G: Any
 
 
 class Row(NamedTuple):
@@ -352,8 +367,9 @@ def init_state(c: OnlineConstants, xp: Any = np) -> OnlineState:
     zero = xp.asarray(0, dtype=i64)
     return OnlineState(
         theta=xp.zeros(c.nbuf), u=xp.zeros(c.nbuf), count=zero, q=xp.asarray(c.q0),
-        R=xp.asarray(c.R0), log_s=xp.asarray(c.log_s0),  rows=zero, rejected=zero, outliers=zero, gaps=zero,
+        R=xp.asarray(c.R0), log_s=xp.full(3, c.log_s0),  rows=zero, rejected=zero, outliers=zero, gaps=zero,
         rows_at_publish=zero, since_publish=zero, published=xp.asarray(c.q0),
+        g=xp.zeros(_NQ), G=xp.zeros((_NQ, _NQ)),
     )
 
 
@@ -421,14 +437,20 @@ def update_row(c: OnlineConstants, st: OnlineState, row: Row, xp: Any = np) -> O
     """The innovation gate, the scale tracking and the RLS step for one row (no-op unless ``row.ok``)."""
     ok = row.ok
     h, H = linearise(c, row, st.q, xp)
-    s2 = xp.exp(2.0 * st.log_s)
+    # the region of the row (window centre against the current edges): its own error scale
+    centre = c.w0 @ row.w
+    region = xp.where(centre < st.q[_IA], 0, xp.where(centre > st.q[_IB], 2, 1))
+    onehot = xp.arange(3) == region
+    log_s_row = xp.sum(xp.where(onehot, st.log_s, 0.0))
+    s2 = xp.exp(2.0 * log_s_row)
     e = row.y - h
     S = s2 + H @ xp.linalg.solve(st.R, H)
     az = xp.abs(e) / xp.sqrt(S)
     inlier = ok & (az <= c.innovation_gate)
     w = xp.where(inlier, xp.minimum(1.0, c.huber / xp.maximum(az, 1e-300)), 0.0)
     R = xp.where(inlier, c.lam * st.R + (1.0 - c.lam) * c.R0 + (w / s2) * xp.outer(H, H), st.R)
-    dq = xp.linalg.solve(R, H) * (w * e / s2)
+    score = H * (w * e / s2)
+    dq = xp.linalg.solve(R, score)
     # A Gauss–Newton step in an edge is valid while the kink does not pass a sample of the window:
     # cap it at the window's mean sample spacing.
     cap = xp.abs(row.w[-1] - row.w[0]) / (c.W - 1)
@@ -437,10 +459,11 @@ def update_row(c: OnlineConstants, st: OnlineState, row: Row, xp: Any = np) -> O
     a = xp.clip(q[_IA], c.edge_lo, c.edge_hi - c.min_band)
     b = xp.clip(q[_IB], a + c.min_band, c.edge_hi)
     q = xp.concatenate([q[:_IA], xp.stack([a, b])])
-    log_s = st.log_s + xp.where(ok, c.alpha * (xp.where(az > _Z_MEDIAN, 1.0, 0.0) - 0.5), 0.0)
+    log_s = st.log_s + xp.where(ok & onehot, c.alpha * (xp.where(az > _Z_MEDIAN, 1.0, 0.0) - 0.5), 0.0)
     i64 = st.rows.dtype
     return st._replace(q=q, R=R, log_s=log_s, rows=st.rows + inlier.astype(i64),
-                       outliers=st.outliers + (ok & ~inlier).astype(i64))
+                       outliers=st.outliers + (ok & ~inlier).astype(i64),
+                       g=st.g + xp.where(inlier, score, 0.0), G=xp.where(inlier, c.lam * st.G, st.G))
 
 
 def count_rejected(c: OnlineConstants, st: OnlineState, row: Row) -> OnlineState:
@@ -449,16 +472,30 @@ def count_rejected(c: OnlineConstants, st: OnlineState, row: Row) -> OnlineState
     return st._replace(rejected=st.rejected + (full & ~row.ok).astype(st.rejected.dtype))
 
 
+def identified(c: OnlineConstants, st: OnlineState, xp: Any = np) -> Any:
+    """Which figures the data identify (order :data:`FIGURES`, booleans): those whose variance
+    (:func:`covariance`) fell below ``identified_ratio``·prior variance, the edges with their rule.
+
+    A kink is located by the slopes on both of its sides: an edge and the torque at it (which
+    slides with the edge along the band's line: rows inside the band see only their combination)
+    count as identified together, and only once the slope beyond the edge (k∓/K) is identified too.
+    Measured on closed-loop WLTC data (docs/identification.md): where k−/K is not identified, a
+    lower edge whose own variance is small is still often wrong (the plate idles at that edge).
+    Only identified figures are published; the others keep the prior's value.
+    """
+    var = xp.diag(covariance(c, st, xp))
+    ok = var < c.identified_ratio * c.P0diag
+    lo = ok[3] & ok[_IA] & ok[5]
+    hi = ok[4] & ok[_IB] & ok[6]
+    return xp.stack([ok[0], ok[1], ok[2], lo, hi, ok[5], ok[6], lo, hi])
+
+
 def close_block(c: OnlineConstants, st: OnlineState, xp: Any = np) -> tuple[OnlineState, Any]:
     """The publication instant: the offer (see the module docstring) and a restarted clock.
     Returns (state, published now)."""
-    var = xp.diag(xp.linalg.inv(st.R))
+    st = st._replace(G=st.G + xp.outer(st.g, st.g), g=xp.zeros_like(st.g))
     enough = st.rows - st.rows_at_publish >= c.min_rows
-    ok = var < c.identified_ratio * c.P0diag
-    # A kink is located by the slopes on both of its sides: the lower edge and the torque at it
-    # (m_lh−/K, which slides with the edge along the band's line) are published only once the
-    # slope below the band (k−/K) is identified too, the upper edge only with k+/K.
-    ok = xp.stack([ok[0], ok[1], ok[2], ok[3] & ok[5], ok[4], ok[5], ok[6], ok[_IA] & ok[5], ok[_IB] & ok[6]])
+    ok = identified(c, st, xp)
     pub = st.published
     target = xp.where(ok, xp.clip(st.q, c.lower, c.upper), pub)
     limit = xp.where(c.step_limit_abs > 0, c.step_limit_abs, c.max_step * xp.maximum(xp.abs(pub), 1e-6))
@@ -491,9 +528,25 @@ def estimate(c: OnlineConstants, st: OnlineState, xp: Any = np) -> Any:
     return xp.clip(st.q, c.lower, c.upper)
 
 
-def std(st: OnlineState, xp: Any = np) -> Any:
-    """Standard deviations of the estimate, sqrt(diag(R⁻¹)), order :data:`FIGURES`."""
-    return xp.sqrt(xp.diag(xp.linalg.inv(st.R)))
+def covariance(c: OnlineConstants, st: OnlineState, xp: Any = np) -> Any:
+    """The sandwich covariance of the estimate, R⁻¹·(R₀ + G)·R⁻¹ (order :data:`FIGURES`).
+
+    R⁻¹ alone is the covariance only if the rows' errors are independent with the measured scale s.
+    They are not: neighbouring rows share most of their window, and what the model leaves out
+    (quantisation, the exact plant's stiction events, a slowly varying torque) is correlated over
+    many rows.  The scores of whole publication blocks (0.5 s, many correlation lengths of the
+    window) are nearly independent, so their measured spread G = Σ g·gᵀ replaces the data part of
+    R in the middle of the sandwich (batch means; Huber–White with blocks), forgotten as R is.  With
+    independent rows of scale s, E[G] is that data part and the sandwich is R⁻¹; the prior keeps its
+    own information R₀ (regularised forgetting holds R − R₀ to the data).
+    """
+    Ri = xp.linalg.inv(st.R)
+    return Ri @ (c.R0 + st.G) @ Ri
+
+
+def std(c: OnlineConstants, st: OnlineState, xp: Any = np) -> Any:
+    """Standard deviations of the estimate, sqrt(diag(:func:`covariance`)), order :data:`FIGURES`."""
+    return xp.sqrt(xp.diag(covariance(c, st, xp)))
 
 
 def params_of(c: OnlineConstants, v: Any) -> ThrottleParams:
@@ -559,14 +612,20 @@ class OnlineEstimator:
     @property
     def std(self) -> dict[str, float]:
         """Standard deviations of the estimate (the measured equation-error scale inside)."""
-        return dict(zip(FIGURES, (float(x) for x in std(self.state, np))))
+        return dict(zip(FIGURES, (float(x) for x in std(self.constants, self.state, np))))
 
     @property
     def excitation(self) -> dict[str, float]:
         """Prior variance / current variance per figure [-]: 1 = nothing learnt; a figure is
         published once this exceeds 1/identified_ratio (20 by default)."""
-        var = np.diag(np.linalg.inv(self.state.R))
+        var = np.diag(covariance(self.constants, self.state, np))
         return dict(zip(FIGURES, (float(v) for v in self.constants.P0diag / var)))
+
+    @property
+    def identified(self) -> dict[str, bool]:
+        """Figure name → identified by the data so far (:func:`identified`); the others are not
+        published (the prior's value is kept)."""
+        return dict(zip(FIGURES, (bool(v) for v in identified(self.constants, self.state, np))))
 
     @property
     def published(self) -> ThrottleParams:
@@ -589,6 +648,6 @@ class OnlineEstimator:
         return int(self.state.rejected)
 
     @property
-    def noise_scale(self) -> float:
-        """The measured equation-error scale s [%]."""
-        return float(np.exp(self.state.log_s))
+    def noise_scale(self) -> tuple[float, float, float]:
+        """The measured equation-error scales s [%] below, inside and above the limp-home band."""
+        return tuple(float(v) for v in np.exp(self.state.log_s))

@@ -118,6 +118,7 @@ def estimate(est: OnlineJax, state: OnlineState) -> Any:
     return core.estimate(est.constants, state, jnp)
 
 
-def estimate_std(state: OnlineState) -> Any:
-    """Standard deviations of the estimate, sqrt(diag(R⁻¹)), order :data:`~.online.FIGURES`."""
-    return core.std(state, jnp)
+def estimate_std(est: OnlineJax, state: OnlineState) -> Any:
+    """Standard deviations of the estimate (the sandwich covariance, :func:`~.online.covariance`),
+    order ``est.figures``."""
+    return core.std(est.constants, state, jnp)

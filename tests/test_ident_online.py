@@ -208,3 +208,63 @@ def test_bad_input_is_a_clear_error():
         jax_adaptation(NEW, 0.001, OnlineSettings(dt=0.002))
     with pytest.raises(OnlineError, match="batch"):
         OnlineEstimator(sample_fleet(2, 0).stacked)
+
+
+def _synthetic_coverage(rho: float, seeds: int = 40, blocks: int = 60, B: int = 250):
+    """Rows of (R1) with the plate in the upper spring region, the truth's output plus noise that is
+    white (rho = 0) or AR(1) with coefficient rho, the regressors slowly varying (AR(1), 0.95) as in
+    driving.  Returns (|error| / sandwich std, |error| / sqrt(diag R⁻¹)) of J/K, K_fv/K, T_c/K."""
+    c = core.build_constants(NEW, OnlineSettings(innovation_gate=1e9))
+    q_true = jnp.asarray(c.q0)
+    W = c.W
+
+    def lane(key):
+        k1, k2 = jax.random.split(key)
+        zs = jax.random.normal(k1, (blocks * B, 4))
+        es = 0.3 * jax.random.normal(k2, (blocks * B,))
+
+        def gen(carry, x):
+            x1, x2, th, e = carry
+            z, ez = x
+            x1 = 0.95 * x1 + math.sqrt(1 - 0.95**2) * z[0]
+            x2 = 0.95 * x2 + math.sqrt(1 - 0.95**2) * z[1]
+            th = jnp.clip(th + 0.01 * z[2], 0.4, 1.2)
+            e = rho * e + math.sqrt(1 - rho**2) * ez
+            return (x1, x2, th, e), (x1, x2, th, jnp.sign(z[3]), e)
+
+        _, (x1, x2, th, sg, e) = jax.lax.scan(gen, (0.0, 0.0, 0.8, 0.0), (zs, es))
+
+        def one(st, x):
+            a2, a1, t, s_, ee = x
+            w = t + 0.002 * jnp.linspace(-1.0, 1.0, W)
+            row = core.Row(w, 300.0 * a2, 3.0 * a1, s_, 0.0, jnp.asarray(True))
+            h, _ = core.linearise(c, row, q_true, jnp)
+            return core.update_row(c, st, row._replace(y=h + ee), jnp), None
+
+        def block(st, xb):
+            st, _ = jax.lax.scan(one, st, xb)
+            st, _ = core.close_block(c, st, jnp)
+            return st, None
+
+        xs = tuple(a.reshape(blocks, B) for a in (x1, x2, th, sg, e))
+        st, _ = jax.lax.scan(block, core.init_state(c, jnp), xs)
+        err = jnp.abs(st.q[:3] - q_true[:3])
+        return err / core.std(c, st, jnp)[:3], err / jnp.sqrt(jnp.diag(jnp.linalg.inv(st.R)))[:3]
+
+    keys = jax.random.split(jax.random.PRNGKey(7), seeds)
+    z_s, z_r = jax.jit(jax.vmap(lane))(keys)
+    return np.asarray(z_s), np.asarray(z_r)
+
+
+def test_sandwich_std_covers_the_truth_with_correlated_row_errors():
+    """Over 40 seeded runs (120 draws: J/K, K_fv/K, T_c/K) the truth lies within ±2 std in ≥ 85 %
+    of cases with white row errors; with AR(1) errors of coefficient 0.9 on slowly varying
+    regressors in ≥ 75 % (measured 81 %: the batch means miss the correlation across block
+    boundaries), where sqrt(diag R⁻¹) alone covers < 50 % (measured 27 %: the failure the sandwich
+    corrects; with white errors too R⁻¹ is small, by the rows taken in while the measured scale was
+    still at its start, the sensor's noise)."""
+    z_s, _ = _synthetic_coverage(0.0)
+    assert np.mean(z_s <= 2.0) >= 0.85
+    z_s, z_r = _synthetic_coverage(0.9)
+    assert np.mean(z_s <= 2.0) >= 0.75
+    assert np.mean(z_r <= 2.0) < 0.5

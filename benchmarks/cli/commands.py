@@ -156,9 +156,11 @@ def driveability_matrix(cycles: list[Any], controllers: list[str], throttles: di
         bar.set_postfix_str(key)
         adapt = None
         if adaptive and key != "pid-fixed":
+            from benchmarks.loop.kernel import LoopSettings
             from identification.online_jax import jax_adaptation
 
-            adapt = jax_adaptation(p_ctrl)
+            # the coupled runs' loop (coupled_runs' default LoopSettings): its sample age
+            adapt = jax_adaptation(p_ctrl, sensor_age_s=LoopSettings().sample_age_s)
         law = jax_law("pid" if key == "pid-fixed" else key, p_ctrl,
                       settings=(tuning or {}).get("pid" if key == "pid-fixed" else key))
         # the preview as in the cycle runs: laws that take it, at the limit they assume
