@@ -579,9 +579,12 @@ class OnlineEstimator:
         c = self.constants
         st = self._shift(float(u), float(theta))
         if st.count >= c.nbuf:
-            row = regression_row(c, st, np)
-            if row.ok:
-                st = update_row(c, st, row, np)
+            if self._moving(st.theta):
+                row = regression_row(c, st, np)
+                if row.ok:
+                    st = update_row(c, st, row, np)
+                else:
+                    st = st._replace(rejected=st.rejected + 1)
             else:
                 st = st._replace(rejected=st.rejected + 1)
         out = None
@@ -591,6 +594,13 @@ class OnlineEstimator:
                 out = params_of(c, st.published)
         self.state = st
         return out
+
+    def _moving(self, th: np.ndarray) -> bool:
+        """The motion gate of :func:`regression_row` alone (the same comparisons): most samples of a
+        drive fail it, and they need no row."""
+        c = self.constants
+        d = (th[2 * c.span:] - th[:-2 * c.span]) / c.d_scale
+        return bool(d.min() > c.omega_min or d.max() < -c.omega_min)
 
     def _shift(self, u: float, theta: float) -> OnlineState:
         """:func:`shift` in place (no arithmetic: the same values, without the array copies)."""

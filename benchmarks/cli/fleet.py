@@ -209,13 +209,18 @@ def fleet_tables(doc: dict[str, Any]) -> str:
                          + ", ".join(f"{mv} {_f(v)}" for mv, v in a["per_move_worst"].items()))
         e = s.get("estimate")
         if e:
-            figs = [k for k in e if isinstance(e[k], dict)]
+            figs = [k for k in e if isinstance(e[k], dict) and "share_within" in e[k]]
             lines.append(f"  estimate held at the end (θ_lh± within {crit['lh_deg']}°, K-normalised within "
                          f"{100 * crit['rel']:.0f} %): all within on {100 * e['share_all_within']:.0f} % of the fleet "
                          f"(needs ≥ {100 * crit['share']:.0f} %): {'PASS' if e['pass'] else 'FAIL'}")
             lines.append("    " + ", ".join(
                 f"{k.replace('_rel_err', '').replace('_err_deg', '')} {100 * e[k]['share_within']:.0f} % "
                 f"(median |err| {e[k]['median_abs']:.3g}{'°' if k.endswith('_deg') else ''})" for k in figs))
+            if "identified_share" in e:
+                lines.append("    identified by the drive (else the calibration's value is kept): " + ", ".join(
+                    f"{k} {100 * v:.0f} %" for k, v in e["identified_share"].items()))
+                lines.append("    estimate within ±2 std of the truth (honest std: ≥ 90 %): " + ", ".join(
+                    f"{k} {100 * v:.0f} %" for k, v in e["coverage_2std"].items()))
         lines.append("")
     w = doc["wall_s"]
     lines.append(f"wall time: fleet draw {w['fleet_draw']:.1f} s, references {w['references']:.1f} s, shards "

@@ -249,6 +249,35 @@ def estimate_errors(held: ThrottleParams, truth: ThrottleParams) -> dict[str, fl
     return out
 
 
+def estimator_record(adapt: Any, state: Any, truth: ThrottleParams) -> dict[str, Any]:
+    """What the online estimator says at the end of a run, against the truth: per figure whether
+    the data identified it (unidentified figures keep the calibration's value), the estimate's
+    standard deviation (relative for the K-normalised figures, in degrees for the edges) and its
+    error in standard deviations, z = (estimate − truth)/std (the coverage check: |z| ≤ 2)."""
+    from identification import online as core
+
+    st = jax_tree_numpy(state)
+    c = adapt.constants
+    q = np.asarray(core.estimate(c, st, np))
+    sd = np.asarray(core.std(c, st, np))
+    t = np.asarray(truth.to_vector(core.FIGURES), dtype=float)
+    ident = np.asarray(core.identified(c, st, np))
+    out: dict[str, Any] = {"identified": {}, "std": {}, "z": {}}
+    for j, name in enumerate(core.FIGURES):
+        edge = name.startswith("theta")
+        out["identified"][name] = bool(ident[j])
+        out["std"][name] = math.degrees(sd[j]) if edge else float(sd[j] / abs(t[j]))
+        out["z"][name] = float((q[j] - t[j]) / sd[j])
+    return out
+
+
+def jax_tree_numpy(tree: Any) -> Any:
+    """A pytree of (JAX) arrays as NumPy arrays."""
+    from mpc_throttle._jax import jax
+
+    return jax.tree.map(np.asarray, tree)
+
+
 # ------------------------------------------------------------------------------- one shard
 def run_shard(task: ShardTask) -> dict[str, Any]:
     """Run one shard: the cycles vmapped over its members, then the step suite per member.
@@ -313,6 +342,7 @@ def run_shard(task: ShardTask) -> dict[str, Any]:
             rec["held"] = held.as_dict()
             rec["estimate"] = estimate_errors(held, truth)
             rec["learnt"] = _learnt(task.loop, end)
+            rec["estimator"] = estimator_record(adapt, _member(res.est_state, k_last), truth)
             rec["_end_state"] = end
         records.append(rec)
 
@@ -458,6 +488,12 @@ def summarise(doc: dict[str, Any]) -> dict[str, Any]:
                             "worst_abs": float(np.max(np.abs(v))), "tolerance": tol}
             est["share_all_within"] = float(np.mean(ok_all))
             est["pass"] = bool(est["share_all_within"] >= crit["share"])
+            if "estimator" in ad[0]:
+                names = list(ad[0]["estimator"]["z"])
+                est["identified_share"] = {f: float(np.mean([r["estimator"]["identified"][f] for r in ad]))
+                                           for f in names}
+                est["coverage_2std"] = {f: float(np.mean([abs(r["estimator"]["z"][f]) <= 2.0 for r in ad]))
+                                        for f in names}
             s["estimate"] = est
         out[loop] = s
     return out
