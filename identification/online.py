@@ -70,12 +70,13 @@ the model's leftovers are correlated over many rows, so R⁻¹ alone was 2–10 
 **Publication** every ``publish_every_s``, if ``min_rows`` rows came in since the last offer:
 figures whose variance (the sandwich's) fell below ``identified_ratio``·prior variance
 (:func:`identified`: excitation per figure; an edge and the torque at it together, and only once
-the spring slope beyond the edge is identified as well) move
-``blend`` of the way to the estimate (projected on the physical box), at most
-``max_step`` relative (``max_angle_step`` for the edges) per offer; the others keep their value.
-The published uncertainty is the sandwich's (:func:`std`); a figure not identified keeps the
-prior's value and says so (:func:`identified`).  Published
-parameters keep the prior's K and end stops (``ThrottleParams.with_vector``).
+the spring slope beyond the edge is identified as well) move toward the estimate, the others
+toward the prior (a figure the data no longer identify is not left where an earlier stretch put
+it), each ``blend`` of the way (the estimate projected on the physical box), at most ``max_step``
+relative (``max_angle_step`` for the edges) per offer.  The published uncertainty is the
+sandwich's (:func:`std`); a figure not identified keeps the prior's value and says so
+(:func:`identified`).  Published parameters keep the prior's K and end stops
+(``ThrottleParams.with_vector``).
 """
 
 from __future__ import annotations
@@ -497,7 +498,9 @@ def close_block(c: OnlineConstants, st: OnlineState, xp: Any = np) -> tuple[Onli
     enough = st.rows - st.rows_at_publish >= c.min_rows
     ok = identified(c, st, xp)
     pub = st.published
-    target = xp.where(ok, xp.clip(st.q, c.lower, c.upper), pub)
+    # what the data do not identify (any more) heads back to the prior: a published figure is the
+    # identified estimate or the prior, never a value left from a stretch the data later disown
+    target = xp.where(ok, xp.clip(st.q, c.lower, c.upper), c.q0)
     limit = xp.where(c.step_limit_abs > 0, c.step_limit_abs, c.max_step * xp.maximum(xp.abs(pub), 1e-6))
     new = pub + xp.clip(c.blend * (target - pub), -limit, limit)
     band_ok = new[_IB] - new[_IA] >= c.min_band * (1.0 - 1e-9)
