@@ -89,8 +89,9 @@ def test_closed_loop_estimator_is_the_open_loop_replay(drive):
 
 
 def test_unidentified_figures_keep_the_prior(drive):
-    """What the drive does not identify is not published: the held value is the prior's, bit for
-    bit; the lower edge and m_lh−/K count as identified together, and only with k−/K."""
+    """What the drive does not identify is not published: the held value is the prior's (to the
+    round-off of the conversion through K); the lower edge and m_lh−/K count as identified
+    together, and only with k−/K."""
     from identification import online as core
 
     members, est, res = drive
@@ -100,5 +101,5 @@ def test_unidentified_figures_keep_the_prior(drive):
         ident = np.asarray(core.identified(c, st, np))
         held = np.asarray(_held(res, i).to_vector(FIGURES))
         prior = np.asarray(NEW.to_vector(FIGURES))
-        np.testing.assert_array_equal(held[~ident], prior[~ident])
+        np.testing.assert_allclose(held[~ident], prior[~ident], rtol=1e-12)  # through K and back
         assert ident[7] == ident[3] and (not ident[7] or ident[5])
