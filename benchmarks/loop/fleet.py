@@ -353,7 +353,11 @@ def run_shard(task: ShardTask) -> dict[str, Any]:
             common = dict(plant_params=truth, dt=dt, substeps=cfg.substeps, sensors=True,
                           noise_seed=steps_noise_seed(cfg.seed, rec["member"]), law_name=task.loop)
             if adaptive:
-                suite = run_step_suite(Resumed(law), rec["_end_state"], **common)
+                if getattr(law, "resume", None) is not None:
+                    suite = run_step_suite(Resumed(law), rec["_end_state"], **common)
+                else:  # nothing of its own learnt: the law from the parameters it holds (the same
+                    # as Resumed's init; a law state with arrays, the MPC's table, is no lane params)
+                    suite = run_step_suite(law, ThrottleParams(**rec["held"]), **common)
             else:
                 suite = run_step_suite(law, truth if task.way == "oracle" else task.calibration, **common)
             rec["steps"] = {mt.case.name: {"ratio": float(mt.ratio), "settle_s": float(mt.settle_s),
