@@ -25,6 +25,8 @@ import time
 
 import numpy as np
 
+from mpc_throttle.model.timing import CONTROL_PERIOD_S
+
 
 def closed_loop(n: int, seed: int, loop: str, seconds: float | None):
     from benchmarks.loop.closed_loop import LoopInputs, LoopSettings, run_loops
@@ -35,7 +37,7 @@ def closed_loop(n: int, seed: int, loop: str, seconds: float | None):
     from mpc_throttle.model.params import ThrottleParams
     from mpc_throttle.model.presets import preset
 
-    dt = 0.002
+    dt = CONTROL_PERIOD_S
     cfg = FleetConfig(n=n, seed=seed, controllers=(loop,))
     ls = LoopSettings(dt=dt)
     r, tg = references(cfg)["wltc3b"], targets(cfg)["wltc3b"]
@@ -117,12 +119,12 @@ def main(argv: list[str] | None = None) -> int:
         ap.error("--n must be ≥ 1 and --seconds > 1")
     members, est, res, wall = closed_loop(1 if args.cost_only else args.n, args.seed, args.controller, args.seconds)
     print(f"{args.controller}, {len(members)} members, seed {args.seed}, "
-          f"{res.u.shape[1] * 0.002:.0f} s of WLTC 3b: closed loop {wall:.0f} s wall")
+          f"{res.u.shape[1] * CONTROL_PERIOD_S:.0f} s of WLTC 3b: closed loop {wall:.0f} s wall")
     if not args.cost_only:
         report(members, est, res)
     from benchmarks.loop.closed_loop import LoopSettings
 
-    cost(res.u[0], res.y[0], LoopSettings(dt=0.002).sample_age_s)
+    cost(res.u[0], res.y[0], LoopSettings(dt=CONTROL_PERIOD_S).sample_age_s)
     return 0
 
 
