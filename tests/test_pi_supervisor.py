@@ -20,7 +20,6 @@ from deploy_pi import runtime_c as R
 from deploy_pi.safety import SafetySettings
 from deploy_pi.supervisor import Supervisor, prepare_runtime
 from mpc_throttle import MPC, PID
-from mpc_throttle.control.mpc import MPCSettings
 from mpc_throttle.model.presets import preset
 from mpc_throttle.model.sensors import DEFAULT_SENSORS, Calibration
 
@@ -70,13 +69,7 @@ SWAPS = [(preset("aged_350k"), K0), (preset("hot"), K0 + 37), (preset("cold"), K
          _static_change(1), _static_change(2), _static_change(3)]
 
 
-# the C runtime's prep passes the MPC's kink offsets as 0 (it does not carry the previous solution):
-# it solves the κ = 0 slice, the online QP without them
-_MPC_C = MPC(MPCSettings(kink_prediction=False))
-
-
-@pytest.mark.parametrize("controller,law,tol",
-                         [("pid", PID(), 1e-9), ("mpc", _MPC_C, 1e-4), ("mpc-daqp", _MPC_C, 1e-4)])
+@pytest.mark.parametrize("controller,law,tol", [("pid", PID(), 1e-9), ("mpc", MPC(), 1e-4), ("mpc-daqp", MPC(), 1e-4)])
 @pytest.mark.parametrize("swap", range(len(SWAPS)))
 def test_a_parameter_swap_follows_the_python_set_params(built, controller, law, tol, swap):
     """New parameters swapped in through the double buffer at a cycle boundary: the C follows the
