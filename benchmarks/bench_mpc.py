@@ -34,8 +34,9 @@ from mpc_throttle.control.mpc import (
     MPCSettings,
     OSQPSolver,
     build_explicit,
-    build_qp,
     evaluate,
+    observe,
+    step_parameter,
 )
 from mpc_throttle.control.setpoint import DEFAULT_REF_RATE_DEG_S, shape_reference
 from mpc_throttle.model.plant_py import step_py
@@ -49,26 +50,20 @@ def _stats(ns: list[int]) -> str:
 
 
 def _record(params, settings: MPCSettings, ref: np.ndarray, target: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """QP parameters (as the online law solved them: with its kink offsets) and measured angles of
-    every period of an online-MPC loop on the exact plant (ref: the shaped reference, target: the
-    α_ref it heads to)."""
+    """QP parameters and measured angles of every period of an online-MPC loop on the exact plant
+    (ref: the shaped reference, target: the α_ref it heads to)."""
     law = MPC(settings)
     y, om = float(ref[0]), 0.0
     st = law.init(params, y, y)
-    P: list[np.ndarray] = []
-    solve = st.solver.solve
-
-    def recording(pv):
-        P.append(np.array(pv))
-        return solve(pv)
-
-    st.solver.solve = recording
+    P = np.empty((len(ref), settings.n_parameters))
     Y = np.empty(len(ref))
     for k, (r, a) in enumerate(zip(ref, target, strict=True)):
         Y[k] = y
+        xhat = observe(st.observer, st.xhat, st.v_prev, y)
+        P[k] = step_parameter(params, settings, st.preview, xhat, st.v_prev, float(r), float(a))[0]
         st, u = law.step(st, float(r), y, float(a))
         y, om = step_py(params, y, om, u)
-    return np.array(P), Y
+    return P, Y
 
 
 def _time_steps(step, state, ref: np.ndarray, target: np.ndarray, Y: np.ndarray) -> list[int]:
@@ -80,16 +75,6 @@ def _time_steps(step, state, ref: np.ndarray, target: np.ndarray, Y: np.ndarray)
         state, _u = step(state, float(r), float(y), float(a))
         out.append(clock() - t0)
     return out
-
-
-def _daqp_w0(form, p) -> float:
-    """w₀* of the QP at p by DAQP (a dual active-set solver: exact once the active set is found)."""
-    import daqp
-
-    bu = form.W + form.S @ p
-    x, _f, flag, _info = daqp.solve(form.H, form.F @ p + form.f, form.G, bu, np.full(len(bu), -1e30),
-                                    np.zeros(len(bu), dtype=np.intc))
-    return float(x[0]) if flag >= 1 else math.nan
 
 
 def _time_calls(fn, P: np.ndarray) -> list[int]:
@@ -255,12 +240,8 @@ def main(argv: list[str] | None = None) -> None:
     print(f"explicit law: {table.n_regions} regions over the parameter box, built in {t_build:.1f} s")
 
     P, Y = _record(params, settings, seg, alpha)
-    # the explicit law's QP has neither the kink offsets nor the no-overshoot hull (mpqp.ExplicitSettings):
-    # its parameter is the first part of the online law's, and its loop is the same
-    P_e = _record(params, es.mpc, seg, alpha)[0]
     print(f"\nper-step solve time over {len(P)} periods of {args.cycle} from t = {k0 * CONTROL_PERIOD_S:.1f} s "
-          f"(same QP sequence for every form: the online QP has {P.shape[1]} parameters, the explicit "
-          f"law's {P_e.shape[1]})")
+          "(same QP sequence for every form)")
     py = OSQPSolver(MPC(settings).init(params, 0.0, 0.0).form, settings)
     print(f"  online OSQP, Python      {_stats(_time_calls(py.solve, P))}")
     with tempfile.TemporaryDirectory() as tmp:
@@ -273,17 +254,13 @@ def main(argv: list[str] | None = None) -> None:
         def np_eval(p):
             hint[0] = evaluate(table, p, hint[0])[1]
 
-        print(f"  explicit law, NumPy      {_stats(_time_calls(np_eval, P_e))}")
-        c_emp.evaluate(P_e[0], 0)
-        print(f"  explicit law C, ctypes   {_stats(_time_calls(c_emp.evaluate, P_e))}")
+        print(f"  explicit law, NumPy      {_stats(_time_calls(np_eval, P))}")
+        c_emp.evaluate(P[0], 0)
+        print(f"  explicit law C, ctypes   {_stats(_time_calls(c_emp.evaluate, P))}")
         print(f"  generated OSQP C, in C   {_stats(_in_c(tmp, c_osqp.library, 'thr_mpc_solve', P, py.form.nz))}")
-        print(f"  explicit law C, in C     {_stats(_in_c(tmp, c_emp.library, 'thr_empc_eval', P_e))}")
-        sub = slice(None, None, max(len(P) // 500, 1))
-        worst = max(abs(c_osqp.solve(p)[0][0] - _daqp_w0(py.form, p)) for p in P[sub])
-        form_e = build_qp(params, es.mpc)
-        worst_e = max(abs(c_emp.evaluate(p)[0] - _daqp_w0(form_e, p)) for p in P_e[sub])
-        print(f"  against DAQP (exact active-set solve) on 500 of the states: generated OSQP C max |Δw₀| = "
-              f"{worst:.2e} %, explicit C {worst_e:.2e} %")
+        print(f"  explicit law C, in C     {_stats(_in_c(tmp, c_emp.library, 'thr_empc_eval', P))}")
+        worst = max(abs(c_osqp.solve(p)[0][0] - evaluate(table, p)[0]) for p in P[:: max(len(P) // 500, 1)])
+        print(f"  generated OSQP vs explicit C: max |Δw₀| = {worst:.2e} % on 500 of the states")
 
         print("\nwhole period (observer + compensation + QP), replayed on the recorded measurements")
         mpc, emp = MPC(settings), ExplicitMPC(es)
@@ -296,7 +273,7 @@ def main(argv: list[str] | None = None) -> None:
         print(f"  ExplicitMPC.step, NumPy        {_stats(_time_steps(emp.step, st_e, seg, alpha, Y))}")
         law_c = explicit_c_step(emp, c_emp)
         print(f"  ExplicitMPC, law in C          {_stats(_time_steps(law_c, st_e, seg, alpha, Y))}")
-        full = full_c_step(emp, CasadiPrep(build_prep(f"{tmp}/prep", es.mpc)), c_emp)
+        full = full_c_step(emp, CasadiPrep(build_prep(f"{tmp}/prep", settings)), c_emp)
         print(f"  ExplicitMPC, whole period in C {_stats(_time_steps(full, st_e, seg, alpha, Y))}")
 
     if not args.skip_jax:

@@ -11,15 +11,13 @@ row per variant and throttle, averaged over the cycles:
 Variants: ``pid`` without and with the preview (the feed-forward of the shaped reference's next
 move), ``mrac``, and the MPC as it was before (no preview, q_ω = 0.5, σ_ω = 0.05 rad/s, σ_d =
 0.05 %), with the preview only (the ramp ahead in the QP, :mod:`mpc_throttle.control.mpc.preview`),
-with the observer and weight change only (the observer noise derived from the sensor model,
-q_ω = 0.3), with the observer noise picked on one sample before (σ_θ 0.004°, σ_ω = 0.01 rad/s,
-σ_d = 0.2 %), and the default.  ``--per-cycle`` prints each cycle's row too.
+with the observer and weight change only (σ_ω = 0.01 rad/s, σ_d = 0.2 %, q_ω = 0.3), and with
+both (the default).
 """
 
 from __future__ import annotations
 
 import argparse
-import math
 import time
 from dataclasses import replace
 
@@ -55,7 +53,6 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--seconds", type=float, default=None, help="cut every cycle to this many seconds")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--only", default=None, help="comma-separated variants to run (default: all)")
-    ap.add_argument("--per-cycle", action="store_true", help="also print every cycle's row")
     args = ap.parse_args(argv)
     cycles = tuple(args.cycle or CYCLES)
     calib = preset("new")
@@ -63,11 +60,8 @@ def main(argv: list[str] | None = None) -> None:
     base = MPCSettings()
     # the settings before the preview and the observer/weight change (docs/mpc.md, "design choices")
     before = replace(base, preview=False, q_omega=0.5, sigma_omega=0.05, sigma_d=0.05)
-    # the previous session's observer noise, picked on one sample, against the one derived now from
-    # the sensor model (observer.process_noise)
-    picked = replace(base, sigma_theta=math.radians(0.004), sigma_omega=0.01, sigma_d=0.2)
     mpc_settings = {"mpc-before": before, "mpc+preview": replace(before, preview=True),
-                    "mpc+observer": replace(base, preview=False), "mpc σ picked": picked, "mpc (default)": base}
+                    "mpc+observer": replace(base, preview=False), "mpc (default)": base}
     variants = _variants(calib, mpc_settings)
     if args.only:
         keep = [v.strip() for v in args.only.split(",")]
@@ -104,9 +98,6 @@ def main(argv: list[str] | None = None) -> None:
                                              CONTROL_PERIOD_S))
             means = [np.mean([r[f] for r in rows]) for f in FIGURES]
             print(f"{name:<16}{th:<11}" + "".join(f"{v:>18.4f}" for v in means) + f"{wall:>9.0f}")
-            if args.per_cycle:
-                for c, row in zip([c for c, t_name in lanes if t_name == th], rows, strict=True):
-                    print(f"{'  ' + c:<16}{th:<11}" + "".join(f"{row[f]:>18.4f}" for f in FIGURES))
 
 
 if __name__ == "__main__":

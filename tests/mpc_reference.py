@@ -23,12 +23,9 @@ from mpc_throttle.control.mpc import (
     N_BASE,
     MPCSettings,
     QPForm,
-    hull_index,
-    kink_index,
     preview_forces,
     preview_map,
     preview_reference,
-    velocity_weight,
 )
 
 #: Clarabel tight enough for a 1e-4 % reference in u, loose enough never to stop "inaccurate"
@@ -36,12 +33,7 @@ CLARABEL = dict(solver="CLARABEL", tol_gap_abs=1e-10, tol_gap_rel=1e-10, tol_fea
 
 
 def seeded_points(params, settings: MPCSettings, form: QPForm, n: int, seed: int):
-    """(P, targets): n QP parameters p (rows) and the targets α they were formed with [rad].
-
-    With ``settings.kink_prediction`` the kink offsets κ are drawn too: zero in a quarter of the
-    points (no previous solution), else uniform in ±30 % (the spring across the limp-home band
-    moves the feed-forward by (m_lh+ + m_lh−)/K ≈ 26 % on ``new``).
-    """
+    """(P, targets): n QP parameters p (rows) and the targets α they were formed with [rad]."""
     rng = np.random.default_rng(seed)
     lo = params.theta_min + settings.angle_margin
     hi = params.theta_max - settings.angle_margin
@@ -50,20 +42,11 @@ def seeded_points(params, settings: MPCSettings, form: QPForm, n: int, seed: int
     target = np.where(rng.uniform(size=n) < 0.5, r, rng.uniform(lo, hi, n))
     base = np.column_stack([theta - r, rng.uniform(-30, 30, n), rng.uniform(-110, 110, n),
                             rng.uniform(-30, 30, n), r])
-    parts = [base]
-    delta = np.zeros(n)
-    if settings.preview:
-        pm = preview_map(form.preview, settings, PY)
-        parts.append(np.array([preview_forces(pm, float(t - rr), PY) for t, rr in zip(target, r, strict=True)]))
-        delta = target - r
-    if settings.no_overshoot:
-        parts.append(np.column_stack([np.minimum(theta - r, delta), np.maximum(theta - r, delta)]))
-    if settings.kink_prediction:
-        m = len(settings.blocks)
-        kappa = rng.uniform(-30.0, 30.0, (n, m)) * (rng.uniform(size=(n, 1)) < 0.75)
-        kappa[:, 0] = 0.0  # the first block is now: κ₁ = 0 by construction
-        parts.append(kappa)
-    return np.hstack(parts), target
+    if not settings.preview:
+        return base, target
+    pm = preview_map(form.preview, settings, PY)
+    pi = np.array([preview_forces(pm, float(t - rr), PY) for t, rr in zip(target, r, strict=True)])
+    return np.hstack([base, pi]), target
 
 
 def cvxpy_condensed(form: QPForm):
@@ -83,24 +66,19 @@ def cvxpy_condensed(form: QPForm):
 
 
 def cvxpy_uncondensed(params, settings: MPCSettings, phi: np.ndarray, gamma: np.ndarray):
-    """(e₀, ω₀, w₋₁, c, r, target, κ) -> (w₀*, s*) of the MPC problem written out with states.
+    """(e₀, ω₀, w₋₁, c, r, target) -> (w₀*, s*) of the MPC problem written out with states.
 
     The tracked state of step k is (r + R_k, (R_{k+1} − R_k)/dt) with R the shaped reference
     ahead (:func:`preview_reference`; R = 0 without the preview); cost, limits and move blocks
-    as documented in :mod:`mpc_throttle.control.mpc.qp`, the terminal weight the DARE of (Φ, Γ);
-    the no-overshoot hull between the plate's angle and the target (± the band, on its own slack)
-    at every step, and the input limits of block j moved by κ_j.
+    as documented in :mod:`mpc_throttle.control.mpc.qp`, the terminal weight the DARE of (Φ, Γ).
     """
     s = settings
     n = s.horizon
-    Q = np.diag([s.q_theta, velocity_weight(s)])
+    Q = np.diag([s.q_theta, s.q_omega])
     P = scipy.linalg.solve_discrete_are(phi, gamma[:, None], Q, np.array([[s.r_u]]))
     x = cp.Variable((n + 1, 2))
     w = cp.Variable(len(s.blocks))
     sl = cp.Variable()
-    so = cp.Variable()
-    kap = cp.Parameter(len(s.blocks))
-    h_lo, h_hi = cp.Parameter(), cp.Parameter()
     x0 = cp.Parameter(2)
     wprev, c, r = cp.Parameter(), cp.Parameter(), cp.Parameter()
     ref = cp.Parameter((n + 1, 2))  # tracked (θ − r, ω) at steps 0…N
@@ -113,30 +91,18 @@ def cvxpy_uncondensed(params, settings: MPCSettings, phi: np.ndarray, gamma: np.
     for k in s.constrained_steps:
         cons += [x[k, 0] + r <= hi + sl, x[k, 0] + r >= lo - sl]
     for i in range(len(s.blocks)):
-        cons += [w[i] + c + kap[i] <= 100.0, w[i] + c + kap[i] >= -100.0]
-    if s.no_overshoot:
-        b = s.overshoot_band
-        cons += [so >= 0]
-        for k in sorted(set(s.overshoot_steps)) or range(1, n + 1):
-            cons += [x[k, 0] <= h_hi + b + so, x[k, 0] >= h_lo - b - so]
-    else:
-        cons += [so == 0]
+        cons += [w[i] + c <= 100.0, w[i] + c >= -100.0]
     err = x - ref
     cost = sum(cp.quad_form(err[k], Q) for k in range(1, n)) + cp.quad_form(err[n], P)
     cost += s.r_u * cp.sum_squares(wk) + s.r_du * cp.sum_squares(cp.hstack([wk[0] - wprev, cp.diff(wk)]))
     cost += s.rho_quadratic * cp.square(sl) + s.rho_linear * sl
-    cost += s.rho_quadratic * cp.square(so) + s.rho_linear * so
     prob = cp.Problem(cp.Minimize(cost), cons)
     step = s.preview_rate * s.dt
 
-    def solve(e0, om0, w_prev, c_val, r_val, target, kappa=None):
+    def solve(e0, om0, w_prev, c_val, r_val, target):
         R = np.zeros(n + 2)
-        delta = 0.0
         if s.preview:
-            delta = target - r_val
-            R[1:] = preview_reference(step, delta, n + 1)
-        kap.value = np.zeros(len(s.blocks)) if kappa is None else np.asarray(kappa, dtype=float)
-        h_lo.value, h_hi.value = min(e0, delta), max(e0, delta)
+            R[1:] = preview_reference(step, target - r_val, n + 1)
         x0.value = np.array([e0, om0])
         wprev.value, c.value, r.value = w_prev, c_val, r_val
         ref.value = np.column_stack([R[:n + 1], (R[1:n + 2] - R[:n + 1]) / s.dt])
@@ -157,13 +123,4 @@ def daqp_solve(form: QPForm, p) -> np.ndarray:
     return np.asarray(x)
 
 
-def kappa_of(settings: MPCSettings, pv) -> np.ndarray | None:
-    """The kink offsets κ of a parameter row (None without ``kink_prediction``)."""
-    if not settings.kink_prediction:
-        return None
-    k = kink_index(settings)
-    return np.asarray(pv[k:k + len(settings.blocks)])
-
-
-__all__ = ["seeded_points", "cvxpy_condensed", "cvxpy_uncondensed", "daqp_solve", "kappa_of", "hull_index",
-           "N_BASE"]
+__all__ = ["seeded_points", "cvxpy_condensed", "cvxpy_uncondensed", "daqp_solve", "N_BASE"]

@@ -15,7 +15,6 @@ from mpc_throttle.control.compensation import PY
 from mpc_throttle.control.mpc import (
     MPC,
     ExplicitMPC,
-    ExplicitSettings,
     MPCSettings,
     OSQPSolver,
     build_observer,
@@ -31,7 +30,7 @@ from mpc_throttle.model.presets import preset
 
 pytestmark = pytest.mark.skipif(not gcc_available(), reason="gcc is needed to build generated C")
 
-TIGHT = MPCSettings(eps_abs=1e-9, eps_rel=1e-9, max_iter=40000)  # ADMM at 1e-9 on the hull: a few need the cap
+TIGHT = MPCSettings(eps_abs=1e-9, eps_rel=1e-9)
 
 
 def random_parameters(params, n, seed):
@@ -49,14 +48,12 @@ def test_generated_osqp_agrees_with_python_osqp(osqp_lib):
     p = preset("new")
     c = OSQPC(osqp_lib)
     py = OSQPSolver(build_qp(p, TIGHT), TIGHT)
-    worst, n_ok = 0.0, 0
+    worst = 0.0
     for pv in random_parameters(p, 200, seed=21):
         z, status = c.solve(pv)
         zp, ok = py.solve(pv)
-        if status == 1 and ok:  # at 1e-9 a point or two exceed ADMM's iteration cap (both forms alike)
-            n_ok += 1
-            worst = max(worst, abs(z[0] - zp[0]))
-    assert n_ok >= 0.99 * 200
+        assert status == 1 and ok
+        worst = max(worst, abs(z[0] - zp[0]))
     assert worst < 1e-6
 
 
@@ -101,8 +98,7 @@ def test_explicit_c_agrees_with_python(tmp_path):
     assert c.n_regions == law.n_regions
     rng = np.random.default_rng(23)
     hint = 0
-    es = ExplicitSettings().mpc  # the table's QP
-    for pv in seeded_points(preset("new"), es, build_qp(preset("new"), es), 2000, 23)[0]:
+    for pv in seeded_points(preset("new"), MPCSettings(), build_qp(preset("new")), 2000, 23)[0]:
         pv = pv + 0.05 * law.half * rng.uniform(-1.0, 1.0, law.n_par)  # also a little off (and outside) the set
         w_c, k_c = c.evaluate(pv, hint)
         w_py, k_py = evaluate(law, pv, hint)
@@ -191,7 +187,7 @@ def test_whole_period_in_c_runs_the_same_loop_as_python(tmp_path):
     p = preset("new")
     table = cached_explicit(p)
     law = ExplicitMPC()
-    step_c = full_c_step(law, CasadiPrep(build_prep(tmp_path / "prep", law.settings.mpc)),
+    step_c = full_c_step(law, CasadiPrep(build_prep(tmp_path / "prep")),
                          ExplicitC(build_explicit_c(table, tmp_path / "empc")))
     rebuilt = cached_explicit(preset("aged_350k"))
     y0 = math.radians(10.0)

@@ -1,7 +1,6 @@
 """Explicit MPC (mpc_throttle.control.mpc.explicit): same u as cvxpy, no gaps, closed loop = online MPC."""
 
 import math
-from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -37,13 +36,12 @@ def law_new():
 
 def reachable(law, n, seed, name="new"):
     """Seeded parameters a running loop produces, and their box coordinates ξ."""
-    es = ExplicitSettings().mpc  # the table's QP (no kink offsets, no hull)
-    P, _ = seeded_points(preset(name), es, build_qp(preset(name), es), n, seed)
+    P, _ = seeded_points(preset(name), MPCSettings(), build_qp(preset(name), MPCSettings()), n, seed)
     return P, (P - law.centre) / law.half
 
 
 def test_explicit_law_gives_the_same_u_as_cvxpy_on_200_random_states(law_new):
-    form = build_qp(preset("new"), ExplicitSettings().mpc)
+    form = build_qp(preset("new"), MPCSettings())
     ref = cvxpy_condensed(form)
     P, _ = reachable(law_new, 200, 11)
     errs = []
@@ -87,8 +85,7 @@ def test_point_location_hint_gives_the_same_region_as_a_full_search(law_new):
 
 def test_explicit_law_runs_the_same_closed_loop_as_online_osqp(law_new):
     p = preset("new")
-    # the online law on the table's QP (no kink offsets, no hull), tight
-    online, explicit = MPC(replace(ExplicitSettings().mpc, eps_abs=1e-9, eps_rel=1e-9)), ExplicitMPC()
+    online, explicit = MPC(MPCSettings(eps_abs=1e-9, eps_rel=1e-9)), ExplicitMPC()
     r = math.radians(70.0)
     y, om = math.radians(15.0), 0.0
     s1 = online.init(p, y, y)

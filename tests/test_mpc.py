@@ -4,7 +4,7 @@ import math
 
 import numpy as np
 import pytest
-from mpc_reference import cvxpy_condensed, kappa_of, seeded_points
+from mpc_reference import cvxpy_condensed, seeded_points
 
 from mpc_throttle.control.mpc import (
     MPC,
@@ -17,9 +17,7 @@ from mpc_throttle.control.mpc import (
 )
 from mpc_throttle.model.presets import preset
 
-#: tight OSQP; at 1e-9 ADMM needs ~500 iterations on the QP with the no-overshoot hull (cap raised)
-TIGHT = MPCSettings(eps_abs=1e-9, eps_rel=1e-9, max_iter=20000)
-NB = len(TIGHT.blocks)
+TIGHT = MPCSettings(eps_abs=1e-9, eps_rel=1e-9)
 
 
 def random_parameters(params, n, seed, settings=TIGHT):
@@ -44,13 +42,11 @@ def test_osqp_gives_the_same_u_as_cvxpy_on_200_random_states(name):
     form = build_qp(p, TIGHT)
     solver = OSQPSolver(form, TIGHT)
     ref = cvxpy_condensed(form)
-    errs, n_ok = [], 0
+    errs = []
     for pv in random_parameters(p, 200, seed=5):
         z, ok = solver.solve(pv)
-        if ok:  # a point past ADMM's iteration cap at 1e-9 is the loop's fallback case (counted)
-            n_ok += 1
-            errs.append(abs((z[0] + pv[P_C]) - (ref(pv)[0] + pv[P_C])))
-    assert n_ok >= 0.99 * 200
+        assert ok
+        errs.append(abs((z[0] + pv[P_C]) - (ref(pv)[0] + pv[P_C])))
     assert max(errs) < 1e-4  # Clarabel (interior point) ends ≈ 1e-5 % inside an active bound
 
 
@@ -58,17 +54,12 @@ def test_input_and_soft_angle_limits_hold_at_the_solution():
     p = preset("new")
     form = build_qp(p, TIGHT)
     solver = OSQPSolver(form, TIGHT)
-    n_ok = 0
     for pv in random_parameters(p, 50, seed=2):
-        z, ok = solver.solve(pv)
-        if not ok:
-            continue
-        n_ok += 1
-        u = z[:NB] + pv[P_C] + kappa_of(TIGHT, pv)  # block j's input, the compensation moved by κ_j
+        z, _ = solver.solve(pv)
+        u = z[:-1] + pv[P_C]
         assert np.all(np.abs(u) <= 100.0 + 1e-6)
-        assert np.all(z[NB:] >= -1e-8)  # the slacks of the angle limits and of the hull
+        assert z[-1] >= -1e-8
         assert np.all(form.G @ z <= form.b(pv) + 1e-6)
-    assert n_ok >= 49
 
 
 def test_matrix_update_after_a_parameter_change_equals_a_fresh_setup():

@@ -6,11 +6,10 @@ tracked closer with the preview than without, and the end of the ramp is not ove
 """
 
 import math
-from dataclasses import replace
 
 import numpy as np
 import pytest
-from mpc_reference import cvxpy_condensed, cvxpy_uncondensed, daqp_solve, kappa_of, seeded_points
+from mpc_reference import cvxpy_condensed, cvxpy_uncondensed, daqp_solve, seeded_points
 
 from mpc_throttle._jax import jax, jnp
 from mpc_throttle.codegen.build import gcc_available
@@ -19,7 +18,6 @@ from mpc_throttle.control.mpc import (
     MPC,
     N_BASE,
     ExplicitMPC,
-    ExplicitSettings,
     MPCSettings,
     OSQPSolver,
     build_qp,
@@ -34,10 +32,7 @@ from mpc_throttle.control.mpc import (
 from mpc_throttle.model.plant_py import step_py
 from mpc_throttle.model.presets import preset
 
-#: the explicit law's QP (ExplicitSettings turns the kink offsets and the hull off), tight OSQP
-TIGHT = MPCSettings(eps_abs=1e-9, eps_rel=1e-9, kink_prediction=False, no_overshoot=False)
-#: the online law's QP, with the kink offsets κ as parameters
-TIGHT_KINK = MPCSettings(eps_abs=1e-9, eps_rel=1e-9, max_iter=20000)
+TIGHT = MPCSettings(eps_abs=1e-9, eps_rel=1e-9)
 
 
 @pytest.mark.parametrize("name", ["new", "cold"])
@@ -55,20 +50,18 @@ def test_preview_forces_by_table_equal_the_direct_sum(name):
         np.testing.assert_allclose(np.array(preview_forces(pm_j, jnp.asarray(d), jnp)), ref, rtol=1e-12, atol=1e-12)
 
 
-@pytest.mark.parametrize("name,preview,hull", [("new", True, True), ("aged_350k", True, True), ("new", False, True),
-                                               ("new", True, False)])
-def test_condensed_qp_is_the_mpc_problem_written_out_with_states(name, preview, hull):
-    """build_qp (condensing, move blocking, preview forces, soft limits, no-overshoot hull, kink
-    offsets) = the problem with states."""
+@pytest.mark.parametrize("name,preview", [("new", True), ("aged_350k", True), ("new", False)])
+def test_condensed_qp_is_the_mpc_problem_written_out_with_states(name, preview):
+    """build_qp (condensing, move blocking, preview forces, soft limits) = the problem with states."""
     p = preset(name)
-    s = MPCSettings(preview=preview, no_overshoot=hull)
+    s = MPCSettings(preview=preview)
     form = build_qp(p, s)
     ref = cvxpy_uncondensed(p, s, form.phi, form.gamma)
     P, targets = seeded_points(p, s, form, 150, seed=41)
     worst = 0.0
     for pv, t in zip(P, targets, strict=True):
         z = daqp_solve(form, pv)
-        w0, _slack = ref(*pv[:N_BASE], t, kappa_of(s, pv))
+        w0, _slack = ref(*pv[:N_BASE], t)
         worst = max(worst, abs(z[0] - w0))
     assert worst < 1e-4  # Clarabel's tolerance (interior point, ≈ 1e-5 % inside an active bound)
 
@@ -93,7 +86,7 @@ def forms_new(tmp_path_factory):
 
 def test_every_form_solves_the_same_qp_on_1000_seeded_points(forms_new):
     p, form, law, c_osqp, c_emp = forms_new
-    assert np.allclose(build_qp(p, ExplicitSettings().mpc).H, form.H)  # the table's QP is this QP
+    assert np.allclose(build_qp(p, MPCSettings()).H, form.H)  # the table's QP is this QP
     P, _ = seeded_points(p, TIGHT, form, 1000, seed=42)
     exact = np.array([daqp_solve(form, pv)[0] for pv in P])  # the tight active-set reference
 
@@ -127,39 +120,6 @@ def test_every_form_solves_the_same_qp_on_1000_seeded_points(forms_new):
         j_c, j_d = cost(z_c, pv), cost(z_d, pv)
         assert abs(j_c - j_d) <= 1e-9 * (1.0 + abs(j_d)), (j_c, j_d)
         assert abs(z_c[0] - z_d[0]) <= 1e-2  # % duty: its u is the cost gap seen through a flat direction
-
-
-def test_online_forms_solve_the_qp_with_the_kink_offsets_on_1000_seeded_points(tmp_path):
-    """The online law's QP (κ as parameters: the input limits moved along the horizon; the
-    no-overshoot hull): OSQP and the generated OSQP C against DAQP wherever they report solved
-    (≥ 99 % of the points: ADMM at 1e-9 needs ~500 iterations here, a few points exceed the cap),
-    and the table's QP is its κ = 0 slice."""
-    p = preset("new")
-    form = build_qp(p, TIGHT_KINK)
-    P, _ = seeded_points(p, TIGHT_KINK, form, 1000, seed=43)
-    exact = np.array([daqp_solve(form, pv)[0] for pv in P])
-    osqp = OSQPSolver(form, TIGHT_KINK)
-    sol = [osqp.solve(pv) for pv in P]
-    ok = np.array([o for _, o in sol])
-    assert ok.mean() >= 0.99
-    # OSQP stops on residuals relative to the data (eps_rel): 1e-5 % plus 1e-6 relative to |w₀| ≈ 100 %
-    np.testing.assert_allclose(np.array([z[0] for z, _ in sol])[ok], exact[ok], rtol=1e-6, atol=1e-5)
-    if gcc_available():
-        from mpc_throttle.codegen.osqp_c import OSQPC, build_osqp, generate_osqp
-
-        generate_osqp(form, tmp_path / "osqp", settings=TIGHT_KINK)
-        c_osqp = OSQPC(build_osqp(tmp_path / "osqp"))
-        sol_c = [c_osqp.solve(pv) for pv in P]
-        ok_c = np.array([st == 1 for _, st in sol_c])
-        assert ok_c.mean() >= 0.99
-        np.testing.assert_allclose(np.array([z[0] for z, _ in sol_c])[ok_c], exact[ok_c], rtol=1e-6, atol=1e-5)
-    # κ moves the limits: somewhere it changes the solution, and with κ = 0 it is the table's QP
-    sliced = build_qp(p, replace(TIGHT_KINK, kink_prediction=False))
-    nk = len(TIGHT.blocks)
-    zero_k = [np.concatenate([pv[:-nk], np.zeros(nk)]) for pv in P]
-    np.testing.assert_allclose([daqp_solve(form, pv)[0] for pv in zero_k],
-                               [daqp_solve(sliced, pv[:-nk])[0] for pv in zero_k], rtol=0, atol=1e-9)
-    assert np.max(np.abs(exact - [daqp_solve(form, pv)[0] for pv in zero_k])) > 1.0
 
 
 def _ramp_run(law, p, preview: bool, a0: float, a1: float, n: int = 300):

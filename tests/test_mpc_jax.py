@@ -1,7 +1,6 @@
 """The MPC in JAX (mpc_throttle.control.mpc.jax_form): same u as OSQP, same loop as the NumPy law."""
 
 import math
-from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -13,6 +12,7 @@ from mpc_throttle.control.mpc import (
     ExplicitMPC,
     ExplicitMPCJax,
     ExplicitSettings,
+    MPCSettings,
     OSQPSolver,
     build_qp,
     cached_explicit,
@@ -30,7 +30,7 @@ def table():
 
 def test_jax_law_gives_the_same_u_as_osqp_on_200_random_states(table):
     p = preset("new")
-    s = replace(ExplicitSettings().mpc, eps_abs=1e-9, eps_rel=1e-9)  # the table's QP, tight OSQP
+    s = MPCSettings(eps_abs=1e-9, eps_rel=1e-9)
     osqp = OSQPSolver(build_qp(p, s), s)
     jt = jax_table(table)
     ev = jax.jit(lambda pv, h: evaluate_jax(jt, pv, h))
@@ -49,7 +49,7 @@ def test_vmapped_searches_agree_with_the_full_search_and_numpy(table):
 
     jt = jax_table(table)
     rng = np.random.default_rng(32)
-    s = ExplicitSettings().mpc  # the table's QP
+    s = MPCSettings()
     P_np = seeded_points(preset("new"), s, build_qp(preset("new"), s), 64, 33)[0]
     P = jnp.asarray(P_np)
     hints = jnp.asarray(rng.integers(0, table.n_regions, 64), dtype=jnp.int32)  # mostly wrong hints

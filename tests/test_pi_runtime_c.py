@@ -18,7 +18,6 @@ from deploy_pi.rig import sim_rig
 from deploy_pi.safety import Fault, SafetyMonitor, SafetySettings
 from deploy_pi.sim import VirtualClock
 from mpc_throttle import MPC, PID, ExplicitMPC
-from mpc_throttle.control.mpc import MPCSettings
 from mpc_throttle.model.plant_py import PlantPy
 from mpc_throttle.model.presets import preset
 from mpc_throttle.model.sensors import ADS1115, DEFAULT_SENSORS, Calibration
@@ -116,10 +115,7 @@ def _c_block(lib, controller, spec, safety=None, **kw):
 
 @pytest.mark.parametrize("controller,law,tol", [
     ("pid", PID(), 1e-9), ("empc", ExplicitMPC(), 1e-9),
-    # the C runtime's prep passes the kink offsets as 0 (it does not carry the previous solution):
-    # it solves the κ = 0 slice of the online QP, which is the QP without them
-    ("mpc", MPC(MPCSettings(kink_prediction=False)), 1e-4),
-    ("mpc-daqp", MPC(MPCSettings(kink_prediction=False)), 1e-4)])
+    ("mpc", MPC(), 1e-4), ("mpc-daqp", MPC(), 1e-4)])
 @pytest.mark.parametrize("seed", [3, 11])
 def test_controller_outputs_equal_the_python_loop(libs, controller, law, tol, seed):
     """Same sensor sequence (recorded from the Python loop on the simulated rig, 20/45/75/30/10.5°

@@ -9,7 +9,7 @@ import pytest
 from scipy.optimize import lsq_linear
 
 from benchmarks.tune.cost import NORMED, CostSettings
-from benchmarks.tune.mpc_law import QPMPC, box_qp, qp_matrices
+from benchmarks.tune.mpc_law import QPMPC, WEIGHTS, box_qp, qp_matrices
 from benchmarks.tune.smooth_loop import SmoothLoop
 from benchmarks.tune.space import MPCSpace
 from benchmarks.tune.tuner import ExactRunner, build_batch, loss_and_grad
@@ -25,11 +25,8 @@ DT = 0.002
 
 
 def _weights(rng):
-    return {k: v * math.exp(rng.uniform(-1.5, 1.5)) for k, v in MPCSpace().hand().items()}
-
-
-#: the explicit law's QP (no hull, no kink offsets), the one the tuner's box QP is
-SLICE = dict(no_overshoot=False, kink_prediction=False)
+    d = MPCSettings()
+    return {k: float(getattr(d, k)) * math.exp(rng.uniform(-1.5, 1.5)) for k in WEIGHTS}
 
 
 def _jparams(p):
@@ -40,7 +37,7 @@ def _jparams(p):
 def test_qp_and_observer_match_the_numpy_forms(preset, seed):
     p = load_throttle(preset)
     w = _weights(np.random.default_rng(seed))
-    s = MPCSettings(**w, **SLICE)
+    s = MPCSettings(**w)
     form = build_qp(p, s)
     m = len(s.blocks)
     H, F, Pi = qp_matrices(_jparams(p), s, {k: jnp.asarray(v) for k, v in w.items()})
@@ -55,7 +52,7 @@ def test_qp_and_observer_match_the_numpy_forms(preset, seed):
 def test_box_qp_matches_bounded_least_squares():
     p = load_throttle("new")
     rng = np.random.default_rng(4)
-    s = MPCSettings(**_weights(rng), **SLICE)
+    s = MPCSettings(**_weights(rng))
     form = build_qp(p, s)
     m = len(s.blocks)
     H = form.H[:m, :m]

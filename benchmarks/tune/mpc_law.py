@@ -230,20 +230,11 @@ class QPMPC:
     qp_max_iter: int = 24
     name: str = "MPC-qp-jax"
 
-    def _w(self, params: ThrottleParams) -> dict[str, Any]:
-        # weights the settings leave to be derived (None): the explicit law's, whose box QP this is
-        # (no hull: mpc.velocity_weight), and the observer noise from the sensor model (mpc.process_noise)
-        from mpc_throttle.control.mpc import ExplicitSettings, process_noise, velocity_weight
-
-        s = ExplicitSettings(mpc=self.settings).mpc
-        sigma_omega, sigma_d = process_noise(params, s, jnp)
-        derived = {"q_omega": velocity_weight(s), "sigma_omega": sigma_omega, "sigma_d": sigma_d}
-        return {k: jnp.asarray(self.weights[k] if k in self.weights else
-                               (getattr(s, k) if getattr(s, k) is not None else derived[k]), dtype=float)
-                for k in WEIGHTS}
+    def _w(self) -> dict[str, Any]:
+        return {k: jnp.asarray(self.weights.get(k, getattr(self.settings, k)), dtype=float) for k in WEIGHTS}
 
     def init(self, params: ThrottleParams, y0: Any, r0: Any) -> QPMPCState:
-        w = self._w(params)
+        w = self._w()
         H, F, Pi = qp_matrices(params, self.settings, w)
         pm = _preview_tables(Pi, self.settings)
         obs = _observer(params, self.settings, w)
@@ -252,9 +243,7 @@ class QPMPC:
                           jnp.stack([y0, 0.0 * y0, 0.0 * y0]), 0.0 * y0)
 
     def step(self, state: QPMPCState, r: Any, y: Any, target: Any = None) -> tuple[QPMPCState, Any]:
-        from mpc_throttle.control.mpc import ExplicitSettings
-
-        s = ExplicitSettings(mpc=self.settings).mpc  # the explicit law's parameter (no hull, no kink offsets)
+        s = self.settings
         obs = _Obs(state.obs_phi, state.obs_gamma, state.obs_L)
         xhat = observe(obs, (state.xhat[0], state.xhat[1], state.xhat[2]), state.v_prev, y)
         pm = PreviewMap(float(s.preview_rate * s.dt), state.pv_ramp, state.pv_hold, state.pv_matrix)

@@ -107,17 +107,12 @@ class MPCSpace:
 
     def hand(self) -> dict[str, float]:
         """The hand settings (:class:`mpc_throttle.control.mpc.MPCSettings` defaults)."""
-        from mpc_throttle.control.mpc import ExplicitSettings, process_noise, velocity_weight
-        from mpc_throttle.model.presets import preset
+        from mpc_throttle.control.mpc import MPCSettings
 
         from .mpc_law import WEIGHTS
 
-        # the explicit law's QP (no hull); the weights it derives (q_ω, the observer noise of the
-        # default calibration's throttle) as numbers: the tuner's factors multiply them
-        d = ExplicitSettings().mpc
-        sigma_omega, sigma_d = process_noise(preset("new"), d)
-        derived = {"q_omega": velocity_weight(d), "sigma_omega": sigma_omega, "sigma_d": sigma_d}
-        return {k: float(getattr(d, k) if getattr(d, k) is not None else derived[k]) for k in WEIGHTS}
+        d = MPCSettings()
+        return {k: float(getattr(d, k)) for k in WEIGHTS}
 
     def zero(self) -> np.ndarray:
         return np.zeros(self.size)

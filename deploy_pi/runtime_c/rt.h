@@ -21,7 +21,7 @@
 #define RT_VERSION 1u
 #define RT_LOG_N 8192u       /* power of two */
 #define RT_CMD_N 256u        /* power of two */
-#define RT_PARAM_N 4096 /* the online MPC with the no-overshoot hull packs ~2200 numbers */
+#define RT_PARAM_N 1024
 #define RT_REF_N 64
 #define RT_NFAULT 16
 #define RT_NINJECT 16

@@ -36,7 +36,7 @@ class GeneratedOSQPSolver:
 
     def solve(self, p: np.ndarray) -> tuple[np.ndarray, bool]:
         z, status = self.c.solve(p)
-        return z, status in (1, 2) and bool(np.all(np.isfinite(z)))  # solved, or solved inaccurate (see OSQPSolver)
+        return z, status == 1 and bool(np.all(np.isfinite(z)))
 
     def update_form(self, form: QPForm) -> None:
         self.c.update_form(form)

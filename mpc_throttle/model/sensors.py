@@ -36,7 +36,6 @@ __all__ = [
     "DEFAULT_SENSORS",
     "SensorError",
     "measure_angle",
-    "angle_noise_rad",
 ]
 
 #: Data rates the ADS1115 offers [samples/s] (datasheet Table 8, DR bits 000…111).
@@ -215,17 +214,3 @@ def measure_angle(
     v = sensors.volts(theta, xp)
     vq = adc.codes(v, noise * adc.noise_V, xp) * adc.lsb_V
     return cal.angle(vq)
-
-
-def angle_noise_rad(sensors: SensorPair = DEFAULT_SENSORS, adc: ADS1115 = ADS1115()) -> float:
-    """Standard deviation [rad] of the measured angle (:func:`measure_angle`) at rest.
-
-    Each channel adds the ADC's RMS noise and its quantisation (uniform over one LSB: LSB²/12;
-    with noise of about one LSB the rounding error is close to independent of the signal);
-    divided by the potentiometer's gain that is the sensor's angle noise, and the mean of the two
-    independent sensors has a quarter of the sum of their variances.  Typical pair at 860 SPS:
-    (190 µV, 187.5/√12 µV) / 2.70 V/rad per sensor → 0.0042°, mean 0.0030°.
-    """
-    v = adc.noise_V ** 2 + adc.lsb_V ** 2 / 12.0
-    g1, g2 = sensors.first.gain_V_per_rad, sensors.second.gain_V_per_rad
-    return math.sqrt(0.25 * (v / g1 ** 2 + v / g2 ** 2))

@@ -26,11 +26,10 @@ from typing import Any
 _LAZY = {
     **dict.fromkeys(("MPCError", "MPCSettings", "QPForm", "build_qp", "compensated_model", "qp_parameter",
                      "clip_reference", "check_inputs", "N_BASE", "P_PREVIEW", "n_parameters",
-                     "P_E", "P_OMEGA", "P_WPREV", "P_C", "P_R", "hull_index", "kink_index",
-                     "kink_offsets", "SETTLE_BAND_DEG", "velocity_weight", "Q_OMEGA_WITHOUT_HULL"), "qp"),
+                     "P_E", "P_OMEGA", "P_WPREV", "P_C", "P_R"), "qp"),
     **dict.fromkeys(("PreviewMap", "preview_map", "preview_reference", "preview_forces", "preview_forces_dense",
                      "step_parameter"), "preview"),
-    **dict.fromkeys(("ObserverModel", "build_observer", "observe", "rebase_disturbance", "process_noise"), "observer"),
+    **dict.fromkeys(("ObserverModel", "build_observer", "observe", "rebase_disturbance"), "observer"),
     **dict.fromkeys(("OSQPSolver", "MPCState", "MPC", "fallback_input", "osqp_px", "osqp_ax"), "online"),
     **dict.fromkeys(("ExplicitLaw", "ExplicitSettings", "build_explicit", "cached_explicit", "parameter_box",
                      "linear_signature", "linear_drift", "chebyshev_ball", "REGION_TOL"), "mpqp"),

@@ -18,7 +18,7 @@ the parameters live in the state, so :meth:`ExplicitMPCJax.set_params` can take 
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from typing import Any, NamedTuple
 
 import numpy as np
@@ -174,11 +174,7 @@ class ExplicitMPCJax:
                                     theta_lh_minus=0.1, theta_lh_plus=0.2, m_lh_minus=0.0,
                                     m_lh_plus=0.0, k_minus=0.0, k_plus=0.0, theta_min=0.0,
                                     theta_max=float(ratios[2]))
-        s = self.settings.mpc
-        noise = getattr(self.law, "observer_noise", None)
-        if noise is not None and (s.sigma_omega is None or s.sigma_d is None):  # derived for the table's throttle
-            s = replace(s, sigma_omega=s.sigma_omega or float(noise[0]), sigma_d=s.sigma_d or float(noise[1]))
-        o = build_observer(params, s)
+        o = build_observer(params, self.settings.mpc)
         return _Obs(jnp.asarray(o.phi), jnp.asarray(o.gamma), jnp.asarray(o.L))
 
     def step(self, state: JaxMPCState, r: Any, y: Any, target: Any = None, search_always: bool = False):

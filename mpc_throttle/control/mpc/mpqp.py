@@ -24,14 +24,14 @@ from __future__ import annotations
 
 import functools
 import math
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from typing import Any, NamedTuple
 
 import numpy as np
 from scipy.optimize import linprog
 
 from ...model.params import ThrottleParams
-from .qp import N_BASE, P_E, P_R, MPCError, MPCSettings, QPForm, build_qp, hull_index
+from .qp import N_BASE, P_R, MPCError, MPCSettings, QPForm, build_qp
 
 __all__ = ["ExplicitLaw", "ExplicitSettings", "build_explicit", "cached_explicit", "parameter_box",
            "linear_signature", "linear_drift", "chebyshev_ball", "REGION_TOL"]
@@ -46,15 +46,7 @@ class ExplicitSettings:
     """Settings of the explicit law.
 
     Attributes:
-        mpc: the QP (the same settings as the online law; its OSQP fields are unused here).  The
-            table solves it without the kink offsets (``kink_prediction`` is turned off here: κ
-            depends on the previous solution, a table over it would need M more dimensions; the
-            explicit law keeps the compensation at the current angle in its input limits over the
-            horizon, the κ = 0 slice) and, unless ``hull``, without the no-overshoot hull.
-        hull: keep the no-overshoot hull of ``mpc`` in the table (``no_overshoot`` is set to this).
-            Off by default: two more parameters and 2N more rows; with the default horizon the
-            exploration had not finished after 10 minutes (a few seconds without), so the explicit
-            law brakes through the velocity weight instead (:func:`~.qp.velocity_weight`).
+        mpc: the QP (the same settings as the online law; its OSQP fields are unused here).
         omega_max: half-width of the box in ω₀ [rad/s] (the plate's top speed is ≈ 30 rad/s).
         c_max: half-width of the box in c = u_c − d̂ [%] (spring + friction compensation).
         w_max: half-width of the box in w₋₁ [%].
@@ -73,17 +65,14 @@ class ExplicitSettings:
     n_check: int = 20000
     seed: int = 0
     max_regions: int = 5000
-    hull: bool = False
 
     def __post_init__(self) -> None:
-        if not isinstance(self.mpc, MPCSettings):
-            raise MPCError(f"mpc must be an MPCSettings, got {type(self.mpc).__name__}")
-        if self.mpc.kink_prediction or self.mpc.no_overshoot != self.hull:  # the table's QP (see above)
-            object.__setattr__(self, "mpc", replace(self.mpc, kink_prediction=False, no_overshoot=bool(self.hull)))
         for name in ("omega_max", "c_max", "w_max", "drift_threshold"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
                 raise MPCError(f"{name} must be a finite number > 0, got {v!r}")
+        if not isinstance(self.mpc, MPCSettings):
+            raise MPCError(f"mpc must be an MPCSettings, got {type(self.mpc).__name__}")
 
 
 def parameter_box(params: ThrottleParams, es: ExplicitSettings,
@@ -110,9 +99,6 @@ def parameter_box(params: ThrottleParams, es: ExplicitSettings,
         pi_max = np.max(np.abs(R @ form.preview.T), axis=0) * (1.0 + 1e-6) + 1e-12
         centre += [0.0] * len(pi_max)
         half += list(pi_max)
-    if es.mpc.no_overshoot:  # h± = min/max(e₀, δ): within the travel
-        centre += [0.0, 0.0]
-        half += [travel, travel]
     return np.array(centre), np.array(half)
 
 
@@ -124,8 +110,6 @@ class _Reachable:
 
     def __init__(self, params: ThrottleParams, es: ExplicitSettings, form: QPForm, centre, half):
         self.preview = es.mpc.preview
-        self.hull = es.mpc.no_overshoot
-        self.i_h = hull_index(es.mpc)
         self.centre, self.half = centre, half
         self.lo = float(params.theta_min) + es.mpc.angle_margin
         self.hi = float(params.theta_max) - es.mpc.angle_margin
@@ -135,45 +119,27 @@ class _Reachable:
 
     def _xi_pi(self, delta: np.ndarray) -> np.ndarray:
         R = np.clip(delta[:, None], -self.step * self.k, self.step * self.k)
-        return (R @ self.Pi.T) / self.half[N_BASE:self.i_h]
-
-    def _xi_hull(self, e0: np.ndarray, delta: np.ndarray) -> np.ndarray:
-        h = np.column_stack([np.minimum(e0, delta), np.maximum(e0, delta)])
-        return (h - self.centre[self.i_h:self.i_h + 2]) / self.half[self.i_h:self.i_h + 2]
+        return (R @ self.Pi.T) / self.half[N_BASE:]
 
     def sample(self, rng: np.random.Generator, n: int) -> np.ndarray:
         base = rng.uniform(-1.0, 1.0, size=(n, N_BASE))
-        parts = [base]
-        delta = np.zeros(n)
-        if self.preview:
-            r = self.centre[P_R] + self.half[P_R] * base[:, P_R]
-            # half the samples hold the target (δ = 0: the common case), half head to one at random
-            delta = np.where(rng.uniform(size=n) < 0.5, 0.0, rng.uniform(self.lo - r, self.hi - r))
-            parts.append(self._xi_pi(delta))
-        if self.hull:
-            parts.append(self._xi_hull(self.centre[P_E] + self.half[P_E] * base[:, P_E], delta))
-        return np.hstack(parts)
+        if not self.preview:
+            return base
+        r = self.centre[P_R] + self.half[P_R] * base[:, P_R]
+        # half the samples hold the target (δ = 0: the common case), half head to one at random
+        delta = np.where(rng.uniform(size=n) < 0.5, 0.0, rng.uniform(self.lo - r, self.hi - r))
+        return np.hstack([base, self._xi_pi(delta)])
 
     def project(self, xi: np.ndarray) -> np.ndarray:
-        """The reachable point nearest to ξ in its preview and hull parts (the rest kept, clipped to
-        the box)."""
+        """The reachable point nearest to ξ in its preview part (the rest kept, clipped to the box)."""
         out = np.clip(xi, -1.0, 1.0)
-        e0 = np.array([self.centre[P_E] + self.half[P_E] * out[P_E]])
-        if self.preview:
-            r = self.centre[P_R] + self.half[P_R] * out[P_R]
-            grid = np.concatenate([np.linspace(self.lo - r, self.hi - r, 801), [0.0]])
-            cand = self._xi_pi(grid)
-            dist = np.sum((cand - out[N_BASE:self.i_h]) ** 2, axis=1)
-            if self.hull:
-                dist += np.sum((self._xi_hull(np.full(len(grid), e0[0]), grid) - out[self.i_h:self.i_h + 2]) ** 2,
-                               axis=1)
-            best = int(np.argmin(dist))
-            out[N_BASE:self.i_h] = cand[best]
-            delta = grid[best:best + 1]
-        else:
-            delta = np.zeros(1)
-        if self.hull:
-            out[self.i_h:self.i_h + 2] = self._xi_hull(e0, delta)[0]
+        if not self.preview:
+            return out
+        r = self.centre[P_R] + self.half[P_R] * out[P_R]
+        grid = np.linspace(self.lo - r, self.hi - r, 801)
+        cand = self._xi_pi(np.concatenate([grid, [0.0]]))
+        best = int(np.argmin(np.sum((cand - out[N_BASE:]) ** 2, axis=1)))
+        out[N_BASE:] = cand[best]
         return out
 
 
@@ -195,9 +161,6 @@ class ExplicitLaw(NamedTuple):
     active_sets: tuple[tuple[int, ...], ...]
     neighbours: np.ndarray  # (R, K) int: region i itself, then the regions across its facets (padded with i)
     preview: np.ndarray  # (M, N+1) the preview map Π of the QP the table solves (its parameter map's)
-    #: (σ_ω, σ_d) of the observer for the throttle the table was built for (:func:`.observer.process_noise`:
-    #: σ_d needs T_c/K, which the table's linear part does not carry); the JAX form's observer uses it
-    observer_noise: tuple[float, float] | None = None
 
     @property
     def n_regions(self) -> int:
@@ -424,11 +387,8 @@ def build_explicit(params: ThrottleParams, es: ExplicitSettings = ExplicitSettin
         nb_lists.append(found)
     K = max(len(n) for n in nb_lists)
     neighbours = np.array([n + [n[0]] * (K - len(n)) for n in nb_lists], dtype=np.int32)
-    from .observer import process_noise
-
     return ExplicitLaw(A_all, b_all, np.array([r[2] for r in regions]), np.array([r[3] for r in regions]),
-                       centre, half, ratios, tuple(r[4] for r in regions), neighbours, form.preview,
-                       process_noise(params, es.mpc))
+                       centre, half, ratios, tuple(r[4] for r in regions), neighbours, form.preview)
 
 
 @functools.lru_cache(maxsize=8)

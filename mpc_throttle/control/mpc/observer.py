@@ -22,7 +22,7 @@ from ...model.params import ThrottleParams
 from ..compensation import PY, compensation
 from .qp import MPCSettings, clip_reference, compensated_model
 
-__all__ = ["ObserverModel", "build_observer", "observe", "rebase_disturbance", "process_noise"]
+__all__ = ["ObserverModel", "build_observer", "observe", "rebase_disturbance"]
 
 
 class ObserverModel(NamedTuple):
@@ -31,34 +31,6 @@ class ObserverModel(NamedTuple):
     phi: np.ndarray  # (3, 3)
     gamma: np.ndarray  # (3,)
     L: np.ndarray  # (3,)
-
-
-def process_noise(params: ThrottleParams, settings: MPCSettings = MPCSettings(), xp: Any = PY) -> tuple[Any, Any]:
-    """(σ_ω [rad/s], σ_d [%]) per period: the settings' values, or derived from the sensor noise.
-
-    Derived (the settings' None): at rest the plate sticks and the real friction does not change,
-    but the eq. 11 friction compensator, inside its ramp θ_r, moves with the measured angle: one
-    period's sensor noise σ_θ moves it by k_if·(T_c/K)·σ_θ/θ_r [%] — the change of the unmodelled
-    input that the disturbance state must follow each period to cancel it, so that is σ_d (0.19 %
-    on ``new``, 0.28 % on ``hot``).  Such a change happens at some instant inside the period,
-    while the model steps d at the period's start, so ω takes a kick of up to the ZOH input gain
-    Γ_ω = (K/J)·(1 − e^{−a·dt})/a (a = K_fv/J) times it: σ_ω = Γ_ω·σ_d (0.0053 rad/s on ``new``).
-    ``xp``: :data:`PY` (floats) or an array namespace (JAX: traced parameters allowed).
-    """
-    s = settings
-    if s.sigma_d is None:
-        fc = s.compensation.friction
-        sigma_d = fc.k_if * params.T_c / params.K * s.sigma_theta / fc.theta_r
-    else:
-        sigma_d = s.sigma_d
-    if s.sigma_omega is None:
-        a = params.K_fv / params.J
-        sigma_omega = params.K / params.J * (1.0 - xp.exp(-a * s.dt)) / a * sigma_d
-    else:
-        sigma_omega = s.sigma_omega
-    if xp is PY:
-        return float(sigma_omega), float(sigma_d)
-    return sigma_omega, sigma_d
 
 
 def build_observer(params: ThrottleParams, settings: MPCSettings = MPCSettings()) -> ObserverModel:
@@ -74,8 +46,7 @@ def build_observer(params: ThrottleParams, settings: MPCSettings = MPCSettings()
     Pa[2, 2] = 1.0
     Ga = np.array([gamma[0], gamma[1], 0.0])
     C = np.array([[1.0, 0.0, 0.0]])
-    sigma_omega, sigma_d = process_noise(params, settings)
-    Qn = np.diag([1e-14, sigma_omega ** 2, sigma_d ** 2])
+    Qn = np.diag([1e-14, settings.sigma_omega ** 2, settings.sigma_d ** 2])
     Rn = np.array([[settings.sigma_theta ** 2]])
     Pp = scipy.linalg.solve_discrete_are(Pa.T, C.T, Qn, Rn)
     L = (Pp @ C.T / (C @ Pp @ C.T + Rn)).ravel()

@@ -19,18 +19,7 @@ from ..base import U_MAX
 from ..compensation import PY
 from .observer import ObserverModel, build_observer, observe, rebase_disturbance
 from .preview import PreviewMap, preview_map, step_parameter
-from .qp import (
-    P_C,
-    P_E,
-    P_OMEGA,
-    MPCError,
-    MPCSettings,
-    QPForm,
-    build_qp,
-    check_inputs,
-    kink_index,
-    kink_offsets,
-)
+from .qp import P_C, P_E, P_OMEGA, MPCError, MPCSettings, QPForm, build_qp, check_inputs
 
 __all__ = ["OSQPSolver", "MPCState", "MPC", "fallback_input", "osqp_px", "osqp_ax"]
 
@@ -68,11 +57,7 @@ class OSQPSolver:
             warm_starting=True, max_iter=settings.max_iter, verbose=False,
             eps_prim_inf=1e-6, eps_dual_inf=1e-6, polish_refine_iter=10,
         )
-        # "solved inaccurate" is OSQP at its iteration cap with the residuals within 10× the
-        # tolerances (1e-6 here): a usable solution, as good as the law needs (u is saturated to
-        # ±100 % anyway); the no-overshoot hull's nearly parallel rows make ADMM need the cap now
-        # and then (2 in ~10 000 periods of the step suite)
-        self._solved = (int(osqp.SolverStatus.OSQP_SOLVED), int(osqp.SolverStatus.OSQP_SOLVED_INACCURATE))
+        self._solved = int(osqp.SolverStatus.OSQP_SOLVED)
 
     @property
     def form(self) -> QPForm:
@@ -93,7 +78,7 @@ class OSQPSolver:
         form = self._form
         self.solver.update(q=form.F @ p + form.f, u=form.W + form.S @ p)
         res = self.solver.solve(raise_error=False)
-        ok = res.info.status_val in self._solved and bool(np.all(np.isfinite(res.x)))
+        ok = res.info.status_val == self._solved and bool(np.all(np.isfinite(res.x)))
         if not ok:
             # do not warm-start the next period from a failed iterate
             self.solver.warm_start(x=np.zeros(self._form.nz), y=np.zeros(self._form.m))
@@ -118,7 +103,6 @@ class MPCState(NamedTuple):
     n_steps: int
     solver: Any
     preview: PreviewMap  # the parameter map's tables for the preview forces (of ``form``)
-    plan: Any = None  # the last solution's moves w (M,) for the kink offsets; None: none yet (κ = 0)
 
 
 def fallback_input(form: QPForm, p: tuple[float, ...], xp: Any = PY) -> Any:
@@ -155,17 +139,14 @@ class MPC:
         xhat = observe(state.observer, state.xhat, state.v_prev, float(y))
         p, u_c, _ = step_parameter(p_th, s, state.preview, xhat, state.v_prev, float(r),
                                    None if target is None else float(target))
-        pv = np.array(p)
-        if s.kink_prediction and state.plan is not None:
-            pv[kink_index(s):kink_index(s) + len(s.blocks)] = kink_offsets(p_th, s, state.form, pv, state.plan)
-        z, ok = state.solver.solve(pv)
+        z, ok = state.solver.solve(np.array(p))
         if ok:
             u = min(max(float(z[0]) + p[P_C], -U_MAX), U_MAX)
         else:
             u = float(fallback_input(state.form, p))
         return state._replace(
             xhat=xhat, v_prev=u - u_c, r_prev=float(r), u_prev=u, n_fallback=state.n_fallback + (not ok),
-            n_steps=state.n_steps + 1, plan=np.array(z[:len(s.blocks)]) if ok else None,
+            n_steps=state.n_steps + 1,
         ), u
 
     def set_params(self, state: MPCState, params: ThrottleParams) -> MPCState:

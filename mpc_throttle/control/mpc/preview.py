@@ -93,22 +93,18 @@ def preview_forces_dense(matrix: Any, step: float, delta: Any, xp: Any) -> tuple
 
 
 def step_parameter(params: ThrottleParams, settings: MPCSettings, pm: PreviewMap | None, xhat: Any, v_prev: Any,
-                   r: Any, target: Any = None, xp: Any = PY,
-                   kappa: tuple[Any, ...] | None = None) -> tuple[tuple[Any, ...], Any, Any]:
+                   r: Any, target: Any = None, xp: Any = PY) -> tuple[tuple[Any, ...], Any, Any]:
     """(p, u_c, r_c) of one period: the QP parameter for the estimate x̂, the shaped reference r and
     the target α_ref it heads to (None: r itself, no ramp ahead), both clipped to the soft limits.
-    ``kappa``: the kink offsets of the online law (:func:`.qp.kink_offsets`; None: zeros).
 
     The one parameter map of every form (online, explicit, JAX; CasADi traces it for the C).
     """
     r_c = clip_reference(params, settings, r, xp)
     pi: tuple[Any, ...] = ()
-    delta: Any = 0.0 * r_c
     if settings.preview:
         t_c = r_c if target is None else clip_reference(params, settings, target, xp)
         if pm is None:
             raise ValueError("settings.preview needs the PreviewMap of the QP (preview_map(form, settings))")
-        delta = t_c - r_c
-        pi = preview_forces(pm, delta, xp)
-    p, u_c = qp_parameter(params, settings, xhat, v_prev, r_c, xp, pi, delta, kappa)
+        pi = preview_forces(pm, t_c - r_c, xp)
+    p, u_c = qp_parameter(params, settings, xhat, v_prev, r_c, xp, pi)
     return p, u_c, r_c

@@ -42,13 +42,9 @@ import scipy.linalg
 from mpc_throttle.model.timing import CONTROL_PERIOD_S
 
 from ...model.params import ThrottleParams
-from ...model.sensors import angle_noise_rad
 from ..base import U_MAX
-from ..compensation import PY, Compensation, compensation, feedforward
+from ..compensation import PY, Compensation, compensation
 from ..setpoint import DEFAULT_REF_RATE_DEG_S
-
-#: The settle band of the step suite [°] (issue 4): |θ − θ_ref| ≤ 0.1° counts as settled.
-SETTLE_BAND_DEG = 0.1
 
 __all__ = [
     "MPCError",
@@ -67,12 +63,6 @@ __all__ = [
     "P_WPREV",
     "P_C",
     "P_R",
-    "hull_index",
-    "kink_index",
-    "velocity_weight",
-    "Q_OMEGA_WITHOUT_HULL",
-    "kink_offsets",
-    "SETTLE_BAND_DEG",
 ]
 
 
@@ -103,8 +93,7 @@ class MPCSettings:
             to see the plate brake from full speed (≈ 10 ms), short enough for few regions.
         dt: control period [s].
         q_theta: weight on the angle error e [1/rad²].
-        q_omega: weight on the angular velocity [s²/rad²]; None (default): :func:`velocity_weight`
-            (q_θ·dt² with the no-overshoot hull, else the velocity weight tuned before it, 0.3).
+        q_omega: weight on the angular velocity [s²/rad²].
         r_u: weight on the net input w [1/%²] (also the R of the terminal DARE, must be > 0).
         r_du: weight on the input move w_j − w_{j−1} [1/%²].
         rho_quadratic, rho_linear: quadratic [1/rad²] and exact-penalty linear [1/rad] weights of
@@ -114,13 +103,9 @@ class MPCSettings:
             () means the ends of the move blocks.
         hard_angle_limits: forbid the slack (s ≤ 0).  The QP can then be infeasible (a plate
             moving fast at a stop cannot be held inside the limit); the law falls back and counts.
-        sigma_theta: measurement noise of θ for the observer [rad]: by default the sensor model's
-            (:func:`mpc_throttle.model.sensors.angle_noise_rad`: the ADS1115's noise and
-            quantisation through both potentiometers, averaged: 0.0030°).
-        sigma_omega: process noise on ω per period [rad/s]; None (default): derived from the
-            throttle's parameters by :func:`.observer.process_noise`.
-        sigma_d: random-walk step of the input disturbance per period [%]; None (default):
-            derived as for ``sigma_omega``.
+        sigma_theta: measurement noise of θ for the observer [rad] (ADS1115 noise ≈ 0.004°).
+        sigma_omega: process noise on ω per period [rad/s].
+        sigma_d: random-walk step of the input disturbance per period [%].
         compensation: the static compensation (spring at the *estimated* angle, eq. 11 friction).
         preview: let the QP see the shaped reference over the horizon (:mod:`.preview`): the ramp
             the throttle task's setpoint limit produces toward the current target α_ref, reaching
@@ -128,21 +113,6 @@ class MPCSettings:
             reference is held constant over the horizon (p = (e₀, ω₀, w₋₁, c, r)).
         preview_rate: the setpoint limit the preview assumes [rad/s]; must be the throttle task's
             (:mod:`mpc_throttle.control.setpoint`, 400 °/s by default).
-        no_overshoot: keep the predicted angle between where the plate is and where the
-            reference goes, h⁻ − b ≤ θ_k − r ≤ h⁺ + b at the constrained steps, with
-            h⁻ = min(e₀, δ), h⁺ = max(e₀, δ) (δ = α − r, the distance to the target; 0 without
-            the preview) — soft, on a slack of its own.  Adds the two parameters (h⁻, h⁺).
-            Without it the quadratic cost trades overshoot for an earlier arrival wherever the
-            braking authority is low (a weak motor, a hot winding).
-        overshoot_band: b [rad]: half the ±0.1° settle band of the step suite, the other half
-            left to the prediction's error (residual friction, the observer).
-        overshoot_steps: prediction steps (1…N) at which the hull is imposed; the default () means
-            every step (the peak of an overshoot falls anywhere, also inside a long move block).
-        kink_prediction: let the input limits follow the compensation along the predicted
-            trajectory: −100 ≤ w_j + c + κ_j ≤ 100, κ_j the change of u_c (spring kink, limp-home
-            band, friction compensation) from now to the angles of move block j predicted by the
-            previous solution (:func:`kink_offsets`).  Adds one parameter per move block.  The
-            explicit law solves the κ = 0 slice (:class:`~.mpqp.ExplicitSettings`).
         eps_abs, eps_rel: OSQP tolerances; polish: OSQP solution polishing.
         max_iter: OSQP iteration cap per solve (a solve that hits it falls back, and is counted).
     """
@@ -150,7 +120,7 @@ class MPCSettings:
     blocks: tuple[int, ...] = (1, 1, 2, 4, 4, 8)
     dt: float = CONTROL_PERIOD_S
     q_theta: float = 2.0e4
-    q_omega: float | None = None
+    q_omega: float = 0.3
     r_u: float = 1.0e-4
     r_du: float = 2.0e-4
     rho_quadratic: float = 1.0e6
@@ -158,47 +128,33 @@ class MPCSettings:
     angle_margin: float = math.radians(0.5)
     angle_steps: tuple[int, ...] = ()
     hard_angle_limits: bool = False
-    sigma_theta: float = angle_noise_rad()
-    sigma_omega: float | None = None
-    sigma_d: float | None = None
+    sigma_theta: float = math.radians(0.004)
+    sigma_omega: float = 0.01
+    sigma_d: float = 0.2
     compensation: Compensation = field(default_factory=Compensation)
     preview: bool = True
     preview_rate: float = math.radians(DEFAULT_REF_RATE_DEG_S)
-    no_overshoot: bool = True
-    overshoot_band: float = math.radians(0.5 * SETTLE_BAND_DEG)
-    overshoot_steps: tuple[int, ...] = ()
-    kink_prediction: bool = True
     eps_abs: float = 1e-7
     eps_rel: float = 1e-7
     polish: bool = True
-    max_iter: int = 10000
+    max_iter: int = 4000
 
     def __post_init__(self) -> None:
         _check(
             len(self.blocks) >= 1 and all(isinstance(b, int) and b >= 1 for b in self.blocks),
             f"blocks must be a tuple of positive integers (periods per move), got {self.blocks!r}",
         )
-        for name in ("sigma_omega", "sigma_d"):
-            v = getattr(self, name)
-            _check(v is None or (isinstance(v, (int, float)) and math.isfinite(v) and v > 0),
-                   f"{name} must be None (derived from the throttle and the sensor noise) or a finite "
-                   f"number > 0, got {v!r}")
-        for name in ("dt", "q_theta", "r_u", "sigma_theta", "preview_rate",
+        for name in ("dt", "q_theta", "r_u", "sigma_theta", "preview_rate", "sigma_omega", "sigma_d",
                      "eps_abs", "eps_rel", "rho_quadratic"):
             v = getattr(self, name)
             _check(math.isfinite(v) and v > 0, f"{name} must be a finite number > 0, got {v!r}")
-        _check(self.q_omega is None or (isinstance(self.q_omega, (int, float)) and math.isfinite(self.q_omega)
-                                        and self.q_omega >= 0),
-               f"q_omega must be None (derived) or a finite number ≥ 0, got {self.q_omega!r}")
-        for name in ("r_du", "rho_linear", "angle_margin", "overshoot_band"):
+        for name in ("q_omega", "r_du", "rho_linear", "angle_margin"):
             v = getattr(self, name)
             _check(math.isfinite(v) and v >= 0, f"{name} must be a finite number ≥ 0, got {v!r}")
         _check(self.dt <= 0.1, f"dt is in seconds (0.002 for 500 Hz), got {self.dt!r}")
         n = self.horizon
         _check(all(isinstance(k, int) and 1 <= k <= n for k in self.angle_steps),
                f"angle_steps must be prediction steps in 1…{n}, got {self.angle_steps!r}")
-        _check(all(isinstance(k, int) and 1 <= k <= n for k in self.overshoot_steps),
-               f"overshoot_steps must be prediction steps in 1…{n}, got {self.overshoot_steps!r}")
         _check(isinstance(self.max_iter, int) and self.max_iter >= 1,
                f"max_iter must be a positive integer, got {self.max_iter!r}")
         _check(isinstance(self.compensation, Compensation),
@@ -223,39 +179,8 @@ class MPCSettings:
 
 
 def n_parameters(settings: MPCSettings) -> int:
-    """Length of the QP parameter vector p for these settings:
-    (e₀, ω₀, w₋₁, c, r), [π₁…π_M], [h⁻, h⁺], [κ₁…κ_M]."""
-    m = len(settings.blocks)
-    return N_BASE + (m if settings.preview else 0) + (2 if settings.no_overshoot else 0) + (
-        m if settings.kink_prediction else 0)
-
-
-#: The velocity weight without the no-overshoot hull [s²/rad²]: tuned before the hull existed as the
-#: lowest weight that kept the large steps of ``new`` free of overshoot (0.1: 0.48° on 80→10).
-Q_OMEGA_WITHOUT_HULL = 0.3
-
-
-def velocity_weight(settings: MPCSettings) -> float:
-    """q_ω [s²/rad²]: the setting, or derived.
-
-    With the no-overshoot hull the braking is the hull's job, and the velocity weight only sets
-    the scale: q_θ·dt², an angular velocity that moves the plate by an error's worth in one
-    period costs as much as that error (0.08 at the defaults).  Without the hull the weight has to
-    brake the large moves: :data:`Q_OMEGA_WITHOUT_HULL`.
-    """
-    if settings.q_omega is not None:
-        return float(settings.q_omega)
-    return settings.q_theta * settings.dt ** 2 if settings.no_overshoot else Q_OMEGA_WITHOUT_HULL
-
-
-def hull_index(settings: MPCSettings) -> int:
-    """Index of h⁻ in p (h⁺ follows); meaningful with ``settings.no_overshoot``."""
+    """Length of the QP parameter vector p for these settings."""
     return N_BASE + (len(settings.blocks) if settings.preview else 0)
-
-
-def kink_index(settings: MPCSettings) -> int:
-    """Index of κ₁ in p (one per move block); meaningful with ``settings.kink_prediction``."""
-    return hull_index(settings) + (2 if settings.no_overshoot else 0)
 
 
 # --------------------------------------------------------------------------- the linear model
@@ -290,12 +215,6 @@ class QPForm(NamedTuple):
     #: (M, N+1): the preview forces π = preview·R of a reference preview R_k = r_{t+k} − r_t,
     #: k = 1…N+1 [rad] (the linear term the moving reference adds to the cost, per move block).
     preview: np.ndarray
-    #: (N, 2) and (N, M): e_k = θ_k − r at the start of periods k = 0…N−1 of the previous plan
-    #: (its moves shifted by one period, the last one held) from (e₀, ω₀): pred_x·x₀ + pred_z·w.
-    pred_x: np.ndarray
-    pred_z: np.ndarray
-    #: (M, N): the mean over the periods of each move block (the rows sum to 1).
-    block_mean: np.ndarray
 
     @property
     def n_par(self) -> int:
@@ -323,9 +242,8 @@ def build_qp(params: ThrottleParams, settings: MPCSettings = MPCSettings()) -> Q
     phi, gamma = compensated_model(params, s.dt)
     n_h = s.horizon
     n_b = len(s.blocks)
-    nz = n_b + 1 + (1 if s.no_overshoot else 0)  # z = (w_1…w_M, s, [s_o])
-    i_s, i_o = n_b, n_b + 1
-    Q = np.diag([s.q_theta, velocity_weight(s)])
+    nz = n_b + 1
+    Q = np.diag([s.q_theta, s.q_omega])
     P = scipy.linalg.solve_discrete_are(phi, gamma[:, None], Q, np.array([[s.r_u]]))
     K_lqr = (gamma @ P @ phi) / (s.r_u + gamma @ P @ gamma)
 
@@ -369,13 +287,9 @@ def build_qp(params: ThrottleParams, settings: MPCSettings = MPCSettings()) -> Q
     preview = -2.0 * SuT.T @ Qbar @ E_R
     if s.preview:
         F[:n_b, P_PREVIEW:P_PREVIEW + n_b] = np.eye(n_b)
-    H[i_s, i_s] = 2.0 * s.rho_quadratic
-    f[i_s] = s.rho_linear
-    if s.no_overshoot:
-        H[i_o, i_o] = 2.0 * s.rho_quadratic
-        f[i_o] = s.rho_linear
+    H[n_b, n_b] = 2.0 * s.rho_quadratic
+    f[n_b] = s.rho_linear
     H = 0.5 * (H + H.T)
-    i_h, i_k = hull_index(s), kink_index(s)
 
     rows_G, rows_W, rows_S = [], [], []
 
@@ -384,13 +298,11 @@ def build_qp(params: ThrottleParams, settings: MPCSettings = MPCSettings()) -> Q
         rows_W.append(w)
         rows_S.append(sv)
 
-    for i in range(n_b):  # w_i + c + κ_i ≤ 100 and −w_i − c − κ_i ≤ 100
+    for i in range(n_b):  # w_i + c ≤ 100 and −w_i − c ≤ 100
         g = np.zeros(nz)
         g[i] = 1.0
         sv = np.zeros(npar)
         sv[P_C] = -1.0
-        if s.kink_prediction:
-            sv[i_k + i] = -1.0
         row(g, U_MAX, sv)
         row(-g, U_MAX, -sv)
     hi = float(params.theta_max) - s.angle_margin
@@ -400,91 +312,33 @@ def build_qp(params: ThrottleParams, settings: MPCSettings = MPCSettings()) -> Q
         a[:n_b] = SuT[2 * (k - 1)]
         bx = Sx[2 * (k - 1)] @ Ex  # e_k's dependence on p through x0
         g = a.copy()
-        g[i_s] = -1.0
+        g[n_b] = -1.0
         sv = -bx.copy()
         sv[P_R] -= 1.0
         row(g, hi, sv)  # e_k − s ≤ θmax' − r − bx·p
         g = -a
-        g[i_s] = -1.0
+        g[n_b] = -1.0
         row(g, -lo, -sv)  # −e_k − s ≤ −θmin' + r + bx·p
-    if s.no_overshoot:
-        b = s.overshoot_band
-        for k in sorted(set(s.overshoot_steps)) or range(1, n_h + 1):  # h⁻ − b − s_o ≤ e_k ≤ h⁺ + b + s_o
-            a = np.zeros(nz)
-            a[:n_b] = SuT[2 * (k - 1)]
-            bx = Sx[2 * (k - 1)] @ Ex
-            g = a.copy()
-            g[i_o] = -1.0
-            sv = -bx.copy()
-            sv[i_h + 1] += 1.0
-            row(g, b, sv)  # e_k − s_o ≤ h⁺ + b − bx·p
-            g = -a
-            g[i_o] = -1.0
-            sv = bx.copy()
-            sv[i_h] -= 1.0
-            row(g, b, sv)  # −e_k − s_o ≤ −h⁻ + b + bx·p
     g = np.zeros(nz)
-    g[i_s] = -1.0
+    g[n_b] = -1.0
     row(g, 0.0, np.zeros(npar))  # s ≥ 0
     if s.hard_angle_limits:
         row(-g, 0.0, np.zeros(npar))  # s ≤ 0
-    if s.no_overshoot:
-        g = np.zeros(nz)
-        g[i_o] = -1.0
-        row(g, 0.0, np.zeros(npar))  # s_o ≥ 0
-    # The previous plan's prediction for the kink offsets: e_k (k = 0…N−1, period starts) from x₀ and
-    # the plan's moves shifted by one period (the last held).
-    shift = np.eye(n_h, k=1)
-    shift[-1, -1] = 1.0
-    pred_x = np.vstack([np.array([1.0, 0.0]), Sx[0:2 * (n_h - 1):2]])
-    pred_z = np.vstack([np.zeros((1, n_h)), Su[0:2 * (n_h - 1):2]]) @ shift @ T
-    block_mean = (T / T.sum(axis=0)).T
     return QPForm(H, F, f, np.array(rows_G), np.array(rows_W, dtype=float), np.array(rows_S),
-                  K_lqr, phi, gamma, preview, pred_x, pred_z, block_mean)
+                  K_lqr, phi, gamma, preview)
 
 
 # --------------------------------------------------------------------------- the parameter map
 def qp_parameter(params: ThrottleParams, settings: MPCSettings, xhat: Any, v_prev: Any, r: Any,
-                 xp: Any = PY, pi: tuple[Any, ...] = (), delta: Any = 0.0,
-                 kappa: tuple[Any, ...] | None = None) -> tuple[tuple[Any, ...], Any]:
+                 xp: Any = PY, pi: tuple[Any, ...] = ()) -> tuple[tuple[Any, ...], Any]:
     """(p, u_c): the QP parameter vector and the compensation u_c [%] for estimate x̂ and r.
 
     ``pi`` are the preview forces (:func:`.preview.preview_forces`; one per move block with
     ``settings.preview``, else empty); :func:`.preview.step_parameter` forms them from the target.
-    ``delta`` is the distance α − r to the target [rad] (the no-overshoot hull h⁻ = min(e₀, δ),
-    h⁺ = max(e₀, δ)); ``kappa`` the kink offsets (:func:`kink_offsets`; None: zeros, the frozen
-    compensation).
     """
     th, om, d = xhat
     u_c = compensation(params, r, th, settings.compensation, xp)
-    e0 = th - r
-    p = (e0, om, v_prev + d, u_c - d, r, *pi)
-    if settings.no_overshoot:
-        p = (*p, xp.minimum(e0, delta), xp.maximum(e0, delta))
-    if settings.kink_prediction:
-        p = (*p, *((0.0 * e0,) * len(settings.blocks) if kappa is None else kappa))
-    return p, u_c
-
-
-def kink_offsets(params: ThrottleParams, settings: MPCSettings, form: QPForm, p: np.ndarray,
-                 plan: np.ndarray) -> np.ndarray:
-    """κ_j [%]: the change of the spring feed-forward T_s/K (spec eq. 6: the kinks at θ_lh± and the
-    steep limp-home band) from now to the angles of move block j that the previous solution's
-    moves predict (mean over the block's periods; κ₁ = 0).
-
-    The feed-forward is re-evaluated every period at the estimated angle, so along the horizon the
-    spring stays cancelled and the linear model of the QP holds, but the room left for the net
-    input, −100 − c_k ≤ w ≤ 100 − c_k, moves with c_k = c + κ_k.  ``plan`` are the previous
-    solution's moves w (M), ``p`` this period's parameter (e₀, ω₀ and r are read).  Time-varying
-    affine: a linearisation along the previous solution, refreshed every period.  The friction
-    compensator's part of c is left at its present value: along a move it keeps its sign (the
-    no-overshoot hull keeps the plate on its side of the target), and its flip at the target
-    would make κ jump with every predicted crossing.
-    """
-    e = form.pred_x @ np.array([p[P_E], p[P_OMEGA]]) + form.pred_z @ plan
-    theta = np.clip(e + p[P_R], params.theta_min, params.theta_max)
-    ff = np.asarray(feedforward(params, theta, np), dtype=float)
-    return form.block_mean @ (ff - ff[0])
+    return (th - r, om, v_prev + d, u_c - d, r, *pi), u_c
 
 
 def clip_reference(params: ThrottleParams, settings: MPCSettings, r: Any, xp: Any = PY) -> Any:
