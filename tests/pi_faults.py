@@ -89,10 +89,14 @@ class NaNAfter:
 
 
 class RaisesAfter(NaNAfter):
+    def __init__(self, k0, exc=None):
+        super().__init__(k0)
+        self.exc = FloatingPointError("QP solver diverged") if exc is None else exc
+
     def step(self, state, r, y):
         n, s = state
         if n >= self.k0:
-            raise FloatingPointError("QP solver diverged")
+            raise self.exc
         s, u = self.pid.step_py(s, r, y)
         return (n + 1, s), u
 

@@ -5,6 +5,7 @@ import json
 import math
 
 import pytest
+from pi_faults import RaisesAfter
 
 from deploy_pi import protocol as P
 from deploy_pi.cli import main
@@ -12,7 +13,6 @@ from deploy_pi.link import PiLink, open_pty_pair
 from deploy_pi.runtime import LoopConfig, LoopConfigError, build_loop
 from deploy_pi.safety import Fault, SafetySettings
 from deploy_pi.sim import VirtualClock
-from mpc_throttle import PID
 from mpc_throttle.model.presets import preset
 
 DEG = math.pi / 180
@@ -57,30 +57,11 @@ def test_run_with_a_config_uses_its_values(tmp_path, capsys):
     assert h["faults"] == 0 and abs(h["theta_deg"] - 40.0) < 1.5
 
 
-class RaisesAt:
-    name = "raises"
-
-    def __init__(self, k0):
-        self.pid, self.k0 = PID(), k0
-
-    def init(self, params, y0, r0):
-        return (0, self.pid.init_py(params, y0, r0))
-
-    def step(self, state, r, y):
-        n, s = state
-        if n >= self.k0:
-            raise KeyError("gain table")
-        s, u = self.pid.step_py(s, r, y)
-        return (n + 1, s), u
-
-    def set_params(self, state, params):
-        return state
-
-
 def test_health_json_is_truthful_after_a_law_exception(tmp_path):
     clock = VirtualClock()
     cfg = LoopConfig(health=str(tmp_path / "health.json"), reference="hold:30")
-    rt = build_loop(cfg, sim=True, law=RaisesAt(100), spin_s=0.0, freeze_gc=False, clock=clock, sleep=clock.sleep)
+    law = RaisesAfter(100, KeyError("gain table"))
+    rt = build_loop(cfg, sim=True, law=law, spin_s=0.0, freeze_gc=False, clock=clock, sleep=clock.sleep)
     rt.run(0.5)
     h = json.loads((tmp_path / "health.json").read_text())
     assert h["faults"] == int(Fault.OUTPUT) and h["fault_names"] == ["OUTPUT"] and h["armed"] is False
