@@ -11,8 +11,10 @@ from benchmarks.loop.fleet import (
     CRITERIA,
     FleetConfig,
     ShardTask,
+    build_law,
     cycle_noise,
     estimate_errors,
+    oracle_law,
     run_fleet,
     run_shard,
     steps_noise_seed,
@@ -113,6 +115,33 @@ def test_fixed_and_oracle_agree_on_the_calibration_throttle():
     for a, b in zip(recs["fixed"], recs["oracle"]):
         assert a["cycles"] == b["cycles"] and a["steps"] == b["steps"]
     assert recs["fixed"][0]["cycles"] != recs["fixed"][1]["cycles"]  # members' noise differs
+
+
+@pytest.mark.parametrize("seed", [3, 11])
+def test_mpc_oracle_builds_each_members_own_qp_and_observer(seed):
+    """The MPC's oracle law builds its QP and observer from each lane's true parameters: vmapped
+    over seeded fleet members, every lane's H, F and observer gain are those of the NumPy builders
+    (build_qp, build_observer) for that member, not the calibration's (whose explicit table the
+    fixed and adaptive laws keep)."""
+    from mpc_throttle._jax import jax, jnp
+    from mpc_throttle.control.mpc.observer import build_observer
+    from mpc_throttle.control.mpc.qp import build_qp
+    from mpc_throttle.model.fleet import sample_fleet
+    from mpc_throttle.model.params import ThrottleParams
+
+    law = oracle_law("mpc", NEW, 0.002)
+    s = law.settings
+    members = sample_fleet(3, seed).members
+    P = jax.tree.map(lambda a: jnp.asarray(a, dtype=float), ThrottleParams.stack(members))
+    st = jax.jit(jax.vmap(law.init))(P, jnp.full(3, 0.2), jnp.full(3, 0.2))
+    m = len(s.blocks)
+    for i, p in enumerate(members):
+        form = build_qp(p, s)
+        np.testing.assert_allclose(np.asarray(st.H[i]), form.H[:m, :m], rtol=1e-9, atol=1e-12 * np.abs(form.H).max())
+        np.testing.assert_allclose(np.asarray(st.F[i]), form.F[:m], rtol=1e-9, atol=1e-12 * np.abs(form.F).max())
+        np.testing.assert_allclose(np.asarray(st.obs_L[i]), build_observer(p, s).L, rtol=1e-7)
+        assert not np.allclose(np.asarray(st.H[i]), build_qp(NEW, s).H[:m, :m], rtol=1e-3)
+    assert oracle_law("str", NEW, 0.002) is build_law("str", NEW, 0.002, adapt=False)
 
 
 def test_dask_local_cluster_gives_the_in_process_figures():

@@ -12,7 +12,9 @@ vmapped over the members, three ways:
   (:func:`identification.online_jax.jax_adaptation`, the entry the benchmark matrix uses) feeding
   its ``set_params``, and each law's own adaptation on;
 * ``oracle``: the law built from the member's true parameters, adaptation off (the calibration of
-  that very throttle: adaptation could only move it away from the truth).
+  that very throttle: adaptation could only move it away from the truth); for the MPC, whose
+  explicit table is built outside ``jit``, the same QP solved online in JAX from each member's
+  parameters (:func:`oracle_law`).
 
 Then the step suite (:func:`.steps.run_step_suite`, through the same sensor chain) runs on every
 member: the fixed and oracle laws from a fresh start, the adaptive law from what it ended the cycle
@@ -51,7 +53,7 @@ from mpc_throttle.model.params import ThrottleParams
 from mpc_throttle.model.timing import CONTROL_RATE_HZ
 
 __all__ = ["FleetConfig", "ShardTask", "WAYS", "CRITERIA", "fleet_shards", "run_shard", "run_fleet",
-           "summarise", "FleetInputError"]
+           "summarise", "FleetInputError", "build_law", "oracle_law"]
 
 WAYS = ("fixed", "adaptive", "oracle")
 
@@ -189,6 +191,36 @@ def build_law(loop: str, calibration: ThrottleParams, dt: float, adapt: bool) ->
     return law
 
 
+_ORACLES: dict[tuple, Any] = {}
+
+
+def oracle_law(loop: str, calibration: ThrottleParams, dt: float) -> Any:
+    """The law of the oracle way, whose ``init`` builds everything from the lane's parameters (each
+    member's truth), frozen like the fixed way.
+
+    The catalogue's JAX laws build their gains from the parameters ``init`` is given, except the
+    MPC's (:class:`~mpc_throttle.control.mpc.jax_form.ExplicitMPCJax`): its explicit table and
+    observer are built outside ``jit`` for the parameters of the calibration (one table takes
+    15–30 s here, 64 members would take as long as the whole run), and only its compensation
+    follows the parameters it is given.  So the MPC's oracle is the same QP solved online in JAX
+    (:class:`benchmarks.tune.mpc_law.QPMPC`, the catalogue MPC's settings): H, F, the preview map
+    and the observer gain built in ``init`` from each lane's true parameters (the same matrices as
+    ``build_qp``'s to 1e-9 and the same closed loop as the explicit law to 1e-3°,
+    tests/test_tune_mpc.py), the box QP solved exactly every period."""
+    if controller(loop).loop != "mpc":
+        return build_law(loop, calibration, dt, adapt=False)
+    key = (loop, float(dt))
+    qp = _ORACLES.get(key)
+    if qp is None:
+        from benchmarks.tune.mpc_law import QPMPC
+        from mpc_throttle.control.mpc import MPCSettings
+
+        # the catalogue's JAX MPC without a tuning file: MPCSettings at the loop period (run_shard
+        # checks them against the fixed law's)
+        qp = _ORACLES[key] = QPMPC(settings=MPCSettings(dt=float(dt)), name=f"{loop}-qp-oracle")
+    return qp
+
+
 @dataclass(frozen=True)
 class Resumed:
     """A law whose ``init`` takes the state of an earlier run instead of parameters: the law's
@@ -295,6 +327,13 @@ def run_shard(task: ShardTask) -> dict[str, Any]:
     dt = 1.0 / cfg.rate_hz
     adaptive = task.way == "adaptive"
     law = build_law(task.loop, task.calibration, dt, adapt=adaptive)
+    if task.way == "oracle":
+        oracle = oracle_law(task.loop, task.calibration, dt)
+        settings = getattr(getattr(law, "settings", None), "mpc", None)
+        if oracle is not law and oracle.settings != settings:
+            raise FleetInputError(f"the {task.loop} oracle's QP settings {oracle.settings} are not the "
+                                  f"catalogue law's {settings}")
+        law = oracle
     refs = references(cfg)
     lengths = {c: len(r) for c, r in refs.items()}
     n_max = max(lengths.values())
