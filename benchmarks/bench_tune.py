@@ -118,8 +118,8 @@ def fidelity(fleet: int, seed: int) -> int:
     calib = load_throttle("new")
     members = sample_fleet(fleet, seed + 1).members
     R, A, L = cycle_windows(["nedc", "ftp75", "hwfet"], 30.0, 0.002)
-    zs = {"hand": sp.zero(), "K_I x1.65": np.array([0.0, 0.5, 0.0, 0.0]), "K_P x1.35": np.array([0.3, 0.0, 0.0, 0.0]),
-          "K_D x1.35": np.array([0.0, 0.0, 0.3, 0.0]), "K_I x0.6": np.array([0.0, -0.5, 0.0, 0.0])}
+    moved = {"K_I x1.65": (1, 0.5), "K_P x1.35": (0, 0.3), "K_D x1.35": (2, 0.3), "K_I x0.6": (1, -0.5)}
+    zs = {"hand": sp.zero(), **{k: np.eye(sp.size)[i] * v for k, (i, v) in moved.items()}}
     ex = validate(zs, members, calib, R, A, L, 0, 0.002, sp)
     rows = {k: [ex[k]["median_rms_deg"], ex[k]["median_settled_deg"]] for k in zs}
     for fr, sub, age in (("stick", 10, 6), ("tanh", 5, 3)):

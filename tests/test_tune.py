@@ -65,10 +65,11 @@ def test_gradient_matches_central_differences(seed):
 def test_map_is_the_hand_rule_at_zero_and_inverts():
     sp = PIDSpace()
     st = sp.settings_json(sp.zero())
-    assert st == {"gain_scale": [1.0, 1.0, 1.0], "derivative_n": 10.0}
+    assert st == {"gain_scale": [1.0, 1.0, 1.0], "derivative_n": 10.0, "ref_lead": 0.0, "rate_lead": 0.0}
     z = np.random.default_rng(5).normal(0.0, 0.5, sp.size)
     st = sp.settings_json(z)
     assert all(0.25 < v < 4.0 for v in st["gain_scale"]) and 4.0 < st["derivative_n"] < 25.0
+    assert all(0.0 < abs(st[k]) < 2 * DT for k in ("ref_lead", "rate_lead"))
     np.testing.assert_allclose(sp.from_settings(st), z, rtol=1e-9, atol=1e-12)
 
 
@@ -81,3 +82,55 @@ def test_pid_gain_scale_scales_every_region_and_rejects_bad_factors():
     for bad in ((1.0, 0.0, 1.0), (1.0, math.nan, 1.0), (1.0, 1.0)):
         with pytest.raises(PIDError):
             PID(gain_scale=bad)
+
+
+def _future(r: float, alpha: float, rate: float, periods: int) -> float:
+    """The shaped reference ``periods`` control periods ahead, by the setpoint limit itself."""
+    from mpc_throttle.control.setpoint import shape_step_py
+
+    for _ in range(periods):
+        r = shape_step_py(r, alpha, rate * DT)
+    return r
+
+
+@pytest.mark.parametrize("seed", [2, 9])
+def test_reference_leads_act_as_the_shaped_reference_ahead(seed):
+    """In the linear band (no PTOS, unsaturated), the proportional lead adds K_P·(r(t + τ_P) − r)
+    and the rate lead (K_D + K_fv/K)·(ṙ(t + τ_D) − ṙ), the future taken from the setpoint limit's
+    own recursion; a plate on its target (α = r) sees no lead, and the plain-float form agrees.
+    (A setpoint limit of 20 °/s keeps the law out of saturation, where the terms add.)"""
+    rng = np.random.default_rng(seed)
+    p = sample_fleet(3, seed).members[rng.integers(3)]
+    rate = math.radians(20.0)
+    hand = PID(ptos=False, schedule=False, ref_rate=rate)
+    kp, _, kd = hand.gains(p)[2]
+    checked = 0
+    for _ in range(20):
+        y = math.radians(rng.uniform(25.0, 70.0))
+        r = y + math.radians(rng.uniform(-0.1, 0.1))
+        alpha = r + math.radians(rng.choice([-1.0, 1.0]) * rng.uniform(0.01, 0.2))
+        m = int(rng.integers(1, 3))  # leads of 1 or 2 periods: within the map's ±2·dt
+        st = hand.init_py(p, y, r)._replace(yd=rng.uniform(-0.05, 0.05), y_prev=y - rng.uniform(-1e-4, 1e-4))
+        _, u0 = hand.step_py(st, r, y, target=alpha)
+        _, u_p = PID(ptos=False, schedule=False, ref_rate=rate, ref_lead=m * DT).step_py(st, r, y, target=alpha)
+        _, u_d = PID(ptos=False, schedule=False, ref_rate=rate, rate_lead=m * DT).step_py(st, r, y, target=alpha)
+        if not all(abs(u) < 95.0 for u in (u0, u_p, u_d)):
+            continue
+        checked += 1
+        np.testing.assert_allclose(u_p - u0, kp * (_future(r, alpha, rate, m) - r), rtol=1e-9, atol=1e-9)
+        rd0 = (_future(r, alpha, rate, 1) - r) / DT
+        rdm = (_future(r, alpha, rate, m + 1) - _future(r, alpha, rate, m)) / DT
+        np.testing.assert_allclose(u_d - u0, (kd + p.K_fv / p.K) * (rdm - rd0), rtol=1e-9, atol=1e-9)
+        led = PID(ref_lead=-1.5 * DT, rate_lead=1.7 * DT)
+        assert led.step_py(st, r, y, target=r)[1] == PID().step_py(st, r, y, target=r)[1]
+        sj, uj = led.step(st, jnp.asarray(r), jnp.asarray(y), target=jnp.asarray(alpha))
+        np.testing.assert_allclose(float(uj), led.step_py(st, r, y, target=alpha)[1], rtol=1e-9, atol=1e-9)
+    assert checked >= 15, f"only {checked} of 20 seeded states were unsaturated"
+
+
+def test_reference_leads_reject_bad_values():
+    for bad in (math.nan, 0.2, -0.06):
+        with pytest.raises(PIDError):
+            PID(ref_lead=bad)
+        with pytest.raises(PIDError):
+            PID(rate_lead=bad)

@@ -1,14 +1,19 @@
 """Tuned parameters in an unconstrained space, with the map to a controller's settings.
 
-**PID** (:class:`mpc_throttle.control.pid.PID`), four parameters z = (z_P, z_I, z_D, z_N) ∈ ℝ⁴:
+**PID** (:class:`mpc_throttle.control.pid.PID`), six parameters z = (z_P, z_I, z_D, z_N, z_τP, z_τD) ∈ ℝ⁶:
 
     s_j = exp(L·tanh(z_j / L)),   j ∈ {P, I, D},  L = ln 4       the factor on the hand rule's gain
     N   = N⁰·exp(L_N·tanh(z_N / L_N)),  N⁰ = 10, L_N = ln 2.5     the derivative filter T_f = T_d/N
+    τ_j = τ_max·tanh(z_τj),  j ∈ {P, D},  τ_max = 2·dt = 4 ms     the reference leads (ref_lead,
+                                                                   rate_lead) of the 2-DOF law
 
 so z = 0 is the hand rule (pole placement at ω0 of :mod:`mpc_throttle.control.tuning`, N = 10),
 every gain stays positive, within a factor 4 of the pole placement (far enough to move every pole,
 near enough that the linearised loop stays the loop the rule was derived for), and N stays in
-[4, 25], around Åström & Hägglund's usual 8–20.  Near z = 0 the map is the logarithm
+[4, 25], around Åström & Hägglund's usual 8–20.  The leads are 0 at z = 0 (the hand rule has
+none) and within ±τ_max, two control periods: the sample age (1.2 ms) and the ZOH's half period
+(1 ms) are the loop's delays a lead has to make up; the plate's own lag behind a ramp's onset is
+the acceleration it lacks, which no lead buys (docs/tuning.md).  Near z = 0 the map is the logarithm
 (ds/dz = s at z = 0), so a gradient step is a relative change of the gain.  The gains still follow
 each throttle's J, K, K_fv through the pole placement: the tuner moves the factors, not numbers
 of one throttle.
@@ -34,6 +39,7 @@ from typing import Any
 import numpy as np
 
 from mpc_throttle._jax import jnp
+from mpc_throttle.model.timing import CONTROL_PERIOD_S
 
 __all__ = ["PIDSpace", "MPCSpace", "SPACES", "space"]
 
@@ -57,12 +63,13 @@ class PIDSpace:
     gain_half_width: float = math.log(4.0)
     n0: float = 10.0
     n_half_width: float = math.log(2.5)
+    lead_max_s: float = 2 * CONTROL_PERIOD_S
     controller: str = "pid"
-    names: tuple[str, ...] = ("z_P", "z_I", "z_D", "z_N")
+    names: tuple[str, ...] = ("z_P", "z_I", "z_D", "z_N", "z_ref_lead", "z_rate_lead")
 
     @property
     def size(self) -> int:
-        return 4
+        return 6
 
     def zero(self) -> np.ndarray:
         """z of the hand rule."""
@@ -72,19 +79,29 @@ class PIDSpace:
         """z → the PID's keyword settings (JAX values: differentiable)."""
         s = _bounded_log(z[:3], self.gain_half_width)
         n = self.n0 * _bounded_log(z[3], self.n_half_width)
-        return {"gain_scale": (s[0], s[1], s[2]), "derivative_n": n}
+        lead = self.lead_max_s * jnp.tanh(z[4:6])
+        return {"gain_scale": (s[0], s[1], s[2]), "derivative_n": n, "ref_lead": lead[0], "rate_lead": lead[1]}
 
     def settings_json(self, z: Any) -> dict[str, Any]:
         """z → plain-number settings for the tuning file (what ``PID(**settings)`` takes)."""
         st = self.settings(jnp.asarray(np.asarray(z, dtype=float)))
-        return {"gain_scale": [float(v) for v in st["gain_scale"]], "derivative_n": float(st["derivative_n"])}
+        return {"gain_scale": [float(v) for v in st["gain_scale"]], "derivative_n": float(st["derivative_n"]),
+                "ref_lead": float(st["ref_lead"]), "rate_lead": float(st["rate_lead"])}
 
     def from_settings(self, settings: dict[str, Any]) -> np.ndarray:
         """The inverse map (settings of a tuning file → z), for a warm start."""
         g = settings.get("gain_scale", (1.0, 1.0, 1.0))
         n = settings.get("derivative_n", self.n0)
         return np.array([*(_bounded_log_inv(float(v), self.gain_half_width) for v in g),
-                         _bounded_log_inv(float(n) / self.n0, self.n_half_width)])
+                         _bounded_log_inv(float(n) / self.n0, self.n_half_width),
+                         *(self._lead_inv(float(settings.get(k, 0.0))) for k in ("ref_lead", "rate_lead"))])
+
+    def _lead_inv(self, tau: float) -> float:
+        x = tau / self.lead_max_s
+        if not -1.0 < x < 1.0:
+            raise ValueError(f"a lead of {tau!r} s is outside the map's range "
+                             f"(-{self.lead_max_s:g}, {self.lead_max_s:g}) s")
+        return math.atanh(x)
 
     def law(self, z: Any, dt: float) -> Any:
         """The JAX law for z (traced values allowed)."""

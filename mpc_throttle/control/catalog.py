@@ -34,8 +34,8 @@ __all__ = ["ControllerSpec", "CATALOG", "UnknownControllerError", "controller", 
 TUNING_FORMAT = "mpc-throttle tuning 1"
 #: the settings a tuning file may give, per controller (keyword arguments of its law)
 _MPC_TUNABLE = ("q_theta", "q_omega", "r_u", "r_du", "sigma_omega", "sigma_d")
-TUNABLE: dict[str, tuple[str, ...]] = {"pid": ("gain_scale", "derivative_n"), "mpc": _MPC_TUNABLE,
-                                       "empc": _MPC_TUNABLE}
+TUNABLE: dict[str, tuple[str, ...]] = {"pid": ("gain_scale", "derivative_n", "ref_lead", "rate_lead"),
+                                       "mpc": _MPC_TUNABLE, "empc": _MPC_TUNABLE}
 
 
 class UnknownControllerError(ValueError):

@@ -50,7 +50,12 @@ from .compensation import PY, Compensation, compensation
 from .setpoint import DEFAULT_REF_RATE_DEG_S
 from .tuning import PoleSpec, braking_accel, linear_band, pid_schedule, ptos_proportional
 
-__all__ = ["PID", "PIDState", "PIDError"]
+__all__ = ["PID", "PIDState", "PIDError", "REF_LEAD_MAX_S"]
+
+#: bound on |ref_lead|, |rate_lead| [s]: 50 ms is 20° of a ramp at the setpoint limit, longer than
+#: the plate's own lag behind a ramp (≈ 10 ms, the time to reach the setpoint rate); a lead beyond
+#: it would brake a ramp before it has begun
+REF_LEAD_MAX_S = 0.05
 
 
 class PIDError(ValueError):
@@ -105,6 +110,21 @@ class PID:
             the target α_ref (``target=``), the reference's next move is known,
             ṙ = clip(α − r, ±ref_rate·dt)/dt, and the law feeds it forward: the derivative acts on
             ẏ − ṙ and the viscous torque of ṙ is added, (K_fv/K)·ṙ (the same preview the MPC gets).
+        ref_lead, rate_lead: reference leads τ_P, τ_D [s] (a two-degree-of-freedom PID: the
+            reference enters the proportional and the derivative paths each through its own
+            setpoint filter, as the setpoint weights b, c of Åström & Hägglund's 2-DOF PID).  With
+            the target α known (``target=``), the shaped reference's future is known: it moves at
+            ±ref_rate until it reaches α, r(t + τ) = r + sgn(α − r)·min(|α − r|, ref_rate·τ).  The
+            proportional (and PTOS) term acts on e_P = r(t + τ_P) − y, the derivative and the
+            viscous feed-forward on the reference's rate at t + τ_D,
+            ṙ_D = clip(α − r(t + τ_D), ±ref_rate·dt)/dt: τ_D > 0 brakes τ_D before a ramp ends,
+            τ_P < 0 aims the proportional term at where the reference was one sample age ago (the
+            reading is that old).  The integrator and the friction compensation keep e = r − y, and
+            a plate at rest on its target (α = r) sees the same law as without leads.  For τ < 0
+            the same rule, sgn(α − r)·clip(ref_rate·τ, ±|α − r|), lags instead: linear in τ through
+            0, so a gradient sees it.  Default 0 (both): the hand rule, leads off; the fleet tuner
+            (``benchmarks.tune``) sets them.  Without a target (``step(…, target=None)``, as the
+            deployed C law runs) they do nothing.
         name: label.
     """
 
@@ -120,6 +140,8 @@ class PID:
     integral_cap: float | None = None
     ref_rate: float = math.radians(DEFAULT_REF_RATE_DEG_S)
     gain_scale: tuple[float, float, float] = (1.0, 1.0, 1.0)
+    ref_lead: float = 0.0
+    rate_lead: float = 0.0
     name: str = "PID"
 
     def __post_init__(self) -> None:
@@ -134,6 +156,11 @@ class PID:
         for v in self.gain_scale:
             if _concrete(v) and not (math.isfinite(v) and v > 0):
                 raise PIDError(f"gain_scale factors must be finite and > 0 (1: the hand rule), got {self.gain_scale!r}")
+        for k in ("ref_lead", "rate_lead"):
+            v = getattr(self, k)
+            if _concrete(v) and not (math.isfinite(v) and abs(v) <= REF_LEAD_MAX_S):
+                raise PIDError(f"{k} must be a lead time in [-{REF_LEAD_MAX_S:g}, {REF_LEAD_MAX_S:g}] s "
+                               f"(0: none, the hand rule), got {v!r}")
         if not (math.isfinite(self.ptos_alpha) and 0 < self.ptos_alpha <= 1):
             raise PIDError(f"ptos_alpha must be in (0, 1], got {self.ptos_alpha!r}")
         if self.integral_cap is not None and not (math.isfinite(self.integral_cap) and 0 < self.integral_cap <= 100):
@@ -199,12 +226,20 @@ class PID:
         p = state.params
         h = self.dt
         e = r - y
+        e_p = e  # the proportional term's error (led by ref_lead)
         if target is None:
             rd, u_rd = 0.0, 0.0
         else:
             step_max = self.ref_rate * h
             rd = xp.clip(target - r, -step_max, step_max) / h  # the shaped reference's next move [rad/s]
             u_rd = p.K_fv / p.K * rd
+            d = target - r  # what is left of the move: r(t + τ) − r = sgn(d)·clip(rate·τ, ±|d|)
+            if not (_concrete(self.ref_lead) and self.ref_lead == 0.0):
+                e_p = e + xp.sign(d) * xp.clip(self.ref_rate * self.ref_lead, -xp.abs(d), xp.abs(d))
+            if not (_concrete(self.rate_lead) and self.rate_lead == 0.0):
+                ahead = xp.sign(d) * xp.clip(self.ref_rate * self.rate_lead, -xp.abs(d), xp.abs(d))
+                rd = xp.clip(d - ahead, -step_max, step_max) / h  # ṙ at t + τ_D
+                u_rd = p.K_fv / p.K * rd
         kp, ki, kd = self._select(p, state.gains, y, xp)
         # T_f = T_d/N of the gains in use until now: a gain switch must not change this step's
         # derivative estimate, or the switch itself would move u (eq. 12–13 keep only e and ∫e).
@@ -215,8 +250,8 @@ class PID:
         acc = self.braking_accel(p)
 
         # Bumpless transfer (eq. 12–13), only where the old output was not saturated.
-        p_old = self._proportional(e, state.kp, state.kd, acc, xp)
-        p_new = self._proportional(e, kp, kd, acc, xp)
+        p_old = self._proportional(e_p, state.kp, state.kd, acc, xp)
+        p_new = self._proportional(e_p, kp, kd, acc, xp)
         v_old = p_old + state.integ - state.kd * (yd - rd) + uc + u_rd
         d_int = (p_old - p_new) - (state.kd - kd) * (yd - rd)
         integ = state.integ + xp.where(xp.abs(v_old) < U_MAX, d_int, 0.0)
