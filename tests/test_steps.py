@@ -125,3 +125,27 @@ def test_python_backend_agrees_with_jax():
     b = run_step_suite(law, NEW, cases=cases, backend="python", step_fn=law.step_py, init_fn=law.init_py,
                        sensors=True, noise_seed=3)
     assert np.max(np.abs(a.traces[0]["u"] - b.traces[0]["u"])) < 1e-6
+
+
+@pytest.mark.parametrize("seed", [2, 9])
+def test_suites_of_a_fleet_in_one_run_are_each_members_own_suite(seed):
+    """run_step_suites with per-plant parameters and noise seeds (the fleet's one vmapped run)
+    gives each plant the suite run_step_suite gives it alone: the law built from that plant's
+    parameters, its own noise."""
+    from benchmarks.loop.steps import run_step_suites
+    from mpc_throttle.control.catalog import jax_law
+    from mpc_throttle.model.fleet import sample_fleet
+
+    members = sample_fleet(2, seed).members
+    law = jax_law("pid", preset("new"), 0.002)
+    cases = tuple(c for c in STEP_SUITE if c.name in ("10→80", "9→11"))
+    plants = {"a": members[0], "b": members[1]}
+    seeds = {"a": seed, "b": seed + 100}
+    both = run_step_suites(law, dict(plants), plants, cases=cases, sensors=True, noise_seed=seeds)
+    for k, p in plants.items():
+        alone = run_step_suite(law, p, plant_params=p, cases=cases, sensors=True, noise_seed=seeds[k])
+        for a, b in zip(alone.metrics, both[k].metrics):
+            assert a.case.name == b.case.name
+            np.testing.assert_allclose([b.settle_s, b.overshoot_deg, b.sse_deg],
+                                       [a.settle_s, a.overshoot_deg, a.sse_deg], rtol=0, atol=1e-9)
+    assert both["a"].metrics[1].settle_s != both["b"].metrics[1].settle_s

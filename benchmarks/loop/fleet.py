@@ -321,7 +321,7 @@ def run_shard(task: ShardTask) -> dict[str, Any]:
     from benchmarks.loop.closed_loop import LoopInputs, LoopSettings, run_loops
     from benchmarks.loop.metrics import tracking_metrics
     from benchmarks.loop.split import run_split
-    from benchmarks.loop.steps import run_step_suite
+    from benchmarks.loop.steps import run_step_suites
 
     cfg = task.config
     dt = 1.0 / cfg.rate_hz
@@ -386,23 +386,25 @@ def run_shard(task: ShardTask) -> dict[str, Any]:
         records.append(rec)
 
     t1 = time.perf_counter()
-    if cfg.steps:
-        for i, rec in enumerate(records):
-            truth = task.params[i]
-            common = dict(plant_params=truth, dt=dt, substeps=cfg.substeps, sensors=True,
-                          noise_seed=steps_noise_seed(cfg.seed, rec["member"]), law_name=task.loop)
-            if adaptive:
-                if getattr(law, "resume", None) is not None:
-                    suite = run_step_suite(Resumed(law), rec["_end_state"], **common)
-                else:  # nothing of its own learnt: the law from the parameters it holds (the same
-                    # as Resumed's init; a law state with arrays, the MPC's table, is no lane params)
-                    suite = run_step_suite(law, ThrottleParams(**rec["held"]), **common)
-            else:
-                suite = run_step_suite(law, truth if task.way == "oracle" else task.calibration, **common)
+    if cfg.steps:  # every member's suite in one vmapped run (lanes = members × moves)
+        names = [str(rec["member"]) for rec in records]
+        plants = {k: task.params[i] for i, k in enumerate(names)}
+        seeds = {k: steps_noise_seed(cfg.seed, rec["member"]) for k, rec in zip(names, records)}
+        suite_law: Any = law
+        if adaptive and getattr(law, "resume", None) is not None:
+            suite_law, start = Resumed(law), {k: rec["_end_state"] for k, rec in zip(names, records)}
+        elif adaptive:  # nothing of its own learnt: the law from the parameters it holds (the same as
+            # Resumed's init; a law state with arrays, the MPC's table, is no lane params)
+            start = {k: ThrottleParams(**rec["held"]) for k, rec in zip(names, records)}
+        else:
+            start = {k: (plants[k] if task.way == "oracle" else task.calibration) for k in names}
+        suites = run_step_suites(suite_law, start, plants, dt=dt, substeps=cfg.substeps, sensors=True,
+                                 noise_seed=seeds, law_name=task.loop)
+        for k, rec in zip(names, records):
             rec["steps"] = {mt.case.name: {"ratio": float(mt.ratio), "settle_s": float(mt.settle_s),
                                            "t_opt_s": float(mt.t_opt_s), "overshoot_deg": float(mt.overshoot_deg),
                                            "sse_deg": float(mt.sse_deg)}
-                            for mt in suite.metrics if not mt.case.is_ramp}
+                            for mt in suites[k].metrics if not mt.case.is_ramp}
     for rec in records:
         rec.pop("_end_state", None)
     return {"loop": task.loop, "way": task.way, "members": records,

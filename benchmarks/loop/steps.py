@@ -378,32 +378,51 @@ def _jax_moves(law, params, plants, refs, theta0s, noise, dt, substeps, sensors,
     # run_loops gives θ at each control instant, the suite's samples are at the period ends: one
     # more period (reference held), and θ shifted by one
     r1 = np.tile(np.concatenate([refs, refs[:, -1:]], axis=1), (len(plants), 1))
-    n1 = np.tile(np.concatenate([noise, noise[:, -1:]], axis=1), (len(plants), 1, 1))
+    if noise.ndim == 4:  # one noise per plant: (plants, moves, n, 2)
+        n1 = np.concatenate([noise, noise[:, :, -1:]], axis=2).reshape(len(plants) * m, n + 1, 2)
+    else:
+        n1 = np.tile(np.concatenate([noise, noise[:, -1:]], axis=1), (len(plants), 1, 1))
     P = plants[0] if len(plants) == 1 else ThrottleParams.stack([p for p in plants for _ in range(m)])
     res = run_loops(law, params, P, P, LoopInputs(r1, np.zeros_like(r1), n1, r1 if preview else None), ls,
                     theta0=np.tile(theta0s, len(plants)))
     return res.theta[:, 1:].reshape(len(plants), m, n), res.u[:, :-1].reshape(len(plants), m, n)
 
 
-def run_step_suites(law: Any, params: ThrottleParams, plants: dict[str, ThrottleParams], *,
+def run_step_suites(law: Any, params: Any, plants: dict[str, ThrottleParams], *,
                     cases: tuple[StepCase, ...] = STEP_SUITE, dt: float = CONTROL_PERIOD_S, substeps: int = 10,
-                    law_name: str | None = None, sensors: bool = False, noise_seed: int = 0,
+                    law_name: str | None = None, sensors: bool = False, noise_seed: Any = 0,
                     preview: bool = False) -> dict[str, StepSuiteResult]:
     """:func:`run_step_suite` (JAX back-end, no warm-up) on several plants in one compiled, vmapped
     run: the law built from ``params`` on each plant of ``plants`` (name → parameters).
-    ``preview``: pass the reference as ``target=`` too (laws with the catalogue's ``preview``)."""
+    ``preview``: pass the reference as ``target=`` too (laws with the catalogue's ``preview``).
+
+    ``params`` may instead be a dict (plant name → what ``law.init`` takes for that plant: its own
+    parameters, or a law state for a law that resumes one) and ``noise_seed`` a dict (plant name →
+    seed): then each plant's suite is the one :func:`run_step_suite` gives with that plant's
+    ``params`` and ``noise_seed`` (a fleet's suites in one run instead of one run each)."""
     if not plants:
         raise StepSuiteError("give at least one plant")
     if not cases:
         raise StepSuiteError("give at least one StepCase")
+    names = list(plants)
+    for what, arg in (("params", params), ("noise_seed", noise_seed)):
+        if isinstance(arg, dict) and set(arg) != set(names):
+            raise StepSuiteError(f"{what} given per plant must name the plants {names}, got {list(arg)}")
     n_pre = int(round(PRE_ROLL_S / dt))
     n_max = n_pre + max(int(round(c.duration_s / dt)) for c in cases)
     t = (np.arange(n_max) - n_pre + 1) * dt
     refs = np.stack([c.reference((np.arange(n_max) - n_pre) * dt) for c in cases])
     theta0s = np.array([c.start_deg * _DEG for c in cases])
-    noise = (np.random.default_rng(noise_seed).standard_normal((len(cases), n_max, 2)) if sensors
-             else np.zeros((len(cases), n_max, 2)))
-    names = list(plants)
+
+    def draw(seed):
+        return (np.random.default_rng(seed).standard_normal((len(cases), n_max, 2)) if sensors
+                else np.zeros((len(cases), n_max, 2)))
+
+    noise = np.stack([draw(noise_seed[k]) for k in names]) if isinstance(noise_seed, dict) else draw(noise_seed)
+    if isinstance(params, dict):  # one lane per plant and move: each plant's own params, repeated per move
+        import jax
+
+        params = jax.tree.map(lambda *a: np.stack(a), *[params[k] for k in names for _ in cases])
     ys, us = _jax_moves(law, params, [plants[k] for k in names], refs, theta0s, noise, dt, substeps, sensors,
                         preview)
     return {k: _result(law, law_name, k, plants[k], cases, t, refs, ys[j], us[j], n_pre, dt)
