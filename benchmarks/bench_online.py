@@ -3,6 +3,7 @@
     python -m benchmarks.bench_online                          # PID, 10 members, seed 1, whole WLTC 3b
     python -m benchmarks.bench_online --n 16 --seed 2 --controller mpc
     python -m benchmarks.bench_online --seconds 600 --cost-only
+    python -m benchmarks.bench_online --n 6 --seconds 30 --key-off-check   # the lower spring's excitation
 
 The closed loop is the fleet benchmark's adaptive way (:mod:`benchmarks.loop.fleet`: its reference,
 its noise streams, the kernel's exact plant and default sensor chain, the 1.2 ms sample age passed
@@ -12,6 +13,12 @@ figures the estimator reports identified (the others keep the prior's value, mar
 over the fleet per figure: the share within issue 12's tolerances (5 %, 0.2°), the share
 identified, and the coverage of the estimate's reported std — the share of members whose truth
 lies within ±2 std — for the sandwich covariance the estimator reports and for sqrt(diag R⁻¹).
+
+``--key-off-check`` ends the drive with the throttle check an ECU runs in the after-run of a trip
+(:func:`key_off_check`: slow closed-loop ramps to 2° above the closed stop and up to 18°, both ways
+twice): the excitation of the lower spring that the WLTC lacks (it idles 0.2–0.4° below the lower
+edge, docs/identification.md).  Printed then too: per member the rows accepted and the rows the
+innovation gate refused, the figures' sandwich variance over the prior's.
 
 Cost: the NumPy estimator (the Pi supervisor's form) replayed on the first member's logged (u, y),
 CPU time per sample (``time.process_time``, so a loaded machine inflates it less than wall time).
@@ -27,8 +34,35 @@ import numpy as np
 
 from mpc_throttle.model.timing import CONTROL_PERIOD_S
 
+#: The key-off throttle check.  Production ECUs check the throttle in the after-run of every trip:
+#: they close the plate towards the lower stop (the potentiometers' zero) and move it through the
+#: limp-home band and back (the springs' return), and keep what they learnt for the next start.  The
+#: angles come from the travel and the published limp-home range of DV-E5-class throttles (5–16°
+#: from the closed stop, mpc_throttle.model.fleet.FleetSpec), never from the throttle's own
+#: parameters: down to ``low_deg`` above the closed stop (below any published lower edge, clear of
+#: the estimator's 0.3° stop margin), up to ``high_deg``, at ``rate_deg_s`` (the plate slides through
+#: both kinks, three times the estimator's motion threshold), both ways ``passes`` times (the
+#: friction's sign flips with the direction), ``dwell_s`` at each end, then back to where the
+#: drive ended.
+KEY_OFF_CHECK = {"low_deg": 2.0, "high_deg": 18.0, "rate_deg_s": 5.0, "dwell_s": 0.5, "passes": 2}
 
-def closed_loop(n: int, seed: int, loop: str, seconds: float | None):
+
+def key_off_check(r_end: float, theta_min: float, dt: float) -> np.ndarray:
+    """The reference [rad] of the key-off check (:data:`KEY_OFF_CHECK`) from ``r_end`` [rad] back to
+    it, for a throttle whose closed stop is ``theta_min`` [rad]."""
+    k = KEY_OFF_CHECK
+    step = math.radians(k["rate_deg_s"]) * dt
+    n_dwell = int(round(k["dwell_s"] / dt))
+    parts, at = [], float(r_end)
+    ends = [theta_min + math.radians(k["low_deg"]), theta_min + math.radians(k["high_deg"])]
+    for target in ends * int(k["passes"]) + [float(r_end)]:
+        n = max(int(math.ceil(abs(target - at) / step)), 1)
+        parts += [at + (target - at) * np.arange(1, n + 1) / n, np.full(n_dwell, target)]
+        at = target
+    return np.concatenate(parts)
+
+
+def closed_loop(n: int, seed: int, loop: str, seconds: float | None, check: bool = False):
     from benchmarks.loop.closed_loop import LoopInputs, LoopSettings, run_loops
     from benchmarks.loop.fleet import FleetConfig, build_law, cycle_noise, references, targets
     from identification.online_jax import jax_adaptation
@@ -43,9 +77,12 @@ def closed_loop(n: int, seed: int, loop: str, seconds: float | None):
     r, tg = references(cfg)["wltc3b"], targets(cfg)["wltc3b"]
     if seconds is not None:
         r, tg = r[: int(round(seconds / dt))], tg[: int(round(seconds / dt))]
+    new = preset("new")
+    if check:  # the noise streams are longer; their first samples, the drive's, are unchanged
+        ck = key_off_check(float(r[-1]), float(new.theta_min), dt)
+        r, tg = np.r_[r, ck], np.r_[tg, ck]
     members = sample_fleet(n, seed).members
     noise = np.stack([cycle_noise(seed, m, 0, r.size) for m in range(n)])
-    new = preset("new")
     est = jax_adaptation(new, dt, sensor_age_s=ls.sample_age_s)
     target = np.stack([tg] * n) if controller(loop).preview else None
     plants = ThrottleParams.stack(members)
@@ -90,6 +127,11 @@ def report(members, est, res) -> None:
     print("|z| ≤ 2, sandwich   " + " ".join(f"{100 * v:7.0f}%" for v in (np.abs(z_s) <= 2).mean(0)))
     print("|z| ≤ 2, R⁻¹ only   " + " ".join(f"{100 * v:7.0f}%" for v in (np.abs(z_r) <= 2).mean(0)))
     print("median |z| sandwich " + " ".join(f"{v:8.2f}" for v in np.median(np.abs(z_s), 0)))
+    print("rows accepted / refused by the innovation gate, and the sandwich variance over the prior's:")
+    for i in range(len(members)):
+        st = jax.tree.map(lambda a, i=i: np.asarray(a[i]), res.est_state)
+        ratio = np.diag(np.asarray(core.covariance(c, st, np))) / c.P0diag
+        print(f"{i:6d} {int(st.rows):7d} / {int(st.outliers):6d}   " + " ".join(f"{v:8.3g}" for v in ratio))
 
 
 def cost(u: np.ndarray, y: np.ndarray, sample_age_s: float, n: int = 30000) -> None:
@@ -114,12 +156,16 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--controller", default="pid", help="catalogue loop: pid, str, mrac, mpc (default pid)")
     ap.add_argument("--seconds", type=float, default=None, help="the first S seconds of the WLTC (default: all)")
     ap.add_argument("--cost-only", action="store_true", help="only the NumPy estimator's cost (one member)")
+    ap.add_argument("--key-off-check", action="store_true",
+                    help="end the drive with the ECU's key-off throttle check (slow ramps through the band)")
     args = ap.parse_args(argv)
     if args.n < 1 or (args.seconds is not None and not (math.isfinite(args.seconds) and args.seconds > 1.0)):
         ap.error("--n must be ≥ 1 and --seconds > 1")
-    members, est, res, wall = closed_loop(1 if args.cost_only else args.n, args.seed, args.controller, args.seconds)
+    members, est, res, wall = closed_loop(1 if args.cost_only else args.n, args.seed, args.controller, args.seconds,
+                                      args.key_off_check)
     print(f"{args.controller}, {len(members)} members, seed {args.seed}, "
-          f"{res.u.shape[1] * CONTROL_PERIOD_S:.0f} s of WLTC 3b: closed loop {wall:.0f} s wall")
+          f"{res.u.shape[1] * CONTROL_PERIOD_S:.0f} s of WLTC 3b"
+          f"{' and the key-off check' if args.key_off_check else ''}: closed loop {wall:.0f} s wall")
     if not args.cost_only:
         report(members, est, res)
     from benchmarks.loop.closed_loop import LoopSettings
