@@ -227,6 +227,11 @@ def fleet_tables(doc: dict[str, Any]) -> str:
                  f"{w['shards_wall']:.1f} s (cycle runs {w['cycles_compute']:.1f} s and step suite "
                  f"{w['steps_compute']:.1f} s of compute; {w['scheduler']}), outputs {w.get('outputs', 0.0):.1f} s, "
                  f"total {w['total']:.1f} s")
+    if "cpu_total" in w:
+        cpu = w["cpu_per_shard_stage"]
+        lines.append(f"CPU time (this process, all threads): cycle runs "
+                     f"{sum(v for k, v in cpu.items() if k.startswith('cycles_')):.1f} s, step suite "
+                     f"{sum(v for k, v in cpu.items() if k.startswith('steps_')):.1f} s, total {w['cpu_total']:.1f} s")
     return "\n".join(lines)
 
 

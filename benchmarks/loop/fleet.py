@@ -314,7 +314,9 @@ def jax_tree_numpy(tree: Any) -> Any:
 def run_shard(task: ShardTask) -> dict[str, Any]:
     """Run one shard: the cycles vmapped over its members, then the step suite per member.
 
-    Returns ``{"loop", "way", "members": [record per member], "wall_s": {"cycles", "steps"}}``; a
+    Returns ``{"loop", "way", "members": [record per member], "wall_s": {"cycles", "steps"},
+    "cpu_s": {"cycles", "steps"}}`` (CPU time of the process, every thread: on a shared machine the
+    work, where the wall time is the work and the waiting); a
     record has the cycle figures (per cycle and combined), the step suite's per-move figures and,
     for the adaptive way, the parameters held at the end with their errors and the learnt figures.
     """
@@ -355,13 +357,13 @@ def run_shard(task: ShardTask) -> dict[str, Any]:
         from identification.online_jax import jax_adaptation
 
         adapt = jax_adaptation(task.calibration, dt=dt, sensor_age_s=loop_settings.sample_age_s)
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     if adaptive:
         res = run_loops(law, p_ctrl, p_plant, p_plant, LoopInputs(R, 0.0, N, target), loop_settings, adapt)
     else:  # no adaptation in the loop (laws frozen): split in time, segments per lane (benchmarks.loop.split)
         res, _ = run_split(law, p_ctrl, p_plant, p_plant, LoopInputs(R, 0.0, N, target),
                            [lengths[c] for _, _, c in lanes], loop_settings)
-    t_cycles = time.perf_counter() - t0
+    t_cycles, c_cycles = time.perf_counter() - t0, time.process_time() - c0
 
     records = []
     for i, m in enumerate(task.members):
@@ -385,7 +387,7 @@ def run_shard(task: ShardTask) -> dict[str, Any]:
             rec["_end_state"] = end
         records.append(rec)
 
-    t1 = time.perf_counter()
+    t1, c1 = time.perf_counter(), time.process_time()
     if cfg.steps:  # every member's suite in one vmapped run (lanes = members × moves)
         names = [str(rec["member"]) for rec in records]
         plants = {k: task.params[i] for i, k in enumerate(names)}
@@ -408,7 +410,8 @@ def run_shard(task: ShardTask) -> dict[str, Any]:
     for rec in records:
         rec.pop("_end_state", None)
     return {"loop": task.loop, "way": task.way, "members": records,
-            "wall_s": {"cycles": t_cycles, "steps": time.perf_counter() - t1}}
+            "wall_s": {"cycles": t_cycles, "steps": time.perf_counter() - t1},
+            "cpu_s": {"cycles": c_cycles, "steps": time.process_time() - c1}}
 
 
 # ------------------------------------------------------------------------------- the whole run
@@ -432,7 +435,7 @@ def run_fleet(cfg: FleetConfig, client: Any = None, progress: Callable[[int, int
     """
     from mpc_throttle.model.fleet import sample_fleet
 
-    t_start = time.perf_counter()
+    t_start, c_start = time.perf_counter(), time.process_time()
     calibration = _load_calibration(cfg)
     fleet = sample_fleet(cfg.n, cfg.seed)
     t_draw = time.perf_counter() - t_start
@@ -462,10 +465,13 @@ def run_fleet(cfg: FleetConfig, client: Any = None, progress: Callable[[int, int
 
     records: dict[str, dict[str, list[dict[str, Any]]]] = {}
     compute: dict[str, float] = {}
+    cpu: dict[str, float] = {}
     for res in results:
         records.setdefault(res["loop"], {}).setdefault(res["way"], []).extend(res["members"])
-        for stage, v in res["wall_s"].items():
-            compute[f"{stage}_{res['loop']}_{res['way']}"] = compute.get(f"{stage}_{res['loop']}_{res['way']}", 0.0) + v
+        for into, part in ((compute, "wall_s"), (cpu, "cpu_s")):
+            for stage, v in res.get(part, {}).items():
+                key = f"{stage}_{res['loop']}_{res['way']}"
+                into[key] = into.get(key, 0.0) + v
     for loop in records:
         for way in records[loop]:
             records[loop][way].sort(key=lambda r: r["member"])
@@ -483,6 +489,9 @@ def run_fleet(cfg: FleetConfig, client: Any = None, progress: Callable[[int, int
     doc["wall_s"] = {"fleet_draw": t_draw, "references": t_refs, "shards_wall": t_shards,
                      "cycles_compute": cyc, "steps_compute": stp, "per_shard_stage": compute,
                      "total": time.perf_counter() - t_start,
+                     # CPU seconds of this process (all threads; with Dask workers elsewhere, only
+                     # this process's): what the run costs on an idle machine, whatever the load
+                     "cpu_per_shard_stage": cpu, "cpu_total": time.process_time() - c_start,
                      "scheduler": "in-process" if client is None else str(getattr(client, "scheduler_info", dict)()
                                                                            .get("address", "dask"))}
     return doc
