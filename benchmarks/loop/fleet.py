@@ -339,20 +339,26 @@ def run_shard(task: ShardTask) -> dict[str, Any]:
     refs = references(cfg)
     lengths = {c: len(r) for c, r in refs.items()}
     n_max = max(lengths.values())
+    loop_settings = LoopSettings(dt=dt, substeps=cfg.substeps)
+    if adaptive and n_max > loop_settings.chunk:
+        # the unsplit run's inputs built at the length the kernel's chunked scan pads them to (last
+        # sample held, as it does): the same numbers without the kernel's padded copy of every input
+        n_max = -(-n_max // loop_settings.chunk) * loop_settings.chunk
     lanes = [(i, m, c) for ci, c in enumerate(cfg.cycles) for i, m in enumerate(task.members)]
     R = np.stack([np.r_[refs[c], np.full(n_max - lengths[c], refs[c][-1])] for _, _, c in lanes])
     target = None
     if controller(task.loop).preview and cfg.ref_rate_deg_s == DEFAULT_REF_RATE_DEG_S:
         tg = targets(cfg)
         target = np.stack([np.r_[tg[c], np.full(n_max - lengths[c], tg[c][-1])] for _, _, c in lanes])
+    n_cyc = max(lengths.values())
     N = np.zeros((len(lanes), n_max, 2))
     for k, (_, m, c) in enumerate(lanes):
         N[k, :lengths[c]] = cycle_noise(cfg.seed, m, cfg.cycles.index(c), lengths[c])
+    N[:, n_cyc:] = N[:, n_cyc - 1:n_cyc]  # past the longest cycle: its last sample held (the kernel's padding)
     plants = [task.params[i] for i, _, _ in lanes]
     p_plant = ThrottleParams.stack(plants)
     p_ctrl = p_plant if task.way == "oracle" else ThrottleParams.stack([task.calibration] * len(lanes))
     adapt = None
-    loop_settings = LoopSettings(dt=dt, substeps=cfg.substeps)
     if adaptive:
         from identification.online_jax import jax_adaptation
 
