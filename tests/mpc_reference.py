@@ -93,7 +93,10 @@ def cvxpy_uncondensed(params, settings: MPCSettings, phi: np.ndarray, gamma: np.
     for i in range(len(s.blocks)):
         cons += [w[i] + c <= 100.0, w[i] + c >= -100.0]
     err = x - ref
-    cost = sum(cp.quad_form(err[k], Q) for k in range(1, n)) + cp.quad_form(err[n], P)
+    # ‖L e‖² with LᵀL = Q (and the terminal P): the same cost as quad_form, written so that the
+    # problem is DPP and cvxpy compiles it once for all the points
+    Lq, Lp = np.sqrt(Q), scipy.linalg.cholesky(P)
+    cost = sum(cp.sum_squares(Lq @ err[k]) for k in range(1, n)) + cp.sum_squares(Lp @ err[n])
     cost += s.r_u * cp.sum_squares(wk) + s.r_du * cp.sum_squares(cp.hstack([wk[0] - wprev, cp.diff(wk)]))
     cost += s.rho_quadratic * cp.square(sl) + s.rho_linear * sl
     prob = cp.Problem(cp.Minimize(cost), cons)
@@ -106,7 +109,7 @@ def cvxpy_uncondensed(params, settings: MPCSettings, phi: np.ndarray, gamma: np.
         x0.value = np.array([e0, om0])
         wprev.value, c.value, r.value = w_prev, c_val, r_val
         ref.value = np.column_stack([R[:n + 1], (R[1:n + 2] - R[:n + 1]) / s.dt])
-        prob.solve(ignore_dpp=True, **CLARABEL)  # a reference, not a fast path
+        prob.solve(**CLARABEL)
         assert prob.status == "optimal", prob.status
         return float(w.value[0]), float(sl.value)
 

@@ -9,6 +9,9 @@ from hypothesis import strategies as st
 
 from deploy_pi import protocol as P
 
+#: hypothesis examples per fuzz property; `python -m benchmarks.bench_fuzz` runs 10⁶ seeded inputs
+FUZZ_EXAMPLES = 2_000
+
 
 def test_crc16_matches_the_catalogue_check_value_and_binascii():
     # CRC-16/CCITT-FALSE check value from the CRC catalogue (Greg Cook's "reveng" list).
@@ -69,7 +72,7 @@ def test_encoding_errors_are_clear():
         P.encode_param(0, 300, 1.0)
 
 
-@settings(max_examples=10_000, derandomize=True, deadline=None,
+@settings(max_examples=FUZZ_EXAMPLES, derandomize=True, deadline=None,
           suppress_health_check=[HealthCheck.too_slow])
 @given(st.binary(max_size=200), st.lists(st.integers(0, 255), max_size=4))
 def test_decoder_survives_random_bytes(data, cuts):
@@ -137,7 +140,7 @@ def _frames_and_junk():
     return st.lists(st.one_of(good, nested, corrupt, truncated, junk), max_size=6).map(b"".join)
 
 
-@settings(max_examples=10_000, derandomize=True, deadline=None,
+@settings(max_examples=FUZZ_EXAMPLES, derandomize=True, deadline=None,
           suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
 @given(_frames_and_junk(), st.lists(st.integers(0, 400), max_size=8))
 def test_the_decoded_frames_do_not_depend_on_the_chunking(stream, cuts):
