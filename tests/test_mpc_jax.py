@@ -65,6 +65,35 @@ def test_vmapped_searches_agree_with_the_full_search_and_numpy(table):
         assert int(k_walk[i]) == evaluate(table, P_np[i], int(hints[i]))[1]
 
 
+def test_lane_selective_search_gives_every_lane_the_walks_region(table):
+    """Under vmap only the lanes whose hint fails are searched, a group at a time: with lanes in and
+    out of their regions (more out than one group holds), a table shared or per lane, and vmap
+    nested, every lane gets the region of the per-lane walk and of the NumPy point location."""
+    from mpc_throttle.control.mpc import evaluate
+    from mpc_throttle.control.mpc.jax_form import SEARCH_GROUP
+
+    jt = jax_table(table)
+    rng = np.random.default_rng(34)
+    s = MPCSettings()
+    n = 6 * SEARCH_GROUP
+    P_np = seeded_points(preset("new"), s, build_qp(preset("new"), s), n, 35)[0]
+    P = jnp.asarray(P_np)
+    _, k_full = jax.vmap(lambda pv, h: evaluate_jax(jt, pv, h, search_always=True))(P, jnp.zeros(n, jnp.int32))
+    wrong = rng.random(n) < 0.5  # about half the lanes left their region
+    hints = jnp.asarray(np.where(wrong, rng.integers(0, table.n_regions, n), np.asarray(k_full)), dtype=jnp.int32)
+    ref_w, ref_k = jax.vmap(lambda pv, h: evaluate_jax(jt, pv, h, batched=False))(P, hints)  # per-lane walk
+    w, k = jax.jit(jax.vmap(lambda pv, h: evaluate_jax(jt, pv, h)))(P, hints)
+    per_lane = jax.tree.map(lambda a: jnp.broadcast_to(a, (n, *a.shape)), jt)
+    w_b, k_b = jax.vmap(lambda t, pv, h: evaluate_jax(t, pv, h))(per_lane, P, hints)
+    w_n, k_n = jax.vmap(jax.vmap(lambda pv, h: evaluate_jax(jt, pv, h)))(P.reshape(6, -1, P.shape[1]),
+                                                                         hints.reshape(6, -1))
+    for kk, ww in ((k, w), (k_b, w_b), (k_n.reshape(-1), w_n.reshape(-1))):
+        np.testing.assert_array_equal(np.asarray(kk), np.asarray(ref_k))
+        np.testing.assert_allclose(np.asarray(ww), np.asarray(ref_w), atol=1e-12)
+    for i in range(n):
+        assert int(k[i]) == evaluate(table, P_np[i], int(hints[i]))[1]
+
+
 def test_jax_law_under_scan_matches_the_numpy_law_step_by_step(table):
     p = preset("new")
     np_law = ExplicitMPC()

@@ -10,10 +10,12 @@ critical region, so it agrees with OSQP to the solvers' tolerances: tests/test_m
         argmin_i max(A[i] ξ − b[i])   otherwise                   (all regions; first inside)
     u = clip(g[k]·ξ + g0[k] + c, −100, 100)
 
-Under ``jit`` without ``vmap`` the search runs only when the plate leaves the last region
-(``lax.cond``); under ``vmap`` both branches run (still exact).  The table, the observer gain and
-the parameters live in the state, so :meth:`ExplicitMPCJax.set_params` can take new parameters
-(and, outside ``jit``, a rebuilt table when the linear part drifted).
+The search runs only when the hint fails: unvmapped behind a ``lax.cond``; under ``vmap`` a
+batching rule gathers the lanes whose hint failed and searches only those, a group at a time
+(a ``lax.cond`` per lane would become a select there, and every lane would pay the whole search).
+The table, the observer gain and the parameters live in the state, so
+:meth:`ExplicitMPCJax.set_params` can take new parameters (and, outside ``jit``, a rebuilt table
+when the linear part drifted).
 """
 
 from __future__ import annotations
@@ -74,24 +76,14 @@ def _full_search(table: JaxTable, xi: jax.Array, dtype) -> jax.Array:
     return jnp.where(jnp.any(inside), jnp.argmax(inside), jnp.argmin(viol)).astype(dtype)
 
 
-def evaluate_jax(table: JaxTable, p: jax.Array, hint: jax.Array, search_always: bool = False,
-                 batched: bool = True):
-    """(w₀*, region) for the QP parameter p; the JAX twin of :func:`.explicit.evaluate`.
+def _in_region(table: JaxTable, xi: jax.Array, k: jax.Array) -> jax.Array:
+    """ξ lies in region k (all its facets, to the table's tolerance)."""
+    return jnp.max(table.A[k] @ xi - table.b[k]) <= _TOL
 
-    The hint is checked first (20 rows).  Only if it does not hold ξ does a ``while_loop`` run:
-    its first pass checks the hint's neighbours, the next ones the regions in order, a chunk at a
-    time, until one holds ξ.  Under ``vmap`` the loop runs until every lane has its region, so a
-    batch pays for a search only in the periods where some lane left its region, never in the
-    others.  With ``batched=False`` the loop also sits behind a ``lax.cond`` on the hint, which
-    skips it outright in an unbatched loop (fastest for one lane; under ``vmap`` the cond becomes a
-    select and that form is several times slower).  ``search_always`` checks every region at once
-    (a reference for the tests).
-    """
-    xi = jnp.clip((p - table.centre) / table.half, -1.0, 1.0)
-    if search_always:
-        k = _full_search(table, xi, hint.dtype)
-        return table.g[k] @ xi + table.g0[k], k
-    in_hint = jnp.max(table.A[hint] @ xi - table.b[hint]) <= _TOL
+
+def _walk(table: JaxTable, xi: jax.Array, hint: jax.Array, in_hint: jax.Array) -> jax.Array:
+    """One lane's search from its hint: the hint's neighbours, then the regions in order a chunk at a
+    time until one holds ξ, else the least violated one checked."""
     size = table.neighbours.shape[1]
     n_chunks = table.A_pad.shape[0] // size
     offsets = jnp.arange(size, dtype=hint.dtype)
@@ -111,12 +103,114 @@ def evaluate_jax(table: JaxTable, p: jax.Array, hint: jax.Array, search_always: 
         return (i + 1, hit, jnp.where(hit, idx[jnp.argmax(inside)], k),
                 jnp.where(better, v[j], bv), jnp.where(better, idx[j], bk))
 
-    def search(_):
-        init = (jnp.asarray(-1), in_hint, hint, jnp.asarray(jnp.inf), hint)
-        _, found, k, _, best = jax.lax.while_loop(cond, body, init)
-        return jnp.where(found, k, best)
+    init = (jnp.asarray(-1), in_hint, hint, jnp.asarray(jnp.inf), hint)
+    _, found, k, _, best = jax.lax.while_loop(cond, body, init)
+    return jnp.where(found, k, best)
 
-    k = search(None) if batched else jax.lax.cond(in_hint, lambda _: hint, search, None)
+
+#: lanes whose last region no longer holds ξ, searched together in one pass of the batched search
+#: (:func:`_locate_vmap`); more in one period take further passes.  In the benchmark's split MPC
+#: run (hundreds of lanes) about 0.4 % of the lanes leave their region in a period, about one lane
+#: per period, so a period takes one pass or none
+SEARCH_GROUP = 8
+
+
+def _group_search(table: JaxTable, xi: jax.Array, hint: jax.Array) -> jax.Array:
+    """:func:`_walk`'s region for a group of lanes at once, ``xi`` (G, NP), ``hint`` (G,): the
+    hints' neighbours for every lane, and only if one of them holds none, all regions (in order:
+    the first that holds ξ, else the least violated, a neighbour first on a tie), as :func:`_walk`."""
+    nb = table.neighbours[hint]  # (G, C): the padded columns repeat the first neighbour
+    v = jnp.max(jnp.einsum("gcmn,gn->gcm", table.A_pad[nb], xi) - table.b_pad[nb], axis=2)  # (G, C)
+    inside = v <= _TOL
+    hit = jnp.any(inside, axis=1)
+    rows = jnp.arange(nb.shape[0])
+    k_nb = nb[rows, jnp.argmax(inside, axis=1)]
+    j = jnp.argmin(v, axis=1)
+    v_best, k_best = v[rows, j], nb[rows, j]
+
+    def everywhere(_):
+        R, m, n = table.A.shape
+        V = jnp.max((table.A.reshape(R * m, n) @ xi.T).reshape(R, m, -1) - table.b[:, :, None], axis=1)  # (R, G)
+        ins = V <= _TOL
+        jb = jnp.argmin(V, axis=0)
+        least = jnp.where(V[jb, rows] < v_best, jb.astype(hint.dtype), k_best)
+        return jnp.where(jnp.any(ins, axis=0), jnp.argmax(ins, axis=0).astype(hint.dtype), least)
+
+    k_all = jax.lax.cond(jnp.all(hit), lambda _: k_nb, everywhere, None)
+    return jnp.where(hit, k_nb, k_all)
+
+
+class _Search(NamedTuple):
+    """The part of the table the search reads (the arrays of :class:`JaxTable` of the same names)."""
+
+    A: jax.Array
+    b: jax.Array
+    neighbours: jax.Array
+    A_pad: jax.Array
+    b_pad: jax.Array
+
+
+@jax.custom_batching.custom_vmap
+def _locate_lanes(table: _Search, xi: jax.Array, hint: jax.Array) -> jax.Array:
+    """The region holding ξ, from the hint: one lane (the search behind a ``lax.cond``, run only
+    when the hint fails).  Under ``vmap`` (:func:`_locate_vmap`) only the lanes whose hint fails
+    are searched."""
+    in_hint = _in_region(table, xi, hint)
+    return jax.lax.cond(in_hint, lambda _: hint, lambda _: _walk(table, xi, hint, in_hint), None)
+
+
+@_locate_lanes.def_vmap
+def _locate_vmap(axis_size: int, in_batched: Any, table: _Search, xi: jax.Array, hint: jax.Array):
+    """The batching rule of :func:`_locate_lanes`: every lane checks its hint (cheap); the lanes it
+    fails are gathered, :data:`SEARCH_GROUP` at a time, and searched together (:func:`_group_search`),
+    so a period costs a search only for the lanes that left their region, and none when no lane
+    did.  Under ``vmap`` a ``lax.cond`` per lane would become a select and every lane would pay
+    the whole search.  A table that differs lane by lane (batched) falls back to every lane's own
+    walk."""
+    t_b, xi_b, h_b = in_batched
+    xi = xi if xi_b else jnp.broadcast_to(xi, (axis_size, *xi.shape))
+    hint = hint if h_b else jnp.broadcast_to(hint, (axis_size,))
+    if any(jax.tree.leaves(t_b)):
+        tb = jax.tree.map(lambda a, b: a if b else jnp.broadcast_to(a, (axis_size, *a.shape)), table, t_b)
+        return jax.vmap(lambda t, x, h: _walk(t, x, h, _in_region(t, x, h)))(tb, xi, hint), True
+    todo = jnp.logical_not(jax.vmap(lambda x, h: _in_region(table, x, h))(xi, hint))
+    g = min(SEARCH_GROUP, axis_size)
+
+    def cond(s):
+        return jnp.any(s[1])
+
+    def body(s):
+        k, todo = s
+        (idx,) = jnp.nonzero(todo, size=g, fill_value=axis_size)  # the first g lanes to search
+        safe = jnp.where(idx < axis_size, idx, 0)
+        found = _group_search(table, xi[safe], hint[safe])
+        return k.at[idx].set(found, mode="drop"), todo.at[idx].set(False, mode="drop")
+
+    k, _ = jax.lax.while_loop(cond, body, (hint, todo))
+    return k, True
+
+
+def evaluate_jax(table: JaxTable, p: jax.Array, hint: jax.Array, search_always: bool = False,
+                 batched: bool = True):
+    """(w₀*, region) for the QP parameter p; the JAX twin of :func:`.explicit.evaluate`.
+
+    The hint is checked first (44 facets).  Only if it does not hold ξ is the table searched: the
+    hint's neighbours, then the regions in order, until one holds ξ (else the least violated).
+    Under ``vmap`` (``batched``, the default) only the lanes whose hint failed are searched, a
+    group at a time (:func:`_locate_vmap`), so a batch pays for a search only for the lanes that
+    left their region; unvmapped, the search sits behind a ``lax.cond`` on the hint.  With
+    ``batched=False`` the search is the per-lane form (a ``while_loop`` behind a ``lax.cond``:
+    under ``vmap`` every lane runs it), kept as a reference.  ``search_always`` checks every region
+    at once (a reference for the tests).
+    """
+    xi = jnp.clip((p - table.centre) / table.half, -1.0, 1.0)
+    if search_always:
+        k = _full_search(table, xi, hint.dtype)
+    elif batched:
+        k = _locate_lanes(_Search(table.A, table.b, table.neighbours, table.A_pad, table.b_pad), xi, hint)
+    else:
+        in_hint = _in_region(table, xi, hint)
+        k = jax.lax.cond(in_hint, lambda _: hint, lambda _: _walk(table, xi, hint, in_hint), None)
     return table.g[k] @ xi + table.g0[k], k
 
 
