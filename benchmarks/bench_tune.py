@@ -1,6 +1,6 @@
 """The gradient tuner against the derivative-free baseline, on the same wall-time budget.
 
-    python -m benchmarks.bench_tune [--controller pid|mpc] [--fleet 4] [--seconds 5] [--budget 240] [--seed 1]
+    python -m benchmarks.bench_tune [--controller pid|mpc] [--leads] [--fleet 4] [--seconds 5] [--budget 240] [--seed 1]
 
 Both start from the hand rule (z = 0) on the same tuning problem (fleet seed S, the busiest
 ``--seconds`` of wltc3b and us06, the step moves; :mod:`benchmarks.tune`): Adam with ``jax.grad``
@@ -50,16 +50,20 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seconds", type=float, default=5.0)
     ap.add_argument("--budget", type=float, default=240.0, help="wall time per method [s]")
     ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--leads", action="store_true", help="PID: its reference leads tuned too (six parameters)")
     ap.add_argument("--fidelity", action="store_true", help="the smooth loops against the exact plant")
     a = ap.parse_args(argv)
     if not (a.fleet >= 1 and a.seconds >= 1.0 and a.budget > 0 and a.seed >= 0):
         print("bench_tune: error: --fleet ≥ 1, --seconds ≥ 1, --budget > 0 and --seed ≥ 0 are needed")
         return 2
+    if a.leads and a.controller != "pid":
+        print("bench_tune: error: --leads is a PID option (its reference leads)")
+        return 2
     if a.fidelity:
         return fidelity(a.fleet, a.seed)
     s = SmoothLoop(chunk=250)
     cs = CostSettings()
-    sp = space(a.controller)
+    sp = space(a.controller, leads=a.leads)
     calib = load_throttle("new")
     R, A, L = cycle_windows(["wltc3b", "us06"], a.seconds, s.dt)
     train = build_batch(sample_fleet(a.fleet, a.seed).members, calib, R, A, L, s)

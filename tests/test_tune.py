@@ -33,7 +33,8 @@ def _ramp_windows(seed: int, n: int) -> tuple[np.ndarray, np.ndarray]:
 
 
 _S = SmoothLoop(chunk=50)
-_VG = loss_and_grad(PIDSpace(), _S, CostSettings())  # one compile for every seed (same shapes)
+_LEADS = PIDSpace(leads=True)  # the gains and the reference leads: every PID parameter the tuner has
+_VG = loss_and_grad(_LEADS, _S, CostSettings())  # one compile for every seed (same shapes)
 
 
 @pytest.mark.parametrize("seed", [3, 11])
@@ -43,7 +44,7 @@ def test_gradient_matches_central_differences(seed):
     r, tg = _ramp_windows(seed, 100)
     batch = build_batch(fleet.members, load_throttle("new"), r, tg, [100, 100], s,
                         step_moves=((20.0, 21.0),), step_after_s=0.1)
-    space = PIDSpace()
+    space = _LEADS
     vg = _VG
     norms = {k: jnp.asarray(np.float64(1.0)) for k in NORMED}
     z = np.random.default_rng(seed).normal(0.0, 0.2, space.size)
@@ -64,13 +65,20 @@ def test_gradient_matches_central_differences(seed):
 
 def test_map_is_the_hand_rule_at_zero_and_inverts():
     sp = PIDSpace()
-    st = sp.settings_json(sp.zero())
-    assert st == {"gain_scale": [1.0, 1.0, 1.0], "derivative_n": 10.0, "ref_lead": 0.0, "rate_lead": 0.0}
+    assert sp.size == 4 and sp.settings_json(sp.zero()) == {"gain_scale": [1.0, 1.0, 1.0], "derivative_n": 10.0}
     z = np.random.default_rng(5).normal(0.0, 0.5, sp.size)
     st = sp.settings_json(z)
     assert all(0.25 < v < 4.0 for v in st["gain_scale"]) and 4.0 < st["derivative_n"] < 25.0
-    assert all(0.0 < abs(st[k]) < 2 * DT for k in ("ref_lead", "rate_lead"))
     np.testing.assert_allclose(sp.from_settings(st), z, rtol=1e-9, atol=1e-12)
+    sl = PIDSpace(leads=True)
+    assert sl.size == 6 and sl.settings_json(sl.zero()) == {**sp.settings_json(sp.zero()), "ref_lead": 0.0,
+                                                           "rate_lead": 0.0}
+    z = np.random.default_rng(6).normal(0.0, 0.5, sl.size)
+    st = sl.settings_json(z)
+    assert all(0.0 < abs(st[k]) < 2 * DT for k in ("ref_lead", "rate_lead"))
+    np.testing.assert_allclose(sl.from_settings(st), z, rtol=1e-9, atol=1e-12)
+    with pytest.raises(ValueError, match="leads"):
+        sp.from_settings(st)  # a tuning with leads does not fit the space without them
 
 
 def test_pid_gain_scale_scales_every_region_and_rejects_bad_factors():

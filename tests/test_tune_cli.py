@@ -30,6 +30,11 @@ def test_tuning_file_reaches_both_builders(tmp_path):
         np.testing.assert_allclose(b, (1.3 * a[0], 0.7 * a[1], 1.1 * a[2]), rtol=1e-12)
     law = pi_law("pid", settings=st)
     assert law.gain_scale == (1.3, 0.7, 1.1) and law.derivative_n == 12.0
+    assert law.ref_lead == law.rate_lead == 0.0  # a file without leads: none
+    _write(tmp_path / "l.json", {"format": TUNING_FORMAT, "controller": "pid",
+                                 "settings": {"gain_scale": [1, 1, 1], "ref_lead": -0.001, "rate_lead": 0.002}})
+    law = pi_law("pid", settings=load_tuning(tmp_path / "l.json")[1])
+    assert (law.ref_lead, law.rate_lead) == (-0.001, 0.002)
 
 
 @pytest.mark.parametrize("doc, words", [
@@ -38,6 +43,7 @@ def test_tuning_file_reaches_both_builders(tmp_path):
     ({"format": TUNING_FORMAT, "controller": "pid", "settings": {"kp": 1.0}}, "unknown pid setting"),
     ({"format": TUNING_FORMAT, "controller": "pid", "settings": {"gain_scale": [1, 0, 1]}}, "gain_scale"),
     ({"format": TUNING_FORMAT, "controller": "pid", "settings": {"derivative_n": "ten"}}, "must be numbers"),
+    ({"format": TUNING_FORMAT, "controller": "pid", "settings": {"ref_lead": 0.5}}, "ref_lead"),
 ])
 def test_bad_tuning_files_say_what(tmp_path, doc, words):
     with pytest.raises(TuningFileError, match=words):

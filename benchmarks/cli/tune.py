@@ -57,6 +57,8 @@ def add_tune(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--budget", type=float, default=None,
                    help="wall-time budget of the tuning [s] (default: none for the gradient; 600 for nelder-mead)")
     p.add_argument("--lr", type=float, default=0.05, help="Adam step size in the unconstrained space (0.05)")
+    p.add_argument("--leads", action="store_true",
+                   help="PID: tune its reference leads too (ref_lead, rate_lead; six parameters, default four)")
     p.add_argument("--risk", choices=("mean", "cvar"), default="mean", help="fleet aggregate of the cost")
     p.add_argument("--calibration", default="new", metavar="PRESET|FILE.json",
                    help="parameters the controller is built from (default new, as in run)")
@@ -79,6 +81,8 @@ def _check(args: argparse.Namespace) -> dict[str, Any]:
     name = str(args.controller).strip().lower()
     if name not in SPACES:
         raise TuneInputError(f"--controller {args.controller!r} cannot be tuned yet; choose from {', '.join(SPACES)}")
+    if args.leads and name != "pid":
+        raise TuneInputError(f"--leads is a PID option (its reference leads); --controller {name} has none")
     for flag, v in (("--fleet", args.fleet), ("--validate-fleet", args.validate_fleet)):
         if v is not None and not (1 <= v <= 4096):
             raise TuneInputError(f"{flag} must be a number of throttles in [1, 4096], got {v}")
@@ -156,7 +160,7 @@ def cmd_tune(args: argparse.Namespace) -> int:
     c = _check(args)
     say = (lambda *_: None) if args.quiet else (lambda text: print(text, flush=True))
     t0 = time.perf_counter()
-    sp = space(c["controller"])
+    sp = space(c["controller"], leads=args.leads)
     s = SmoothLoop(chunk=250)
     cs = CostSettings(risk=args.risk)
     calib = c["calibration"]
@@ -229,7 +233,7 @@ def cmd_tune(args: argparse.Namespace) -> int:
 
     doc = {"format": TUNING_FORMAT, "controller": c["controller"], "settings": res.settings,
            "tuned_on": {"fleet": args.fleet, "seed": args.seed, "cycles": c["cycles"], "seconds": args.seconds,
-                        "iterations": len(res.history) - 1, "lr": args.lr, "risk": args.risk,
+                        "iterations": len(res.history) - 1, "lr": args.lr, "risk": args.risk, "leads": args.leads,
                         "method": args.method, "batch_members": mb, "batch_seconds": mbs if stochastic else None,
                         "calibration": args.calibration, "z": [float(v) for v in res.z]},
            "cost_history": res.history,

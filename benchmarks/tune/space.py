@@ -1,6 +1,7 @@
 """Tuned parameters in an unconstrained space, with the map to a controller's settings.
 
-**PID** (:class:`mpc_throttle.control.pid.PID`), six parameters z = (z_P, z_I, z_D, z_N, z_τP, z_τD) ∈ ℝ⁶:
+**PID** (:class:`mpc_throttle.control.pid.PID`), four parameters z = (z_P, z_I, z_D, z_N) ∈ ℝ⁴, and
+with ``leads=True`` (``throttle-bench tune --leads``) six, z = (z_P, z_I, z_D, z_N, z_τP, z_τD) ∈ ℝ⁶:
 
     s_j = exp(L·tanh(z_j / L)),   j ∈ {P, I, D},  L = ln 4       the factor on the hand rule's gain
     N   = N⁰·exp(L_N·tanh(z_N / L_N)),  N⁰ = 10, L_N = ln 2.5     the derivative filter T_f = T_d/N
@@ -13,7 +14,8 @@ near enough that the linearised loop stays the loop the rule was derived for), a
 [4, 25], around Åström & Hägglund's usual 8–20.  The leads are 0 at z = 0 (the hand rule has
 none) and within ±τ_max, two control periods: the sample age (1.2 ms) and the ZOH's half period
 (1 ms) are the loop's delays a lead has to make up; the plate's own lag behind a ramp's onset is
-the acceleration it lacks, which no lead buys (docs/tuning.md).  Near z = 0 the map is the logarithm
+the acceleration it lacks, which no lead buys.  The leads are off by default: tuned on one fleet
+and two cycles they did not hold held out (docs/tuning.md).  Near z = 0 the map is the logarithm
 (ds/dz = s at z = 0), so a gradient step is a relative change of the gain.  The gains still follow
 each throttle's J, K, K_fv through the pole placement: the tuner moves the factors, not numbers
 of one throttle.
@@ -64,12 +66,16 @@ class PIDSpace:
     n0: float = 10.0
     n_half_width: float = math.log(2.5)
     lead_max_s: float = 2 * CONTROL_PERIOD_S
+    leads: bool = False
     controller: str = "pid"
-    names: tuple[str, ...] = ("z_P", "z_I", "z_D", "z_N", "z_ref_lead", "z_rate_lead")
+
+    @property
+    def names(self) -> tuple[str, ...]:
+        return ("z_P", "z_I", "z_D", "z_N") + (("z_ref_lead", "z_rate_lead") if self.leads else ())
 
     @property
     def size(self) -> int:
-        return 6
+        return 6 if self.leads else 4
 
     def zero(self) -> np.ndarray:
         """z of the hand rule."""
@@ -79,22 +85,32 @@ class PIDSpace:
         """z → the PID's keyword settings (JAX values: differentiable)."""
         s = _bounded_log(z[:3], self.gain_half_width)
         n = self.n0 * _bounded_log(z[3], self.n_half_width)
-        lead = self.lead_max_s * jnp.tanh(z[4:6])
-        return {"gain_scale": (s[0], s[1], s[2]), "derivative_n": n, "ref_lead": lead[0], "rate_lead": lead[1]}
+        out = {"gain_scale": (s[0], s[1], s[2]), "derivative_n": n}
+        if self.leads:
+            lead = self.lead_max_s * jnp.tanh(z[4:6])
+            out.update(ref_lead=lead[0], rate_lead=lead[1])
+        return out
 
     def settings_json(self, z: Any) -> dict[str, Any]:
         """z → plain-number settings for the tuning file (what ``PID(**settings)`` takes)."""
         st = self.settings(jnp.asarray(np.asarray(z, dtype=float)))
-        return {"gain_scale": [float(v) for v in st["gain_scale"]], "derivative_n": float(st["derivative_n"]),
-                "ref_lead": float(st["ref_lead"]), "rate_lead": float(st["rate_lead"])}
+        out = {"gain_scale": [float(v) for v in st["gain_scale"]], "derivative_n": float(st["derivative_n"])}
+        if self.leads:
+            out.update(ref_lead=float(st["ref_lead"]), rate_lead=float(st["rate_lead"]))
+        return out
 
     def from_settings(self, settings: dict[str, Any]) -> np.ndarray:
         """The inverse map (settings of a tuning file → z), for a warm start."""
         g = settings.get("gain_scale", (1.0, 1.0, 1.0))
         n = settings.get("derivative_n", self.n0)
-        return np.array([*(_bounded_log_inv(float(v), self.gain_half_width) for v in g),
-                         _bounded_log_inv(float(n) / self.n0, self.n_half_width),
-                         *(self._lead_inv(float(settings.get(k, 0.0))) for k in ("ref_lead", "rate_lead"))])
+        z = [*(_bounded_log_inv(float(v), self.gain_half_width) for v in g),
+             _bounded_log_inv(float(n) / self.n0, self.n_half_width)]
+        leads = [float(settings.get(k, 0.0)) for k in ("ref_lead", "rate_lead")]
+        if self.leads:
+            z += [self._lead_inv(v) for v in leads]
+        elif any(leads):
+            raise ValueError(f"the settings have reference leads {leads} s, the space has none (use leads=True)")
+        return np.array(z)
 
     def _lead_inv(self, tau: float) -> float:
         x = tau / self.lead_max_s
@@ -157,10 +173,15 @@ class MPCSpace:
 SPACES = {"pid": PIDSpace(), "mpc": MPCSpace()}
 
 
-def space(controller: str) -> PIDSpace | MPCSpace:
-    """The tuned space of a controller family (``pid``, ``mpc``)."""
-    sp = SPACES.get(str(controller).strip().lower())
+def space(controller: str, leads: bool = False) -> PIDSpace | MPCSpace:
+    """The tuned space of a controller family (``pid``, ``mpc``); ``leads``: the PID's space with its
+    reference leads (six parameters)."""
+    name = str(controller).strip().lower()
+    sp = SPACES.get(name)
     if sp is None:
-        raise ValueError(f"no tuned space for controller {controller!r}; the tuner has {', '.join(SPACES)} "
-                         "(the MPC's weights are not yet tuned)")
+        raise ValueError(f"no tuned space for controller {controller!r}; the tuner has {', '.join(SPACES)}")
+    if leads:
+        if name != "pid":
+            raise ValueError(f"reference leads are a PID setting; controller {controller!r} has none")
+        return PIDSpace(leads=True)
     return sp
