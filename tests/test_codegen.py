@@ -57,6 +57,50 @@ def test_generated_osqp_agrees_with_python_osqp(osqp_lib):
     assert worst < 1e-6
 
 
+@pytest.fixture(scope="module")
+def loose_osqp_lib(tmp_path_factory):
+    """The OSQP C at the C runtime's ADMM tolerance (deploy_pi.runtime_c.OSQP_EPS)."""
+    from deploy_pi.runtime_c import OSQP_EPS
+
+    loose = MPCSettings(eps_abs=OSQP_EPS, eps_rel=OSQP_EPS)
+    folder = tmp_path_factory.mktemp("osqp_loose")
+    return build_osqp(generate_osqp(build_qp(preset("new"), loose), folder, settings=loose))
+
+
+@pytest.mark.parametrize("seed", [1, 2, 3])
+def test_generated_osqp_at_the_runtimes_tolerance_solves_a_closed_loop_exactly(loose_osqp_lib, seed):
+    """The QPs of a closed loop (the MPC for ``new`` on a seeded fleet throttle, seeded setpoint
+    steps across the angle range every 0.2 s), solved in order by the C at the runtime's loose
+    ADMM tolerance: every z is DAQP's exact solution to 1e-8.  Most periods end on the last
+    period's active set, the steps in ADMM rounds ended by a certified polish; ADMM's own residual
+    test alone (relative to the slack's 1e4 multiplier) let answers 10-17 % off through here."""
+    from mpc_reference import daqp_solve
+
+    from mpc_throttle.control.setpoint import DEFAULT_REF_RATE_DEG_S, shape_reference
+    from mpc_throttle.model.fleet import sample_fleet
+
+    s, p = MPCSettings(), preset("new")
+    plant = sample_fleet(1, seed).members[0]
+    rng = np.random.default_rng(seed)
+    targets = np.repeat(rng.uniform(p.theta_min + s.angle_margin, p.theta_max - s.angle_margin, 8), 100)
+    refs = shape_reference(targets, DEFAULT_REF_RATE_DEG_S, s.dt)
+    law = MPC(s)
+    state = law.init(p, float(refs[0]), float(refs[0]))
+    c = OSQPC(loose_osqp_lib)
+    c.update_form(state.form)
+    y, om = float(refs[0]), 0.0
+    worst = 0.0
+    for r, a in zip(refs, targets, strict=True):
+        xhat = observe(state.observer, state.xhat, state.v_prev, y)
+        pv = step_parameter(p, s, state.preview, xhat, state.v_prev, float(r), float(a))[0]
+        z, status = c.solve(pv)
+        assert status == 1
+        worst = max(worst, float(np.abs(z - daqp_solve(state.form, pv)).max()))
+        state, u = law.step(state, float(r), y, float(a))
+        y, om = step_py(plant, y, om, u)
+    assert worst <= 1e-8, worst
+
+
 def test_generated_osqp_matrix_update_equals_a_fresh_python_setup(osqp_lib):
     aged = preset("aged_350k")
     c = OSQPC(osqp_lib)

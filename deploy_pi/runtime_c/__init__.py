@@ -56,9 +56,10 @@ FAULT_SUPERVISOR = 1 << 15
 
 #: ADMM tolerance of the runtime's embedded OSQP.  ADMM only has to find the active set: the
 #: wrapper's polish (the KKT system on the active set, kept only when primal and dual feasible;
-#: mpc_throttle.codegen.osqp_c) then returns the exact QP solution, so a looser tolerance changes
-#: how soon the solve ends, not what it returns (tests/test_pi_runtime_c.py: within 1e-4 % of the
-#: Python law's OSQP at 1e-7).
+#: mpc_throttle.codegen.osqp_c) certifies and returns the exact QP solution, and most periods do
+#: not run ADMM at all (the last period's active set, polished); the tolerance only matters where
+#: no polish certifies (tests/test_pi_runtime_c.py: within 1e-4 % of the Python law's OSQP at
+#: 1e-7; tests/test_codegen.py: a closed loop through steps exact to 1e-8).
 OSQP_EPS = 1e-5
 RT_REF_N = 64
 RT_NINJECT = 16
