@@ -29,6 +29,7 @@ from mpc_throttle.codegen.loop import explicit_c_step, full_c_step, with_generat
 from mpc_throttle.codegen.osqp_c import OSQPC, build_osqp, generate_osqp
 from mpc_throttle.control.mpc import (
     MPC,
+    P_R,
     ExplicitMPC,
     ExplicitSettings,
     MPCSettings,
@@ -49,21 +50,35 @@ def _stats(ns: list[int]) -> str:
     return f"median {np.median(a):8.2f} µs   p99 {np.percentile(a, 99):8.2f} µs   max {a.max():9.1f} µs"
 
 
-def _record(params, settings: MPCSettings, ref: np.ndarray, target: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def _record(params, settings: MPCSettings, ref: np.ndarray, target: np.ndarray,
+            slice_settings: MPCSettings) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """QP parameters and measured angles of every period of an online-MPC loop on the exact plant
-    (ref: the shaped reference, target: the α_ref it heads to)."""
+    (ref: the shaped reference, target: the α_ref it heads to): (P, P_slice, Y), P_slice the
+    parameter of the explicit law's QP (``slice_settings``: no hull) at the same states."""
     law = MPC(settings)
     y, om = float(ref[0]), 0.0
     st = law.init(params, y, y)
     P = np.empty((len(ref), settings.n_parameters))
+    P_slice = np.empty((len(ref), slice_settings.n_parameters))
     Y = np.empty(len(ref))
     for k, (r, a) in enumerate(zip(ref, target, strict=True)):
         Y[k] = y
         xhat = observe(st.observer, st.xhat, st.v_prev, y)
         P[k] = step_parameter(params, settings, st.preview, xhat, st.v_prev, float(r), float(a))[0]
+        P_slice[k] = step_parameter(params, slice_settings, st.preview, xhat, st.v_prev, float(r), float(a))[0]
         st, u = law.step(st, float(r), y, float(a))
         y, om = step_py(params, y, om, u)
-    return P, Y
+    return P, P_slice, Y
+
+
+def _widen(params, settings: MPCSettings, P_slice: np.ndarray) -> np.ndarray:
+    """The online QP's parameter on the explicit law's slice: the hull's bounds a± at the soft
+    angle limits (the QP without the hull)."""
+    if not settings.no_overshoot:
+        return P_slice
+    r = P_slice[:, P_R]
+    return np.column_stack([P_slice, params.theta_min + settings.angle_margin - r,
+                            params.theta_max - settings.angle_margin - r])
 
 
 def _time_steps(step, state, ref: np.ndarray, target: np.ndarray, Y: np.ndarray) -> list[int]:
@@ -239,7 +254,7 @@ def main(argv: list[str] | None = None) -> None:
           f"{len(settings.blocks)} moves {settings.blocks}, dt = {1e3 * settings.dt:.0f} ms")
     print(f"explicit law: {table.n_regions} regions over the parameter box, built in {t_build:.1f} s")
 
-    P, Y = _record(params, settings, seg, alpha)
+    P, P_e, Y = _record(params, settings, seg, alpha, es.mpc)
     print(f"\nper-step solve time over {len(P)} periods of {args.cycle} from t = {k0 * CONTROL_PERIOD_S:.1f} s "
           "(same QP sequence for every form)")
     py = OSQPSolver(MPC(settings).init(params, 0.0, 0.0).form, settings)
@@ -254,13 +269,16 @@ def main(argv: list[str] | None = None) -> None:
         def np_eval(p):
             hint[0] = evaluate(table, p, hint[0])[1]
 
-        print(f"  explicit law, NumPy      {_stats(_time_calls(np_eval, P))}")
-        c_emp.evaluate(P[0], 0)
-        print(f"  explicit law C, ctypes   {_stats(_time_calls(c_emp.evaluate, P))}")
+        print(f"  explicit law, NumPy      {_stats(_time_calls(np_eval, P_e))}")
+        c_emp.evaluate(P_e[0], 0)
+        print(f"  explicit law C, ctypes   {_stats(_time_calls(c_emp.evaluate, P_e))}")
         print(f"  generated OSQP C, in C   {_stats(_in_c(tmp, c_osqp.library, 'thr_mpc_solve', P, py.form.nz))}")
-        print(f"  explicit law C, in C     {_stats(_in_c(tmp, c_emp.library, 'thr_empc_eval', P))}")
-        worst = max(abs(c_osqp.solve(p)[0][0] - evaluate(table, p)[0]) for p in P[:: max(len(P) // 500, 1)])
-        print(f"  generated OSQP vs explicit C: max |Δw₀| = {worst:.2e} % on 500 of the states")
+        print(f"  explicit law C, in C     {_stats(_in_c(tmp, c_emp.library, 'thr_empc_eval', P_e))}")
+        sub = P_e[:: max(len(P_e) // 500, 1)]
+        worst = max(abs(c_osqp.solve(pw)[0][0] - evaluate(table, pe)[0])
+                    for pw, pe in zip(_widen(params, settings, sub), sub, strict=True))
+        print(f"  generated OSQP vs explicit C on the explicit law's slice (no hull): max |Δw₀| = {worst:.2e} % "
+              "on 500 of the states")
 
         print("\nwhole period (observer + compensation + QP), replayed on the recorded measurements")
         mpc, emp = MPC(settings), ExplicitMPC(es)
@@ -273,7 +291,7 @@ def main(argv: list[str] | None = None) -> None:
         print(f"  ExplicitMPC.step, NumPy        {_stats(_time_steps(emp.step, st_e, seg, alpha, Y))}")
         law_c = explicit_c_step(emp, c_emp)
         print(f"  ExplicitMPC, law in C          {_stats(_time_steps(law_c, st_e, seg, alpha, Y))}")
-        full = full_c_step(emp, CasadiPrep(build_prep(f"{tmp}/prep", settings)), c_emp)
+        full = full_c_step(emp, CasadiPrep(build_prep(f"{tmp}/prep", es.mpc)), c_emp)
         print(f"  ExplicitMPC, whole period in C {_stats(_time_steps(full, st_e, seg, alpha, Y))}")
 
     if not args.skip_jax:

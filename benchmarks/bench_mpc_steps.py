@@ -9,15 +9,20 @@ large moves ≤ 1.12×, no overshoot beyond the band, sse ≤ 0.02°):
 
     python -m benchmarks.bench_mpc_steps                 # presets + 10 fleet throttles, seed 0
     python -m benchmarks.bench_mpc_steps --fleet 20 --seed 3
+    python -m benchmarks.bench_mpc_steps --law empc      # the explicit law (a table per throttle)
+    python -m benchmarks.bench_mpc_steps --set q_omega=0.3 --set no_overshoot=False   # other settings
+
+Also counts the online law's failed solves (its fallback to the LQR tail law).
 """
 
 from __future__ import annotations
 
 import argparse
+import ast
 import time
 
 from benchmarks.loop.steps import run_step_suite
-from mpc_throttle.control.mpc import MPC
+from mpc_throttle.control.mpc import MPC, ExplicitMPC, ExplicitSettings, MPCError, MPCSettings
 from mpc_throttle.model.fleet import sample_fleet
 from mpc_throttle.model.presets import preset, preset_names
 
@@ -26,17 +31,45 @@ def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--fleet", type=int, default=10, help="fleet throttles besides the presets (default 10)")
     ap.add_argument("--seed", type=int, default=0, help="fleet seed (default 0)")
+    ap.add_argument("--law", choices=("mpc", "empc"), default="mpc", help="online (default) or explicit law")
+    ap.add_argument("--only", default=None, help="comma-separated throttle names to run (default: all)")
+    ap.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
+                    help="an MPCSettings field (Python literal), repeatable")
     args = ap.parse_args(argv)
+    try:
+        overrides = {k.strip(): ast.literal_eval(v.strip()) for k, v in (x.split("=", 1) for x in args.set)}
+        settings = MPCSettings(**overrides)
+    except (ValueError, TypeError, SyntaxError, MPCError) as exc:
+        ap.error(f"--set takes NAME=VALUE with an MPCSettings field and a Python literal: {exc}")
     throttles = [(name, preset(name)) for name in preset_names()]
     if args.fleet > 0:
         fleet = sample_fleet(args.fleet, args.seed)
         throttles += [(f"fleet{args.seed}-{i}", p) for i, p in enumerate(fleet.members)]
+    if args.only:
+        keep = {x.strip() for x in args.only.split(",")}
+        throttles = [(n, p) for n, p in throttles if n in keep]
     t0 = time.perf_counter()
+    n_fallback = 0
     worst_all = worst_large = worst_os = worst_sse = 0.0
     fails: list[str] = []
     header = None
     for name, p in throttles:
-        res = run_step_suite(MPC(), p, backend="python", plant_name=name)
+        if args.law == "mpc":
+            law = MPC(settings)
+            states: list = []
+
+            def init(pp, y0, r0, law=law, states=states):
+                states.append(law.init(pp, y0, r0))
+                return states[-1]
+
+            def step(state, r, y, law=law, states=states):
+                states[-1], u = law.step(state, r, y)
+                return states[-1], u
+
+            res = run_step_suite(law, p, backend="python", plant_name=name, init_fn=init, step_fn=step)
+            n_fallback += sum(st.n_fallback for st in states)
+        else:
+            res = run_step_suite(ExplicitMPC(ExplicitSettings(mpc=settings)), p, backend="python", plant_name=name)
         moves = [m for m in res.metrics if m.ratio == m.ratio]  # the ramp case has no bound (nan)
         if header is None:
             header = "throttle".ljust(14) + "".join(f"{m.case.name:>9}" for m in moves) + "  overshoot°   sse°"
@@ -56,6 +89,8 @@ def main(argv: list[str] | None = None) -> None:
           f"(target ≤ 1.3), worst large-move ratio {worst_large:.2f} (≤ 1.12), worst overshoot "
           f"{worst_os:.3f}° (≤ 0.1: none beyond the band), worst sse {worst_sse:.3f}° (≤ 0.02)")
     print(f"moves over their target: {len(fails)}" + (": " + ", ".join(fails) if fails else ""))
+    if args.law == "mpc":
+        print(f"failed solves (fallback to the LQR tail law): {n_fallback}")
 
 
 if __name__ == "__main__":

@@ -42,11 +42,23 @@ def seeded_points(params, settings: MPCSettings, form: QPForm, n: int, seed: int
     target = np.where(rng.uniform(size=n) < 0.5, r, rng.uniform(lo, hi, n))
     base = np.column_stack([theta - r, rng.uniform(-30, 30, n), rng.uniform(-110, 110, n),
                             rng.uniform(-30, 30, n), r])
-    if not settings.preview:
-        return base, target
-    pm = preview_map(form.preview, settings, PY)
-    pi = np.array([preview_forces(pm, float(t - rr), PY) for t, rr in zip(target, r, strict=True)])
-    return np.hstack([base, pi]), target
+    parts = [base]
+    if settings.preview:
+        pm = preview_map(form.preview, settings, PY)
+        parts.append(np.array([preview_forces(pm, float(t - rr), PY) for t, rr in zip(target, r, strict=True)]))
+    if settings.no_overshoot:
+        parts.append(np.array([hull_bounds(params, settings, e0, float(t - rr) if settings.preview else 0.0, rr)
+                               for e0, t, rr in zip(theta - r, target, r, strict=True)]))
+    return np.hstack(parts), target
+
+
+def hull_bounds(params, settings: MPCSettings, e0: float, delta: float, r: float) -> tuple[float, float]:
+    """(a⁻, a⁺) [rad] written out from the docstring of MPCSettings.no_overshoot: between the plate
+    (e₀) and the target (δ), widened by the band, inside the soft angle limits."""
+    b = settings.overshoot_band
+    lo = params.theta_min + settings.angle_margin - r
+    hi = params.theta_max - settings.angle_margin - r
+    return max(lo, min(e0, delta) - b), min(hi, max(e0, delta) + b)
 
 
 def cvxpy_condensed(form: QPForm):
@@ -70,7 +82,8 @@ def cvxpy_uncondensed(params, settings: MPCSettings, phi: np.ndarray, gamma: np.
 
     The tracked state of step k is (r + R_k, (R_{k+1} − R_k)/dt) with R the shaped reference
     ahead (:func:`preview_reference`; R = 0 without the preview); cost, limits and move blocks
-    as documented in :mod:`mpc_throttle.control.mpc.qp`, the terminal weight the DARE of (Φ, Γ).
+    as documented in :mod:`mpc_throttle.control.mpc.qp`, the terminal weight the DARE of (Φ, Γ);
+    with ``no_overshoot`` the angle rows bound θ_k − r by the hull (:func:`hull_bounds`).
     """
     s = settings
     n = s.horizon
@@ -88,8 +101,12 @@ def cvxpy_uncondensed(params, settings: MPCSettings, phi: np.ndarray, gamma: np.
         cons.append(x[k + 1] == phi @ x[k] + gamma * wk[k])
     hi = float(params.theta_max) - s.angle_margin
     lo = float(params.theta_min) + s.angle_margin
+    a_lo, a_hi = cp.Parameter(), cp.Parameter()  # the hull (no_overshoot) relative to r
     for k in s.constrained_steps:
-        cons += [x[k, 0] + r <= hi + sl, x[k, 0] + r >= lo - sl]
+        if s.no_overshoot:
+            cons += [x[k, 0] <= a_hi + sl, x[k, 0] >= a_lo - sl]
+        else:
+            cons += [x[k, 0] + r <= hi + sl, x[k, 0] + r >= lo - sl]
     for i in range(len(s.blocks)):
         cons += [w[i] + c <= 100.0, w[i] + c >= -100.0]
     err = x - ref
@@ -106,6 +123,7 @@ def cvxpy_uncondensed(params, settings: MPCSettings, phi: np.ndarray, gamma: np.
         R = np.zeros(n + 2)
         if s.preview:
             R[1:] = preview_reference(step, target - r_val, n + 1)
+        a_lo.value, a_hi.value = hull_bounds(params, s, e0, target - r_val if s.preview else 0.0, r_val)
         x0.value = np.array([e0, om0])
         wprev.value, c.value, r.value = w_prev, c_val, r_val
         ref.value = np.column_stack([R[:n + 1], (R[1:n + 2] - R[:n + 1]) / s.dt])
@@ -126,4 +144,4 @@ def daqp_solve(form: QPForm, p) -> np.ndarray:
     return np.asarray(x)
 
 
-__all__ = ["seeded_points", "cvxpy_condensed", "cvxpy_uncondensed", "daqp_solve", "N_BASE"]
+__all__ = ["seeded_points", "hull_bounds", "cvxpy_condensed", "cvxpy_uncondensed", "daqp_solve", "N_BASE"]

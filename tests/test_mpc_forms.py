@@ -17,13 +17,16 @@ from mpc_throttle.control.compensation import PY
 from mpc_throttle.control.mpc import (
     MPC,
     N_BASE,
+    P_R,
     ExplicitMPC,
+    ExplicitSettings,
     MPCSettings,
     OSQPSolver,
     build_qp,
     cached_explicit,
     evaluate,
     evaluate_jax,
+    hull_index,
     jax_table,
     preview_forces,
     preview_forces_dense,
@@ -33,6 +36,8 @@ from mpc_throttle.model.plant_py import step_py
 from mpc_throttle.model.presets import preset
 
 TIGHT = MPCSettings(eps_abs=1e-9, eps_rel=1e-9)
+#: the online law's QP with the no-overshoot hull, its bounds (a⁻, a⁺) as parameters
+TIGHT_HULL = MPCSettings(eps_abs=1e-9, eps_rel=1e-9, no_overshoot=True)
 
 
 @pytest.mark.parametrize("name", ["new", "cold"])
@@ -50,14 +55,16 @@ def test_preview_forces_by_table_equal_the_direct_sum(name):
         np.testing.assert_allclose(np.array(preview_forces(pm_j, jnp.asarray(d), jnp)), ref, rtol=1e-12, atol=1e-12)
 
 
-@pytest.mark.parametrize("name,preview", [("new", True), ("aged_350k", True), ("new", False)])
-def test_condensed_qp_is_the_mpc_problem_written_out_with_states(name, preview):
-    """build_qp (condensing, move blocking, preview forces, soft limits) = the problem with states."""
+@pytest.mark.parametrize("name,preview,hull", [("new", True, True), ("aged_350k", True, True), ("new", False, True),
+                                               ("new", True, False)])
+def test_condensed_qp_is_the_mpc_problem_written_out_with_states(name, preview, hull):
+    """build_qp (condensing, move blocking, preview forces, soft limits, no-overshoot hull) = the
+    problem with states."""
     p = preset(name)
-    s = MPCSettings(preview=preview)
+    s = MPCSettings(preview=preview, no_overshoot=hull)
     form = build_qp(p, s)
     ref = cvxpy_uncondensed(p, s, form.phi, form.gamma)
-    P, targets = seeded_points(p, s, form, 150, seed=41)
+    P, targets = seeded_points(p, s, form, 75, seed=41)  # 4 variants: 300 Clarabel solves
     worst = 0.0
     for pv, t in zip(P, targets, strict=True):
         z = daqp_solve(form, pv)
@@ -86,7 +93,7 @@ def forms_new(tmp_path_factory):
 
 def test_every_form_solves_the_same_qp_on_1000_seeded_points(forms_new):
     p, form, law, c_osqp, c_emp = forms_new
-    assert np.allclose(build_qp(p, MPCSettings()).H, form.H)  # the table's QP is this QP
+    assert np.allclose(build_qp(p, ExplicitSettings().mpc).H, form.H)  # the table's QP is this QP
     P, _ = seeded_points(p, TIGHT, form, 1000, seed=42)
     exact = np.array([daqp_solve(form, pv)[0] for pv in P])  # the tight active-set reference
 
@@ -120,6 +127,43 @@ def test_every_form_solves_the_same_qp_on_1000_seeded_points(forms_new):
         j_c, j_d = cost(z_c, pv), cost(z_d, pv)
         assert abs(j_c - j_d) <= 1e-9 * (1.0 + abs(j_d)), (j_c, j_d)
         assert abs(z_c[0] - z_d[0]) <= 1e-2  # % duty: its u is the cost gap seen through a flat direction
+
+
+def test_online_forms_solve_the_qp_with_the_hull_on_1000_seeded_points(forms_new, tmp_path):
+    """The online law's QP (the no-overshoot hull's bounds a± as parameters): OSQP and the
+    generated OSQP C against DAQP wherever they report solved (≥ 98 % of the points: on these
+    random states the hull often cannot be kept, and ADMM at 1e-9 with the slack active exceeds
+    its cap on a few; the law falls back there), and the explicit law's QP is its slice a± = the
+    soft limits."""
+    p, form_slice, *_ = forms_new
+    form = build_qp(p, TIGHT_HULL)
+    assert form.G.shape == form_slice.G.shape and np.allclose(form.H, form_slice.H)  # no row, no variable more
+    P, _ = seeded_points(p, TIGHT_HULL, form, 1000, seed=43)
+    exact = np.array([daqp_solve(form, pv)[0] for pv in P])
+    osqp = OSQPSolver(form, TIGHT_HULL)
+    sol = [osqp.solve(pv) for pv in P]
+    ok = np.array([o for _, o in sol])
+    assert ok.mean() >= 0.98
+    np.testing.assert_allclose(np.array([z[0] for z, _ in sol])[ok], exact[ok], rtol=0, atol=1e-5)
+    if gcc_available():
+        from mpc_throttle.codegen.osqp_c import OSQPC, build_osqp, generate_osqp
+
+        generate_osqp(form, tmp_path / "osqp", settings=TIGHT_HULL)
+        c_osqp = OSQPC(build_osqp(tmp_path / "osqp"))
+        sol_c = [c_osqp.solve(pv) for pv in P]
+        ok_c = np.array([st == 1 for _, st in sol_c])
+        assert ok_c.mean() >= 0.98
+        np.testing.assert_allclose(np.array([z[0] for z, _ in sol_c])[ok_c], exact[ok_c], rtol=0, atol=1e-5)
+    # the slice: a⁻ = θ_min + m − r, a⁺ = θ_max − m − r is the QP without the hull
+    i_h = hull_index(TIGHT_HULL)
+    r = P[:, P_R]
+    wide = P.copy()
+    wide[:, i_h] = p.theta_min + TIGHT_HULL.angle_margin - r
+    wide[:, i_h + 1] = p.theta_max - TIGHT_HULL.angle_margin - r
+    np.testing.assert_allclose([daqp_solve(form, pv)[0] for pv in wide],
+                               [daqp_solve(form_slice, pv)[0] for pv in P[:, :i_h]], rtol=0, atol=1e-8)
+    # and the hull binds: on the points whose plan leaves it, the hull's solution differs
+    assert np.mean(np.abs(exact - np.array([daqp_solve(form_slice, pv)[0] for pv in P[:, :i_h]])) > 1e-3) > 0.02
 
 
 def _ramp_run(law, p, preview: bool, a0: float, a1: float, n: int = 300):

@@ -49,7 +49,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         t0 = time.perf_counter()
         osqp_dir = generate_osqp(build_qp(params, settings), os.path.join(args.out, "osqp"), settings=settings)
-        table = cached_explicit(params, ExplicitSettings(mpc=settings))
+        es = ExplicitSettings(mpc=settings)
+        table = cached_explicit(params, es)
         empc_dir = os.path.join(args.out, "empc")
         os.makedirs(empc_dir, exist_ok=True)
         prep_dir = os.path.join(args.out, "prep")
@@ -59,12 +60,12 @@ def main(argv: list[str] | None = None) -> int:
 
             os.makedirs(prep_dir, exist_ok=True)
             cg = ca.CodeGenerator("thr_prep.c", {"with_header": True, "casadi_int": "int"})
-            cg.add(prep_function(settings))
+            cg.add(prep_function(es.mpc))  # the explicit law's period (the table's QP parameter: no hull)
             cg.generate(prep_dir + os.sep)
         else:
             print(build_osqp(osqp_dir, cflags=cflags))
             print(build_explicit_c(table, empc_dir, cflags=cflags))
-            print(build_prep(prep_dir, settings, cflags=cflags))
+            print(build_prep(prep_dir, es.mpc, cflags=cflags))
     except CodegenError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 1

@@ -24,7 +24,7 @@ from __future__ import annotations
 
 import functools
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any, NamedTuple
 
 import numpy as np
@@ -46,7 +46,11 @@ class ExplicitSettings:
     """Settings of the explicit law.
 
     Attributes:
-        mpc: the QP (the same settings as the online law; its OSQP fields are unused here).
+        mpc: the QP (the same settings as the online law; its OSQP fields are unused here).  The
+            table solves it without the no-overshoot hull (``no_overshoot`` is turned off here:
+            the slice a⁻ = θ_min + m − r, a⁺ = θ_max − m − r of the online law's QP, its angle
+            limits; two more dimensions and the hull's rows active through every move's approach
+            would multiply the regions).
         omega_max: half-width of the box in ω₀ [rad/s] (the plate's top speed is ≈ 30 rad/s).
         c_max: half-width of the box in c = u_c − d̂ [%] (spring + friction compensation).
         w_max: half-width of the box in w₋₁ [%].
@@ -67,12 +71,14 @@ class ExplicitSettings:
     max_regions: int = 5000
 
     def __post_init__(self) -> None:
+        if not isinstance(self.mpc, MPCSettings):
+            raise MPCError(f"mpc must be an MPCSettings, got {type(self.mpc).__name__}")
+        if self.mpc.no_overshoot:  # the table's QP (see above)
+            object.__setattr__(self, "mpc", replace(self.mpc, no_overshoot=False))
         for name in ("omega_max", "c_max", "w_max", "drift_threshold"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
                 raise MPCError(f"{name} must be a finite number > 0, got {v!r}")
-        if not isinstance(self.mpc, MPCSettings):
-            raise MPCError(f"mpc must be an MPCSettings, got {type(self.mpc).__name__}")
 
 
 def parameter_box(params: ThrottleParams, es: ExplicitSettings,

@@ -101,10 +101,12 @@ def step_parameter(params: ThrottleParams, settings: MPCSettings, pm: PreviewMap
     """
     r_c = clip_reference(params, settings, r, xp)
     pi: tuple[Any, ...] = ()
+    delta: Any = 0.0 * r_c
     if settings.preview:
         t_c = r_c if target is None else clip_reference(params, settings, target, xp)
         if pm is None:
             raise ValueError("settings.preview needs the PreviewMap of the QP (preview_map(form, settings))")
-        pi = preview_forces(pm, t_c - r_c, xp)
-    p, u_c = qp_parameter(params, settings, xhat, v_prev, r_c, xp, pi)
+        delta = t_c - r_c
+        pi = preview_forces(pm, delta, xp)
+    p, u_c = qp_parameter(params, settings, xhat, v_prev, r_c, xp, pi, delta)
     return p, u_c, r_c

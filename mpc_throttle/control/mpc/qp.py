@@ -63,7 +63,12 @@ __all__ = [
     "P_WPREV",
     "P_C",
     "P_R",
+    "hull_index",
+    "SETTLE_BAND_DEG",
 ]
+
+#: The settle band of the step suite [°] (issue 4): |θ − θ_ref| ≤ 0.1° counts as settled.
+SETTLE_BAND_DEG = 0.1
 
 
 #: Indices of the QP parameter vector p = (e₀ [rad], ω₀ [rad/s], w₋₁ [%], c [%], r [rad], π₁…π_M);
@@ -113,6 +118,17 @@ class MPCSettings:
             reference is held constant over the horizon (p = (e₀, ω₀, w₋₁, c, r)).
         preview_rate: the setpoint limit the preview assumes [rad/s]; must be the throttle task's
             (:mod:`mpc_throttle.control.setpoint`, 400 °/s by default).
+        no_overshoot: the no-overshoot hull.  The soft angle-limit rows (``angle_steps``) bound
+            the predicted angle by the hull instead of the end stops alone:
+            a⁻ ≤ θ_k − r ≤ a⁺ with a⁺ = min(θ_max − m − r, max(e₀, δ) + b) and
+            a⁻ = max(θ_min + m − r, min(e₀, δ) − b) (δ = α − r, the distance to the target, 0
+            without a target): the plan stays between where the plate is and where the reference
+            goes, on the angle limits' slack.  No row or variable more, two parameters (a⁻, a⁺),
+            formed outside the QP like π.  Without it the quadratic cost trades an overshoot for
+            an earlier arrival wherever the braking authority is low (a weak motor, a hot
+            winding).  The explicit law solves the slice without it (:class:`~.mpqp.ExplicitSettings`).
+        overshoot_band: b [rad]: half the ±0.1° settle band of the step suite, the other half
+            left to the prediction's error (residual friction, the observer).
         eps_abs, eps_rel: OSQP tolerances; polish: OSQP solution polishing.
         max_iter: OSQP iteration cap per solve (a solve that hits it falls back, and is counted).
     """
@@ -134,6 +150,8 @@ class MPCSettings:
     compensation: Compensation = field(default_factory=Compensation)
     preview: bool = True
     preview_rate: float = math.radians(DEFAULT_REF_RATE_DEG_S)
+    no_overshoot: bool = False
+    overshoot_band: float = math.radians(0.5 * SETTLE_BAND_DEG)
     eps_abs: float = 1e-7
     eps_rel: float = 1e-7
     polish: bool = True
@@ -148,7 +166,7 @@ class MPCSettings:
                      "eps_abs", "eps_rel", "rho_quadratic"):
             v = getattr(self, name)
             _check(math.isfinite(v) and v > 0, f"{name} must be a finite number > 0, got {v!r}")
-        for name in ("q_omega", "r_du", "rho_linear", "angle_margin"):
+        for name in ("q_omega", "r_du", "rho_linear", "angle_margin", "overshoot_band"):
             v = getattr(self, name)
             _check(math.isfinite(v) and v >= 0, f"{name} must be a finite number ≥ 0, got {v!r}")
         _check(self.dt <= 0.1, f"dt is in seconds (0.002 for 500 Hz), got {self.dt!r}")
@@ -157,6 +175,7 @@ class MPCSettings:
                f"angle_steps must be prediction steps in 1…{n}, got {self.angle_steps!r}")
         _check(isinstance(self.max_iter, int) and self.max_iter >= 1,
                f"max_iter must be a positive integer, got {self.max_iter!r}")
+        _check(isinstance(self.no_overshoot, bool), f"no_overshoot must be True or False, got {self.no_overshoot!r}")
         _check(isinstance(self.compensation, Compensation),
                f"compensation must be a Compensation, got {type(self.compensation).__name__}")
 
@@ -179,7 +198,13 @@ class MPCSettings:
 
 
 def n_parameters(settings: MPCSettings) -> int:
-    """Length of the QP parameter vector p for these settings."""
+    """Length of the QP parameter vector p for these settings: (e₀, ω₀, w₋₁, c, r), [π₁…π_M],
+    [a⁻, a⁺]."""
+    return hull_index(settings) + (2 if settings.no_overshoot else 0)
+
+
+def hull_index(settings: MPCSettings) -> int:
+    """Index of a⁻ in p (a⁺ follows); meaningful with ``settings.no_overshoot``."""
     return N_BASE + (len(settings.blocks) if settings.preview else 0)
 
 
@@ -307,18 +332,26 @@ def build_qp(params: ThrottleParams, settings: MPCSettings = MPCSettings()) -> Q
         row(-g, U_MAX, -sv)
     hi = float(params.theta_max) - s.angle_margin
     lo = float(params.theta_min) + s.angle_margin
-    for k in s.constrained_steps:  # soft angle limits on θ_k = e_k + r
+    i_h = hull_index(s)
+    for k in s.constrained_steps:  # soft angle limits on θ_k = e_k + r (the hull: a⁻ ≤ e_k ≤ a⁺)
         a = np.zeros(nz)
         a[:n_b] = SuT[2 * (k - 1)]
         bx = Sx[2 * (k - 1)] @ Ex  # e_k's dependence on p through x0
         g = a.copy()
         g[n_b] = -1.0
         sv = -bx.copy()
+        g_lo = -a
+        g_lo[n_b] = -1.0
+        if s.no_overshoot:
+            sv_lo = bx.copy()
+            sv[i_h + 1] += 1.0
+            sv_lo[i_h] -= 1.0
+            row(g, 0.0, sv)  # e_k − s ≤ a⁺ − bx·p
+            row(g_lo, 0.0, sv_lo)  # −e_k − s ≤ −a⁻ + bx·p
+            continue
         sv[P_R] -= 1.0
         row(g, hi, sv)  # e_k − s ≤ θmax' − r − bx·p
-        g = -a
-        g[n_b] = -1.0
-        row(g, -lo, -sv)  # −e_k − s ≤ −θmin' + r + bx·p
+        row(g_lo, -lo, -sv)  # −e_k − s ≤ −θmin' + r + bx·p
     g = np.zeros(nz)
     g[n_b] = -1.0
     row(g, 0.0, np.zeros(npar))  # s ≥ 0
@@ -330,15 +363,24 @@ def build_qp(params: ThrottleParams, settings: MPCSettings = MPCSettings()) -> Q
 
 # --------------------------------------------------------------------------- the parameter map
 def qp_parameter(params: ThrottleParams, settings: MPCSettings, xhat: Any, v_prev: Any, r: Any,
-                 xp: Any = PY, pi: tuple[Any, ...] = ()) -> tuple[tuple[Any, ...], Any]:
+                 xp: Any = PY, pi: tuple[Any, ...] = (), delta: Any = 0.0) -> tuple[tuple[Any, ...], Any]:
     """(p, u_c): the QP parameter vector and the compensation u_c [%] for estimate x̂ and r.
 
     ``pi`` are the preview forces (:func:`.preview.preview_forces`; one per move block with
     ``settings.preview``, else empty); :func:`.preview.step_parameter` forms them from the target.
+    ``delta`` is the distance α − r to the target [rad] (the no-overshoot hull: a⁻, a⁺ of
+    :class:`MPCSettings`; 0: no target ahead).
     """
     th, om, d = xhat
     u_c = compensation(params, r, th, settings.compensation, xp)
-    return (th - r, om, v_prev + d, u_c - d, r, *pi), u_c
+    e0 = th - r
+    p = (e0, om, v_prev + d, u_c - d, r, *pi)
+    if settings.no_overshoot:
+        b = settings.overshoot_band
+        hi = params.theta_max - settings.angle_margin - r
+        lo = params.theta_min + settings.angle_margin - r
+        p = (*p, xp.maximum(lo, xp.minimum(e0, delta) - b), xp.minimum(hi, xp.maximum(e0, delta) + b))
+    return p, u_c
 
 
 def clip_reference(params: ThrottleParams, settings: MPCSettings, r: Any, xp: Any = PY) -> Any:
