@@ -198,9 +198,9 @@ def _cmd_hil(a: argparse.Namespace) -> int:
     print("deploy-pi hil: " + ", ".join(f"{k} {v:.3f}" if isinstance(v, float) else f"{k} {v}" for k, v in fig.items()))
     if a.out:
         with atomic_output(a.out) as tmp:
-            cols = [res.t, np.degrees(res.alpha_ref), np.degrees(res.theta), res.u, res.status]
+            cols = [res.t, np.degrees(res.alpha_ref), np.degrees(res.theta), res.u, res.status, 1e3 * res.late_s]
             np.savetxt(tmp, np.column_stack(cols), delimiter=",", comments="", fmt="%.6g",
-                       header="time_s,alpha_ref_deg,theta_deg,u_pct,status")
+                       header="time_s,alpha_ref_deg,theta_deg,u_pct,status,host_late_ms")
     if a.plot:
         import matplotlib.pyplot as plt
 

@@ -50,6 +50,20 @@ class HILResult:
     fault_frames: list[tuple[int, int]] = field(default_factory=list)  # (fault bits, Pi cycle)
     decoder: P.DecoderStats = field(default_factory=P.DecoderStats)
     late_periods: int = 0
+    late_s: np.ndarray | None = None  # how late the host began each period [s] (0: on its deadline)
+
+    def on_time(self, periods: int = 0) -> np.ndarray:
+        """Host periods begun less than a period late, with the ``periods`` before them too: the
+        rows where the host kept the loop's schedule (a host stalled by its machine sends late,
+        then catches up back to back: then its period index is no clock)."""
+        if self.late_s is None or self.t.size < 2:
+            return np.ones(self.t.size, dtype=bool)
+        ok = self.late_s < self.t[1] - self.t[0]
+        if periods > 0:
+            bad = np.concatenate([[0], np.cumsum(~ok)])
+            lo = np.maximum(np.arange(ok.size) - periods, 0)
+            ok = (bad[np.arange(ok.size) + 1] - bad[lo]) == 0
+        return ok
 
     def figures(self, settle_s: float = 0.0) -> dict[str, float]:
         sel = np.isfinite(self.theta) & (self.t >= settle_s)
@@ -125,10 +139,13 @@ class HILClient:
         faults: list[tuple[int, int]] = []
         remote = law is not None
         runner = None
+        if remote:  # imported before the link is armed: the first period must not wait for it
+            from .loop import make_runner
         self._send(P.encode_command(self._next(), P.Command.MODE_REMOTE_IO if remote else P.Command.MODE_ONBOARD))
         self._send(P.encode_command(self._next(), P.Command.CLEAR_FAULTS))
         y_last, u_last, st_last, n_tel = math.nan, math.nan, 0, 0
         late = 0
+        late_s = np.zeros(n)
         t0 = time.perf_counter() + 5 * T
         next_print = progress_every_s
         for k in range(n):
@@ -136,8 +153,10 @@ class HILClient:
             wait = release - time.perf_counter()
             if wait > 0:
                 time.sleep(wait)
-            elif wait < -T:
-                late += 1
+            else:
+                late_s[k] = -wait
+                if wait < -T:
+                    late += 1
             for f in dec.feed(self.port.read()):
                 if f.type == P.MsgType.TELEMETRY:
                     a, u_p, st = P.decode_payload(f)
@@ -148,8 +167,6 @@ class HILClient:
             r = float(alpha_ref[k])
             if remote:
                 if runner is None and math.isfinite(y_last):
-                    from .loop import make_runner
-
                     runner = make_runner(law, self.params, y_last, r)
                 u_cmd[k] = runner.update(r, y_last) if runner is not None else 0.0
                 self._send(P.encode_pwm(self._next(), u_cmd[k]))
@@ -167,4 +184,4 @@ class HILClient:
                                  "status": st_last})
         self._send(P.encode_command(self._next(), P.Command.STOP))
         return HILResult(np.arange(n) * T, alpha_ref, theta, u_rep, status, u_cmd if remote else None, n_tel,
-                         faults, dec.stats, late)
+                         faults, dec.stats, late, late_s)

@@ -36,7 +36,10 @@ def _session(remote):
     th.start()
     ref = _reference(3.0)
     try:
-        res = HILClient(host_port, P_NEW).run(ref, law=PID() if remote else None)
+        # remote I/O: the host closes the loop, so it runs SCHED_FIFO below the loop's 40, as
+        # `deploy-pi hil --remote --rt-priority` does (where not permitted, as it is)
+        res = HILClient(host_port, P_NEW).run(ref, law=PID() if remote else None,
+                                              realtime_priority=30 if remote else None)
     finally:
         th.join()
         host_port.close()
@@ -57,13 +60,16 @@ def test_hil_session_over_a_pty(remote):
     if remote:
         # Host and Pi share one process (one GIL) on a loaded machine, and in remote I/O every
         # host stall is inside the control loop — so here the check is the protocol itself: the
-        # duty the Pi reports applying is, sample by sample, one the host sent a few periods
-        # earlier (float32), and the plate went where the host's controller drove it.
+        # duty the Pi reports applying is, sample by sample, one the host sent a few (16) periods
+        # earlier (float32), and the plate went where the host's controller drove it.  Judged at
+        # the periods where the host kept its schedule over those 16: a host its machine stalled
+        # catches up back to back, and then 16 of its periods are no longer 32 ms.
         sent = res.u_cmd.astype(np.float32)
-        ok = [np.any(sent[max(0, k - 16):k] == np.float32(res.u[k])) for k in range(50, len(res.u))
-              if np.isfinite(res.u[k])]
+        judged = [k for k in np.nonzero(res.on_time(16))[0] if k >= 50 and np.isfinite(res.u[k])]
+        ok = [np.any(sent[max(0, k - 16):k] == np.float32(res.u[k])) for k in judged]
+        assert len(judged) >= 250, f"the host kept its schedule at only {len(judged)} periods"
         assert np.mean(ok) > 0.8, np.mean(ok)
-        sel = (res.t > 1.3) & (res.t < 1.6)
+        sel = (res.t > 1.3) & (res.t < 1.6) & res.on_time(16)
         assert np.median(np.abs(np.degrees(res.theta[sel]) - 55)) < 5.0
     else:
         for lo, hi, deg in [(1.3, 1.6, 55), (2.2, 2.4, 25), (2.8, 3.0, 5)]:
@@ -99,18 +105,26 @@ def test_cli_hil_against_cli_run_over_a_pty(tmp_path, mode):
     pi = subprocess.Popen([sys.executable, "-m", "deploy_pi.cli", "run", "--sim", "--pty", "--duration", "4.5",
                            "--overrun-ms", "500", "--rt-priority", "40", "--mode", mode],
                           stdout=subprocess.PIPE, text=True)
+    # remote I/O: the host closes the loop, so it runs SCHED_FIFO below the Pi's 40 (when permitted)
     try:
         line = pi.stdout.readline()
         assert "serving the simulated UART on /dev/pts/" in line, line
         port = line.split()[-1]
         out = tmp_path / "hil.csv"
         args = ["hil", "--port", port, "--reference-csv", str(ref_csv), "--out", str(out)]
-        assert main(args + (["--remote"] if mode == "remote" else [])) == 0
+        assert main(args + (["--remote", "--rt-priority", "30"] if mode == "remote" else [])) == 0
     finally:
         rest = pi.communicate(timeout=30)[0]
     data = np.loadtxt(out, delimiter=",", skiprows=1)
-    late = np.abs(data[data[:, 0] > 1.5, 2] - 30.0)  # the angle the Pi reported, on the reference
-    # remote I/O: the host (this process, not real-time) closes the loop, so a looser bound
+    rows = data[:, 0] > 1.5
+    if mode == "remote":  # judged where the host kept its schedule for 16 periods (as test_hil_session)
+        late_ms = data[:, 5]
+        bad = np.concatenate([[0], np.cumsum(late_ms >= 1e3 * (data[1, 0] - data[0, 0]))])  # a period late
+        k = np.arange(len(late_ms))
+        rows &= bad[k + 1] - bad[np.maximum(k - 16, 0)] == 0
+        assert rows.sum() >= 50, f"the host kept its schedule at only {rows.sum()} periods after 1.5 s"
+    late = np.abs(data[rows, 2] - 30.0)  # the angle the Pi reported, on the reference
+    # remote I/O: the host (this process) closes the loop through the link, so a looser bound
     med, band = (2.5, 4.0) if mode == "remote" else (1.0, 2.0)
     assert np.median(late) < med and np.mean(late < band) > 0.8, (np.median(late), np.mean(late < band))
     assert int(data[-1, 4]) & 0x1FF == 0  # status: no fault latched
