@@ -1,6 +1,6 @@
 """MPC compute figures: per-step solve time of every MPC form, regions, JAX closed loop over WLTC.
 
-Run:  python -m benchmarks.bench_mpc [--seconds 20] [--cycle wltc3b] [--skip-jax]
+Run:  python -m benchmarks.bench_mpc [--seconds 20] [--cycle wltc3b] [--skip-jax] [--set no_overshoot=True]
 
 1. A closed loop (MPC on the exact plant, preset ``new``) follows the first ``--seconds`` of the
    cycle's throttle reference α_ref at 500 Hz; the QP parameters p of every period are recorded.
@@ -16,6 +16,7 @@ The figures are for this machine; rerun on the Pi for the target's (``-mcpu=cort
 from __future__ import annotations
 
 import argparse
+import ast
 import math
 import tempfile
 import time
@@ -32,6 +33,7 @@ from mpc_throttle.control.mpc import (
     P_R,
     ExplicitMPC,
     ExplicitSettings,
+    MPCError,
     MPCSettings,
     OSQPSolver,
     build_explicit,
@@ -233,10 +235,16 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--skip-jax", action="store_true", help="skip the whole-cycle JAX closed loop")
     ap.add_argument("--lanes", type=int, default=4, choices=range(0, 5),
                     help="also run this many plants (new, aged_350k, hot, cold) under vmap (0: none)")
+    ap.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
+                    help="an MPCSettings field (Python literal), repeatable: e.g. no_overshoot=True")
     args = ap.parse_args(argv)
+    try:
+        overrides = {k.strip(): ast.literal_eval(v.strip()) for k, v in (x.split("=", 1) for x in args.set)}
+        settings = MPCSettings(**overrides)
+    except (ValueError, TypeError, SyntaxError, MPCError) as exc:
+        ap.error(f"--set takes NAME=VALUE with an MPCSettings field and a Python literal: {exc}")
 
     params = preset("new")
-    settings = MPCSettings()
     es = ExplicitSettings(mpc=settings)
     trace = reference_trace(args.cycle, rate_hz=CONTROL_RATE_HZ)
     ref = np.asarray(trace.alpha_ref)
