@@ -11,6 +11,7 @@ from benchmarks.loop.fleet import (
     CRITERIA,
     FleetConfig,
     ShardTask,
+    adaptive_law,
     build_law,
     cycle_noise,
     estimate_errors,
@@ -220,3 +221,40 @@ def test_cli_writes_json_csv_plot_and_prints_the_tables(tmp_path, capsys):
     for rec in doc["records"]["pid"]["adaptive"]:
         f = out / "adapted" / f"pid_member{rec['member']}.json"
         assert ThrottleParams.from_json(f).as_dict() == rec["held"] == load_throttle(str(f)).as_dict()
+
+
+@pytest.mark.parametrize("seed", [5, 13])
+def test_adaptive_mpc_takes_new_parameters_bumplessly_into_its_qp(seed):
+    """The adaptive way's MPC (online QP following the estimate): set_params with the parameters it
+    holds changes nothing (the next duty is bit for bit the same); with a member's parameters its QP
+    and observer are that member's (the NumPy builders'), and the next duty moves only through the
+    new prediction model, far less than the compensation changed (bumpless)."""
+    from mpc_throttle._jax import jax, jnp
+    from mpc_throttle.control.mpc.observer import build_observer
+    from mpc_throttle.control.mpc.qp import build_qp
+    from mpc_throttle.model.fleet import sample_fleet
+
+    law = adaptive_law("mpc", NEW, 0.002)
+    s = law.qp.settings
+    other = sample_fleet(1, seed).members[0]
+    jp = lambda p: jax.tree.map(lambda a: jnp.asarray(a, dtype=float), p)  # noqa: E731
+    st = law.init(jp(NEW), 0.30, 0.30)
+    rng = np.random.default_rng(seed)
+    for k in range(40):  # a short closed move on a first-order stand-in for the plate
+        r = 0.30 + 0.002 * k
+        st, u = law.step(st, r, 0.30 + 0.0018 * k + 1e-4 * rng.standard_normal(), target=0.40)
+    y, r = 0.30 + 0.0018 * 40, 0.30 + 0.002 * 40
+    _, u_ref = law.step(st, r, y, target=0.40)
+    _, u_same = law.step(law.set_params(st, jp(NEW)), r, y, target=0.40)
+    assert float(u_same) == float(u_ref)
+    moved = law.set_params(st, jp(other))
+    m = len(s.blocks)
+    np.testing.assert_allclose(np.asarray(moved.qp.H), build_qp(other, s).H[:m, :m], rtol=1e-9)
+    np.testing.assert_allclose(np.asarray(moved.qp.obs_L), build_observer(other, s).L, rtol=1e-7)
+    _, u_new = law.step(moved, r, y, target=0.40)
+    from mpc_throttle.control.compensation import compensation
+    from mpc_throttle.control.mpc.qp import clip_reference
+    th = float(st.qp.xhat[0])
+    comp = lambda p: float(compensation(p, clip_reference(p, s, r, np), th, s.compensation, np))  # noqa: E731
+    assert abs(comp(other) - comp(NEW)) > 0.5  # the compensation changed by more than 0.5 % of duty
+    assert abs(float(u_new) - float(u_ref)) < 0.5 * abs(comp(other) - comp(NEW))

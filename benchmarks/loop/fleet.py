@@ -10,7 +10,8 @@ vmapped over the members, three ways:
   estimator, and STR's and MRAC's own adaptation frozen (their ``adapt=False``);
 * ``adaptive``: the law built from the calibration with the online estimator
   (:func:`identification.online_jax.jax_adaptation`, the entry the benchmark matrix uses) feeding
-  its ``set_params``, and each law's own adaptation on;
+  its ``set_params``, and each law's own adaptation on; for the MPC the online QP whose
+  ``set_params`` rebuilds the QP and observer from the estimate (:func:`adaptive_law`);
 * ``oracle``: the law built from the member's true parameters, adaptation off (the calibration of
   that very throttle: adaptation could only move it away from the truth); for the MPC, whose
   explicit table is built outside ``jit``, the same QP solved online in JAX from each member's
@@ -43,7 +44,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from functools import lru_cache
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -53,7 +54,7 @@ from mpc_throttle.model.params import ThrottleParams
 from mpc_throttle.model.timing import CONTROL_RATE_HZ
 
 __all__ = ["FleetConfig", "ShardTask", "WAYS", "CRITERIA", "fleet_shards", "run_shard", "run_fleet",
-           "summarise", "FleetInputError", "build_law", "oracle_law"]
+           "summarise", "FleetInputError", "build_law", "oracle_law", "adaptive_law", "FollowingQPMPC"]
 
 WAYS = ("fixed", "adaptive", "oracle")
 
@@ -221,6 +222,61 @@ def oracle_law(loop: str, calibration: ThrottleParams, dt: float) -> Any:
     return qp
 
 
+class FollowingState(NamedTuple):
+    """State of :class:`FollowingQPMPC`: the parameters held, the online QP's state, the last reference [rad]."""
+
+    params: ThrottleParams
+    qp: Any
+    r_prev: Any
+
+
+@dataclass(frozen=True, eq=False)
+class FollowingQPMPC:
+    """The MPC of the adaptive way: the online QP in JAX (:class:`benchmarks.tune.mpc_law.QPMPC`)
+    whose ``set_params`` rebuilds the QP, the preview map and the observer gain from the parameters
+    the estimator publishes, the jitted benchmark's form of the Pi's background table rebuild (an
+    explicit table cannot be rebuilt inside ``jit``).  Bumpless as the explicit law's
+    ``set_params``: the disturbance estimate and the last input are rebased to the new compensation
+    (:func:`mpc_throttle.control.mpc.observer.rebase_disturbance`), so u does not jump."""
+
+    qp: Any
+    name: str = "mpc-qp-following"
+
+    def init(self, params: ThrottleParams, y0: Any, r0: Any) -> FollowingState:
+        from mpc_throttle._jax import jnp
+
+        return FollowingState(params, self.qp.init(params, y0, r0), jnp.asarray(r0, dtype=float))
+
+    def step(self, state: FollowingState, r: Any, y: Any, target: Any = None) -> tuple[FollowingState, Any]:
+        from mpc_throttle._jax import jnp
+
+        qs, u = self.qp.step(state.qp, r, y, target)
+        return state._replace(qp=qs, r_prev=jnp.asarray(r, dtype=float)), u
+
+    def set_params(self, state: FollowingState, params: ThrottleParams) -> FollowingState:
+        from mpc_throttle._jax import jnp
+        from mpc_throttle.control.mpc.observer import rebase_disturbance
+
+        q = state.qp
+        xhat, v_prev = rebase_disturbance(state.params, params, self.qp.settings, (q.xhat[0], q.xhat[1], q.xhat[2]),
+                                          q.v_prev, state.r_prev, jnp)
+        fresh = self.qp.init(params, xhat[0], state.r_prev)
+        return FollowingState(params, fresh._replace(xhat=jnp.stack(xhat), v_prev=jnp.asarray(v_prev)), state.r_prev)
+
+
+def adaptive_law(loop: str, calibration: ThrottleParams, dt: float) -> Any:
+    """The law of the adaptive way: the catalogue's (own adaptation on), except the MPC's, which is
+    :class:`FollowingQPMPC` (its QP follows the estimate; the explicit table of the calibration
+    would keep the calibration's prediction model for the whole drive)."""
+    if controller(loop).loop != "mpc":
+        return build_law(loop, calibration, dt, adapt=True)
+    key = ("following", loop, float(dt))
+    law = _ORACLES.get(key)
+    if law is None:
+        law = _ORACLES[key] = FollowingQPMPC(oracle_law(loop, calibration, dt), name=f"{loop}-qp-following")
+    return law
+
+
 @dataclass(frozen=True)
 class Resumed:
     """A law whose ``init`` takes the state of an earlier run instead of parameters: the law's
@@ -328,14 +384,15 @@ def run_shard(task: ShardTask) -> dict[str, Any]:
     cfg = task.config
     dt = 1.0 / cfg.rate_hz
     adaptive = task.way == "adaptive"
-    law = build_law(task.loop, task.calibration, dt, adapt=adaptive)
-    if task.way == "oracle":
-        oracle = oracle_law(task.loop, task.calibration, dt)
-        settings = getattr(getattr(law, "settings", None), "mpc", None)
-        if oracle is not law and oracle.settings != settings:
-            raise FleetInputError(f"the {task.loop} oracle's QP settings {oracle.settings} are not the "
+    built = build_law(task.loop, task.calibration, dt, adapt=adaptive)
+    law = (adaptive_law(task.loop, task.calibration, dt) if adaptive
+           else oracle_law(task.loop, task.calibration, dt) if task.way == "oracle" else built)
+    if law is not built:  # the MPC's online QP: the catalogue law's settings
+        qp = getattr(law, "qp", law)
+        settings = getattr(getattr(built, "settings", None), "mpc", None)
+        if qp.settings != settings:
+            raise FleetInputError(f"the {task.loop} {task.way} law's QP settings {qp.settings} are not the "
                                   f"catalogue law's {settings}")
-        law = oracle
     refs = references(cfg)
     lengths = {c: len(r) for c, r in refs.items()}
     n_max = max(lengths.values())
