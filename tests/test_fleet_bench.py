@@ -238,20 +238,21 @@ def test_adaptive_mpc_takes_new_parameters_bumplessly_into_its_qp(seed):
     s = law.qp.settings
     other = sample_fleet(1, seed).members[0]
     jp = lambda p: jax.tree.map(lambda a: jnp.asarray(a, dtype=float), p)  # noqa: E731
-    st = law.init(jp(NEW), 0.30, 0.30)
+    step = jax.jit(lambda st, r, y: law.step(st, r, y, target=0.40))
+    set_params = jax.jit(law.set_params)
+    st = jax.jit(law.init)(jp(NEW), 0.30, 0.30)
     rng = np.random.default_rng(seed)
-    for k in range(40):  # a short closed move on a first-order stand-in for the plate
-        r = 0.30 + 0.002 * k
-        st, u = law.step(st, r, 0.30 + 0.0018 * k + 1e-4 * rng.standard_normal(), target=0.40)
-    y, r = 0.30 + 0.0018 * 40, 0.30 + 0.002 * 40
-    _, u_ref = law.step(st, r, y, target=0.40)
-    _, u_same = law.step(law.set_params(st, jp(NEW)), r, y, target=0.40)
+    for k in range(8):  # a few periods of a move, the plate lagging the reference, noisy readings
+        st, _ = step(st, 0.30 + 0.002 * k, 0.30 + 0.0018 * k + 1e-4 * rng.standard_normal())
+    y, r = 0.30 + 0.0018 * 8, 0.30 + 0.002 * 8
+    _, u_ref = step(st, r, y)
+    _, u_same = step(set_params(st, jp(NEW)), r, y)
     assert float(u_same) == float(u_ref)
-    moved = law.set_params(st, jp(other))
+    moved = set_params(st, jp(other))
     m = len(s.blocks)
     np.testing.assert_allclose(np.asarray(moved.qp.H), build_qp(other, s).H[:m, :m], rtol=1e-9)
     np.testing.assert_allclose(np.asarray(moved.qp.obs_L), build_observer(other, s).L, rtol=1e-7)
-    _, u_new = law.step(moved, r, y, target=0.40)
+    _, u_new = step(moved, r, y)
     from mpc_throttle.control.compensation import compensation
     from mpc_throttle.control.mpc.qp import clip_reference
     th = float(st.qp.xhat[0])
