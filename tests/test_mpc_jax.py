@@ -67,8 +67,9 @@ def test_vmapped_searches_agree_with_the_full_search_and_numpy(table):
 
 def test_lane_selective_search_gives_every_lane_the_walks_region(table):
     """Under vmap only the lanes whose hint fails are searched, a group at a time: with lanes in and
-    out of their regions (more out than one group holds), a table shared or per lane, and vmap
-    nested, every lane gets the region of the per-lane walk and of the NumPy point location."""
+    out of their regions (more out than one group holds), a table shared, per lane or in part per
+    lane, and vmap nested, every lane gets the region of the per-lane walk and of the NumPy point
+    location."""
     from mpc_throttle.control.mpc import evaluate
     from mpc_throttle.control.mpc.jax_form import SEARCH_GROUP
 
@@ -85,9 +86,13 @@ def test_lane_selective_search_gives_every_lane_the_walks_region(table):
     w, k = jax.jit(jax.vmap(lambda pv, h: evaluate_jax(jt, pv, h)))(P, hints)
     per_lane = jax.tree.map(lambda a: jnp.broadcast_to(a, (n, *a.shape)), jt)
     w_b, k_b = jax.vmap(lambda t, pv, h: evaluate_jax(t, pv, h))(per_lane, P, hints)
+    # only the table's smaller arrays per lane (as a loop batches leaves below its sharing size)
+    mixed_axes = jax.tree.map(lambda _: None, jt)._replace(b=0, neighbours=0, g0=0)
+    mixed = jt._replace(b=per_lane.b, neighbours=per_lane.neighbours, g0=per_lane.g0)
+    w_m, k_m = jax.vmap(lambda t, pv, h: evaluate_jax(t, pv, h), in_axes=(mixed_axes, 0, 0))(mixed, P, hints)
     w_n, k_n = jax.vmap(jax.vmap(lambda pv, h: evaluate_jax(jt, pv, h)))(P.reshape(6, -1, P.shape[1]),
                                                                          hints.reshape(6, -1))
-    for kk, ww in ((k, w), (k_b, w_b), (k_n.reshape(-1), w_n.reshape(-1))):
+    for kk, ww in ((k, w), (k_b, w_b), (k_m, w_m), (k_n.reshape(-1), w_n.reshape(-1))):
         np.testing.assert_array_equal(np.asarray(kk), np.asarray(ref_k))
         np.testing.assert_allclose(np.asarray(ww), np.asarray(ref_w), atol=1e-12)
     for i in range(n):

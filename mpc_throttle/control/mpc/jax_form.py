@@ -162,19 +162,28 @@ def _locate_lanes(table: _Search, xi: jax.Array, hint: jax.Array) -> jax.Array:
 @_locate_lanes.def_vmap
 def _locate_vmap(axis_size: int, in_batched: Any, table: _Search, xi: jax.Array, hint: jax.Array):
     """The batching rule of :func:`_locate_lanes`: every lane checks its hint (cheap); the lanes it
-    fails are gathered, :data:`SEARCH_GROUP` at a time, and searched together (:func:`_group_search`),
-    so a period costs a search only for the lanes that left their region, and none when no lane
-    did.  Under ``vmap`` a ``lax.cond`` per lane would become a select and every lane would pay
-    the whole search.  A table that differs lane by lane (batched) falls back to every lane's own
-    walk."""
+    fails are gathered, :data:`SEARCH_GROUP` at a time, and only those are searched, so a period
+    costs a search only for the lanes that left their region, and none when no lane did.  (Under
+    ``vmap`` a ``lax.cond`` per lane would become a select, and every lane would pay the whole
+    search.)  A table shared by the lanes is searched for the group at once
+    (:func:`_group_search`); arrays of it that come per lane (a table per lane, or its smaller
+    arrays batched by the caller) are gathered for the group's lanes only, each lane walking its own."""
     t_b, xi_b, h_b = in_batched
     xi = xi if xi_b else jnp.broadcast_to(xi, (axis_size, *xi.shape))
     hint = hint if h_b else jnp.broadcast_to(hint, (axis_size,))
-    if any(jax.tree.leaves(t_b)):
-        tb = jax.tree.map(lambda a, b: a if b else jnp.broadcast_to(a, (axis_size, *a.shape)), table, t_b)
-        return jax.vmap(lambda t, x, h: _walk(t, x, h, _in_region(t, x, h)))(tb, xi, hint), True
-    todo = jnp.logical_not(jax.vmap(lambda x, h: _in_region(table, x, h))(xi, hint))
+    flags = jax.tree.leaves(t_b)
+    axes = jax.tree.unflatten(jax.tree.structure(table), [0 if f else None for f in flags])
+    todo = jnp.logical_not(jax.vmap(_in_region, in_axes=(axes, 0, 0))(table, xi, hint))
     g = min(SEARCH_GROUP, axis_size)
+    if any(flags):
+        def search(idx):
+            own = jax.tree.unflatten(jax.tree.structure(table),
+                                     [a[idx] if f else a for a, f in zip(jax.tree.leaves(table), flags)])
+            walk = jax.vmap(lambda t, x, h: _walk(t, x, h, jnp.asarray(False)), in_axes=(axes, 0, 0))
+            return walk(own, xi[idx], hint[idx])
+    else:
+        def search(idx):
+            return _group_search(table, xi[idx], hint[idx])
 
     def cond(s):
         return jnp.any(s[1])
@@ -182,8 +191,7 @@ def _locate_vmap(axis_size: int, in_batched: Any, table: _Search, xi: jax.Array,
     def body(s):
         k, todo = s
         (idx,) = jnp.nonzero(todo, size=g, fill_value=axis_size)  # the first g lanes to search
-        safe = jnp.where(idx < axis_size, idx, 0)
-        found = _group_search(table, xi[safe], hint[safe])
+        found = search(jnp.where(idx < axis_size, idx, 0))
         return k.at[idx].set(found, mode="drop"), todo.at[idx].set(False, mode="drop")
 
     k, _ = jax.lax.while_loop(cond, body, (hint, todo))
