@@ -1,6 +1,7 @@
 """Time the default benchmark matrix, cold and warm, stage by stage.
 
     python -m benchmarks.bench_matrix [--cache-dir DIR] [-- extra throttle-bench run options]
+    python -m benchmarks.bench_matrix --loop-cost NAME [--lanes 256] [--periods 5000]
 
 Runs ``throttle-bench run`` (defaults: 5 cycles × 5 controllers × 2 throttles, driveability and the
 step suite on) twice in fresh processes: *cold* with an empty JAX compilation cache (in a new
@@ -11,6 +12,12 @@ includes computing the cycles' α_ref traces, also cached) and each controller's
 real-time factor as results.json reports it (its simulated seconds over its wall seconds, compile
 and cache load included), with the machine's load average before and after: other processes on
 the machine change the wall times, the ratios less.
+
+``--loop-cost NAME`` instead measures one controller's vmapped closed loop alone: ``--lanes``
+windows of ``--periods`` control periods of WLTC (seeded starts, the shaped α_ref and its preview
+target, throttles new and aged_350k alternating, sensor noise), compiled once, then run again and
+timed: CPU seconds (``time.process_time``: on a shared machine the wall time is mostly waiting)
+per lane-period, the figure that sets the split matrix's time.
 """
 
 from __future__ import annotations
@@ -52,12 +59,67 @@ def _show(label: str, wall: float, doc: dict) -> None:
               f"  {how}")
 
 
+def loop_cost(name: str, lanes: int, periods: int) -> tuple[float, float]:
+    """(CPU µs per lane-period, wall µs per lane-period) of controller ``name``'s loop, run a second
+    time after its compile (see the module doc)."""
+    import numpy as np
+
+    from benchmarks.cache import use_table_cache
+    from benchmarks.loop.closed_loop import LoopInputs, run_loops
+    from benchmarks.loop.kernel import LoopSettings
+    from benchmarks.vehicle.reference import reference_trace
+    from mpc_throttle.control.catalog import controller, jax_law
+    from mpc_throttle.control.setpoint import DEFAULT_REF_RATE_DEG_S, shape_reference
+    from mpc_throttle.model.params import ThrottleParams
+    from mpc_throttle.model.presets import load_throttle
+    from mpc_throttle.model.timing import CONTROL_PERIOD_S
+
+    use_table_cache(True)
+    calib = load_throttle("new")
+    law = jax_law(name, calib)
+    raw = np.asarray(reference_trace("wltc3b").alpha_ref)
+    if periods >= len(raw):
+        raise SystemExit(f"bench_matrix: --periods must be < {len(raw)} (the WLTC's length), got {periods}")
+    ref = shape_reference(raw, DEFAULT_REF_RATE_DEG_S, CONTROL_PERIOD_S)
+    rng = np.random.default_rng(0)
+    starts = rng.integers(0, len(ref) - periods, lanes)
+    R = np.stack([ref[a:a + periods] for a in starts])
+    target = np.stack([raw[a:a + periods] for a in starts]) if controller(name).preview else None
+    inputs = LoopInputs(R, np.zeros((lanes, periods)), rng.standard_normal((lanes, periods, 2)), target)
+    plants = [load_throttle("new"), load_throttle("aged_350k")]
+    p_a = ThrottleParams.stack([plants[i % 2] for i in range(lanes)])
+    p_c = ThrottleParams.stack([calib] * lanes)
+    s = LoopSettings(chunk=periods)
+    run_loops(law, p_c, p_a, p_a, inputs, s)  # compile (and the first run)
+    c0, t0 = time.process_time(), time.perf_counter()
+    run_loops(law, p_c, p_a, p_a, inputs, s)
+    n = lanes * periods
+    return 1e6 * (time.process_time() - c0) / n, 1e6 * (time.perf_counter() - t0) / n
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m benchmarks.bench_matrix", description=__doc__.splitlines()[0])
     ap.add_argument("--cache-dir", default=None, help="compilation/trace cache to start from (default: a new, "
                                                       "empty temporary one: a cold start)")
+    ap.add_argument("--loop-cost", default=None, metavar="NAME",
+                    help="measure only this controller's vmapped loop, CPU µs per lane-period")
+    ap.add_argument("--lanes", type=int, default=256, help="lanes for --loop-cost (default 256)")
+    ap.add_argument("--periods", type=int, default=5000, help="control periods per lane for --loop-cost "
+                                                              "(default 5000)")
     ap.add_argument("extra", nargs="*", help="options passed to throttle-bench run (after --)")
     args = ap.parse_args(argv)
+    if args.loop_cost is not None:
+        from mpc_throttle.control.catalog import UnknownControllerError
+
+        if not (args.lanes >= 1 and args.periods >= 1):
+            ap.error(f"--lanes and --periods must be ≥ 1, got {args.lanes} and {args.periods}")
+        try:
+            cpu, wall = loop_cost(args.loop_cost, args.lanes, args.periods)
+        except UnknownControllerError as exc:
+            ap.error(str(exc))
+        print(f"{args.loop_cost}: {args.lanes} lanes × {args.periods} periods: {cpu:.2f} µs CPU per lane-period "
+              f"({wall:.2f} µs wall; load average {os.getloadavg()[0]:.1f})")
+        return 0
     with tempfile.TemporaryDirectory(prefix="bench_matrix_") as tmp:
         cache = Path(args.cache_dir) if args.cache_dir else Path(tmp) / "cache"
         load0 = os.getloadavg()
