@@ -79,19 +79,21 @@ def test_lane_selective_search_gives_every_lane_the_walks_region(table):
     n = 6 * SEARCH_GROUP
     P_np = seeded_points(preset("new"), s, build_qp(preset("new"), s), n, 35)[0]
     P = jnp.asarray(P_np)
-    _, k_full = jax.vmap(lambda pv, h: evaluate_jax(jt, pv, h, search_always=True))(P, jnp.zeros(n, jnp.int32))
+    _, k_full = jax.jit(jax.vmap(lambda pv, h: evaluate_jax(jt, pv, h, search_always=True)))(
+        P, jnp.zeros(n, jnp.int32))
     wrong = rng.random(n) < 0.5  # about half the lanes left their region
     hints = jnp.asarray(np.where(wrong, rng.integers(0, table.n_regions, n), np.asarray(k_full)), dtype=jnp.int32)
-    ref_w, ref_k = jax.vmap(lambda pv, h: evaluate_jax(jt, pv, h, batched=False))(P, hints)  # per-lane walk
+    ref_w, ref_k = jax.jit(jax.vmap(lambda pv, h: evaluate_jax(jt, pv, h, batched=False)))(P, hints)  # walk
     w, k = jax.jit(jax.vmap(lambda pv, h: evaluate_jax(jt, pv, h)))(P, hints)
     per_lane = jax.tree.map(lambda a: jnp.broadcast_to(a, (n, *a.shape)), jt)
-    w_b, k_b = jax.vmap(lambda t, pv, h: evaluate_jax(t, pv, h))(per_lane, P, hints)
+    w_b, k_b = jax.jit(jax.vmap(lambda t, pv, h: evaluate_jax(t, pv, h)))(per_lane, P, hints)
     # only the table's smaller arrays per lane (as a loop batches leaves below its sharing size)
     mixed_axes = jax.tree.map(lambda _: None, jt)._replace(b=0, neighbours=0, g0=0)
     mixed = jt._replace(b=per_lane.b, neighbours=per_lane.neighbours, g0=per_lane.g0)
-    w_m, k_m = jax.vmap(lambda t, pv, h: evaluate_jax(t, pv, h), in_axes=(mixed_axes, 0, 0))(mixed, P, hints)
-    w_n, k_n = jax.vmap(jax.vmap(lambda pv, h: evaluate_jax(jt, pv, h)))(P.reshape(6, -1, P.shape[1]),
-                                                                         hints.reshape(6, -1))
+    w_m, k_m = jax.jit(jax.vmap(lambda t, pv, h: evaluate_jax(t, pv, h), in_axes=(mixed_axes, 0, 0)))(
+        mixed, P, hints)
+    w_n, k_n = jax.jit(jax.vmap(jax.vmap(lambda pv, h: evaluate_jax(jt, pv, h))))(
+        P.reshape(6, -1, P.shape[1]), hints.reshape(6, -1))
     for kk, ww in ((k, w), (k_b, w_b), (k_m, w_m), (k_n.reshape(-1), w_n.reshape(-1))):
         np.testing.assert_array_equal(np.asarray(kk), np.asarray(ref_k))
         np.testing.assert_allclose(np.asarray(ww), np.asarray(ref_w), atol=1e-12)
