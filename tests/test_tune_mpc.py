@@ -9,7 +9,7 @@ import pytest
 from scipy.optimize import lsq_linear
 
 from benchmarks.tune.cost import NORMED, CostSettings
-from benchmarks.tune.mpc_law import QPMPC, WEIGHTS, box_qp, qp_matrices
+from benchmarks.tune.mpc_law import QPMPC, WEIGHTS, box_qp, observer_model, qp_matrices
 from benchmarks.tune.smooth_loop import SmoothLoop
 from benchmarks.tune.space import MPCSpace
 from benchmarks.tune.tuner import ExactRunner, build_batch, loss_and_grad
@@ -140,3 +140,23 @@ def test_mpc_map_is_the_hand_setting_at_zero_and_inverts():
     for key, v in st.items():
         assert sp.hand()[key] / 10 < v < sp.hand()[key] * 10
     np.testing.assert_allclose(sp.from_settings(st), z, rtol=1e-9, atol=1e-12)
+
+
+@pytest.mark.parametrize("age", [1.2e-3])
+def test_observer_with_the_reading_age_is_scipys_kalman_gain(age):
+    """QPMPC(sample_age=τ): the steady-state Kalman gain of the reading θ − τ·ω (C = (1, −τ, 0))
+    on the catalogue observer's model, against SciPy's DARE; τ = 0 keeps the catalogue's gain."""
+    import scipy.linalg
+
+    p = load_throttle("new")
+    s = MPCSettings(dt=DT)
+    obs = build_observer(p, s)
+    C = np.array([[1.0, -age, 0.0]])
+    Qn = np.diag([1e-14, s.sigma_omega ** 2, s.sigma_d ** 2])
+    Rn = np.array([[s.sigma_theta ** 2]])
+    Pp = scipy.linalg.solve_discrete_are(obs.phi.T, C.T, Qn, Rn)
+    L = (Pp @ C.T / (C @ Pp @ C.T + Rn)).ravel()
+    w = {k: jnp.asarray(float(getattr(s, k))) for k in WEIGHTS}
+    np.testing.assert_allclose(np.asarray(observer_model(_jparams(p), s, w, age).L), L, rtol=1e-6)
+    assert not np.allclose(L, obs.L, rtol=1e-3)  # the age changes the gain
+    np.testing.assert_allclose(np.asarray(observer_model(_jparams(p), s, w).L), obs.L, rtol=1e-7)

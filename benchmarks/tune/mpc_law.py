@@ -27,6 +27,9 @@ from the weights, and solves the QP in the loop with a differentiable solver:
 The observer is the MPC's steady-state Kalman filter on (θ, ω, d)
 (:func:`mpc_throttle.control.mpc.observer.observe`), its gain from the noise settings
 σ_θ (the sensor's, fixed), σ_ω and σ_d (tuned: the ratios σ_ω/σ_θ, σ_d/σ_θ set the gain).
+``QPMPC(sample_age=τ)`` (a measurement, not the catalogue's MPC) gives it the reading's age: the
+reading is θ(t − τ) ≈ θ − τ·ω, so C = (1, −τ, 0) in the gain's DARE and the innovation is
+y − (θ̂⁻ − τ·ω̂⁻); τ = 0 (default) is the catalogue's observer (``benchmarks.bench_tune --where``).
 """
 
 from __future__ import annotations
@@ -44,7 +47,7 @@ from mpc_throttle.control.mpc.preview import PreviewMap, step_parameter
 from mpc_throttle.control.mpc.qp import N_BASE, P_C, P_E, P_OMEGA, P_PREVIEW, P_WPREV
 from mpc_throttle.model.params import ThrottleParams
 
-__all__ = ["QPMPC", "QPMPCState", "dare", "box_qp", "qp_matrices", "WEIGHTS"]
+__all__ = ["QPMPC", "QPMPCState", "dare", "box_qp", "qp_matrices", "observer_model", "WEIGHTS"]
 
 #: the tuned settings of the MPC (MPCSettings fields)
 WEIGHTS = ("q_theta", "q_omega", "r_u", "r_du", "sigma_omega", "sigma_d")
@@ -192,12 +195,13 @@ class _Obs(NamedTuple):
     L: Any
 
 
-def _observer(p: ThrottleParams, s: MPCSettings, w: dict[str, Any]) -> _Obs:
-    """:func:`mpc_throttle.control.mpc.observer.build_observer` in JAX (traced σ_ω, σ_d)."""
+def observer_model(p: ThrottleParams, s: MPCSettings, w: dict[str, Any], age: float = 0.0) -> _Obs:
+    """:func:`mpc_throttle.control.mpc.observer.build_observer` in JAX (traced σ_ω, σ_d); ``age``
+    [s]: the reading's age (C = (1, −age, 0); 0: the catalogue's observer)."""
     phi, gamma = _compensated(p, s.dt)
     Pa = jnp.zeros((3, 3)).at[:2, :2].set(phi).at[:2, 2].set(gamma).at[2, 2].set(1.0)
     Ga = jnp.stack([gamma[0], gamma[1], 0.0])
-    C = jnp.array([[1.0, 0.0, 0.0]])
+    C = jnp.array([[1.0, -float(age), 0.0]])
     Qn = jnp.diag(jnp.stack([jnp.asarray(1e-14), w["sigma_omega"] ** 2, w["sigma_d"] ** 2]))
     Rn = jnp.reshape(jnp.asarray(s.sigma_theta ** 2), (1, 1))
     Pp = dare(Pa.T, C.T, Qn, Rn, doublings=60)
@@ -228,6 +232,7 @@ class QPMPC:
     weights: dict[str, Any] = field(default_factory=dict)
     settings: MPCSettings = field(default_factory=MPCSettings)
     qp_max_iter: int = 24
+    sample_age: float = 0.0
     name: str = "MPC-qp-jax"
 
     def _w(self) -> dict[str, Any]:
@@ -237,7 +242,7 @@ class QPMPC:
         w = self._w()
         H, F, Pi = qp_matrices(params, self.settings, w)
         pm = _preview_tables(Pi, self.settings)
-        obs = _observer(params, self.settings, w)
+        obs = observer_model(params, self.settings, w, self.sample_age)
         y0 = jnp.asarray(y0, dtype=float)
         return QPMPCState(params, H, F, pm.ramp, pm.hold, pm.matrix, obs.phi, obs.gamma, obs.L,
                           jnp.stack([y0, 0.0 * y0, 0.0 * y0]), 0.0 * y0)
@@ -245,7 +250,15 @@ class QPMPC:
     def step(self, state: QPMPCState, r: Any, y: Any, target: Any = None) -> tuple[QPMPCState, Any]:
         s = self.settings
         obs = _Obs(state.obs_phi, state.obs_gamma, state.obs_L)
-        xhat = observe(obs, (state.xhat[0], state.xhat[1], state.xhat[2]), state.v_prev, y)
+        if self.sample_age == 0.0:
+            xhat = observe(obs, (state.xhat[0], state.xhat[1], state.xhat[2]), state.v_prev, y)
+        else:  # the reading is θ(t − τ) ≈ θ − τ·ω
+            P, G, L = obs.phi, obs.gamma, obs.L
+            th, om, d = state.xhat[0], state.xhat[1], state.xhat[2]
+            th_p = P[0, 0] * th + P[0, 1] * om + P[0, 2] * d + G[0] * state.v_prev
+            om_p = P[1, 1] * om + P[1, 2] * d + G[1] * state.v_prev
+            innov = y - (th_p - self.sample_age * om_p)
+            xhat = (th_p + L[0] * innov, om_p + L[1] * innov, d + L[2] * innov)
         pm = PreviewMap(float(s.preview_rate * s.dt), state.pv_ramp, state.pv_hold, state.pv_matrix)
         p, u_c, _ = step_parameter(state.params, s, pm, xhat, state.v_prev, r, target, jnp)
         pv = jnp.stack([jnp.asarray(v, dtype=float) for v in p])
