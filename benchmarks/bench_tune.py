@@ -213,8 +213,9 @@ def where(fleet: int, seed: int, bound_s: float) -> int:
     from mpc_throttle.model.fleet import sample_fleet
     from mpc_throttle.model.params import ThrottleParams
     from mpc_throttle.model.presets import load_throttle
+    from mpc_throttle.model.timing import CONTROL_PERIOD_S
 
-    dt = 0.002
+    dt = CONTROL_PERIOD_S
     calib = load_throttle("new")
     members = sample_fleet(fleet, seed + 1).members
     R, A, L = cycle_windows(["nedc", "ftp75", "hwfet"], 30.0, dt)
