@@ -233,12 +233,15 @@ class PID:
             step_max = self.ref_rate * h
             rd = xp.clip(target - r, -step_max, step_max) / h  # the shaped reference's next move [rad/s]
             u_rd = p.K_fv / p.K * rd
-            d = target - r  # what is left of the move: r(t + τ) − r = sgn(d)·clip(rate·τ, ±|d|)
+            d = target - r  # what is left of the move
+
+            def ahead(tau):  # r(t + τ) − r = sgn(d)·clip(rate·τ, ±|d|)
+                return xp.sign(d) * xp.clip(self.ref_rate * tau, -xp.abs(d), xp.abs(d))
+
             if not (_concrete(self.ref_lead) and self.ref_lead == 0.0):
-                e_p = e + xp.sign(d) * xp.clip(self.ref_rate * self.ref_lead, -xp.abs(d), xp.abs(d))
+                e_p = e + ahead(self.ref_lead)
             if not (_concrete(self.rate_lead) and self.rate_lead == 0.0):
-                ahead = xp.sign(d) * xp.clip(self.ref_rate * self.rate_lead, -xp.abs(d), xp.abs(d))
-                rd = xp.clip(d - ahead, -step_max, step_max) / h  # ṙ at t + τ_D
+                rd = xp.clip(d - ahead(self.rate_lead), -step_max, step_max) / h  # ṙ at t + τ_D
                 u_rd = p.K_fv / p.K * rd
         kp, ki, kd = self._select(p, state.gains, y, xp)
         # T_f = T_d/N of the gains in use until now: a gain switch must not change this step's
