@@ -39,6 +39,7 @@ from mpc_throttle.model.timing import CONTROL_PERIOD_S
 
 from .link import STATUS_ARMED, STATUS_MISS, STATUS_ONBOARD, STATUS_REFUSED, PiLink
 from .protocol import Command
+from .reference import LoopReference
 from .ring import LogRing, StatsRing
 from .safety import Fault, SafetyMonitor
 
@@ -222,9 +223,7 @@ class ControlLoop:
         self.u = 0.0
         self.coasting = True
         self.adc_retries = 0  # sensor reads that failed once and succeeded on the retry
-        self._local_refused = 0  # r(t) samples outside the travel
-        self._ref_refused = False  # the latest reference was refused (telemetry bit)
-        self._r_last: float | None = None  # the last accepted reference [rad]
+        self.ref = LoopReference(params, reference, link)
         self._u_good = 0.0  # the duty of the last cycle driven on a good sample [%]
         self._arm_error: BaseException | None = None  # the re-arming thread's law failed to start
         self._stop = threading.Event()
@@ -276,7 +275,7 @@ class ControlLoop:
             if c == Command.CLEAR_FAULTS:
                 self.safety.clear()  # the next FAULT frame (bits 0) tells the host
                 self._u_good = 0.0
-                self._arm(y, self._r_last)
+                self._arm(y, self.ref.last)
             elif c == Command.STOP:
                 self.armed = False
             elif c == Command.MODE_REMOTE_IO:
@@ -348,8 +347,8 @@ class ControlLoop:
             if not math.isfinite(y0):
                 y0 = float(self.params.theta_lh)
             try:
-                r0 = self.reference(0.0) if self.reference is not None else y0
-                self.runner = make_runner(self.law, self.params, y0, r0 if self._reference_ok(r0) else y0)
+                r0 = self.ref.first(self.params)
+                self.runner = make_runner(self.law, self.params, y0, y0 if r0 is None else r0)
             except Exception as exc:  # latched and reported; the loop runs on, coasted
                 self.safety.trip(Fault.OUTPUT, 0, 0.0, f"controller could not start: {_exc_text(exc)}")
         # Other threads (log writer, arming) must hand the GIL back quickly: 200 µs, not 5 ms.
@@ -465,39 +464,16 @@ class ControlLoop:
         v1, v2 = self.io.read()
         return float(v1), float(v2)
 
-    def _reference_ok(self, r: Any) -> bool:
-        p = self.params
-        return isinstance(r, float) and p.theta_min <= r <= p.theta_max  # False for NaN too
-
     @property
     def refused_references(self) -> int:
         """References refused so far: host frames outside [0, 100] % plus r(t) samples outside the travel."""
-        return self._local_refused + (self.link.reference_refused if self.link is not None else 0)
-
-    def _reference_at(self, t: float) -> float | None:
-        """r [rad]: the host's (range-checked by the link), else r(t) — a sample outside the travel
-        is refused and counted, the previous one stays — else None (no reference: the law holds
-        the angle and the monitor's tracking and stuck windows do not run)."""
-        link = self.link
-        if link is not None and link.reference_pct is not None:
-            self._ref_refused = link.reference_refused_latest
-            self._r_last = self._th0 + link.reference_pct / self._to_pct
-            return self._r_last
-        if self.reference is None:
-            return None
-        r = self.reference(t)
-        self._ref_refused = not self._reference_ok(r)
-        if self._ref_refused:
-            self._local_refused += 1
-            return self._r_last
-        self._r_last = r
-        return r
+        return self.ref.refused
 
     def _output(self, k: int, t: float, start: float, y: float, good: bool) -> tuple[float | None, float]:
         """(r, u): the reference (on-board) and the duty [%] before the output check.  A suspect
         sample gives the last good duty; the law never sees it."""
         if self.mode == "onboard":
-            r = self._reference_at(t)
+            r = self.ref.at(t, self.params)
             if self._new_runner is not None:
                 self.runner, self._new_runner, self.armed = self._new_runner, None, True
             if self._arm_error is not None:
@@ -569,7 +545,7 @@ class ControlLoop:
             if k % self.s.telemetry_every == 0:
                 status = int(safety.latched) | (STATUS_ARMED if (ok and self.armed) else 0)
                 status |= STATUS_ONBOARD if self.mode == "onboard" else 0
-                status |= STATUS_REFUSED if self._ref_refused else 0
+                status |= STATUS_REFUSED if self.ref.refused_latest else 0
                 angle_pct = (y - self._th0) * self._to_pct if math.isfinite(y) else math.nan
                 link.send_telemetry(angle_pct, u, status | (STATUS_MISS if self.timing.last_miss else 0))
         if self.log is not None:
