@@ -109,7 +109,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("extra", nargs="*", help="options passed to throttle-bench run (after --)")
     args = ap.parse_args(argv)
     if args.loop_cost is not None:
+        from benchmarks.cache import use_loop_kernels
         from mpc_throttle.control.catalog import UnknownControllerError
+
+        use_loop_kernels()  # as throttle-bench run compiles its loops
 
         if not (args.lanes >= 1 and args.periods >= 1):
             ap.error(f"--lanes and --periods must be ≥ 1, got {args.lanes} and {args.periods}")

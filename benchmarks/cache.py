@@ -1,5 +1,5 @@
 """Where the benchmarks keep what they can reuse: the α_ref traces, JAX's compiled loops and the
-explicit MPC tables.
+explicit MPC tables; and how XLA compiles the loops (:func:`use_loop_kernels`).
 
 ``$MPC_THROTTLE_CACHE``, else ``$XDG_CACHE_HOME/mpc-throttle``, else ``~/.cache/mpc-throttle``.
 """
@@ -12,7 +12,38 @@ import os
 from pathlib import Path
 from typing import Any
 
-__all__ = ["cache_dir", "use_compilation_cache", "use_table_cache", "TableStore"]
+__all__ = ["cache_dir", "use_compilation_cache", "use_table_cache", "TableStore", "use_loop_kernels",
+           "loop_kernel_flags", "LOOP_KERNEL_BYTES"]
+
+#: XLA:CPU's backend option: a while loop whose buffers total fewer bytes than this is compiled into
+#: one kernel (XLA's small-while-loop hoisting) instead of one runtime call per operation and step
+_SMALL_LOOP_OPTION = "xla_cpu_small_while_loop_byte_threshold"
+#: the threshold :func:`use_loop_kernels` sets [bytes]: above every closed loop of the benchmarks (a
+#: chunk of 5000 periods × 300 lanes of inputs and outputs is ~100 MB), so each scan is one kernel
+LOOP_KERNEL_BYTES = 10**9
+
+
+def loop_kernel_flags(xla_flags: str) -> str:
+    """``XLA_FLAGS`` with the one-kernel loops of :func:`use_loop_kernels` added; unchanged when the
+    flags already set XLA's backend options (the user's choice stands)."""
+    if "xla_backend_extra_options" in xla_flags:
+        return xla_flags
+    return f"{xla_flags} --xla_backend_extra_options={_SMALL_LOOP_OPTION}={LOOP_KERNEL_BYTES}".strip()
+
+
+def use_loop_kernels() -> None:
+    """Compile each closed-loop scan into one CPU kernel (must run before JAX's first computation).
+
+    XLA:CPU runs a compiled program as a sequence of runtime calls, one per fused operation; a
+    control period of the closed loop is some 70 of them (law, plant substeps, sensors), each
+    costing far more than its arithmetic on a few lanes, so a sequential run is set by that fixed
+    cost (measured, docs/benchmarks.md: the PID loop 10.1 → 0.8 µs of CPU per period on one lane,
+    STR 53.6 → 10.8 µs on ten).  XLA hoists a while loop below a byte threshold into one kernel;
+    this raises the threshold above the benchmarks' loops.  Loops holding a scatter or a custom call
+    stay as they are.  The figures are the same closed loop to rounding (the two code paths round
+    transcendental functions differently).
+    """
+    os.environ["XLA_FLAGS"] = loop_kernel_flags(os.environ.get("XLA_FLAGS", ""))
 
 
 def cache_dir() -> Path:

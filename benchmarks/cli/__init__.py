@@ -121,6 +121,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    if argv is None:  # the command line (a process of its own): compile every closed loop as one kernel
+        from benchmarks.cache import use_loop_kernels
+
+        use_loop_kernels()
     parser = build_parser()
     args = parser.parse_args(argv)
     if getattr(args, "func", None) is None:
