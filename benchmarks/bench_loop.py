@@ -63,9 +63,9 @@ class TimedLaw:
     def init(self, params, y0, r0):
         return self._init(params, y0, r0)
 
-    def step(self, state, r, y):
+    def step(self, state, r, y, **kw):  # kw: the target α_ref (the loop passes it to laws that take it)
         t0 = time.perf_counter()
-        out = self._step(state, r, y)
+        out = self._step(state, r, y, **kw)
         if self.n < len(self.t):
             self.t[self.n] = time.perf_counter() - t0
         self.n += 1

@@ -50,8 +50,10 @@ class GeneratedMPC:
 
         return with_generated_osqp(self.law.init(params, y0, r0), self.c)
 
-    def step(self, state: Any, r: float, y: float) -> tuple[Any, float]:
-        return self.law.step(state, r, y)
+    def step(self, state: Any, r: float, y: float, target: float | None = None, **kw: Any) -> tuple[Any, float]:
+        """The law's step (``target``: the α_ref the setpoint limit heads to; further keywords go to
+        the law's step as they are)."""
+        return self.law.step(state, r, y, target=target, **kw)
 
     def set_params(self, state: Any, params: ThrottleParams) -> Any:
         return self.law.set_params(state, params)

@@ -69,6 +69,9 @@ class LoopSettings:
         command_timeout_s: remote I/O — a PWM older than this is not applied (duty 0 instead) until
             the next one arrives, so a host stall never holds a large duty (the link fault, which
             latches, comes later: SafetySettings.link_timeout_s).
+        setpoint_limit: on-board, the law gets the target α_ref rate-limited by the throttle task's
+            setpoint limit (400 °/s, :mod:`mpc_throttle.control.setpoint`) and α_ref itself as
+            ``target=`` (:mod:`.reference`); False: α_ref as it comes, no target.
     """
 
     period_s: float = CONTROL_PERIOD_S
@@ -81,6 +84,7 @@ class LoopSettings:
     mode: str = "onboard"
     armed: bool = True
     command_timeout_s: float = 0.01
+    setpoint_limit: bool = True
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.period_s) and 1e-4 <= self.period_s <= 0.1):
@@ -129,6 +133,19 @@ def make_runner(law: Any, params: ThrottleParams, y0: float, r0: float) -> Any:
     setp = getattr(law, "set_params_py", None)
     init_py = getattr(law, "init_py", None)
     return ControllerRunner(law, params, y0, r0, step_fn=step, set_params_fn=setp, init_fn=init_py)
+
+
+def takes_target(law: Any) -> bool:
+    """The law's step (its plain-Python form when it has one) takes ``target=`` (by name or through
+    ``**kwargs``): the Pi loop passes it the target α_ref then."""
+    import inspect
+
+    fn = getattr(law, "step_py", None) or getattr(law, "step", None)
+    try:
+        ps = inspect.signature(fn).parameters.values()
+    except (TypeError, ValueError):
+        return False
+    return any(p.name == "target" or p.kind is inspect.Parameter.VAR_KEYWORD for p in ps)
 
 
 @dataclass
@@ -223,7 +240,8 @@ class ControlLoop:
         self.u = 0.0
         self.coasting = True
         self.adc_retries = 0  # sensor reads that failed once and succeeded on the retry
-        self.ref = LoopReference(params, reference, link)
+        self.ref = LoopReference(params, reference, link, settings.period_s, settings.setpoint_limit)
+        self._law_target = law is not None and takes_target(law)  # the step gets target=α
         self._u_good = 0.0  # the duty of the last cycle driven on a good sample [%]
         self._arm_error: BaseException | None = None  # the re-arming thread's law failed to start
         self._stop = threading.Event()
@@ -302,12 +320,12 @@ class ControlLoop:
             return
         self.armed = False
         y0 = y if math.isfinite(y) else float(self.params.theta_lh)
-        r0 = y0 if r is None else r
+        r0 = y0 if (r is None or self.s.setpoint_limit) else r  # shaped: r restarts at the plate
         params = self.params
 
         def build() -> None:
             try:
-                self._new_runner = make_runner(self.law, params, y0, r0)
+                self._new_runner = (make_runner(self.law, params, y0, r0), r0)
             except Exception as exc:  # the law cannot start: latched by the next cycle
                 self._arm_error = exc
 
@@ -341,14 +359,17 @@ class ControlLoop:
             try:
                 v1, v2 = self.io.read()
                 a1, a2 = _angles(self.cal, float(v1), float(v2))
-                y0 = 0.5 * (a1 + a2)
+                # an implausible reading (no conversion yet: 0 V) is no start: the coasted plate rests at limp-home
+                y0 = 0.5 * (a1 + a2) if self.safety.plausible(float(v1), float(v2), a1, a2) else math.nan
             except Exception:  # the first cycle's read reports it
                 y0 = math.nan
             if not math.isfinite(y0):
                 y0 = float(self.params.theta_lh)
             try:
-                r0 = self.ref.first(self.params)
-                self.runner = make_runner(self.law, self.params, y0, y0 if r0 is None else r0)
+                r0 = None if self.s.setpoint_limit else self.ref.first(self.params)
+                r0 = y0 if r0 is None else r0  # shaped: the reference starts at the plate
+                self.runner = make_runner(self.law, self.params, y0, r0)
+                self.ref.restart(r0)
             except Exception as exc:  # latched and reported; the loop runs on, coasted
                 self.safety.trip(Fault.OUTPUT, 0, 0.0, f"controller could not start: {_exc_text(exc)}")
         # Other threads (log writer, arming) must hand the GIL back quickly: 200 µs, not 5 ms.
@@ -473,9 +494,11 @@ class ControlLoop:
         """(r, u): the reference (on-board) and the duty [%] before the output check.  A suspect
         sample gives the last good duty; the law never sees it."""
         if self.mode == "onboard":
-            r = self.ref.at(t, self.params)
+            alpha = self.ref.at(t, self.params)
             if self._new_runner is not None:
-                self.runner, self._new_runner, self.armed = self._new_runner, None, True
+                (self.runner, r0), self._new_runner, self.armed = self._new_runner, None, True
+                self.ref.restart(r0)
+            r, target = self.ref.shape(alpha, y, good)
             if self._arm_error is not None:
                 exc, self._arm_error = self._arm_error, None
                 self.safety.trip(Fault.OUTPUT, k, t, f"controller could not restart: {_exc_text(exc)}")
@@ -484,7 +507,7 @@ class ControlLoop:
             if not good:
                 return r, self._u_good
             try:
-                return r, self.runner.update(y if r is None else r, y)
+                return r, self.runner.update(y if r is None else r, y, target if self._law_target else None)
             except Exception as exc:  # a failing law faults
                 self.safety.trip(Fault.OUTPUT, k, t, f"controller raised {_exc_text(exc)}")
                 return r, math.nan

@@ -67,6 +67,9 @@ class LoopConfig:
             RETURN: the loop stays coasted).
         runtime: ``auto`` (the C runtime for the laws it has, on-board: pid, mpc, empc; else the
             Python loop), ``c``, ``c-daqp`` (the online MPC on DAQP) or ``python``.
+        setpoint_limit: on-board, the reference (host frames or ``reference``) is the target α_ref,
+            rate-limited at 400 °/s as in the benchmarks, and the law gets α_ref as ``target=``
+            (deploy_pi/reference.py); false: the reference as it comes, no target.
     """
 
     controller: str = "pid"
@@ -91,6 +94,7 @@ class LoopConfig:
     link_timeout_ms: float = 100.0
     return_check: bool = False
     runtime: str = "auto"
+    setpoint_limit: bool = True
 
     def __post_init__(self) -> None:
         def need(ok: bool, name: str, expected: str) -> None:
@@ -118,7 +122,7 @@ class LoopConfig:
         need(self.rt_priority is None or (is_int(self.rt_priority) and 1 <= self.rt_priority <= 99),
              "rt_priority", "an integer 1…99 or null")
         need(self.cpu is None or (is_int(self.cpu) and 0 <= self.cpu < 1024), "cpu", "a CPU number ≥ 0 or null")
-        for name in ("lock_memory", "estimator", "return_check"):
+        for name in ("lock_memory", "estimator", "return_check", "setpoint_limit"):
             need(isinstance(getattr(self, name), bool), name, "true or false")
         need(self.pwm in ("hardware", "software"), "pwm", "'hardware' or 'software'")
         need(is_int(self.rate_sps) and self.rate_sps in (475, 860), "rate_sps", "475 or 860")
@@ -331,7 +335,8 @@ def build_loop(config: LoopConfig = LoopConfig(), *, base_dir: str | os.PathLike
         io, _ = pi_io(pwm=c.pwm, rate_sps=c.rate_sps)
     s_kw: dict[str, Any] = {"realtime_priority": c.rt_priority, "cpu": c.cpu, "lock_memory": c.lock_memory,
                             "mode": c.mode, "telemetry_every": c.telemetry_every, "freeze_gc": freeze_gc,
-                            "armed": (link is None) if armed is None else armed}
+                            "armed": (link is None) if armed is None else armed,
+                            "setpoint_limit": c.setpoint_limit}
     if period_s is not None:
         s_kw["period_s"] = period_s
     if spin_s is not None:

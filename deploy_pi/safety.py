@@ -196,6 +196,14 @@ class SafetyMonitor:
         if n >= self.s.debounce:
             self.trip(fault, cycle, t, detail)
 
+    def plausible(self, v1: float, v2: float, a1: float, a2: float) -> bool:
+        """Both voltages in range and the angles agreeing, without debounce or any state (the
+        reading a law's first state may be built from: an ADS1115 just configured has no
+        conversion yet and reads 0 V)."""
+        s = self.s
+        return (s.v_min_V <= v1 <= s.v_max_V and s.v_min_V <= v2 <= s.v_max_V
+                and abs(a1 - a2) <= s.disagree_rad)
+
     def check_sensors(self, cycle: int, t: float, v1: float, v2: float, a1: float, a2: float) -> bool:
         """Range and agreement of both potentiometers.
 

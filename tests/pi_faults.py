@@ -79,9 +79,9 @@ class NaNAfter:
     def init(self, params, y0, r0):
         return (0, self.pid.init_py(params, y0, r0))
 
-    def step(self, state, r, y):
+    def step(self, state, r, y, target=None):
         n, s = state
-        s, u = self.pid.step_py(s, r, y)
+        s, u = self.pid.step_py(s, r, y, target=target)
         return (n + 1, s), (math.nan if n >= self.k0 else u)
 
     def set_params(self, state, params):
@@ -93,11 +93,11 @@ class RaisesAfter(NaNAfter):
         super().__init__(k0)
         self.exc = FloatingPointError("QP solver diverged") if exc is None else exc
 
-    def step(self, state, r, y):
+    def step(self, state, r, y, target=None):
         n, s = state
         if n >= self.k0:
             raise self.exc
-        s, u = self.pid.step_py(s, r, y)
+        s, u = self.pid.step_py(s, r, y, target=target)
         return (n + 1, s), u
 
 

@@ -80,10 +80,10 @@ def test_ads1115_noise_stream_and_codes_match_the_python_sim(libs):
         assert abs(v1 / q.lsb_V - round(v1 / q.lsb_V)) < 1e-9 and abs(v2 / q.lsb_V - round(v2 / q.lsb_V)) < 1e-9
 
 
-def _python_run(law, ref, seconds, seed, safety=None):
+def _python_run(law, ref, seconds, seed, safety=None, params=P_NEW):
     """The Python loop on the simulated rig in virtual time, recording what it read and applied."""
     clock = VirtualClock()
-    rig = sim_rig(P_NEW, seed=seed, clock=clock)
+    rig = sim_rig(params, seed=seed, clock=clock)
     reads, us, driven = [], [], []
     orig = rig.io.read
 
@@ -93,23 +93,23 @@ def _python_run(law, ref, seconds, seed, safety=None):
         return v
 
     rig.io.read = read
-    monitor = SafetyMonitor(safety or SafetySettings(link_timeout_s=None), P_NEW.theta_min, P_NEW.theta_max)
+    monitor = SafetyMonitor(safety or SafetySettings(link_timeout_s=None), params.theta_min, params.theta_max)
 
     def on_cycle(loop, k):
         us.append(loop.u)
         driven.append(not loop.coasting)
 
-    loop = ControlLoop(rig.io, rig.calibration, P_NEW, monitor, LoopSettings(spin_s=0.0, freeze_gc=False),
+    loop = ControlLoop(rig.io, rig.calibration, params, monitor, LoopSettings(spin_s=0.0, freeze_gc=False),
                        law=law, reference=ref, on_cycle=on_cycle, clock=clock, sleep=clock.sleep)
     loop.run(seconds)
     return np.array(reads), np.array(us), np.array(driven), monitor
 
 
-def _c_block(lib, controller, spec, safety=None, **kw):
+def _c_block(lib, controller, spec, safety=None, params=P_NEW, **kw):
     blk = R.SharedBlock(lib)
-    cfg = R.make_config(controller, P_NEW, Calibration.of(DEFAULT_SENSORS),
+    cfg = R.make_config(controller, params, Calibration.of(DEFAULT_SENSORS),
                         safety or SafetySettings(link_timeout_s=None), reference=R.reference_schedule(spec), **kw)
-    blk.init(cfg, R.pack_params(controller, P_NEW))
+    blk.init(cfg, R.pack_params(controller, params))
     return blk
 
 
@@ -119,7 +119,8 @@ def _c_block(lib, controller, spec, safety=None, **kw):
 @pytest.mark.parametrize("seed", [3, 11])
 def test_controller_outputs_equal_the_python_loop(libs, controller, law, tol, seed):
     """Same sensor sequence (recorded from the Python loop on the simulated rig, 20/45/75/30/10.5°
-    steps every 2 s): the C runtime's u equals the Python loop's, cycle by cycle.  PID and the
+    steps every 2 s, shaped by both loops' setpoint limit and passed as the laws' target): the C
+    runtime's u equals the Python loop's, cycle by cycle.  PID and the
     explicit law run the same arithmetic (1e-9 %); the online MPC's QP is solved by another
     solver (embedded OSQP with the wrapper's polish, DAQP's active set) than Python's OSQP, so
     to the QP's tolerance (eps 1e-7 on a problem scaled in %: 1e-4 %)."""
@@ -268,3 +269,141 @@ def test_fault_free_c_run_holds_the_reference(libs):
         assert st["misses"] == 0 and st["cycle"] == 499
         assert st["fault"] == 0 and not coast, c
         assert abs(log[-1].theta / DEG - 30.0) < 0.5, (c, log[-1].theta / DEG)
+
+
+# ----------------------------------------------------------------- the law with its target, step for step
+def _targets_closed_loop(law, p, seed, n=600):
+    """A closed loop of the Python law on the exact plant (plant_py) through seeded random targets
+    (random levels inside the travel at random instants), the reference shaped by the setpoint
+    limit as the Pi loops shape it: the (r, y, target) the law saw each period and its u, and the
+    angle y₀ its state was built at (with r₀ = y₀, as the Pi loops build it)."""
+    from mpc_throttle.control.setpoint import DEFAULT_REF_RATE_DEG_S, shape_step_py
+
+    rng = np.random.default_rng(seed)
+    plant = PlantPy(p, substep=2e-4)
+    lo, hi = p.theta_min + 3 * DEG, p.theta_max - 3 * DEG
+    switch = np.sort(rng.choice(np.arange(20, n), size=6, replace=False))
+    levels = rng.uniform(lo, hi, size=7)
+    step = math.radians(DEFAULT_REF_RATE_DEG_S) * 0.002
+    y0 = plant.theta
+    st = (law.init_py if hasattr(law, "init_py") else law.init)(p, y0, y0)
+    run = getattr(law, "step_py", None) or law.step
+    rows, r = [], y0
+    for k in range(n):
+        alpha = float(levels[np.searchsorted(switch, k, side="right")])
+        r = shape_step_py(r, alpha, step)
+        y = plant.theta + float(rng.normal(0.0, 0.01 * DEG))  # a noisy reading, as the ADC's
+        st, u = run(st, r, y, target=alpha)
+        rows.append((r, y, alpha, float(u)))
+        plant.advance(0.002, float(u))
+    return np.array(rows), y0
+
+
+def _c_law_steps(lib, ps, rows, y0):
+    """ctrl_init / ctrl_step of the runtime's law on the same (r, y, target): u per period."""
+    lib.ctrl_init.argtypes = [ctypes.POINTER(ctypes.c_double), ctypes.c_double, ctypes.c_double]
+    lib.ctrl_step.argtypes = [ctypes.c_double, ctypes.c_double, ctypes.c_double, ctypes.POINTER(ctypes.c_double)]
+    arr = (ctypes.c_double * len(ps))(*ps)
+    assert lib.ctrl_init(arr, y0, y0) == 0
+    u, out = ctypes.c_double(), []
+    for r, y, alpha, _u in rows:
+        assert lib.ctrl_step(r, y, alpha, ctypes.byref(u)) == 0
+        out.append(u.value)
+    return np.array(out)
+
+
+@pytest.fixture(scope="module")
+def lead_pid_lib(tmp_path_factory):
+    """The C runtime's PID generated from a PID with both reference leads on (seeded, inside the
+    bound REF_LEAD_MAX_S) and scaled gains: the C traces whatever the law's settings are."""
+    from mpc_throttle.control.pid import REF_LEAD_MAX_S
+
+    rng = np.random.default_rng(17)
+    law = PID(ref_lead=float(rng.uniform(-1, 0) * REF_LEAD_MAX_S / 5),
+              rate_lead=float(rng.uniform(0, 1) * REF_LEAD_MAX_S / 3),
+              gain_scale=tuple(float(v) for v in rng.uniform(0.7, 1.3, 3)))
+    d = tmp_path_factory.mktemp("rt-pid-leads")
+    gen = R.generate_sources("pid", P_NEW, d / "gen", law=law)
+    return law, R.load_library(R.build(gen, d, hal="sim", shared=True))
+
+
+def _throttles():
+    from mpc_throttle.model.fleet import sample_fleet
+
+    return [("new", P_NEW)] + [(f"fleet{i}", m) for i, m in enumerate(sample_fleet(2, 29).members)]
+
+
+@pytest.mark.parametrize("controller,tol", [("pid", 1e-9), ("pid-leads", 1e-9), ("mpc", 1e-4), ("mpc-daqp", 1e-4)])
+def test_the_c_law_with_targets_equals_the_python_law_step_for_step(libs, lead_pid_lib, controller, tol):
+    """The runtime's law (ctrl_step with the target) against the Python law's step(…, target=) on
+    seeded random targets, the reference shaped at the setpoint limit, on the preset and two fleet
+    throttles (the parameter set packed for each; the PID's gains and the MPC's QP are inputs of the
+    C), two seeds each.  The PID runs the same arithmetic (1e-9 %: its ṙ feed-forward and, with the
+    leads, r(t + τ)); the online MPC's preview goes through the QP solved by another solver (1e-4 %).
+    The target is not a no-op: without it (target = r) the duties differ by far more."""
+    law = {"pid": PID(), "pid-leads": lead_pid_lib[0]}.get(controller, MPC())
+    lib = lead_pid_lib[1] if controller == "pid-leads" else libs[controller]
+    c = "pid" if controller.startswith("pid") else controller
+    for name, p in _throttles():
+        for seed in (1, 2):
+            rows, y0 = _targets_closed_loop(law, p, seed, n=500 if c == "pid" else 300)
+            ps = R.pack_params(c, p, law=law)
+            u_c = _c_law_steps(lib, ps, rows, y0)
+            err = np.abs(u_c - rows[:, 3])
+            assert err.max() <= tol, (controller, name, seed, err.max(), int(err.argmax()))
+            no_target = rows.copy()
+            no_target[:, 2] = no_target[:, 0]
+            assert np.abs(_c_law_steps(lib, ps, no_target, y0) - rows[:, 3]).max() > 1.0, (controller, name, seed)
+
+
+def test_the_explicit_c_law_with_targets_equals_the_python_law(libs):
+    """The explicit law (its table compiled in for the preset) with targets: the same arithmetic as
+    ExplicitMPC.step(…, target=) to 1e-9 %, on two seeds."""
+    law = ExplicitMPC()
+    for seed in (1, 2):
+        rows, y0 = _targets_closed_loop(law, P_NEW, seed, n=300)
+        err = np.abs(_c_law_steps(libs["empc"], R.pack_params("empc", P_NEW), rows, y0) - rows[:, 3])
+        assert err.max() <= 1e-9, (seed, err.max(), int(err.argmax()))
+
+
+@pytest.mark.parametrize("controller,law,tol", [("pid", PID(), 1e-9), ("mpc-daqp", MPC(), 1e-4)])
+def test_both_loops_agree_with_targets_on_fleet_throttles(libs, controller, law, tol):
+    """Both loops on a seeded fleet throttle (the plant, the calibration the law is built from and
+    the parameter set packed for the C are that throttle's), the steps shaped and passed as the
+    target: the same duty every cycle; and without the setpoint limit the C's duty is another."""
+    from deploy_pi.cli import reference_profile
+    from mpc_throttle.model.fleet import sample_fleet
+
+    for i, p in enumerate(sample_fleet(2, 41).members):
+        reads, us, driven, monitor = _python_run(law, reference_profile("steps"), 2.2, 7 + i, params=p)
+        assert monitor.ok and driven[1:].all(), i
+        u_c, drive_c = _c_block(libs[controller], controller, "steps", params=p).replay(reads[:, 0], reads[:, 1])
+        assert drive_c[1:].all() and np.abs(u_c - us).max() <= tol, (i, np.abs(u_c - us).max())
+        u_raw, _ = _c_block(libs[controller], controller, "steps", params=p,
+                            setpoint_limit=False).replay(reads[:, 0], reads[:, 1])
+        assert np.abs(u_raw - us).max() > 10.0, i
+
+
+def test_the_c_loop_keeps_the_last_accepted_target_and_holds_without_one(libs):
+    """The C loop's defined behaviour without a valid target, as the Python loop's: a REF command
+    outside the travel is refused (counted) and the last accepted target stays (r ramps to it at
+    the setpoint limit, exactly the recursion, and holds it); without any target the law holds the
+    angle (no reference logged, no fault)."""
+    lib = libs["pid"]
+    blk = R.SharedBlock(lib)
+    cfg = R.make_config("pid", P_NEW, Calibration.of(DEFAULT_SENSORS), SafetySettings(link_timeout_s=None),
+                        reference=([], [], 0.0), sim_virtual=True, sim_seed=5, n_cycles=300)
+    blk.init(cfg, R.pack_params("pid", P_NEW))
+    assert blk.push_cmd("ref", 40 * DEG) and blk.push_cmd("ref", 300 * DEG) and blk.push_cmd("ref", math.nan)
+    assert blk.run() == 0
+    st, log = blk.status(), blk.pop_log()
+    assert st["fault"] == 0 and st["refused"] == 2
+    r = np.array([s.r for s in log])
+    step = math.radians(400.0) * 0.002
+    assert np.all(r[1:] == r[:-1] + np.minimum(np.maximum(40 * DEG - r[:-1], -step), step))
+    assert r[0] == P_NEW.theta_lh + step  # from the plate at rest (the first reading is no conversion yet)
+    assert r[-1] == 40 * DEG and abs(log[-1].theta / DEG - 40.0) < 1.0
+    blk2, st2, coast, log2 = _c_fault_run(lib, "pid", [], 0.3, reference=([], [], 0.0))
+    assert st2["fault"] == 0 and not coast and all(math.isnan(s.r) for s in log2)
+    assert abs(log2[-1].theta - log2[0].theta) < 1.0 * DEG  # held where it was
+

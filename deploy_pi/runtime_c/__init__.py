@@ -33,6 +33,7 @@ from typing import Any
 
 import numpy as np
 
+from mpc_throttle.control.setpoint import DEFAULT_REF_RATE_DEG_S
 from mpc_throttle.model.params import FIELD_UNITS, ThrottleParams
 from mpc_throttle.model.timing import CONTROL_PERIOD_S
 
@@ -100,7 +101,7 @@ class RtConfig(ctypes.Structure):
         "stuck_error_rad", "stuck_move_rad", "stuck_time_s", "stop_margin_rad", "overrun_s", "link_timeout_s",
         "sup_timeout_s")] + [
         ("cal", ctypes.c_double * 4), ("theta_min", ctypes.c_double), ("theta_max", ctypes.c_double),
-        ("theta_lh", ctypes.c_double), ("ref_period_s", ctypes.c_double),
+        ("theta_lh", ctypes.c_double), ("ref_period_s", ctypes.c_double), ("ref_step_rad", ctypes.c_double),
         ("ref_t", ctypes.c_double * RT_REF_N), ("ref_r", ctypes.c_double * RT_REF_N),
         ("sim_params", ctypes.c_double * 12), ("sim_pot", ctypes.c_double * 4), ("sim_theta0", ctypes.c_double),
         ("sim_substep", ctypes.c_double)] + [(n, ctypes.c_int32) for n in (
@@ -141,12 +142,15 @@ def make_config(controller: str, params: ThrottleParams, calibration: Any, safet
                 realtime_priority: int | None = None, cpu: int | None = None, lock_memory: bool = False,
                 sim_params: ThrottleParams | None = None, sensors: Any = None, sim_seed: int = 0,
                 sim_virtual: bool = False, sim_theta0: float | None = None,
-                inject: Sequence[tuple[int, str, int, float]] = (), latched: int = 0) -> RtConfig:
+                inject: Sequence[tuple[int, str, int, float]] = (), latched: int = 0,
+                setpoint_limit: bool = True) -> RtConfig:
     """The configuration block: controller, safety thresholds (a deploy_pi.safety.SafetySettings),
     calibration (mpc_throttle.model.sensors.Calibration), reference schedule, real-time settings,
     the simulated rig (parameters, potentiometers, noise seed, virtual time) and injections
     ``(after cycle, kind, arg, value)`` with kind one of :data:`INJECT`; ``latched``: fault bits
-    latched from the start (RETURN when the supervisor's limp-home return check failed)."""
+    latched from the start (RETURN when the supervisor's limp-home return check failed);
+    ``setpoint_limit``: the reference is the target α_ref, shaped at 400 °/s and passed to the law
+    as its target, as the Python loop does (deploy_pi/reference.py); False: as it comes."""
     from deploy_pi.safety import SafetySettings
     from mpc_throttle.model.sensors import DEFAULT_SENSORS
 
@@ -170,6 +174,7 @@ def make_config(controller: str, params: ThrottleParams, calibration: Any, safet
     for i, (t, r) in enumerate(zip(ts, rs)):
         c.ref_t[i], c.ref_r[i] = float(t), float(r)
     c.ref_period_s = float(per)
+    c.ref_step_rad = math.radians(DEFAULT_REF_RATE_DEG_S) * period_s if setpoint_limit else 0.0
     c.controller = controller_of(controller)
     c.armed = int(bool(armed))
     c.realtime_priority = int(realtime_priority or 0)

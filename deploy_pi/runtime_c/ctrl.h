@@ -14,8 +14,10 @@ int ctrl_kind(void);
 int ctrl_n_params(void);
 /* A fresh state for a plate at y0 [rad] with reference r0 [rad]; 0 ok. */
 int ctrl_init(const double *ps, double y0, double r0);
-/* One period: u [%]; 0 ok, < 0 the law failed (the loop latches OUTPUT). */
-int ctrl_step(double r, double y, double *u);
+/* One period: r the shaped reference, y the angle, target the alpha_ref the setpoint limit heads
+ * to [rad] (target = r: no ramp ahead, the Python laws' target=None); u [%]; 0 ok, < 0 the law
+ * failed (the loop latches OUTPUT). */
+int ctrl_step(double r, double y, double target, double *u);
 /* New parameters without a bump (the Python laws' set_params); 0 ok. */
 int ctrl_set_params(const double *ps);
 /* Solver statistics: failed solves (fallback used), steps. */

@@ -33,7 +33,8 @@
 #define WMAX 4096
 
 /* NPAR (5, plus one preview force per move block) and NPV (the preview map, M x (N+1)) come from
-   thr_gen.h.  The loop passes no separate target: the target is r (no ramp ahead, pi = 0). */
+   thr_gen.h.  The target is the alpha_ref the loop's setpoint limit heads to (target = r: no ramp
+   ahead, pi = 0, the Python step's target=None). */
 #define OFF_PX PS_FORM
 #define OFF_AX (OFF_PX + NNZP)
 #define OFF_F (OFF_AX + NNZA)
@@ -148,18 +149,18 @@ static double fallback(const double *p) {
   return u < -U_MAX ? -U_MAX : (u > U_MAX ? U_MAX : u);
 }
 
-int ctrl_step(double r, double y, double *u) {
+int ctrl_step(double r, double y, double target, double *u) {
   const double *arg[8];
   double *res_[3], xn[3], p[NPAR], u_c, w0 = NAN;
   int ok = 1;
-  if (!isfinite(r) || !isfinite(y)) return -3; /* mpc.check_inputs: the observer would not recover */
+  if (!isfinite(r) || !isfinite(y) || !isfinite(target)) return -3; /* mpc.check_inputs */
   arg[0] = xhat;
   arg[1] = &v_prev;
   arg[2] = &r;
   arg[3] = &y;
   arg[4] = ps_cur;
   arg[5] = ps_cur + PS_OBS;
-  arg[6] = &r; /* target: r itself */
+  arg[6] = &target;
   arg[7] = ps_cur + OFF_PV;
   res_[0] = xn;
   res_[1] = p;

@@ -98,7 +98,8 @@ def _symbolic_params(theta: Any) -> ThrottleParams:
 
 
 def _pid_functions(law: Any) -> list[Any]:
-    """CasADi Functions of PID.init / PID.step / the compensation, traced from the Python law."""
+    """CasADi Functions of PID.init / PID.step (with the target α_ref: the ṙ feed-forward and the
+    leads) / the compensation, traced from the Python law."""
     import casadi as ca
 
     from mpc_throttle.control.compensation import compensation
@@ -106,14 +107,14 @@ def _pid_functions(law: Any) -> list[Any]:
 
     xm = _casadi_math()
     th, g, st = ca.SX.sym("theta", 12), ca.SX.sym("gains", 9), ca.SX.sym("st", 8)
-    r, y = ca.SX.sym("r"), ca.SX.sym("y")
+    r, y, target = ca.SX.sym("r"), ca.SX.sym("y"), ca.SX.sym("target")
     p = _symbolic_params(th)
     gains = tuple(tuple(g[3 * i + j] for j in range(3)) for i in range(3))
     state = PIDState(p, gains, *[st[i] for i in range(8)])
-    new, u = law.step(state, r, y, xp=xm)
+    new, u = law.step(state, r, y, xp=xm, target=target)  # target = r: the step's target=None
     pack = lambda s: ca.vertcat(s.kp, s.ki, s.kd, s.integ, s.y_prev, s.yd, s.r_prev, s.u_prev)
     s0 = law.init(p, y, r, xp=xm)
-    return [ca.Function("thr_pid_step", [th, g, st, r, y], [pack(new), u]),
+    return [ca.Function("thr_pid_step", [th, g, st, r, y, target], [pack(new), u]),
             ca.Function("thr_pid_init", [th, g, y, r], [pack(s0)]),
             ca.Function("thr_pid_comp", [th, r, y], [compensation(p, r, y, law.comp, xm)])]
 

@@ -172,7 +172,8 @@ def run_c_loop(cfg: Any, base: Path | None, controller: str, *, sim: bool, seed:
     config = make_config(controller, params, _calibration(cfg, base, sim), safety, reference=reference,
                          armed=link is None, sup_timeout_s=SUP_TIMEOUT_SIM_S if sim else SUP_TIMEOUT_S,
                          realtime_priority=cfg.rt_priority,
-                         cpu=cfg.cpu, lock_memory=cfg.lock_memory, sim_seed=seed, latched=latched)
+                         cpu=cfg.cpu, lock_memory=cfg.lock_memory, sim_seed=seed, latched=latched,
+                         setpoint_limit=cfg.setpoint_limit)
     estimator = None
     if cfg.estimator:
         from identification.online import OnlineEstimator

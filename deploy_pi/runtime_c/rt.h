@@ -114,6 +114,9 @@ typedef struct {
   double cal[4]; /* offset1 [V], gain1 [V/rad], offset2, gain2 */
   double theta_min, theta_max, theta_lh; /* end stops and limp-home [rad] */
   double ref_period_s; /* the schedule repeats with this period [s] (<= 0: holds its last value) */
+  /* the setpoint limit per period [rad] (<= 0: none, the reference as it comes and no target):
+     r_k = r_{k-1} + clip(alpha_k - r_{k-1}, +-ref_step_rad), deploy_pi/reference.py */
+  double ref_step_rad;
   double ref_t[RT_REF_N], ref_r[RT_REF_N]; /* built-in reference: r = ref_r[i] from ref_t[i] [s] */
   /* simulated back-end: the plant, the potentiometers, the start angle, substep, seed */
   double sim_params[12], sim_pot[4], sim_theta0, sim_substep;

@@ -17,8 +17,9 @@ struct rt_loop {
   safety_t safety;
   double ps[RT_PARAM_N]; /* the parameter set in use (a private copy) */
   int64_t arm_cycle;
-  int armed, arm_pending, coasting, quit, have_ref_cmd, sup_lost, initialised, have_r_last;
+  int armed, arm_pending, coasting, quit, have_ref_cmd, sup_lost, initialised, have_r_last, have_r_s;
   double ref_cmd, ref_forced, r_last, u_good;
+  double r_s, r0_arm; /* the setpoint limit's state (the last shaped reference), the armed law's r0 [rad] */
   int ref_forced_on, force_nan, force_error;
   uint32_t fault_sent;
 };
@@ -201,7 +202,7 @@ static double schedule(const rt_config *c, double t) {
 
 static int in_travel(const rt_config *c, double r) { return c->theta_min <= r && r <= c->theta_max; }
 
-/* ControlLoop._reference_at: 1 with *r set, or 0 (no reference). */
+/* LoopReference.at (deploy_pi/reference.py): the target alpha_ref, 1 with *r set, or 0 (none). */
 static int reference_at(rt_loop *L, double t, double *r) {
   const rt_config *c = L->c;
   double v;
@@ -233,13 +234,41 @@ static void angles(const rt_config *c, double v1, double v2, double *a1, double 
   *a2 = (v2 - c->cal[2]) / c->cal[3];
 }
 
-/* The controller's fresh state at the current angle: a bumpless (re)start. */
+/* The controller's fresh state at the current angle: a bumpless (re)start.  With the setpoint
+   limit the reference restarts at the plate (r0 = y0); the limit's recursion continues from r0
+   once the law runs (ControlLoop: LoopReference.restart). */
 static int arm(rt_loop *L, double y, double r) {
   double y0 = isfinite(y) ? y : L->c->theta_lh;
-  double r0 = isfinite(r) ? r : y0;
+  double r0 = (isfinite(r) && L->c->ref_step_rad <= 0) ? r : y0;
   if (ctrl_init(L->ps, y0, r0)) return -1;
   L->initialised = 1;
+  L->r0_arm = r0;
   return 0;
+}
+
+/* LoopReference.shape: (r, target) for the law from the target alpha (has_a 0: none) and the
+   angle y; 1 with both set, 0 no reference (the law holds the angle).  mpc_throttle.control.
+   setpoint.shape_step_py's recursion: r + min(max(alpha - r, -step), step). */
+static int shape(rt_loop *L, int has_a, double alpha, double y, int good, double *r, double *target) {
+  double m = L->c->ref_step_rad, d;
+  if (!has_a) {
+    if (good) {
+      L->r_s = y;
+      L->have_r_s = 1;
+    }
+    return 0;
+  }
+  if (m <= 0) {
+    *r = *target = alpha; /* target = r: no ramp ahead (the Python laws' target=None) */
+    return 1;
+  }
+  if (!L->have_r_s) L->r_s = alpha;
+  d = alpha - L->r_s;
+  L->r_s += fmin(fmax(d, -m), m);
+  L->have_r_s = 1;
+  *r = L->r_s;
+  *target = alpha;
+  return 1;
 }
 
 static void handle_commands(rt_loop *L, int64_t k, double y) {
@@ -302,7 +331,8 @@ int rt_loop_start(rt_loop *L, double v1, double v2, int adc_ok) {
   const rt_config *c = L->c;
   double a1, a2, y0, r0;
   angles(c, adc_ok ? v1 : NAN, adc_ok ? v2 : NAN, &a1, &a2);
-  y0 = 0.5 * (a1 + a2);
+  /* an implausible reading (no conversion yet: 0 V) is no start: the coasted plate rests at limp-home */
+  y0 = adc_ok && safety_plausible(c, v1, v2, a1, a2) ? 0.5 * (a1 + a2) : NAN;
   if (!isfinite(y0)) y0 = c->theta_lh;
   r0 = c->n_ref > 0 ? schedule(c, 0.0) : y0;
   if (!in_travel(c, r0)) r0 = y0;
@@ -310,6 +340,8 @@ int rt_loop_start(rt_loop *L, double v1, double v2, int adc_ok) {
     L->armed = 0;
     return -1;
   }
+  L->r_s = L->r0_arm; /* the first cycle's limit starts where the law's state was built */
+  L->have_r_s = 1;
   return 0;
 }
 
@@ -318,9 +350,9 @@ int rt_cycle(rt_loop *L, int64_t k, double v1, double v2, int adc_ok, double lat
   const rt_config *c = L->c;
   rt_shm *S = L->S;
   safety_t *sf = &L->safety;
-  double t = (double)k * c->period_s, a1, a2, y, r = NAN, u = 0.0, link_age = -1.0;
+  double t = (double)k * c->period_s, a1, a2, y, alpha = NAN, r = NAN, target = NAN, u = 0.0, link_age = -1.0;
   uint64_t link_ns;
-  int good, ok, has_r, action;
+  int good, ok, has_a, has_r, action;
   /* sense: a failed read (after the caller's one retry) latches ADC */
   if (!adc_ok) {
     safety_trip(sf, RT_F_ADC, k, t, 0.0);
@@ -331,20 +363,23 @@ int rt_cycle(rt_loop *L, int64_t k, double v1, double v2, int adc_ok, double lat
     y = 0.5 * (a1 + a2);
     good = safety_check_sensors(sf, k, t, v1, v2, a1, a2);
   }
-  handle_commands(L, k, y);
-  /* the reference: the supervisor's, else the schedule (a sample outside the travel is refused
+  handle_commands(L, k, good ? y : NAN); /* a re-armed law never starts from a suspect angle */
+  /* the target: the supervisor's, else the schedule (a sample outside the travel is refused
      and the previous one stays), else none (the law holds the angle; no tracking windows) */
-  has_r = reference_at(L, t, &r);
+  has_a = reference_at(L, t, &alpha);
   swap_params(L, k); /* a cycle boundary: before the law runs */
   if (L->arm_pending && k >= L->arm_cycle) {
     L->armed = 1;
     L->arm_pending = 0;
+    L->r_s = L->r0_arm; /* the new state's reference: the limit continues from it */
+    L->have_r_s = 1;
   }
+  has_r = shape(L, has_a, alpha, y, good, &r, &target);
   if (!(L->armed && sf->latched == 0)) {
     u = 0.0;
   } else if (!good) {
     u = L->u_good; /* a suspect sample: the law never sees it, the last good duty is held */
-  } else if (L->force_error || ctrl_step(has_r ? r : y, y, &u) != 0) {
+  } else if (L->force_error || ctrl_step(has_r ? r : y, y, has_r ? target : y, &u) != 0) {
     u = NAN;
     safety_trip(sf, RT_F_OUTPUT, k, t, NAN);
   } else if (L->force_nan) {

@@ -62,6 +62,11 @@ static void drift_update(safety_t *s, int64_t cycle, double t, double d) {
   if (fabs(s->drift) > s->c->drift_rad) safety_trip(s, RT_F_SENSOR_DRIFT, cycle, t, s->drift);
 }
 
+int safety_plausible(const rt_config *c, double v1, double v2, double a1, double a2) {
+  return c->v_min_V <= v1 && v1 <= c->v_max_V && c->v_min_V <= v2 && v2 <= c->v_max_V &&
+         fabs(a1 - a2) <= c->disagree_rad;
+}
+
 int safety_check_sensors(safety_t *s, int64_t cycle, double t, double v1, double v2, double a1, double a2) {
   const rt_config *c = s->c;
   /* "not (lo <= v <= hi)": a NaN voltage is out of range */

@@ -21,6 +21,9 @@ void safety_init(safety_t *s, const rt_config *c);
 void safety_trip(safety_t *s, uint32_t fault, int64_t cycle, double t, double value);
 uint32_t safety_clear(safety_t *s);
 /* 1 when the sample is good and nothing is latched (only then may the law see it). */
+/* Both voltages in range and the angles agreeing, no state (the reading a first law state may
+ * be built from: deploy_pi/safety.py SafetyMonitor.plausible). */
+int safety_plausible(const rt_config *c, double v1, double v2, double a1, double a2);
 int safety_check_sensors(safety_t *s, int64_t cycle, double t, double v1, double v2, double a1, double a2);
 /* has_r 0: no reference (not armed, or none given) - the tracking/stuck windows restart;
  * link_age_s < 0: not supervised.  1 when u may be applied. */
