@@ -142,3 +142,73 @@ def test_reference_leads_reject_bad_values():
             PID(ref_lead=bad)
         with pytest.raises(PIDError):
             PID(rate_lead=bad)
+
+
+def _staircase_windows(seed: int, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """Two seeded windows of an ECU staircase (α_ref updated every 5 periods by random
+    increments, a trend and noise, inside the travel) and their shaped references."""
+    from mpc_throttle.control.setpoint import shape_reference
+
+    rng = np.random.default_rng(seed)
+    k = np.arange(n)
+    ts = []
+    for _ in range(2):
+        inc = np.radians(rng.normal(rng.uniform(-1.0, 1.0), 0.3, n // 5 + 1))
+        ts.append(np.radians(rng.uniform(25.0, 55.0)) + np.cumsum(inc)[(k + int(rng.integers(5))) // 5])
+    tg = np.stack(ts)
+    return shape_reference(tg, 400.0, DT), tg
+
+
+def test_trend_gradient_matches_central_differences():
+    """The gradient through the PID with the α_ref trend predictor (its leads on the predicted
+    reference, the predictor's gain and damping) against central differences, on staircases."""
+    from benchmarks.tune.space import space as space_of
+
+    s, seed = _S, 4
+    sp = space_of("pid", trend=True)
+    fleet = sample_fleet(1, seed)
+    r, tg = _staircase_windows(seed, 50)
+    batch = build_batch(fleet.members, load_throttle("new"), r, tg, [50, 50], s,
+                        step_moves=((20.0, 21.0),), step_after_s=0.05)
+    vg = loss_and_grad(sp, s, CostSettings())
+    norms = {k: jnp.asarray(np.float64(1.0)) for k in NORMED}
+    z = np.random.default_rng(seed).normal(0.0, 0.3, sp.size)
+    g = np.asarray(vg(jnp.asarray(z), batch, norms)[1])
+    fd = np.zeros_like(z)
+    eps = 1e-5
+    for i in range(z.size):
+        zp, zm = z.copy(), z.copy()
+        zp[i] += eps
+        zm[i] -= eps
+        cp, cm = (float(vg(jnp.asarray(zz), batch, norms)[0][0]) for zz in (zp, zm))
+        fd[i] = (cp - cm) / (2 * eps)
+    assert np.all(np.isfinite(g)) and np.all(np.abs(fd) > 0), fd  # every parameter moves the cost
+    assert np.linalg.norm(g - fd) / np.linalg.norm(fd) <= 1e-3, (g, fd)
+
+
+def test_trend_map_is_the_hand_rule_with_the_trend_at_zero_and_inverts():
+    from benchmarks.tune.space import MPCSpace
+    from benchmarks.tune.space import space as space_of
+    from mpc_throttle.control.pid import TREND_RATE_LEAD_S
+
+    sp = space_of("pid", trend=True)
+    st0 = sp.settings_json(sp.zero())
+    assert sp.size == 4 and st0["ref_lead"] == 0.0 and st0["trend"] == pytest.approx([0.8, 0.8])
+    assert st0["rate_lead"] == pytest.approx(TREND_RATE_LEAD_S, rel=1e-12)
+    law = sp.law(jnp.asarray(sp.zero()), DT)
+    assert law.gain_scale == (1.0, 1.0, 1.0) and law.derivative_n == 10.0 and law.trend.ecu_periods == 5
+    z = np.random.default_rng(8).normal(0.0, 0.7, sp.size)
+    st = sp.settings_json(z)
+    assert all(abs(st[k]) < 2 * DT for k in ("ref_lead", "rate_lead")) and all(0 < v < 1 for v in st["trend"])
+    np.testing.assert_allclose(sp.from_settings(st), z, rtol=1e-9, atol=1e-12)
+    assert PID(**{**st, "trend": tuple(st["trend"])}).trend.gain == pytest.approx(st["trend"][0])
+    with pytest.raises(ValueError, match="leads|trend"):
+        PIDSpace().from_settings(st)  # a tuning with the trend does not fit the space without it
+    with pytest.raises(ValueError, match="trend"):
+        PIDSpace(leads=True).from_settings(st)
+    with pytest.raises(ValueError, match="gains"):
+        sp.from_settings({"gain_scale": [1.2, 1.0, 1.0]})
+    sm = MPCSpace(trend=True)
+    zm = np.random.default_rng(9).normal(0.0, 0.5, sm.size)
+    np.testing.assert_allclose(sm.from_settings(sm.settings_json(zm)), zm, rtol=1e-9, atol=1e-12)
+    assert sm.law(jnp.asarray(zm), DT).trend.damping == pytest.approx(sm.settings_json(zm)["trend"][1])

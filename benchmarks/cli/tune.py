@@ -59,6 +59,10 @@ def add_tune(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--lr", type=float, default=0.05, help="Adam step size in the unconstrained space (0.05)")
     p.add_argument("--leads", action="store_true",
                    help="PID: tune its reference leads too (ref_lead, rate_lead; six parameters, default four)")
+    p.add_argument("--trend", action="store_true",
+                   help="with the α_ref trend predictor (PID: its leads on the predicted reference and the "
+                        "predictor's gain and damping, the gains at the hand rule, four parameters; MPC: the "
+                        "predicted preview, the weights and the predictor's two, eight)")
     p.add_argument("--risk", choices=("mean", "cvar"), default="mean", help="fleet aggregate of the cost")
     p.add_argument("--calibration", default="new", metavar="PRESET|FILE.json",
                    help="parameters the controller is built from (default new, as in run)")
@@ -160,7 +164,7 @@ def cmd_tune(args: argparse.Namespace) -> int:
     c = _check(args)
     say = (lambda *_: None) if args.quiet else (lambda text: print(text, flush=True))
     t0 = time.perf_counter()
-    sp = space(c["controller"], leads=args.leads)
+    sp = space(c["controller"], leads=args.leads, trend=args.trend)
     s = SmoothLoop(chunk=250)
     cs = CostSettings(risk=args.risk)
     calib = c["calibration"]
@@ -184,30 +188,48 @@ def cmd_tune(args: argparse.Namespace) -> int:
         res = tune_nelder_mead(sp, data, s, cs, budget_s=args.budget or 600.0)
     t_tune = time.perf_counter() - t0
     settings = {"hand": {}, "tuned": res.settings}
+    # with --trend, z = 0 is the hand rule *with* the trend: the hand rule on main (no trend) is
+    # measured in its own space, and both are the rows the tuned settings are compared with
+    base = space(c["controller"], leads=args.leads) if args.trend else sp
+    if args.trend:
+        settings = {"hand + trend": sp.settings_json(sp.zero()), "tuned": res.settings}
 
     say(f"tuned in {t_tune:.0f} s; validating on the exact plant with the sensor chain")
     runner = ExactRunner(sp, s.dt)
+    base_runner = ExactRunner(base, s.dt) if args.trend else runner
     vfleet = sample_fleet(c["validate_fleet"], c["validate_seed"])
     Rt, At, Lt = cycle_windows(c["cycles"], args.validate_seconds, s.dt)
     Rh, Ah, Lh = cycle_windows(c["held"], args.validate_seconds, s.dt)
+
+    def both(members, R_, A_, L_):
+        out = {}
+        if args.trend:
+            out.update(validate({"hand": {}}, members, calib, R_, A_, L_, args.noise_seed, s.dt, base, base_runner))
+        out.update(validate(settings, members, calib, R_, A_, L_, args.noise_seed, s.dt, sp, runner))
+        return out
+
     sets = {
-        f"tuning fleet (seed {args.seed}), tuning cycles": validate(settings, fleet.members, calib, Rt, At, Lt,
-                                                                   args.noise_seed, s.dt, sp, runner),
+        f"tuning fleet (seed {args.seed}), tuning cycles": both(fleet.members, Rt, At, Lt),
         f"held-out fleet (seed {c['validate_seed']}), held-out cycles ({', '.join(c['held'])})":
-            validate(settings, vfleet.members, calib, Rh, Ah, Lh, args.noise_seed, s.dt, sp, runner),
+            both(vfleet.members, Rh, Ah, Lh),
     }
+    names = list(next(iter(sets.values())))
     steps: dict[str, list[tuple[str, float, float]]] = {}
     if not args.no_steps:
         from benchmarks.loop.steps import run_step_suite
         from mpc_throttle.control.catalog import jax_law
 
         ratios = {}
-        for k, st in settings.items():
+        for k in names:
+            st = settings.get(k, {})
+            if c["controller"] != "pid":  # the catalogue's MPC has no trend predictor (the suite gives no target)
+                st = {n: v for n, v in st.items() if n != "trend"}
             r = run_step_suite(jax_law(c["controller"], calib, s.dt, settings=st or None), calib)
             ratios[k] = [(m.case.name, float(m.ratio)) for m in r.metrics]
         steps = ratios
     t_all = time.perf_counter() - t0
 
+    others = names[1:]
     lines = [f"# {c['controller']} tuned over a fleet ({TUNING_FORMAT})", "",
              f"Tuned on {args.fleet} throttles of fleet seed {args.seed}, busiest {args.seconds:g} s of "
              f"{', '.join(c['cycles'])} ({how}); {len(res.history) - 1} "
@@ -217,23 +239,29 @@ def cmd_tune(args: argparse.Namespace) -> int:
              "Settings: " + ", ".join(f"{k} = {_fmt(v)}" for k, v in res.settings.items()) + ".", "",
              "Exact plant with the sensor chain, busiest "
              f"{args.validate_seconds:g} s of each cycle, per member RMS over its cycles [°]:", "",
-             "| set | figure | hand | tuned | change |", "|---|---|---|---|---|"]
+             "| set | figure | " + " | ".join(names) + " | " + " | ".join(f"change, {k}" for k in others) + " |",
+             "|---|---|" + "---|" * (len(names) + len(others))]
     for label, v in sets.items():
-        h, t = v["hand"], v["tuned"]
+        h = v["hand"]
         for key, text in (("median_rms_deg", "plain RMS, median member"), ("worst_rms_deg", "plain RMS, worst member"),
                           ("median_settled_deg", "settled RMS, median member"),
                           ("worst_settled_deg", "settled RMS, worst member")):
-            lines.append(f"| {label} | {text} | {h[key]:.4f} | {t[key]:.4f} | {_pct(h[key], t[key])} |")
+            lines.append(f"| {label} | {text} | " + " | ".join(f"{v[k][key]:.4f}" for k in names) + " | "
+                         + " | ".join(_pct(h[key], v[k][key]) for k in others) + " |")
     if steps:
         lines += ["", "Step suite on the calibration (settle time / time-optimal):", "",
-                  "| move | hand | tuned | change |", "|---|---|---|---|"]
-        for (name, a), (_, b) in zip(steps["hand"], steps["tuned"]):
-            lines.append(f"| {name} | {a:.3f} | {b:.3f} | {_pct(a, b) if math.isfinite(a) else 'n/a'} |")
+                  "| move | " + " | ".join(names) + " | " + " | ".join(f"change, {k}" for k in others) + " |",
+                  "|---|" + "---|" * (len(names) + len(others))]
+        for i, (name, a) in enumerate(steps["hand"]):
+            vals = [steps[k][i][1] for k in names]
+            lines.append(f"| {name} | " + " | ".join(f"{x:.3f}" for x in vals) + " | "
+                         + " | ".join(_pct(a, x) if math.isfinite(a) else "n/a" for x in vals[1:]) + " |")
     text = "\n".join(lines) + "\n"
 
     doc = {"format": TUNING_FORMAT, "controller": c["controller"], "settings": res.settings,
            "tuned_on": {"fleet": args.fleet, "seed": args.seed, "cycles": c["cycles"], "seconds": args.seconds,
                         "iterations": len(res.history) - 1, "lr": args.lr, "risk": args.risk, "leads": args.leads,
+                        "trend": args.trend,
                         "method": args.method, "batch_members": mb, "batch_seconds": mbs if stochastic else None,
                         "calibration": args.calibration, "z": [float(v) for v in res.z]},
            "cost_history": res.history,

@@ -44,7 +44,8 @@ from mpc_throttle.control.base import U_MAX
 from mpc_throttle.control.mpc import MPCSettings
 from mpc_throttle.control.mpc.observer import observe
 from mpc_throttle.control.mpc.preview import PreviewMap, step_parameter
-from mpc_throttle.control.mpc.qp import N_BASE, P_C, P_E, P_OMEGA, P_PREVIEW, P_WPREV
+from mpc_throttle.control.mpc.qp import N_BASE, P_C, P_E, P_OMEGA, P_PREVIEW, P_WPREV, clip_reference, qp_parameter
+from mpc_throttle.control.setpoint import TrendSettings, trend_init, trend_preview, trend_step
 from mpc_throttle.model.params import ThrottleParams
 
 __all__ = ["QPMPC", "QPMPCState", "dare", "box_qp", "qp_matrices", "observer_model", "WEIGHTS"]
@@ -221,6 +222,7 @@ class QPMPCState(NamedTuple):
     obs_L: Any
     xhat: Any
     v_prev: Any
+    trend: Any = None
 
 
 @dataclass(frozen=True, eq=False)
@@ -233,6 +235,7 @@ class QPMPC:
     settings: MPCSettings = field(default_factory=MPCSettings)
     qp_max_iter: int = 24
     sample_age: float = 0.0
+    trend: TrendSettings | None = None
     name: str = "MPC-qp-jax"
 
     def _w(self) -> dict[str, Any]:
@@ -244,8 +247,9 @@ class QPMPC:
         pm = _preview_tables(Pi, self.settings)
         obs = observer_model(params, self.settings, w, self.sample_age)
         y0 = jnp.asarray(y0, dtype=float)
+        tr = None if self.trend is None else trend_init(r0, jnp)
         return QPMPCState(params, H, F, pm.ramp, pm.hold, pm.matrix, obs.phi, obs.gamma, obs.L,
-                          jnp.stack([y0, 0.0 * y0, 0.0 * y0]), 0.0 * y0)
+                          jnp.stack([y0, 0.0 * y0, 0.0 * y0]), 0.0 * y0, tr)
 
     def step(self, state: QPMPCState, r: Any, y: Any, target: Any = None) -> tuple[QPMPCState, Any]:
         s = self.settings
@@ -260,13 +264,23 @@ class QPMPC:
             innov = y - (th_p - self.sample_age * om_p)
             xhat = (th_p + L[0] * innov, om_p + L[1] * innov, d + L[2] * innov)
         pm = PreviewMap(float(s.preview_rate * s.dt), state.pv_ramp, state.pv_hold, state.pv_matrix)
-        p, u_c, _ = step_parameter(state.params, s, pm, xhat, state.v_prev, r, target, jnp)
+        tr = state.trend
+        if self.trend is None or target is None or not s.preview:
+            p, u_c, _ = step_parameter(state.params, s, pm, xhat, state.v_prev, r, target, jnp)
+        else:  # the preview forces of the predicted reference, π = Π·R̂ (the QP is affine in π)
+            prm, step = state.params, pm.step
+            tr = trend_step(tr, target, self.trend, step, jnp)
+            r_c = clip_reference(prm, s, r, jnp)
+            ahead = trend_preview(tr, r, state.pv_matrix.shape[1], self.trend, step, prm.theta_min, prm.theta_max, jnp)
+            R = clip_reference(prm, s, jnp.stack(ahead), jnp) - r_c
+            pi = tuple(state.pv_matrix @ R)
+            p, u_c = qp_parameter(prm, s, xhat, state.v_prev, r_c, jnp, pi, clip_reference(prm, s, target, jnp) - r_c)
         pv = jnp.stack([jnp.asarray(v, dtype=float) for v in p])
         c = pv[P_C]
         n_b = state.H.shape[0]
         wopt = box_qp(state.H, state.F @ pv, jnp.full(n_b, -U_MAX) - c, jnp.full(n_b, U_MAX) - c, self.qp_max_iter)
         u = jnp.clip(wopt[0] + c, -U_MAX, U_MAX)
-        return state._replace(xhat=jnp.stack(xhat), v_prev=u - u_c), u
+        return state._replace(xhat=jnp.stack(xhat), v_prev=u - u_c, trend=tr), u
 
     def set_params(self, state: QPMPCState, params: ThrottleParams) -> QPMPCState:
         """New parameters: compensation at once; the QP and observer stay those of the calibration

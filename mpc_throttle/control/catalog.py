@@ -34,7 +34,7 @@ __all__ = ["ControllerSpec", "CATALOG", "UnknownControllerError", "controller", 
 TUNING_FORMAT = "mpc-throttle tuning 1"
 #: the settings a tuning file may give, per controller (keyword arguments of its law)
 _MPC_TUNABLE = ("q_theta", "q_omega", "r_u", "r_du", "sigma_omega", "sigma_d")
-TUNABLE: dict[str, tuple[str, ...]] = {"pid": ("gain_scale", "derivative_n", "ref_lead", "rate_lead"),
+TUNABLE: dict[str, tuple[str, ...]] = {"pid": ("gain_scale", "derivative_n", "ref_lead", "rate_lead", "trend"),
                                        "mpc": _MPC_TUNABLE, "empc": _MPC_TUNABLE}
 
 

@@ -47,15 +47,20 @@ from mpc_throttle.model.timing import CONTROL_PERIOD_S
 from ..model.params import ThrottleParams
 from .base import U_MAX
 from .compensation import PY, Compensation, compensation
-from .setpoint import DEFAULT_REF_RATE_DEG_S
+from .setpoint import DEFAULT_REF_RATE_DEG_S, TrendSettings, ecu_periods, trend_init, trend_preview, trend_step
 from .tuning import PoleSpec, braking_accel, linear_band, pid_schedule, ptos_proportional
 
-__all__ = ["PID", "PIDState", "PIDError", "REF_LEAD_MAX_S"]
+__all__ = ["PID", "PIDState", "PIDError", "REF_LEAD_MAX_S", "TREND_RATE_LEAD_S"]
 
 #: bound on |ref_lead|, |rate_lead| [s]: 50 ms is 20° of a ramp at the setpoint limit, longer than
 #: the plate's own lag behind a ramp (≈ 10 ms, the time to reach the setpoint rate); a lead beyond
 #: it would brake a ramp before it has begun
 REF_LEAD_MAX_S = 0.05
+
+#: the rate lead τ_D [s] of the hand rule with the α_ref trend (``PID(trend=…)``): the loop's own
+#: delays, the reading's age (1.2 ms, the ADS1115's mean conversion age at 860 SPS) plus the
+#: zero-order hold's half period
+TREND_RATE_LEAD_S = 1.2e-3 + 0.5 * CONTROL_PERIOD_S
 
 
 class PIDError(ValueError):
@@ -80,6 +85,7 @@ class PIDState(NamedTuple):
     yd: Any
     r_prev: Any
     u_prev: Any
+    trend: Any = None
 
 
 @dataclass(frozen=True)
@@ -125,6 +131,16 @@ class PID:
             0, so a gradient sees it.  Default 0 (both): the hand rule, leads off; the fleet tuner
             (``benchmarks.tune``) sets them.  Without a target (``step(…, target=None)``, as the
             deployed C law runs) they do nothing.
+        trend: the α_ref trend predictor (:class:`.setpoint.TrendSettings`, or the numbers (gain,
+            damping[, max_increment]) of a tuning file with the ECU period of
+            :func:`.setpoint.ecu_periods`; None: off, the default).
+            With it, r(t + τ) of the leads (τ ≥ 0) is the *predicted* shaped reference
+            (:func:`.setpoint.trend_preview`: the ECU's next α_ref steps extrapolated from its
+            last ones, rate-limited), interpolated between periods, instead of the ramp to the
+            held target; the derivative's ṙ is that prediction's at t + τ_D.  Needs the target
+            (``step(…, target=α)``); without it the law is the law without leads.
+        trend_horizon: periods of the predicted reference (≥ 1); leads reach at most
+            (trend_horizon − 1) periods ahead with ``trend``.
         name: label.
     """
 
@@ -142,6 +158,8 @@ class PID:
     gain_scale: tuple[float, float, float] = (1.0, 1.0, 1.0)
     ref_lead: float = 0.0
     rate_lead: float = 0.0
+    trend: TrendSettings | None = None
+    trend_horizon: int = 6
     name: str = "PID"
 
     def __post_init__(self) -> None:
@@ -161,6 +179,19 @@ class PID:
             if _concrete(v) and not (math.isfinite(v) and abs(v) <= REF_LEAD_MAX_S):
                 raise PIDError(f"{k} must be a lead time in [-{REF_LEAD_MAX_S:g}, {REF_LEAD_MAX_S:g}] s "
                                f"(0: none, the hand rule), got {v!r}")
+        if isinstance(self.trend, (tuple, list)):  # a tuning file's numbers (gain, damping[, max_increment])
+            if not 2 <= len(self.trend) <= 3:
+                raise PIDError(f"trend as numbers must be (gain, damping[, max_increment]), got {self.trend!r}")
+            try:
+                object.__setattr__(self, "trend", TrendSettings(ecu_periods=ecu_periods(self.dt),
+                                                                **dict(zip(("gain", "damping", "max_increment"),
+                                                                           self.trend))))
+            except ValueError as exc:
+                raise PIDError(str(exc)) from None
+        if self.trend is not None and not isinstance(self.trend, TrendSettings):
+            raise PIDError(f"trend must be a TrendSettings (or None: off), got {type(self.trend).__name__}")
+        if not (isinstance(self.trend_horizon, int) and self.trend_horizon >= 1):
+            raise PIDError(f"trend_horizon must be a whole number of periods ≥ 1, got {self.trend_horizon!r}")
         if not (math.isfinite(self.ptos_alpha) and 0 < self.ptos_alpha <= 1):
             raise PIDError(f"ptos_alpha must be in (0, 1], got {self.ptos_alpha!r}")
         if self.integral_cap is not None and not (math.isfinite(self.integral_cap) and 0 < self.integral_cap <= 100):
@@ -206,7 +237,8 @@ class PID:
         zero = 0.0 * y0
         p0 = self._proportional(r0 - y0, kp, kd, self.braking_accel(params), xp)
         u0 = xp.clip(p0 + compensation(params, r0, y0, self.comp, xp), -U_MAX, U_MAX)
-        return PIDState(params, g, kp, ki, kd, zero, y0, zero, r0, u0)
+        tr = None if self.trend is None else trend_init(r0, xp)
+        return PIDState(params, g, kp, ki, kd, zero, y0, zero, r0, u0, tr)
 
     def init_py(self, params: ThrottleParams, y0: float, r0: float) -> PIDState:
         """The Pi form of :meth:`init` (plain floats)."""
@@ -227,8 +259,31 @@ class PID:
         h = self.dt
         e = r - y
         e_p = e  # the proportional term's error (led by ref_lead)
+        tr = state.trend
         if target is None:
             rd, u_rd = 0.0, 0.0
+        elif self.trend is not None:
+            step_max = self.ref_rate * h
+            tr = trend_step(tr, target, self.trend, step_max, xp)
+            path = [0.0 * r] + [v - r for v in trend_preview(tr, r, self.trend_horizon, self.trend, step_max,
+                                                              p.theta_min, p.theta_max, xp)]
+            n_p = len(path) - 1
+
+            table = path if xp is PY else xp.stack(path)
+
+            def at(x):  # R(x) = r̂(t + x·h) − r, linear between periods, x ∈ [0, n_p]
+                x = xp.clip(x, 0.0, n_p - 1e-9)
+                i = int(x) if xp is PY else xp.floor(x).astype(int)
+                return table[i] + (x - i) * (table[i + 1] - table[i])
+
+            d = target - r
+            lead_p = self.ref_lead
+            if not (_concrete(lead_p) and lead_p == 0.0):
+                back = xp.sign(d) * xp.clip(self.ref_rate * lead_p, -xp.abs(d), xp.abs(d))  # τ < 0: as without trend
+                e_p = e + xp.where(lead_p >= 0.0, at(lead_p / h), back)
+            xd = xp.maximum(self.rate_lead / h, 0.0)
+            rd = (at(xd + 1.0) - at(xd)) / h  # the predicted reference's rate at t + max(τ_D, 0)
+            u_rd = p.K_fv / p.K * rd
         else:
             step_max = self.ref_rate * h
             rd = xp.clip(target - r, -step_max, step_max) / h  # the shaped reference's next move [rad/s]
@@ -280,7 +335,7 @@ class PID:
             integ = integ + band * xp.minimum(h / xp.maximum(t_t, h), 1.0) * (u - v)
         i_max = self.integral_limit(p)
         integ = xp.clip(integ, -i_max, i_max)
-        return PIDState(p, state.gains, kp, ki, kd, integ, y, yd, r, u), u
+        return PIDState(p, state.gains, kp, ki, kd, integ, y, yd, r, u, tr), u
 
     def integral_limit(self, p: ThrottleParams) -> Any:
         """Cap on |I| [%] (spec §5.4): ``integral_cap`` if set, else 2·k_if·T_c/K + 10 %.
