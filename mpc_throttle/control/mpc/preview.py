@@ -33,7 +33,7 @@ from ..compensation import PY
 from .qp import MPCSettings, clip_reference, qp_parameter
 
 __all__ = ["PreviewMap", "preview_map", "preview_reference", "preview_forces", "preview_forces_dense",
-           "step_parameter"]
+           "preview_forces_of", "step_parameter"]
 
 
 class PreviewMap(NamedTuple):
@@ -92,10 +92,21 @@ def preview_forces_dense(matrix: Any, step: float, delta: Any, xp: Any) -> tuple
     return tuple(sum(matrix[i][k] * R[k] for k in range(n1)) for i in range(m))
 
 
+def preview_forces_of(matrix: Any, R: Any, xp: Any = PY) -> tuple[Any, ...]:
+    """π = Π·R for any preview R = (R_1 … R_{N+1}) [rad] (a sequence; floats with :data:`PY`)."""
+    if xp is PY:
+        return tuple(sum(row[k] * R[k] for k in range(len(R))) for row in matrix)
+    pi = matrix @ xp.stack(list(R))
+    return tuple(pi[i] for i in range(pi.shape[0]))
+
+
 def step_parameter(params: ThrottleParams, settings: MPCSettings, pm: PreviewMap | None, xhat: Any, v_prev: Any,
-                   r: Any, target: Any = None, xp: Any = PY) -> tuple[tuple[Any, ...], Any, Any]:
+                   r: Any, target: Any = None, xp: Any = PY, ahead: Any = None) -> tuple[tuple[Any, ...], Any, Any]:
     """(p, u_c, r_c) of one period: the QP parameter for the estimate x̂, the shaped reference r and
     the target α_ref it heads to (None: r itself, no ramp ahead), both clipped to the soft limits.
+    ``ahead``: the shaped reference predicted for the next N+1 periods, r̂_{t+1} … r̂_{t+N+1} [rad]
+    (the α_ref trend, :func:`mpc_throttle.control.setpoint.trend_preview`), previewed as
+    π = Π·(r̂ − r) (the QP is affine in π for any preview); None (default): the held target's ramp.
 
     The one parameter map of every form (online, explicit, JAX; CasADi traces it for the C).
     """
@@ -107,6 +118,9 @@ def step_parameter(params: ThrottleParams, settings: MPCSettings, pm: PreviewMap
         if pm is None:
             raise ValueError("settings.preview needs the PreviewMap of the QP (preview_map(form, settings))")
         delta = t_c - r_c
-        pi = preview_forces(pm, delta, xp)
+        if ahead is None:
+            pi = preview_forces(pm, delta, xp)
+        else:
+            pi = preview_forces_of(pm.matrix, [clip_reference(params, settings, a, xp) - r_c for a in ahead], xp)
     p, u_c = qp_parameter(params, settings, xhat, v_prev, r_c, xp, pi, delta)
     return p, u_c, r_c
