@@ -162,7 +162,7 @@ def test_preview_forces_of_a_flat_trend_are_the_mpc_preview_map(seed):
     """What the tuner's MPC feeds its QP with the trend predictor, π = Π·R̂ (the QP is affine in
     π), is at φ = 0 the preview forces of the MPC's own map (mpc_throttle.control.mpc.preview) at
     every sample of a staircase, and differs from them once the staircase has a trend."""
-    from mpc_throttle.control.mpc.preview import preview_forces, preview_map
+    from mpc_throttle.control.mpc.preview import preview_forces, preview_map, step_parameter
     from mpc_throttle.control.mpc.qp import build_qp
 
     p = sample_fleet(2, seed).members[seed % 2]
@@ -179,6 +179,14 @@ def test_preview_forces_of_a_flat_trend_are_the_mpc_preview_map(seed):
         s0, s1 = trend_step(s0, float(x), flat, STEP, PY), trend_step(s1, float(x), lin, STEP, PY)
         pi_flat = Pi @ (np.array(trend_preview(s0, r, Pi.shape[1], flat, STEP, LO, HI, PY)) - r)
         np.testing.assert_allclose(pi_flat, preview_forces(pm, float(x) - r, PY), rtol=1e-9, atol=1e-9)
-        pi_lin = Pi @ (np.array(trend_preview(s1, r, Pi.shape[1], lin, STEP, LO, HI, PY)) - r)
+        ahead = trend_preview(s1, r, Pi.shape[1], lin, STEP, LO, HI, PY)
+        pi_lin = Pi @ (np.array(ahead) - r)
         moved += bool(np.max(np.abs(pi_lin - pi_flat)) > 1e-6)
+        lo, hi = p.theta_min + ms.angle_margin, p.theta_max - ms.angle_margin
+        if lo < min(r, float(x), *ahead) and max(r, float(x), *ahead) < hi:  # inside the soft limits: the same π
+            xhat, n_b = (r - 0.001, 0.1, 0.5), len(ms.blocks)
+            p_a = step_parameter(p, ms, pm, xhat, 3.0, r, float(x), PY, ahead=ahead)[0]
+            p_h = step_parameter(p, ms, pm, xhat, 3.0, r, float(x), PY)[0]
+            np.testing.assert_allclose(p_a[-n_b:], pi_lin, rtol=1e-9, atol=1e-9)
+            np.testing.assert_allclose(p_a[:-n_b], p_h[:-n_b], rtol=0, atol=0)
     assert moved > 100

@@ -44,7 +44,7 @@ from mpc_throttle.control.base import U_MAX
 from mpc_throttle.control.mpc import MPCSettings
 from mpc_throttle.control.mpc.observer import observe
 from mpc_throttle.control.mpc.preview import PreviewMap, step_parameter
-from mpc_throttle.control.mpc.qp import N_BASE, P_C, P_E, P_OMEGA, P_PREVIEW, P_WPREV, clip_reference, qp_parameter
+from mpc_throttle.control.mpc.qp import N_BASE, P_C, P_E, P_OMEGA, P_PREVIEW, P_WPREV
 from mpc_throttle.control.setpoint import TrendSettings, trend_init, trend_preview, trend_step
 from mpc_throttle.model.params import ThrottleParams
 
@@ -267,14 +267,11 @@ class QPMPC:
         tr = state.trend
         if self.trend is None or target is None or not s.preview:
             p, u_c, _ = step_parameter(state.params, s, pm, xhat, state.v_prev, r, target, jnp)
-        else:  # the preview forces of the predicted reference, π = Π·R̂ (the QP is affine in π)
+        else:  # the preview of the predicted reference, π = Π·(r̂ − r) (the QP is affine in π)
             prm, step = state.params, pm.step
             tr = trend_step(tr, target, self.trend, step, jnp)
-            r_c = clip_reference(prm, s, r, jnp)
             ahead = trend_preview(tr, r, state.pv_matrix.shape[1], self.trend, step, prm.theta_min, prm.theta_max, jnp)
-            R = clip_reference(prm, s, jnp.stack(ahead), jnp) - r_c
-            pi = tuple(state.pv_matrix @ R)
-            p, u_c = qp_parameter(prm, s, xhat, state.v_prev, r_c, jnp, pi, clip_reference(prm, s, target, jnp) - r_c)
+            p, u_c, _ = step_parameter(prm, s, pm, xhat, state.v_prev, r, target, jnp, ahead=ahead)
         pv = jnp.stack([jnp.asarray(v, dtype=float) for v in p])
         c = pv[P_C]
         n_b = state.H.shape[0]
