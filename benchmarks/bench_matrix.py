@@ -15,9 +15,11 @@ the machine change the wall times, the ratios less.
 
 ``--loop-cost NAME`` instead measures one controller's vmapped closed loop alone: ``--lanes``
 windows of ``--periods`` control periods of WLTC (seeded starts, the shaped α_ref and its preview
-target, throttles new and aged_350k alternating, sensor noise), compiled once, then run again and
-timed: CPU seconds (``time.process_time``: on a shared machine the wall time is mostly waiting)
-per lane-period, the figure that sets the split matrix's time.
+target, throttles new and aged_350k alternating, sensor noise), compiled once, then the compiled
+chunk run again and timed (no tracing or compiling in the figure): CPU seconds
+(``time.process_time``: on a shared machine the wall time is mostly waiting) per lane-period, the
+figure that sets the split matrix's time.  Its loops are compiled as ``throttle-bench run``
+compiles them (one kernel each, :func:`benchmarks.cache.use_loop_kernels`).
 """
 
 from __future__ import annotations
@@ -90,9 +92,10 @@ def loop_cost(name: str, lanes: int, periods: int) -> tuple[float, float]:
     p_a = ThrottleParams.stack([plants[i % 2] for i in range(lanes)])
     p_c = ThrottleParams.stack([calib] * lanes)
     s = LoopSettings(chunk=periods)
-    run_loops(law, p_c, p_a, p_a, inputs, s)  # compile (and the first run)
+    compiled: dict = {}
+    run_loops(law, p_c, p_a, p_a, inputs, s, compiled=compiled)  # trace, compile and a first run
     c0, t0 = time.process_time(), time.perf_counter()
-    run_loops(law, p_c, p_a, p_a, inputs, s)
+    run_loops(law, p_c, p_a, p_a, inputs, s, compiled=compiled)  # the compiled chunk again: the loop alone
     n = lanes * periods
     return 1e6 * (time.process_time() - c0) / n, 1e6 * (time.perf_counter() - t0) / n
 

@@ -68,6 +68,7 @@ def run_loops(
     progress: Callable[[int], None] | None = None,
     per_step: bool = False,
     theta0: Any = None,
+    compiled: dict | None = None,
 ) -> LoopResult:
     """Run a batch of closed loops (leading axis of every input = lanes) for len(r) periods.
 
@@ -80,7 +81,8 @@ def run_loops(
     or the run's length if shorter) that is a multiple of its ``period``, the loop runs in
     publication blocks (:func:`.kernel.close_block`): the same numbers as the per-step form, several times
     faster.  Otherwise, or with ``per_step=True`` (the reference for tests and benchmarks), the
-    estimator's ``step`` runs every period.
+    estimator's ``step`` runs every period.  ``compiled``: a dict keeping the compiled chunk for
+    another run of the same law, settings and shapes (:func:`.kernel.run_chunked`).
     """
     r = np.asarray(inputs.r, dtype=float)
     if r.ndim != 2 or r.shape[1] == 0:
@@ -139,7 +141,8 @@ def run_loops(
             published_k.append(k)
 
     xs = (r, w, noise) if target is None else (r, w, noise, target)
-    end, outs = run_chunked(body, carry, xs, chunk=chunk, block=block, progress=progress, watch=watch)
+    end, outs = run_chunked(body, carry, xs, chunk=chunk, block=block, progress=progress, watch=watch,
+                            compiled=compiled)
     th, yy, uu = outs
     pub = np.stack(published, axis=1) if published else None
     return LoopResult(th, yy, uu, pub, np.asarray(published_k) if published else None, law_state=end[1],
