@@ -16,7 +16,7 @@ the machine change the wall times, the ratios less.
 ``--loop-cost NAME`` instead measures one controller's vmapped closed loop alone: ``--lanes``
 windows of ``--periods`` control periods of WLTC (seeded starts, the shaped α_ref and its preview
 target, throttles new and aged_350k alternating, sensor noise), compiled once, then the compiled
-chunk run again and timed (no tracing or compiling in the figure): CPU seconds
+chunk run again and only it timed (no tracing, compiling or set-up in the figure): CPU seconds
 (``time.process_time``: on a shared machine the wall time is mostly waiting) per lane-period, the
 figure that sets the split matrix's time.  Its loops are compiled as ``throttle-bench run``
 compiles them (one kernel each, :func:`benchmarks.cache.use_loop_kernels`).
@@ -94,10 +94,21 @@ def loop_cost(name: str, lanes: int, periods: int) -> tuple[float, float]:
     s = LoopSettings(chunk=periods)
     compiled: dict = {}
     run_loops(law, p_c, p_a, p_a, inputs, s, compiled=compiled)  # trace, compile and a first run
-    c0, t0 = time.process_time(), time.perf_counter()
-    run_loops(law, p_c, p_a, p_a, inputs, s, compiled=compiled)  # the compiled chunk again: the loop alone
+    exe, spent = compiled["exe"], [0.0, 0.0]
+
+    def timed(*args):  # the compiled chunk alone (not the run's set-up around it)
+        import jax
+
+        c0, t0 = time.process_time(), time.perf_counter()
+        out = jax.block_until_ready(exe(*args))
+        spent[0] += time.process_time() - c0
+        spent[1] += time.perf_counter() - t0
+        return out
+
+    compiled["exe"] = timed
+    run_loops(law, p_c, p_a, p_a, inputs, s, compiled=compiled)
     n = lanes * periods
-    return 1e6 * (time.process_time() - c0) / n, 1e6 * (time.perf_counter() - t0) / n
+    return 1e6 * spent[0] / n, 1e6 * spent[1] / n
 
 
 def main(argv: list[str] | None = None) -> int:
