@@ -1,6 +1,7 @@
 """The gradient tuner against the derivative-free baseline, on the same wall-time budget.
 
-    python -m benchmarks.bench_tune [--controller pid|mpc] [--leads] [--fleet 4] [--seconds 5] [--budget 240] [--seed 1]
+    python -m benchmarks.bench_tune [--controller pid|mpc] [--leads | --trend] [--fleet 4] [--seconds 5]
+                                    [--budget 240] [--seed 1]
 
 Both start from the hand rule (z = 0) on the same tuning problem (fleet seed S, the busiest
 ``--seconds`` of wltc3b and us06, the step moves; :mod:`benchmarks.tune`): Adam with ``jax.grad``
@@ -62,6 +63,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--budget", type=float, default=240.0, help="wall time per method [s]")
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--leads", action="store_true", help="PID: its reference leads tuned too (six parameters)")
+    ap.add_argument("--trend", action="store_true",
+                    help="with the α_ref trend predictor (PID: leads + predictor, four parameters; MPC: eight); "
+                         "'hand' is then the hand rule with the trend")
     ap.add_argument("--fidelity", action="store_true", help="the smooth loops against the exact plant")
     ap.add_argument("--where", action="store_true", help="where the plain RMS comes from, and its bounds")
     ap.add_argument("--bound-seconds", type=float, default=5.0, help="--where: window of the cycle bound [s]")
@@ -72,6 +76,9 @@ def main(argv: list[str] | None = None) -> int:
     if a.leads and a.controller != "pid":
         print("bench_tune: error: --leads is a PID option (its reference leads)")
         return 2
+    if a.leads and a.trend:
+        print("bench_tune: error: give --leads or --trend (the trend space has the leads already)")
+        return 2
     if a.fidelity:
         return fidelity(a.fleet, a.seed)
     if a.where:
@@ -81,7 +88,7 @@ def main(argv: list[str] | None = None) -> int:
         return where(a.fleet, a.seed, a.bound_seconds)
     s = SmoothLoop(chunk=250)
     cs = CostSettings()
-    sp = space(a.controller, leads=a.leads)
+    sp = space(a.controller, leads=a.leads, trend=a.trend)
     calib = load_throttle("new")
     R, A, L = cycle_windows(["wltc3b", "us06"], a.seconds, s.dt)
     train = build_batch(sample_fleet(a.fleet, a.seed).members, calib, R, A, L, s)
