@@ -4,7 +4,8 @@ Used by ``python -m benchmarks.bench_loop``.  Counts are deterministic (valgrind
 they compare well on a noisy shared machine; times are not.
 
 * **C loop** — the runtime's program on its simulated back-end in virtual time runs
-  :data:`N_CYCLES` cycles of the 20/45/75/30/10.5° steps under ``valgrind --tool=callgrind``,
+  :data:`N_CYCLES` cycles of the 20/45/75/30/10.5° steps (:data:`COUNT_STEPS`: a level every
+  0.4 s, so that the count covers all five moves and their holds) under ``valgrind --tool=callgrind``,
   collecting inside ``rt_cycle`` (sensors → safety → commands → parameter swap → controller →
   output checks) and ``rt_log`` only, with one dump per cycle: the per-cycle distribution (median,
   p99, max).  The simulated plant and the simulated HAL are not counted (not on a Pi); the Linux
@@ -43,7 +44,10 @@ from typing import Any
 
 import numpy as np
 
-N_CYCLES = 1000  # 2 s of steps: holds and the steps 20→45→75°
+N_CYCLES = 1000  # 2 s: the five moves of COUNT_STEPS and their holds
+#: (times [s], levels [°], repeat period [s]) of the counted reference: the loop's 20/45/75/30/10.5°
+#: steps at 0.4 s intervals (the 2 s of the CLI's ``steps`` would leave the first move only)
+COUNT_STEPS = ((0.0, 0.4, 0.8, 1.2, 1.6), (20.0, 45.0, 75.0, 30.0, 10.5), 2.0)
 PI_CLOCK_HZ = 1.4e9
 A53_IPC = 0.6
 I2C_US = 230.0
@@ -90,6 +94,12 @@ def _stats(a: list[int] | np.ndarray) -> dict[str, float]:
             "n": int(a.size)}
 
 
+def _count_schedule() -> tuple[list[float], list[float], float]:
+    """COUNT_STEPS as the C runtime's reference schedule (rad)."""
+    ts, levels, per = COUNT_STEPS
+    return list(ts), [math.radians(v) for v in levels], per
+
+
 def _c_block_file(lib: Any, controller: str, path: str, n_cycles: int, seed: int = 0) -> None:
     from deploy_pi import runtime_c as R
     from deploy_pi.safety import SafetySettings
@@ -98,7 +108,7 @@ def _c_block_file(lib: Any, controller: str, path: str, n_cycles: int, seed: int
 
     p = preset("new")
     cfg = R.make_config(controller, p, Calibration.of(DEFAULT_SENSORS), SafetySettings(link_timeout_s=None),
-                        reference=R.reference_schedule("steps"), n_cycles=n_cycles, sim_virtual=True, sim_seed=seed)
+                        reference=_count_schedule(), n_cycles=n_cycles, sim_virtual=True, sim_seed=seed)
     blk = R.SharedBlock(lib, path)
     blk.init(cfg, R.pack_params(controller, p))
     blk.close()
@@ -219,6 +229,11 @@ from deploy_pi.runtime import LoopConfig, build_loop
 from deploy_pi.sim import VirtualClock
 from mpc_throttle.model.presets import preset
 controller, helper, n, lib = sys.argv[1], sys.argv[2], int(sys.argv[3]), sys.argv[4]
+ts, levels = (tuple(float(v) for v in a.split(",")) for a in sys.argv[5:7])
+per = float(sys.argv[7])
+def ref(t):  # COUNT_STEPS, as the C's schedule
+    t = math.fmod(t, per)
+    return math.radians([lv for t0, lv in zip(ts, levels) if t >= t0][-1])
 cg = ctypes.CDLL(helper)
 p = preset("new")
 law = None
@@ -227,8 +242,9 @@ if controller == "mpc-c":
     law = GeneratedMPC(lib)
 # record a sensor sequence on the simulated rig (not counted), then replay it
 clock = VirtualClock()
-rec = build_loop(LoopConfig(controller="mpc" if controller == "mpc-c" else controller, reference="steps"),
-                 sim=True, seed=0, params=p, law=law, spin_s=0.0, freeze_gc=False, clock=clock, sleep=clock.sleep)
+rec = build_loop(LoopConfig(controller="mpc" if controller == "mpc-c" else controller, reference="none"),
+                 sim=True, seed=0, params=p, law=law, reference=ref, spin_s=0.0, freeze_gc=False,
+                 clock=clock, sleep=clock.sleep)
 reads = []
 orig = rec.io.read
 def read():
@@ -253,9 +269,9 @@ def on_cycle(loop, k):
     else:
         cg.cg_dump()
     k_seen[0] += 1
-rt = build_loop(LoopConfig(controller="mpc" if controller == "mpc-c" else controller, reference="steps"),
-                sim=True, seed=0, params=p, law=law, spin_s=0.0, freeze_gc=False, clock=clock, sleep=clock.sleep,
-                on_cycle=on_cycle)
+rt = build_loop(LoopConfig(controller="mpc" if controller == "mpc-c" else controller, reference="none"),
+                sim=True, seed=0, params=p, law=law, reference=ref, spin_s=0.0, freeze_gc=False,
+                clock=clock, sleep=clock.sleep, on_cycle=on_cycle)
 rt.loop.io = Replay(reads)
 rt.loop.run((n + 1) * 0.002)
 for _ in range(60):  # the hook's own cost, back to back
@@ -283,7 +299,8 @@ def py_cycle_counts(controller: str, work: Path, n_cycles: int = 400) -> dict[st
         os.unlink(f)
     env = dict(os.environ, PYTHONPATH=os.pathsep.join(sys.path))
     cmd = [valgrind, "--tool=callgrind", f"--callgrind-out-file={out}", "--instr-atstart=no", "--dump-instr=no",
-           sys.executable, "-c", _PY_SCRIPT, controller, str(helper), str(n_cycles), str(lib)]
+           sys.executable, "-c", _PY_SCRIPT, controller, str(helper), str(n_cycles), str(lib),
+           *(",".join(str(v) for v in a) for a in COUNT_STEPS[:2]), str(COUNT_STEPS[2])]
     proc = subprocess.run(cmd, capture_output=True, text=True, check=False, env=env)
     if proc.returncode != 0:
         raise CostError(f"callgrind of the Python loop failed: {proc.stderr[-1200:]}")
