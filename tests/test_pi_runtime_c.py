@@ -407,3 +407,13 @@ def test_the_c_loop_keeps_the_last_accepted_target_and_holds_without_one(libs):
     assert st2["fault"] == 0 and not coast and all(math.isnan(s.r) for s in log2)
     assert abs(log2[-1].theta - log2[0].theta) < 1.0 * DEG  # held where it was
 
+
+def test_a_pid_with_the_trend_predictor_is_refused_by_the_c_generator(tmp_path):
+    """PID(trend=…) keeps a predictor state the C PID does not carry: a clear error, not a C law
+    that silently differs from the Python one."""
+    from mpc_throttle.control.setpoint import TrendSettings, ecu_periods
+
+    law = PID(trend=TrendSettings(ecu_periods=ecu_periods(0.002)))
+    with pytest.raises(R.RuntimeError_, match="trend"):
+        R.generate_sources("pid", P_NEW, tmp_path / "gen", law=law)
+

@@ -155,3 +155,14 @@ def test_a_law_without_a_target_parameter_runs_without_one():
     rt, _ = _run(rec, _alpha, 0.3)
     assert rt.monitor.ok and all(target is None for *_, target in rec.steps)
     assert np.abs(np.diff([r for r, *_ in rec.steps])).max() <= STEP * (1 + 1e-12)  # still shaped
+
+
+def test_a_pid_with_the_trend_predictor_gets_its_target_in_the_loop():
+    """PID(trend=…) predicts from the targets it is given each period: in the Python loop it runs
+    without a fault and the plate follows (the C runtime refuses to generate it)."""
+    from mpc_throttle.control.setpoint import TrendSettings, ecu_periods
+
+    rec = Recorder(PID(trend=TrendSettings(ecu_periods=ecu_periods(0.002))))
+    rt, _ = _run(rec, _alpha, 0.9)
+    assert rt.monitor.ok and all(target is not None for *_, target in rec.steps)
+    assert abs(rt.rig.sim.theta - _alpha(0.898)) < 1.0 * DEG

@@ -105,6 +105,11 @@ def _pid_functions(law: Any) -> list[Any]:
     from mpc_throttle.control.compensation import compensation
     from mpc_throttle.control.pid import PIDState
 
+    from . import RuntimeError_
+
+    if getattr(law, "trend", None) is not None:  # its predictor's state is not in the C's 8 numbers
+        raise RuntimeError_("the C runtime's PID has no α_ref trend predictor (PID(trend=…)): run that law "
+                            "in the Python loop (--runtime python), or build the C from a PID without trend")
     xm = _casadi_math()
     th, g, st = ca.SX.sym("theta", 12), ca.SX.sym("gains", 9), ca.SX.sym("st", 8)
     r, y, target = ca.SX.sym("r"), ca.SX.sym("y"), ca.SX.sym("target")
