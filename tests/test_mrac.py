@@ -64,18 +64,25 @@ def _model_matrices(p, gains):
     return A, B
 
 
-def test_reference_model_is_the_sampled_pid_loop_on_the_nominal_plant():
+@pytest.mark.parametrize("age", [0.0, 0.0012])
+def test_reference_model_is_the_sampled_pid_loop_on_the_nominal_plant(age):
     """The reference model, one period at a time, against an independent build of the same loop:
     this package's PID (linear settings: no compensation, no PTOS, integrating everywhere, no
-    anti-windup) closing scipy's ZOH image of J·θ'' + K_fv·θ' = K·u."""
+    anti-windup) closing scipy's ZOH image of J·θ'' + K_fv·θ' = K·u, read τ = ``age`` before
+    each control instant (the plant run h − τ, read, then run τ: as the benchmark kernel does)."""
     from mpc_throttle.control.compensation import Compensation, FrictionCompensation
     from mpc_throttle.control.pid import PID
 
     law = MRAC()
     gains = law.nominal(NEW)
+    h = 0.002
     A = np.array([[0.0, 1.0], [0.0, -NEW.K_fv / NEW.J]])
     B = np.array([[0.0], [NEW.K / NEW.J]])
-    Ad, Bd, *_ = cont2discrete((A, B, np.eye(2), np.zeros((2, 1))), 0.002, method="zoh")
+
+    def zoh(t):
+        return cont2discrete((A, B, np.eye(2), np.zeros((2, 1))), t, method="zoh")[:2]
+
+    Ad1, Bd1 = zoh(h - age)
     pid = PID(comp=Compensation(spring=False, friction=FrictionCompensation(enabled=False)), ptos=False,
               anti_windup="none", schedule=False, integrate_in_deadzone=True, integral_cap=100.0)
     rng = np.random.default_rng(3)
@@ -83,14 +90,19 @@ def test_reference_model_is_the_sampled_pid_loop_on_the_nominal_plant():
     ps = pid.init_py(NEW, 30 * DEG, 30 * DEG)
     ps = ps._replace(gains=(gains,) * 3, kp=gains[0], ki=gains[1], kd=gains[2])
     x = np.array([30 * DEG, 0.0])
-    xm = (30 * DEG, 0.0, 0.0, 0.0, 30 * DEG)
+    y = x[0]
+    xm = (30 * DEG, 0.0, 0.0, 0.0, 30 * DEG, 30 * DEG)
     worst = 0.0
     for r in refs:
-        ps, u = pid.step_py(ps, float(r), float(x[0]))
+        ps, u = pid.step_py(ps, float(r), float(y))
         assert abs(u) < 100.0  # the loop stays linear (no saturation)
-        x = Ad @ x + Bd[:, 0] * u
-        xm = model_step(NEW, gains, xm, float(r), 0.002, pid.derivative_n)
-        worst = max(worst, abs(xm[0] - x[0]), abs(xm[2] - ps.integ) * 1e-3)
+        x = Ad1 @ x + Bd1[:, 0] * u
+        y = x[0]
+        if age > 0.0:
+            Ad2, Bd2 = zoh(age)
+            x = Ad2 @ x + Bd2[:, 0] * u
+        xm = model_step(NEW, gains, xm, float(r), h, pid.derivative_n, sample_age=age)
+        worst = max(worst, abs(xm[5] - y), abs(xm[0] - x[0]), abs(xm[2] - ps.integ) * 1e-3)
     assert worst < 1e-12
 
 
@@ -99,7 +111,7 @@ def test_adaptation_stays_near_nominal_when_the_throttle_is_the_model():
     every ratio within 5 % of 1 (before the sampled model, the stuck-plate gate and the seeded
     velocity, the MIT rule sent ρ_I to its bound of 1.5 within 1 s), while on the aged throttle
     the friction ratio rises toward the +25 % of T_c."""
-    law = MRAC()
+    law = MRAC(sample_age=0.0)  # the plant below is read at the control instant
     rng = np.random.default_rng(0)
     levels = rng.uniform(15, 70, 40) * DEG
     rho = {}
@@ -114,6 +126,44 @@ def test_adaptation_stays_near_nominal_when_the_throttle_is_the_model():
     assert rho["aged"][3] > rho["new"][3] + 0.01, rho
 
 
+def _drift_on_own_throttle(law, p, seed, n=4000):
+    """ρ after n periods of random setpoint-limited moves (400 °/s) on the throttle ``p`` the law
+    is built for, read as the benchmark reads it: both potentiometers through the ADS1115 with
+    seeded noise, 1.2 ms before each control instant."""
+    from mpc_throttle.control.setpoint import DEFAULT_REF_RATE_DEG_S, shape_reference
+    from mpc_throttle.model.sensors import measure_angle
+
+    rng = np.random.default_rng(seed)
+    raw = np.repeat(rng.uniform(15, 70, n // 200 + 1), 200)[:n] * DEG
+    r = shape_reference(raw, DEFAULT_REF_RATE_DEG_S, 0.002)
+    noise = rng.standard_normal((n, 2))
+    th, om = float(r[0]), 0.0
+    s, y = law.init_py(p, th, th), th
+    for k in range(n):
+        s, u = law.step_py(s, float(r[k]), y)
+        th, om = step_py(p, th, om, u, 0.0008, 4)
+        y = float(measure_angle(th, noise[k]))
+        th, om = step_py(p, th, om, u, 0.0012, 6)
+    return np.array(s.rho)
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_no_mismatch_no_learning_through_the_real_sensor_chain(seed):
+    """Three seeded fleet throttles, each the law's own calibration, through the sensor chain of
+    the benchmarks (noise, quantisation, conversion age): every ratio stays within 10 % of 1 over
+    8 s of setpoint-limited moves.  The same law without the robust parts (the reading's age in
+    the model, the gates and dead zone sized from the reading's noise, σ-modification; the
+    integrator gate stays) drifts at least twice as far on some throttle."""
+    from mpc_throttle.model.fleet import sample_fleet
+
+    members = sample_fleet(3, seed).members
+    robust = [np.max(np.abs(_drift_on_own_throttle(MRAC(), p, seed) - 1.0)) for p in members]
+    plain = MRAC(sample_age=0.0, dy_min=math.radians(0.002), dead_zone=0.0, sigma=0.0, toward_only=False)
+    naive = [np.max(np.abs(_drift_on_own_throttle(plain, p, seed) - 1.0)) for p in members]
+    assert max(robust) < 0.1, (robust, naive)
+    assert max(naive) > 2.0 * max(robust), (robust, naive)
+
+
 def test_reference_model_is_the_nominal_pid_loop():
     """Its poles are the pole-placement target: a triple pole at −ω0."""
     law = MRAC()
@@ -126,20 +176,25 @@ def test_reference_model_is_the_nominal_pid_loop():
 
 def test_projection_keeps_gains_in_the_set_for_ten_minutes_without_excitation():
     """Constant reference, measurement = reference + noise (no excitation, only noise, which drives
-    the unprotected gradient rule): 10 min at 500 Hz, every adapted value stays in the box."""
-    law = MRAC(gamma=500.0)
+    the unprotected gradient rule): 10 min at 500 Hz, every adapted value stays in the box with
+    the projection alone (the robust gates off); with the default gates (motion threshold and
+    dead zone from the reading's noise, σ-modification) the same noise moves nothing."""
     n = 10 * 60 * 500
     key = jax.random.PRNGKey(7)
     r = 30 * DEG
     noise = 0.05 * DEG * jax.random.normal(key, (n,))
 
-    def body(s, w):
-        s, u = law.step(s, r, r + w)
-        return s, (jnp.stack(s.rho), u)
+    def run(law):
+        def body(s, w):
+            s, u = law.step(s, r, r + w)
+            return s, (jnp.stack(s.rho), u)
 
-    s0 = law.init(NEW, r, r)
-    _, (theta, u) = jax.jit(lambda s, w: jax.lax.scan(body, s, w))(s0, noise)
-    theta, u = np.asarray(theta), np.asarray(u)
+        s0 = law.init(NEW, r, r)
+        _, (theta, u) = jax.jit(lambda s, w: jax.lax.scan(body, s, w))(s0, noise)
+        return np.asarray(theta), np.asarray(u)
+
+    law = MRAC(gamma=500.0, dy_min=0.0, dead_zone=0.0, sigma=0.0, toward_only=False)
+    theta, u = run(law)
     lo, hi = law.bounds
     assert np.all(np.isfinite(theta)) and np.all(np.abs(u) <= 100.0)
     assert np.all(theta[:, :3] >= lo - 1e-12) and np.all(theta[:, :3] <= hi + 1e-12)
@@ -147,6 +202,10 @@ def test_projection_keeps_gains_in_the_set_for_ten_minutes_without_excitation():
     assert np.all(theta[:, 3] >= flo - 1e-12) and np.all(theta[:, 3] <= fhi + 1e-12)
     # the noise does push the gains, some of them onto the edge of the set
     assert np.max(np.ptp(theta, axis=0)) > 0.25 * (hi - lo)
+    # 0.05° of noise is 17 times the default chain's: the defaults' gates are sized for that chain,
+    # so here they let some through, but the leakage keeps ρ near 1
+    theta, _ = run(MRAC(gamma=500.0))
+    assert np.max(np.abs(theta[-n // 2:] - 1.0)) < 0.1 * (hi - lo), np.max(np.abs(theta - 1.0), axis=0)
 
 
 def test_jax_and_python_forms_agree_on_a_closed_loop_trace():

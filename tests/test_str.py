@@ -9,7 +9,7 @@ from scipy.signal import cont2discrete
 
 from mpc_throttle._jax import jax
 from mpc_throttle.control.rls import rls_init, rls_update
-from mpc_throttle.control.str_ import STR, STRError, diophantine, nominal_model
+from mpc_throttle.control.str_ import STR, STRError, diophantine, nominal_model, read_model
 from mpc_throttle.model.plant_py import step_py
 from mpc_throttle.model.presets import preset
 
@@ -80,14 +80,23 @@ def test_nominal_model_is_the_zoh_of_the_compensated_throttle():
     assert np.allclose(num, [b0, b1], rtol=1e-8)
 
 
-def _closed_loop(law, p_ctrl, p_plant, refs, y0):
+def _closed_loop(law, p_ctrl, p_plant, refs, y0, age=0.0):
+    """The law on the exact plant, reading the angle ``age`` [s] before each control instant (the
+    plant run h − age, read, then run age with the same duty)."""
     s = law.init_py(p_ctrl, y0, y0)
     th, om, ys, us = y0, 0.0, [], []
+    y = th
     for r in refs:
-        ys.append(th)
-        s, u = law.step_py(s, float(r), th)
+        ys.append(y)
+        s, u = law.step_py(s, float(r), y)
         us.append(u)
-        th, om = step_py(p_plant, th, om, u)
+        if age == 0.0:
+            th, om = step_py(p_plant, th, om, u)
+            y = th
+        else:
+            th, om = step_py(p_plant, th, om, u, law.dt - age, 4)
+            y = th
+            th, om = step_py(p_plant, th, om, u, age, 6)
     return s, np.array(ys), np.array(us)
 
 
@@ -95,7 +104,7 @@ def test_str_learns_the_aged_throttle():
     """Tuned for new, run on aged: the estimate moves to the aged throttle's own ZOH model."""
     rng = np.random.default_rng(0)
     refs = np.repeat(rng.uniform(15, 70, 40), 250) * DEG
-    law = STR()
+    law = STR(sample_age=0.0)
     s, ys, _ = _closed_loop(law, NEW, AGED, refs, 10 * DEG)
     a1, a2, b0, b1 = nominal_model(AGED, law.dt)
     beta = nominal_model(NEW, law.dt)[2]
@@ -108,11 +117,58 @@ def test_str_learns_the_aged_throttle():
     assert np.max(np.abs(ys[-200:] - refs[-200:])) < 0.1 * DEG
 
 
+def test_read_model_is_the_zoh_of_a_late_reading():
+    """The velocity form's input coefficients for a reading τ old, against scipy: simulate the
+    ZOH plant from rest with a unit pulse of u and read θ(t_k − τ)."""
+    h, tau = 0.002, 0.0012
+    A = np.array([[0.0, 1.0], [0.0, -AGED.K_fv / AGED.J]])
+    B = np.array([[0.0], [AGED.K / AGED.J]])
+
+    def zoh(t):
+        return cont2discrete((A, B, np.eye(2), np.zeros((2, 1))), t, method="zoh")[:2]
+
+    (Ad1, Bd1), (Ad2, Bd2) = zoh(h - tau), zoh(tau)
+    x, ys = np.zeros(2), [0.0]
+    for k in range(6):
+        u = 1.0 if k == 0 else 0.0
+        x = Ad1 @ x + Bd1[:, 0] * u
+        ys.append(x[0])
+        x = Ad2 @ x + Bd2[:, 0] * u
+    dy = np.diff(ys)  # Δy_k = a·Δy_{k−1} + b0τ·u_{k−1} + b1τ·u_{k−2} + b2τ·u_{k−3}, u a unit pulse at 0
+    _, a, _, _ = nominal_model(AGED, h)
+    b = read_model(AGED, h, tau)
+    assert dy[0] == pytest.approx(b[0], rel=1e-9)
+    assert dy[1] - a * dy[0] == pytest.approx(b[1], rel=1e-9)
+    assert dy[2] - a * dy[1] == pytest.approx(b[2], rel=1e-9)
+    assert abs(dy[3] - a * dy[2]) < 1e-12 * abs(b[0])
+    assert sum(b) == pytest.approx(sum(nominal_model(AGED, h)[2:]), rel=1e-9)
+    assert read_model(AGED, h, 0.0) == pytest.approx((*nominal_model(AGED, h)[2:], 0.0), abs=1e-15)
+
+
+def test_str_on_a_late_reading_learns_the_model_its_design_is_for():
+    """The aged run again with the angle read 1.2 ms before each instant: told that age, the RLS
+    estimates the aged throttle's (undelayed) model within 5 %; not told, the lag is learnt as a
+    slower input (b0 about 30 % low, b1 30 % high) — at least five times further off."""
+    rng = np.random.default_rng(0)
+    refs = np.repeat(rng.uniform(15, 70, 40), 250) * DEG
+    _, a2, b0, b1 = nominal_model(AGED, 0.002)
+    beta = nominal_model(NEW, 0.002)[2]
+    err = {}
+    for told in (0.0, 0.0012):
+        s, ys, _ = _closed_loop(STR(sample_age=told), NEW, AGED, refs, 10 * DEG, 0.0012)
+        a_hat, b0n, b1n, _ = s.rls.theta
+        err[told] = max(abs(b0n * beta / b0 - 1.0), abs(b1n * beta / b1 - 1.0))
+        if told:
+            assert a_hat == pytest.approx(a2, abs=3e-3)
+            assert np.max(np.abs(ys[-200:] - refs[-200:])) < 0.1 * DEG
+    assert err[0.0012] < 0.05 and err[0.0012] < err[0.0] / 5.0, err
+
+
 def test_jax_and_python_forms_agree_on_a_closed_loop_trace():
     law = STR()
     rng = np.random.default_rng(9)
     refs = np.repeat(rng.uniform(3, 80, 30), 100) * DEG
-    s, ys, us = _closed_loop(law, NEW, AGED, refs, 10 * DEG)
+    s, ys, us = _closed_loop(law, NEW, AGED, refs, 10 * DEG, 0.0012)
     step = jax.jit(law.step)
     sj = law.init(NEW, 10 * DEG, 10 * DEG)
     uj = []
@@ -125,7 +181,7 @@ def test_jax_and_python_forms_agree_on_a_closed_loop_trace():
 
 
 def test_set_params_is_bumpless():
-    law = STR()
+    law = STR(sample_age=0.0)
     s = law.init_py(NEW, 20 * DEG, 20 * DEG)
     th, om, us = 20 * DEG, 0.0, []
     for k in range(300):

@@ -49,9 +49,11 @@ from typing import Any, NamedTuple
 from mpc_throttle.model.timing import CONTROL_PERIOD_S
 
 from ..model.params import ThrottleParams
+from ..model.sensors import ADS1115, conversion_age
 from .base import U_MAX
-from .compensation import PY, Compensation, friction_compensation
+from .compensation import PY, Compensation, compensation, friction_compensation
 from .pid import PID, PIDState
+from .rls import motion_threshold, reading_noise_rms
 from .tuning import PoleSpec, bandwidth, linear_band, zoh_plant
 
 __all__ = ["MRAC", "MRACState", "MRACError", "mit_update", "model_derivative", "model_step", "discretise"]
@@ -63,11 +65,12 @@ class MRACError(ValueError):
 
 class MRACState(NamedTuple):
     """pid: the inner PID state; rho: ratios (ρ_P, ρ_I, ρ_D, ρ_F) of the gains and the friction
-    compensation; xm: reference model (θ_m, ω_m, I_m, ẏ_f,m, θ_prev,m) of :func:`model_step`;
+    compensation; xm: reference model (θ_m, ω_m, I_m, ẏ_f,m, y_prev,m, y_m) of :func:`model_step`;
     sp, si, sd, sf: sensitivity-filter states (3 each) for e, z, ẏ, u_f; y2: the angle two samples
     back (for the re-seeding velocity); mats: the one-period maps
     (M_m, N_m, M_f, N_f) of model and filters, x⁺ = M·x + N·w (from :func:`discretise`);
-    nom: the nominal gains (K_P°, K_I°, K_D°) of the parameters in use."""
+    nom: the nominal gains (K_P°, K_I°, K_D°) of the parameters in use; u_fb: the duty the
+    compensated plant got two periods back [%] (applied duty less the compensation)."""
 
     pid: PIDState
     rho: tuple
@@ -79,6 +82,7 @@ class MRACState(NamedTuple):
     y2: Any
     mats: tuple
     nom: tuple
+    u_fb: Any = 0.0
 
     @property
     def params(self) -> ThrottleParams:
@@ -103,31 +107,42 @@ def model_derivative(p: ThrottleParams, gains: tuple, x: tuple, r: Any) -> tuple
 
 
 def model_step(p: ThrottleParams, gains: tuple, x: tuple, r: Any, h: float, derivative_n: float = 10.0,
-               xp: Any = PY) -> tuple:
-    """One period of the reference model: the nominal **sampled** loop.
+               xp: Any = PY, sample_age: float = 0.0) -> tuple:
+    """One period of the reference model: the nominal **sampled** loop, read as the sensor reads it.
 
-    x = (θ, ω, I, ẏ_f, θ_prev): the compensated nominal plant J·θ'' + K_fv·θ' = K·u under ZOH
+    x = (θ, ω, I, ẏ_f, y_prev, y): the compensated nominal plant J·θ'' + K_fv·θ' = K·u under ZOH
     (exact, :func:`zoh_plant`) closed by the linear part of :class:`.PID` exactly as it runs —
-    derivative on the measurement filtered with T_f = T_d/N, forward-Euler integrator in %:
+    derivative on the measurement filtered with T_f = T_d/N, forward-Euler integrator in % — on
+    the reading y = θ(t − τ) of a sensor whose sample is ``sample_age`` τ [s] old at the control
+    instant (0 ≤ τ < h; the ADS1115's conversion age, :func:`mpc_throttle.model.sensors.conversion_age`):
 
-        ẏ_f⁺ = a·ẏ_f + (1 − a)·(θ − θ_prev)/h,   u = K_P·(r − θ) + I − K_D·ẏ_f⁺,
-        I⁺ = I + K_I·h·(r − θ),   (θ, ω)⁺ = ZOH(θ, ω, u),   θ_prev⁺ = θ.
+        ẏ_f⁺ = a·ẏ_f + (1 − a)·(y − y_prev)/h,   u = K_P·(r − y) + I − K_D·ẏ_f⁺,
+        I⁺ = I + K_I·h·(r − y),   (θ, ω)⁺ = ZOH_h(θ, ω, u),   y⁺ = θ(t + h − τ) = ZOH_{h−τ}(θ, ω, u)₁,
+        y_prev⁺ = y.
 
     The continuous design it comes from (:func:`model_derivative`) is not what a 500 Hz loop
     does at ω0·h = 0.2: the sampled loop lags it by about one period, and the MIT rule, asked to
     remove that lag, drove K_I to its upper bound and K_D to its lower one on a perfectly nominal
-    throttle (10 s of random steps on `new`: ρ = (0.63, 1.5, 0.60)).  Against the sampled loop the
-    only mismatch left is the throttle's.
+    throttle (10 s of random steps on `new`: ρ = (0.63, 1.5, 0.60)).  The sensor's age is lag of
+    the same kind (0.6 of a period at 500 Hz): without it in the model, the MIT rule on the very
+    throttle the law was built for lowered ρ_P and ρ_D by 5 % and raised ρ_I by 5 % in 20 s of
+    WLTC ramps.  Against this loop the only mismatch left is the throttle's.
     """
     kp, ki, kd = gains
-    th, om, integ, ydf, yprev = x
+    th, om, integ, ydf, yprev, y = x
     tf = kd / xp.maximum(kp, 1e-12) / derivative_n
     a = tf / (tf + h)
-    yd = a * ydf + (1.0 - a) * (th - yprev) / h
-    e = r - th
+    yd = a * ydf + (1.0 - a) * (y - yprev) / h
+    e = r - y
     u = kp * e + integ - kd * yd
     f12, f22, g1, g2 = zoh_plant(p, h, xp)
-    return (th + f12 * om + g1 * u, f22 * om + g2 * u, integ + ki * h * e, yd, th)
+    th1 = th + f12 * om + g1 * u
+    if sample_age == 0.0:
+        y1 = th1
+    else:
+        m12, _, m1, _ = zoh_plant(p, h - sample_age, xp)
+        y1 = th + m12 * om + m1 * u
+    return (th1, f22 * om + g2 * u, integ + ki * h * e, yd, y, y1)
 
 
 def _filter_derivative(p: ThrottleParams, gains: tuple, q: tuple, w: Any) -> tuple:
@@ -140,8 +155,8 @@ def _filter_derivative(p: ThrottleParams, gains: tuple, q: tuple, w: Any) -> tup
 
 
 def discretise(p: ThrottleParams, gains: tuple, h: float, substeps: int = 3, derivative_n: float = 10.0,
-               xp: Any = PY) -> tuple:
-    """One-period linear maps (M_m, N_m, M_f, N_f) of the reference model (5 states,
+               xp: Any = PY, sample_age: float = 0.0) -> tuple:
+    """One-period linear maps (M_m, N_m, M_f, N_f) of the reference model (6 states,
     :func:`model_step`) and of the sensitivity filter (3 states, RK4 with ``substeps`` per
     period), x⁺ = M·x + N·w: the maps applied to the unit vectors, computed once per parameter
     set so that each control period costs matrix-vector products only.  ``xp``: the array
@@ -159,7 +174,7 @@ def discretise(p: ThrottleParams, gains: tuple, h: float, substeps: int = 3, der
             x = _rk4(lambda xx: _filter_derivative(p, gains, xx, w), x, h / substeps)
         return x
 
-    Mm, Nm = cols(lambda x, r: model_step(p, gains, x, r, h, derivative_n, xp), 5)
+    Mm, Nm = cols(lambda x, r: model_step(p, gains, x, r, h, derivative_n, xp, sample_age), 6)
     Mf, Nf = cols(run_filter, 3)
     return Mm, Nm, Mf, Nf
 
@@ -190,7 +205,21 @@ class MRAC:
         e_scale: angle scale of the normalisation [rad].
         dy_min: least motion per period [rad] for the plate to count as sliding; while it does
             not, the adaptation waits and the model is re-seeded on the plant (as outside the
-            linear mode).
+            linear mode).  Default: 3σ of the change of two readings of the default sensor chain
+            (:func:`.rls.motion_threshold`, ≈ 0.0126°), so that the noise of a stuck plate does
+            not count as motion.
+        sample_age: age τ [s] of the angle sample at the control instant, 0 ≤ τ < dt, which the
+            reference model reads as the sensor does (:func:`model_step`).  Default: the mean
+            conversion age of the ADS1115 in continuous mode at its data rate (1/860 s).
+        dead_zone: half-width g0 [rad] of the dead zone on the model error y − y_m: 3σ of the
+            reading's noise (:func:`.rls.reading_noise_rms`, ≈ 0.009°), what noise alone makes.
+        sigma: σ-modification rate [1/s]: ρ leaks toward 1 at this rate whether adapting or not
+            (a 20 s time constant, the order of one urban trip segment: what the estimate misses
+            is learnt within it, a bias the model cannot see does not build up over a drive).
+        toward_only: adapt only while the plate moves toward the reference (e·Δy > 0), where the
+            friction compensation k_if·T_c·sgn(e) (eq. 11) acts against the real friction
+            T_c·sgn(ω) as the model assumes; moving away, both push the same way and the loop is
+            not the model's.
         adapt: False freezes ρ = 1 (the nominal PID with the nominal friction compensation): ρ stays
             bit for bit at 1 whatever the plant (tests/test_adaptive_freeze.py); the fleet
             benchmark's "fixed" MRAC.
@@ -207,11 +236,15 @@ class MRAC:
     bounds: tuple[float, float] = (0.5, 1.5)
     rule: str = "mit"
     e_scale: float = math.radians(0.1)
-    dy_min: float = math.radians(0.002)
+    dy_min: float = motion_threshold()
+    sample_age: float = conversion_age(ADS1115().rate_sps)[1]
     adapt_friction: bool = True
     gamma_friction: float | None = None
     friction_bounds: tuple[float, float] = (0.5, 2.0)
     adapt: bool = True
+    toward_only: bool = True
+    dead_zone: float = 3.0 * reading_noise_rms()
+    sigma: float = 0.05
     comp: Compensation = Compensation()
     ptos_alpha: float = 0.9
     name: str = "MRAC"
@@ -234,6 +267,12 @@ class MRAC:
             raise MRACError(f"dy_min must be a small angle in rad (≥ 0, < 0.01), got {self.dy_min!r}")
         if self.rule not in ("mit", "lyapunov"):
             raise MRACError(f"rule must be 'mit' or 'lyapunov', got {self.rule!r}")
+        if not (isinstance(self.sample_age, (int, float)) and 0.0 <= self.sample_age < self.dt):
+            raise MRACError(f"sample_age must be an age in [0, dt) s, got {self.sample_age!r} (dt = {self.dt!r})")
+        if not (math.isfinite(self.dead_zone) and self.dead_zone >= 0):
+            raise MRACError(f"dead_zone must be ≥ 0 rad, got {self.dead_zone!r}")
+        if not (math.isfinite(self.sigma) and 0 <= self.sigma * self.dt < 1):
+            raise MRACError(f"sigma must be ≥ 0 per second and sigma·dt < 1, got {self.sigma!r}")
         if not (math.isfinite(self.e_scale) and self.e_scale > 0):
             raise MRACError(f"e_scale must be > 0 rad, got {self.e_scale!r}")
         pid = PID(dt=self.dt, poles=self.poles, comp=self.comp, ptos_alpha=self.ptos_alpha, schedule=False,
@@ -244,6 +283,26 @@ class MRAC:
         """(K_P°, K_I°, K_D°): the nominal PID gains, which make the loop equal the model."""
         return self._pid.gains(p, xp)[2]
 
+    def _discretise(self, params: ThrottleParams, nom: tuple, xp: Any) -> tuple:
+        return discretise(params, nom, self.dt, derivative_n=self._pid.derivative_n, xp=xp,
+                          sample_age=self.sample_age)
+
+    def _plate_now(self, p: ThrottleParams, y: Any, y1: Any, u1: Any, u2: Any, xp: Any) -> tuple[Any, Any]:
+        """(θ, ω) at this instant on the compensated nominal plant, from the readings y (now) and
+        y1 (a period back), each τ = ``sample_age`` old, and the duties u1 (last period) and u2
+        (the one before) it got: over [t − h − τ, t − τ] it ran τ on u2, then h − τ on u1."""
+        h, tau = self.dt, self.sample_age
+        f12, _, _, _ = zoh_plant(p, h, xp)
+        b12, b22, c1, c2 = zoh_plant(p, h - tau, xp)
+        if tau == 0.0:
+            a12, a22, d1, d2 = 0.0, 1.0, 0.0, 0.0
+        else:
+            a12, a22, d1, d2 = zoh_plant(p, tau, xp)
+        # y = y1 + a12·ω_a + d1·u2 + b12·(a22·ω_a + d2·u2) + c1·u1, and a12 + b12·a22 = φ12(h)
+        w_a = (y - y1 - d1 * u2 - b12 * d2 * u2 - c1 * u1) / f12
+        w_s = b22 * (a22 * w_a + d2 * u2) + c2 * u1  # at the reading y
+        return y + a12 * w_s + d1 * u1, a22 * w_s + d2 * u1
+
     # ------------------------------------------------------------------ interface
     def init(self, params: ThrottleParams, y0: Any, r0: Any, xp: Any = None) -> MRACState:
         xp = _jnp() if xp is None else xp
@@ -252,9 +311,9 @@ class MRAC:
         one = 1.0 + zero
         z3 = (zero, zero, zero)
         nom = self.nominal(params, xp)
-        mats = discretise(params, nom, self.dt, derivative_n=self._pid.derivative_n, xp=xp)
-        xm = (pid.y_prev, zero, pid.integ, zero, pid.y_prev)
-        return MRACState(pid, (one, one, one, one), xm, z3, z3, z3, z3, pid.y_prev, mats, nom)
+        mats = self._discretise(params, nom, xp)
+        xm = (pid.y_prev, zero, pid.integ, zero, pid.y_prev, pid.y_prev)
+        return MRACState(pid, (one, one, one, one), xm, z3, z3, z3, z3, pid.y_prev, mats, nom, zero)
 
     def init_py(self, params: ThrottleParams, y0: float, r0: float) -> MRACState:
         return self.init(params, y0, r0, xp=PY)
@@ -271,6 +330,7 @@ class MRAC:
         nom = s.nom
         kp0, ki0, kd0 = nom
         e = r - y
+        fc = self.comp.friction
 
         # --- adaptation (uses the sensitivities and model propagated up to this sample)
         linear = xp.logical_and(xp.abs(e) <= linear_band(kp0, kd0, self._pid.braking_accel(p), xp),
@@ -279,11 +339,20 @@ class MRAC:
         # waits for the integrator while the model moves on, and adapting to that gap would only
         # teach the gains the friction (on `new`, ρ_I went to its upper bound within 1 s)
         linear = xp.logical_and(linear, xp.abs(y - s.pid.y_prev) > self.dy_min)
+        # ... and while the PID's last step integrated as the model does (I⁺ = I + K_I·h·e): not
+        # frozen in the friction dead zone, not held at its cap (spec §5.4).  At the cap the loop
+        # is slower than the model, and the gradient "learnt" that lag as a gain error: on the
+        # very throttle the law was built for, 20 s of WLTC ramps sent ρ_I up 19 % and ρ_D down
+        # 29 %, in the linear range above limp-home, friction, noise and delay all removed.
+        e_prev = s.pid.r_prev - s.pid.y_prev
+        i_max = self._pid.integral_limit(p)
+        linear = xp.logical_and(linear, xp.logical_and(xp.abs(e_prev) > fc.theta_d, xp.abs(s.pid.integ) < i_max))
         # ... and outside the ramp of the friction compensation (|e| ≤ θ_d + θ_r), where the plant
         # behind it is not the linear one of the model either
-        fc = self.comp.friction
         live = xp.logical_and(linear, xp.abs(e) > fc.theta_d + fc.theta_r)
-        eps = (y - s.xm[0]) / self.e_scale
+        if self.toward_only:
+            live = xp.logical_and(live, e * (y - s.pid.y_prev) > 0.0)
+        eps = (y - s.xm[5]) / self.e_scale  # the reading against the model's reading
         uf0 = friction_compensation(p, e, self.comp.friction, xp)  # nominal eq. 11 term [%]
         if self.rule == "mit":
             # H·e, H·z, −H·ẏ, H·u_f  (H = K·s/den: the q' state)
@@ -299,8 +368,18 @@ class MRAC:
         rho = s.rho
         if self.adapt:
             gf = self.gamma if self.gamma_friction is None else self.gamma_friction
-            upd = mit_update(rho, eps, grad, (self.gamma,) * 3 + (gf,), h, True, xp)
+            # dead zone on the model error (Ioannou & Sun, *Robust Adaptive Control*, §8.5.4): an
+            # error the reading's noise can make alone teaches nothing; beyond it the error counts
+            # by what exceeds it (continuous in ε)
+            g0 = self.dead_zone / self.e_scale
+            eps_dz = xp.where(xp.abs(eps) > g0, eps - g0 * xp.sign(eps), 0.0 * eps)
+            upd = mit_update(rho, eps_dz, grad, (self.gamma,) * 3 + (gf,), h, True, xp)
             rho = tuple(xp.where(live, un, ro) for un, ro in zip(upd, rho))
+            # σ-modification toward the nominal ρ = 1 (ibid. §8.5.2, leakage to a prior θ₀): the
+            # nominal gains already follow the estimator's parameters (set_params), so ρ only
+            # carries what they miss, and without leakage a bias the gradient cannot see through
+            # (friction, limp-home residuals the model does not have) integrates over a drive
+            rho = tuple(ro - h * self.sigma * (ro - 1.0) for ro in rho)
         lo, hi = self.bounds
         flo, fhi = self.friction_bounds
         rho = tuple(xp.clip(v, lo, hi) for v in rho[:3]) + (xp.clip(rho[3], flo, fhi),)
@@ -313,10 +392,13 @@ class MRAC:
         # --- advance the model (re-seeded outside the linear mode with the state this PID step
         # started from: angle, velocity estimate, integrator, filter memory) and the filters
         z_now = pid.integ / xp.maximum(g[1], 1e-12)
-        # velocity at this sample from the last three angles (exact for constant acceleration;
-        # the filtered ẏ of the PID lags it by ≈ T_f + h/2, i.e. ≈ 2 rad/s while braking hard)
-        om = (3.0 * y - 4.0 * s.pid.y_prev + s.y2) / (2.0 * h)
-        seed = (y, om, s.pid.integ, s.pid.yd, s.pid.y_prev)
+        # the re-seeding state: the plate at this instant from the last two readings and the
+        # duties the compensated plant was given since (the model's own ZOH maps; the reading is
+        # τ old, so the plate moved on under the last duty — at the 10⁴ rad/s² of hard braking
+        # τ²·a/2 is 0.4°, and a constant-acceleration guess fails where the duty switched)
+        u1 = s.pid.u_prev - (compensation(p, s.pid.r_prev, s.pid.y_prev, self.comp, xp)
+                             + (s.rho[3] - 1.0) * friction_compensation(p, e_prev, fc, xp))
+        seed = (*self._plate_now(p, y, s.pid.y_prev, u1, s.u_fb, xp), s.pid.integ, s.pid.yd, s.pid.y_prev, y)
         xm = tuple(xp.where(linear, a, b) for a, b in zip(s.xm, seed))
         Mm, Nm, Mf, Nf = s.mats
         xm = _apply(Mm, Nm, xm, r)
@@ -326,7 +408,7 @@ class MRAC:
         sf = _apply(Mf, Nf, s.sf, uf0)
         # outside the linear mode (or stuck) the sensitivities restart from rest with the model
         sp, si, sd, sf = (tuple(xp.where(linear, v, 0.0 * v) for v in f) for f in (sp, si, sd, sf))
-        return MRACState(pid, rho, xm, sp, si, sd, sf, s.pid.y_prev, s.mats, nom), u
+        return MRACState(pid, rho, xm, sp, si, sd, sf, s.pid.y_prev, s.mats, nom, u1), u
 
     def step_py(self, state: MRACState, r: float, y: float) -> tuple[MRACState, float]:
         return self.step(state, r, y, xp=PY)
@@ -336,7 +418,7 @@ class MRAC:
         ratios ρ are kept."""
         xp = _jnp() if xp is None else xp
         nom = self.nominal(params, xp)
-        mats = discretise(params, nom, self.dt, derivative_n=self._pid.derivative_n, xp=xp)
+        mats = self._discretise(params, nom, xp)
         return state._replace(pid=self._pid.set_params(state.pid, params, xp=xp), mats=mats, nom=nom)
 
     def set_params_py(self, state: MRACState, params: ThrottleParams) -> MRACState:

@@ -17,11 +17,13 @@ runs in ``jax.jit`` (unrolled; n is 3–4 here) and on plain floats in the Pi lo
 
 from __future__ import annotations
 
+import math
 from typing import Any, NamedTuple
 
+from ..model.sensors import ADS1115, DEFAULT_SENSORS, SensorPair
 from .compensation import PY
 
-__all__ = ["RLSState", "rls_init", "rls_update"]
+__all__ = ["RLSState", "rls_init", "rls_update", "reading_noise_rms", "motion_threshold"]
 
 
 class RLSState(NamedTuple):
@@ -64,3 +66,21 @@ def rls_update(
     theta_out = tuple(xp.where(active, theta1[i], theta[i]) for i in range(n))
     P_out = tuple(tuple(xp.where(active, P1[i][j] * scale, P[i][j]) for j in range(n)) for i in range(n))
     return RLSState(theta_out, P_out), eps
+
+
+def reading_noise_rms(sensors: SensorPair = DEFAULT_SENSORS, adc: ADS1115 = ADS1115()) -> float:
+    """RMS noise [rad] of the angle reading: the mean of both potentiometers' angles, each with the
+    ADS1115's input noise and its quantisation (LSB²/12, uniform), independent per sensor.  At the
+    defaults (190 µV at 860 SPS, 187.5 µV LSB, 4 V over 85°) about 0.0029°."""
+    per = [math.sqrt(adc.noise_V ** 2 + adc.lsb_V ** 2 / 12.0) / abs(s.gain_V_per_rad)
+           for s in (sensors.first, sensors.second)]
+    return 0.5 * math.sqrt(per[0] ** 2 + per[1] ** 2)
+
+
+def motion_threshold(sensors: SensorPair = DEFAULT_SENSORS, adc: ADS1115 = ADS1115(), k: float = 3.0) -> float:
+    """Least change of the reading between two periods [rad] that counts as motion: ``k`` standard
+    deviations of the difference of two independent readings, k·√2·σ_y (about 0.012° at the
+    defaults).  A plate held by stiction shows |Δy| below it in 99.7 % of periods (k = 3), so an
+    adaptation gated on it does not learn the noise of a stuck plate as motion (a fixed 0.002°,
+    below the noise, let about 64 % of a stuck plate's periods through)."""
+    return k * math.sqrt(2.0) * reading_noise_rms(sensors, adc)

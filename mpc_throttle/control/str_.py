@@ -40,6 +40,7 @@ from typing import Any, NamedTuple
 from mpc_throttle.model.timing import CONTROL_PERIOD_S
 
 from ..model.params import ThrottleParams
+from ..model.sensors import ADS1115, conversion_age
 from .base import U_MAX
 from .compensation import PY, Compensation, compensation, friction_compensation
 from .rls import RLSState, rls_init, rls_update
@@ -53,7 +54,7 @@ from .tuning import (
     zoh_plant,
 )
 
-__all__ = ["STR", "STRState", "STRError", "nominal_model", "diophantine"]
+__all__ = ["STR", "STRState", "STRError", "nominal_model", "read_model", "diophantine"]
 
 _DEG = math.pi / 180.0
 _BIAS = 0.1  # regressor of the constant term d (its scale only sets how fast d adapts)
@@ -92,6 +93,22 @@ def nominal_model(p: ThrottleParams, h: float, xp: Any = PY) -> tuple[Any, Any, 
     transfer function of :func:`.tuning.zoh_plant` (b1 = φ12·γ2 − φ22·γ1)."""
     f12, a, g1, g2 = zoh_plant(p, h, xp)
     return -(1.0 + a), a, g1, f12 * g2 - a * g1
+
+
+def read_model(p: ThrottleParams, h: float, tau: float, xp: Any = PY) -> tuple[Any, Any, Any]:
+    """(b0τ, b1τ, b2τ): the input coefficients of the velocity form of (1) for a reading taken τ
+    [s] before each control instant (0 ≤ τ < h; the ADS1115's conversion age),
+
+        Δy_k = a·Δy_{k−1} + b0τ·u_{k−1} + b1τ·u_{k−2} + b2τ·u_{k−3},
+
+    from y_k = θ(t_k − τ) = θ_{k−1} + φ12(h − τ)·ω_{k−1} + γ1(h − τ)·u_{k−1} on the ZOH plant
+    (the modified z-transform, Åström & Wittenmark, *Computer-Controlled Systems* §2.6).  At
+    τ = 0 it is (b0, b1, 0) of :func:`nominal_model`; b0τ + b1τ + b2τ = b0 + b1 for any τ."""
+    f12, a, g1, g2 = zoh_plant(p, h, xp)
+    if tau == 0.0:
+        return g1, f12 * g2 - a * g1, 0.0 * g1
+    m12, _, d1, _ = zoh_plant(p, h - tau, xp)
+    return d1, g1 + m12 * g2 - d1 * (1.0 + a), f12 * g2 - a * g1 - m12 * g2 + d1 * a
 
 
 def _pair(w: Any, zeta: float, h: float, xp: Any) -> tuple[Any, Any]:
@@ -155,6 +172,13 @@ class STR:
         comp: static compensation; ptos_alpha: margin of the large-signal braking curve.
         far_band: the large-signal mode acts beyond ``far_band``·e_l (dimensionless, ≥ 1).
         error_feedback: T = S (the law sees only r − y, like a PID) instead of T = t0·A_o.
+        sample_age: age τ [s] of the angle sample at the control instant (0 ≤ τ < dt).  The
+            reading lags the plate by τ, which spreads each input over three readings
+            (:func:`read_model`); the RLS regresses (1) on the readings with that known spread
+            taken out (from the parameters in use), so that it estimates the model the design is
+            made for.  Without it, on the very throttle the law was built for, b0 fell 22 % and
+            b1 rose 16 % in 20 s of WLTC (the lag learnt as a slower input).  Default: the mean
+            conversion age of the ADS1115 in continuous mode at its data rate (1/860 s).
         name: label.
     """
 
@@ -173,6 +197,7 @@ class STR:
     speed: float = 2.25
     zeta: float = 0.8
     error_feedback: bool = False
+    sample_age: float = conversion_age(ADS1115().rate_sps)[1]
     name: str = "STR"
 
     def __post_init__(self) -> None:
@@ -195,6 +220,8 @@ class STR:
             )
         if not (math.isfinite(self.zeta) and 0.3 <= self.zeta <= 2.0):
             raise STRError(f"zeta (damping of A_c) must lie in [0.3, 2], got {self.zeta!r}")
+        if not (isinstance(self.sample_age, (int, float)) and 0.0 <= self.sample_age < self.dt):
+            raise STRError(f"sample_age must be an age in [0, dt) s, got {self.sample_age!r} (dt = {self.dt!r})")
         if not (0 < self.ptos_alpha <= 1):
             raise STRError(f"ptos_alpha must be in (0, 1], got {self.ptos_alpha!r}")
 
@@ -272,7 +299,12 @@ class STR:
         toward = e * dy0 > 0.0
         rich = sum(f * f for f in phi[:3]) > self.phi_min * self.phi_min
         active = xp.logical_and(xp.logical_and(moving, toward), rich) if self.adapt else False
-        rls, _ = rls_update(s.rls, phi, dy0 / _DEG, self.lam, self.trace_max, active, xp)
+        # the reading's known lag taken out of the target: what (1) leaves to the u_{k−3} term and
+        # moves between b0 and b1 (from the parameters in use; exact when they are the plant's)
+        _, _, b0, b1 = nominal_model(p, h, xp)
+        b0t, b1t, b2t = read_model(p, h, self.sample_age, xp)
+        lag = (b0t - b0) * s.u1 + (b1t - b1) * s.u2 + b2t * s.u3
+        rls, _ = rls_update(s.rls, phi, (dy0 - lag) / _DEG, self.lam, self.trace_max, active, xp)
         a, b0n, b1n, d = rls.theta
         # projection onto a physically possible model: 0 ≤ a < 1, both input coefficients > 0
         a = xp.clip(a, 0.0, 0.9999)
