@@ -50,7 +50,7 @@ def test_jax_and_float_forms_agree_sample_for_sample(seed):
     the same state and predicted reference at every sample of a random staircase."""
     rng = np.random.default_rng(seed)
     s = TrendSettings(gain=float(rng.uniform(0.3, 1.0)), damping=float(rng.uniform(0.0, 1.0)),
-                      max_increment=math.radians(float(rng.uniform(0.5, 4.0))))
+                      max_increment=math.radians(float(rng.uniform(0.5, 4.0))), confirm=bool(seed % 2))
     a = _staircase(seed, 400)
     n_ahead = 12
 
@@ -122,6 +122,18 @@ def test_ticks_rate_bound_and_travel():
     ahead = trend_preview(st, 1.5, 40, s, STEP, LO, 1.55, PY)  # the trend runs into the travel's end
     assert max(ahead) <= 1.55 and ahead[-1] == pytest.approx(1.55) and ahead[0] > 1.5
     assert ecu_periods(0.002) == 5 and ecu_periods(0.004) == 2
+    # confirm: an isolated step is not extrapolated, the second step of a run is (the smaller of the two)
+    c = TrendSettings(gain=1.0, damping=1.0, confirm=True)
+    st = trend_step(trend_init(0.5, PY), 0.53, c, STEP, PY)
+    assert st.rate == 0.0 and trend_preview(st, 0.53, 12, c, STEP, LO, HI, PY) == [0.53] * 12
+    for _ in range(5):  # the fifth period is a silent tick
+        st = trend_step(st, 0.53, c, STEP, PY)
+    st = trend_step(st, 0.55, c, STEP, PY)  # after a silent tick: isolated again
+    assert st.rate == 0.0 and st.last == pytest.approx(0.02)
+    for _ in range(4):
+        st = trend_step(st, 0.55, c, STEP, PY)
+    st = trend_step(st, 0.56, c, STEP, PY)  # the next tick continues the run
+    assert st.rate == pytest.approx(0.01)  # minmod(0.01, 0.02)
 
 
 @pytest.mark.parametrize("kw, words", [({"gain": 0.0}, "gain"), ({"damping": 1.5}, "damping"),

@@ -19,9 +19,10 @@ is causal: it knows the values seen so far and the ECU's period, nothing else.
 * *Ticks.*  A change of α marks an ECU tick (the ECU's phase is re-synchronised there); P
   periods without a change are a tick with a zero increment.  c counts the periods since the
   last tick.
-* *Rate.*  At each tick the increment Δ = α − α_tick (clipped to ±Δ_max) updates the rate
-  estimate, v ← v + g·(clip(Δ, ±Δ_max) − v) (an α–β filter's rate at the ECU's rate; g = 1: the
-  last increment), and |v| ≤ ρ_lim·P·h, the setpoint limit over one ECU period.
+* *Rate.*  At each tick the increment Δ = α − α_tick, clipped to ±Δ_max (with ``confirm``:
+  minmod of the last two), updates the rate estimate, v ← v + g·(Δ − v) (an α–β filter's rate at
+  the ECU's rate; g = 1: the last increment), and |v| ≤ ρ_lim·P·h, the setpoint limit over one
+  ECU period.
 * *Prediction.*  The m-th future tick adds φ^m·v (a damped trend: φ = 1 linear extrapolation,
   φ = 0 hold), α̂ within the travel [lo, hi]; the predicted shaped reference is the setpoint limit
   applied to α̂ from the current r:  r̂_{k+i} = r̂_{k+i−1} + clip(α̂_{k+i} − r̂_{k+i−1}, ±ρ_lim·h),
@@ -122,6 +123,10 @@ class TrendSettings:
         damping: φ ∈ [0, 1], the factor on each further predicted increment (0: hold, 1: linear).
         max_increment: Δ_max [rad] > 0, the increment a tick may feed to the rate (default ∞:
             none; the rate stays within the setpoint limit over one ECU period in any case).
+        confirm: feed the rate minmod(Δ_k, Δ_k−1) (the smaller of the last two increments when
+            they have the same sign, else 0: the slope limiter of TVD schemes) instead of Δ_k, so
+            that an isolated step of α_ref (a setpoint step, the first step of a run) is not
+            extrapolated; a run of steps is, from its second step on (default False).
         Non-concrete values (JAX tracers, while the tuner differentiates) are not checked.
     """
 
@@ -129,6 +134,7 @@ class TrendSettings:
     gain: Any = 0.8
     damping: Any = 0.8
     max_increment: Any = math.inf
+    confirm: bool = False
 
     def __post_init__(self) -> None:
         if not (isinstance(self.ecu_periods, int) and self.ecu_periods >= 1):
@@ -144,17 +150,18 @@ class TrendSettings:
 
 class TrendState(NamedTuple):
     """The predictor's state: alpha [rad], α at the last tick; rate [rad per ECU tick], v;
-    count: periods since the last tick (a float, 0 … P − 1)."""
+    count: periods since the last tick (a float, 0 … P − 1); last: the last tick's increment [rad]."""
 
     alpha: Any
     rate: Any
     count: Any
+    last: Any = 0.0
 
 
 def trend_init(alpha0: Any, xp: Any) -> TrendState:
     """State of a target α0 [rad] held: no trend, a tick just passed."""
     a = xp.asarray(alpha0, dtype=float)
-    return TrendState(a, 0.0 * a, 0.0 * a)
+    return TrendState(a, 0.0 * a, 0.0 * a, 0.0 * a)
 
 
 def trend_step(st: TrendState, alpha: Any, s: TrendSettings, max_step: Any, xp: Any) -> TrendState:
@@ -164,8 +171,13 @@ def trend_step(st: TrendState, alpha: Any, s: TrendSettings, max_step: Any, xp: 
     c1 = st.count + 1.0
     tick = xp.logical_or(d != 0.0, c1 >= s.ecu_periods)
     v_max = max_step * s.ecu_periods
-    v1 = xp.clip(st.rate + s.gain * (xp.clip(d, -s.max_increment, s.max_increment) - st.rate), -v_max, v_max)
-    return TrendState(xp.where(tick, alpha, st.alpha), xp.where(tick, v1, st.rate), xp.where(tick, 0.0 * c1, c1))
+    dc = xp.clip(d, -s.max_increment, s.max_increment)
+    feed = dc
+    if s.confirm:  # minmod(Δ_k, Δ_k−1)
+        feed = xp.where(dc * st.last > 0.0, xp.sign(dc) * xp.minimum(xp.abs(dc), xp.abs(st.last)), 0.0 * dc)
+    v1 = xp.clip(st.rate + s.gain * (feed - st.rate), -v_max, v_max)
+    return TrendState(xp.where(tick, alpha, st.alpha), xp.where(tick, v1, st.rate), xp.where(tick, 0.0 * c1, c1),
+                      xp.where(tick, dc, st.last))
 
 
 def trend_preview(st: TrendState, r: Any, n: int, s: TrendSettings, max_step: Any, lo: Any, hi: Any,
