@@ -11,8 +11,13 @@ large moves ≤ 1.12×, no overshoot beyond the band, sse ≤ 0.02°):
     python -m benchmarks.bench_mpc_steps --fleet 20 --seed 3
     python -m benchmarks.bench_mpc_steps --law empc      # the explicit law (a table per throttle)
     python -m benchmarks.bench_mpc_steps --set q_omega=0.3 --set no_overshoot=False   # other settings
+    python -m benchmarks.bench_mpc_steps --no-target     # the online law given no target (as a loop
+                                                         # that passes none: the QP of the settings)
 
-Also counts the online law's failed solves (its fallback to the LQR tail law).
+The suite's reference is a step, so the target α_ref a setpoint limit would head to is the
+reference itself: the online law is given it as ``target=`` (its QP with the target,
+``MPCSettings.with_target``) unless ``--no-target``.  Also counts the online law's failed solves
+(its fallback to the LQR tail law).
 """
 
 from __future__ import annotations
@@ -33,6 +38,8 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--seed", type=int, default=0, help="fleet seed (default 0)")
     ap.add_argument("--law", choices=("mpc", "empc"), default="mpc", help="online (default) or explicit law")
     ap.add_argument("--only", default=None, help="comma-separated throttle names to run (default: all)")
+    ap.add_argument("--no-target", action="store_true",
+                    help="online law: pass no target (the QP of the settings, as a loop without one)")
     ap.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
                     help="an MPCSettings field (Python literal), repeatable")
     args = ap.parse_args(argv)
@@ -49,7 +56,7 @@ def main(argv: list[str] | None = None) -> None:
         keep = {x.strip() for x in args.only.split(",")}
         throttles = [(n, p) for n, p in throttles if n in keep]
     t0 = time.perf_counter()
-    n_fallback = 0
+    n_fallback = n_rescued = 0
     worst_all = worst_large = worst_os = worst_sse = 0.0
     fails: list[str] = []
     header = None
@@ -57,17 +64,19 @@ def main(argv: list[str] | None = None) -> None:
         if args.law == "mpc":
             law = MPC(settings)
             states: list = []
+            give = not args.no_target
 
             def init(pp, y0, r0, law=law, states=states):
                 states.append(law.init(pp, y0, r0))
                 return states[-1]
 
-            def step(state, r, y, law=law, states=states):
-                states[-1], u = law.step(state, r, y)
+            def step(state, r, y, law=law, states=states, give=give):
+                states[-1], u = law.step(state, r, y, target=r if give else None)
                 return states[-1], u
 
             res = run_step_suite(law, p, backend="python", plant_name=name, init_fn=init, step_fn=step)
             n_fallback += sum(st.n_fallback for st in states)
+            n_rescued += sum(sv.n_rescued for st in states for sv in (st.solver, st.t_solver) if sv is not None)
         else:
             res = run_step_suite(ExplicitMPC(ExplicitSettings(mpc=settings)), p, backend="python", plant_name=name)
         moves = [m for m in res.metrics if m.ratio == m.ratio]  # the ramp case has no bound (nan)
@@ -90,7 +99,8 @@ def main(argv: list[str] | None = None) -> None:
           f"{worst_os:.3f}° (≤ 0.1: none beyond the band), worst sse {worst_sse:.3f}° (≤ 0.02)")
     print(f"moves over their target: {len(fails)}" + (": " + ", ".join(fails) if fails else ""))
     if args.law == "mpc":
-        print(f"failed solves (fallback to the LQR tail law): {n_fallback}")
+        print(f"failed solves (fallback to the LQR tail law): {n_fallback}; solves ADMM did not finish and "
+              f"the active-set method did: {n_rescued}")
 
 
 if __name__ == "__main__":

@@ -26,7 +26,8 @@ from typing import Any
 _LAZY = {
     **dict.fromkeys(("MPCError", "MPCSettings", "QPForm", "build_qp", "compensated_model", "qp_parameter",
                      "clip_reference", "check_inputs", "N_BASE", "P_PREVIEW", "n_parameters",
-                     "P_E", "P_OMEGA", "P_WPREV", "P_C", "P_R", "hull_index", "SETTLE_BAND_DEG"), "qp"),
+                     "P_E", "P_OMEGA", "P_WPREV", "P_C", "P_R", "hull_index", "kink_index", "kink_offsets",
+                     "SETTLE_BAND_DEG"), "qp"),
     **dict.fromkeys(("PreviewMap", "preview_map", "preview_reference", "preview_forces", "preview_forces_dense",
                      "step_parameter"), "preview"),
     **dict.fromkeys(("ObserverModel", "build_observer", "observe", "rebase_disturbance"), "observer"),

@@ -101,7 +101,8 @@ def preview_forces_of(matrix: Any, R: Any, xp: Any = PY) -> tuple[Any, ...]:
 
 
 def step_parameter(params: ThrottleParams, settings: MPCSettings, pm: PreviewMap | None, xhat: Any, v_prev: Any,
-                   r: Any, target: Any = None, xp: Any = PY, ahead: Any = None) -> tuple[tuple[Any, ...], Any, Any]:
+                   r: Any, target: Any = None, xp: Any = PY, ahead: Any = None,
+                   kappa: tuple[Any, ...] = ()) -> tuple[tuple[Any, ...], Any, Any]:
     """(p, u_c, r_c) of one period: the QP parameter for the estimate x̂, the shaped reference r and
     the target α_ref it heads to (None: r itself, no ramp ahead), both clipped to the soft limits.
     ``ahead``: the shaped reference predicted for the next N+1 periods, r̂_{t+1} … r̂_{t+N+1} [rad]
@@ -109,6 +110,7 @@ def step_parameter(params: ThrottleParams, settings: MPCSettings, pm: PreviewMap
     π = Π·(r̂ − r) (the QP is affine in π for any preview); None (default): the held target's ramp.
 
     The one parameter map of every form (online, explicit, JAX; CasADi traces it for the C).
+    ``kappa``: the kink offsets (:func:`.qp.kink_offsets`; empty: κ = 0).
     """
     r_c = clip_reference(params, settings, r, xp)
     pi: tuple[Any, ...] = ()
@@ -122,5 +124,5 @@ def step_parameter(params: ThrottleParams, settings: MPCSettings, pm: PreviewMap
             pi = preview_forces(pm, delta, xp)
         else:
             pi = preview_forces_of(pm.matrix, [clip_reference(params, settings, a, xp) - r_c for a in ahead], xp)
-    p, u_c = qp_parameter(params, settings, xhat, v_prev, r_c, xp, pi, delta)
+    p, u_c = qp_parameter(params, settings, xhat, v_prev, r_c, xp, pi, delta, kappa)
     return p, u_c, r_c

@@ -43,7 +43,7 @@ from mpc_throttle.model.timing import CONTROL_PERIOD_S
 
 from ...model.params import ThrottleParams
 from ..base import U_MAX
-from ..compensation import PY, Compensation, compensation
+from ..compensation import PY, Compensation, compensation, feedforward
 from ..setpoint import DEFAULT_REF_RATE_DEG_S
 
 __all__ = [
@@ -64,6 +64,8 @@ __all__ = [
     "P_C",
     "P_R",
     "hull_index",
+    "kink_index",
+    "kink_offsets",
     "SETTLE_BAND_DEG",
 ]
 
@@ -129,6 +131,14 @@ class MPCSettings:
             winding).  The explicit law solves the slice without it (:class:`~.mpqp.ExplicitSettings`).
         overshoot_band: b [rad]: half the ±0.1° settle band of the step suite, the other half
             left to the prediction's error (residual friction, the observer).
+        kink_offsets: the spring kink in the input limits.  The plan's net input w_j is applied
+            as u = w_j + c_j with the compensation c_j of the angle the plate will have then, so
+            |u| ≤ 100 % bounds w_j by 100 − c_j, not by the 100 − c of the angle it has now:
+            across the limp-home kinks (θ_lh±) the spring feed-forward steps by up to
+            (m_lh+ + m_lh−)/K.  With it the input rows of block j ≥ 1 read
+            −100 ≤ w_j + c + κ_j ≤ 100, κ_j the mean change of the spring feed-forward from
+            now to the angles the previous plan (shifted by a period) predicts over block j
+            (:func:`kink_offsets`): M − 1 parameters, no row.  κ = 0 is the QP without it.
         eps_abs, eps_rel: OSQP tolerances; polish: OSQP solution polishing.
         max_iter: OSQP iteration cap per solve (a solve that hits it falls back, and is counted).
     """
@@ -152,6 +162,7 @@ class MPCSettings:
     preview_rate: float = math.radians(DEFAULT_REF_RATE_DEG_S)
     no_overshoot: bool = False
     overshoot_band: float = math.radians(0.5 * SETTLE_BAND_DEG)
+    kink_offsets: bool = False
     eps_abs: float = 1e-7
     eps_rel: float = 1e-7
     polish: bool = True
@@ -176,6 +187,7 @@ class MPCSettings:
         _check(isinstance(self.max_iter, int) and self.max_iter >= 1,
                f"max_iter must be a positive integer, got {self.max_iter!r}")
         _check(isinstance(self.no_overshoot, bool), f"no_overshoot must be True or False, got {self.no_overshoot!r}")
+        _check(isinstance(self.kink_offsets, bool), f"kink_offsets must be True or False, got {self.kink_offsets!r}")
         _check(isinstance(self.compensation, Compensation),
                f"compensation must be a Compensation, got {type(self.compensation).__name__}")
 
@@ -191,15 +203,50 @@ class MPCSettings:
 
     @property
     def constrained_steps(self) -> tuple[int, ...]:
-        """Steps at which the soft angle limits are imposed."""
+        """Steps at which the soft angle limits are imposed: ``angle_steps``, else every step with
+        the no-overshoot hull (the plan's peak between two block ends would escape the hull:
+        measured, docs/mpc.md) and the block ends without it."""
         if self.angle_steps:
             return tuple(sorted(set(self.angle_steps)))
+        if self.no_overshoot:
+            return tuple(range(1, self.horizon + 1))
         return tuple(int(k) for k in np.cumsum(self.blocks))
+
+    def with_target(self) -> MPCSettings:
+        """The settings of the law when the loop gives it the target α_ref (:class:`~.online.MPC`
+        solves this QP then, the QP of ``self`` without a target).
+
+        With the target the plan can be bounded by where the reference goes: the no-overshoot hull
+        (at every step) and the kink offsets.  The hull, not the weights, then keeps the arrival
+        from overshooting, and the weights that held the moves back fall to the scales of the
+        settle band b_s (±0.1°) and the period, so that no move is slowed by them:
+
+        * q_ω = q_θ·dt²: a speed error of one period's travel weighs as that angle error;
+        * r_u = q_θ·(b_s/100 %)²: a period at full duty weighs as a period at the band's edge;
+        * r_Δ = q_θ·(b_s/200 %)²: a full reversal of the duty weighs as that, too.
+
+        (Each only ever lowered: settings with smaller weights keep theirs.)  The settings that
+        already have the hull are returned as they are.
+        """
+        if self.no_overshoot:
+            return self
+        from dataclasses import replace
+
+        band = math.radians(SETTLE_BAND_DEG)
+        return replace(self, no_overshoot=True, kink_offsets=True,
+                       q_omega=min(self.q_omega, self.q_theta * self.dt ** 2),
+                       r_u=min(self.r_u, self.q_theta * (band / U_MAX) ** 2),
+                       r_du=min(self.r_du, self.q_theta * (band / (2.0 * U_MAX)) ** 2))
 
 
 def n_parameters(settings: MPCSettings) -> int:
     """Length of the QP parameter vector p for these settings: (e₀, ω₀, w₋₁, c, r), [π₁…π_M],
-    [a⁻, a⁺]."""
+    [a⁻, a⁺], [κ₁…κ_{M−1}]."""
+    return kink_index(settings) + (len(settings.blocks) - 1 if settings.kink_offsets else 0)
+
+
+def kink_index(settings: MPCSettings) -> int:
+    """Index of κ₁ in p (the kink offsets of blocks 1…M−1 follow); with ``settings.kink_offsets``."""
     return hull_index(settings) + (2 if settings.no_overshoot else 0)
 
 
@@ -240,6 +287,9 @@ class QPForm(NamedTuple):
     #: (M, N+1): the preview forces π = preview·R of a reference preview R_k = r_{t+k} − r_t,
     #: k = 1…N+1 [rad] (the linear term the moving reference adds to the cost, per move block).
     preview: np.ndarray
+    #: (N, 2 + M): the angles θ_k − r [rad] at the input instants k = 0…N−1 that the previous
+    #: plan predicts, from (e₀, ω₀, its net inputs w₁…w_M) (:func:`kink_offsets`).
+    plan_angles: Any = None
 
     @property
     def n_par(self) -> int:
@@ -323,11 +373,14 @@ def build_qp(params: ThrottleParams, settings: MPCSettings = MPCSettings()) -> Q
         rows_W.append(w)
         rows_S.append(sv)
 
-    for i in range(n_b):  # w_i + c ≤ 100 and −w_i − c ≤ 100
+    i_k = kink_index(s)
+    for i in range(n_b):  # w_i + c (+ κ_i) ≤ 100 and −w_i − c (− κ_i) ≤ 100
         g = np.zeros(nz)
         g[i] = 1.0
         sv = np.zeros(npar)
         sv[P_C] = -1.0
+        if s.kink_offsets and i >= 1:
+            sv[i_k + i - 1] = -1.0
         row(g, U_MAX, sv)
         row(-g, U_MAX, -sv)
     hi = float(params.theta_max) - s.angle_margin
@@ -357,19 +410,28 @@ def build_qp(params: ThrottleParams, settings: MPCSettings = MPCSettings()) -> Q
     row(g, 0.0, np.zeros(npar))  # s ≥ 0
     if s.hard_angle_limits:
         row(-g, 0.0, np.zeros(npar))  # s ≤ 0
+    # the previous plan's angles: its inputs shifted by a period (the last block held), from x0
+    Tsh = T[np.minimum(np.arange(n_h) + 1, n_h - 1)]
+    plan_angles = np.zeros((n_h, 2 + n_b))
+    plan_angles[0, 0] = 1.0
+    for k in range(1, n_h):
+        plan_angles[k, :2] = Sx[2 * (k - 1)]
+        plan_angles[k, 2:] = Su[2 * (k - 1)] @ Tsh
     return QPForm(H, F, f, np.array(rows_G), np.array(rows_W, dtype=float), np.array(rows_S),
-                  K_lqr, phi, gamma, preview)
+                  K_lqr, phi, gamma, preview, plan_angles)
 
 
 # --------------------------------------------------------------------------- the parameter map
 def qp_parameter(params: ThrottleParams, settings: MPCSettings, xhat: Any, v_prev: Any, r: Any,
-                 xp: Any = PY, pi: tuple[Any, ...] = (), delta: Any = 0.0) -> tuple[tuple[Any, ...], Any]:
+                 xp: Any = PY, pi: tuple[Any, ...] = (), delta: Any = 0.0,
+                 kappa: tuple[Any, ...] = ()) -> tuple[tuple[Any, ...], Any]:
     """(p, u_c): the QP parameter vector and the compensation u_c [%] for estimate x̂ and r.
 
     ``pi`` are the preview forces (:func:`.preview.preview_forces`; one per move block with
     ``settings.preview``, else empty); :func:`.preview.step_parameter` forms them from the target.
     ``delta`` is the distance α − r to the target [rad] (the no-overshoot hull: a⁻, a⁺ of
-    :class:`MPCSettings`; 0: no target ahead).
+    :class:`MPCSettings`; 0: no target ahead).  ``kappa`` are the kink offsets
+    (:func:`kink_offsets`, with ``settings.kink_offsets``; empty: κ = 0).
     """
     th, om, d = xhat
     u_c = compensation(params, r, th, settings.compensation, xp)
@@ -380,7 +442,35 @@ def qp_parameter(params: ThrottleParams, settings: MPCSettings, xhat: Any, v_pre
         hi = params.theta_max - settings.angle_margin - r
         lo = params.theta_min + settings.angle_margin - r
         p = (*p, xp.maximum(lo, xp.minimum(e0, delta) - b), xp.minimum(hi, xp.maximum(e0, delta) + b))
+    if settings.kink_offsets:
+        n_k = len(settings.blocks) - 1
+        p = (*p, *(tuple(kappa) if kappa else (0.0 * e0,) * n_k))
     return p, u_c
+
+
+def kink_offsets(params: ThrottleParams, settings: MPCSettings, form: QPForm, xhat: Any, r: float,
+                 plan: Any) -> tuple[float, ...]:
+    """κ₁…κ_{M−1} [%]: the change of the spring feed-forward (spec eq. 6) from the estimated angle
+    θ̂ to the angles the previous plan predicts over each move block after the first, averaged over
+    the block's periods (``plan``: its net inputs w₁…w_M [%]; None: no plan yet, κ = 0).
+
+    The plan is the previous period's, shifted by a period (its last block held), run from the
+    current estimate: the time-varying linearisation along the previous solution, for the input
+    limits only (elsewhere the feed-forward at each period's θ̂ cancels the spring exactly).
+    """
+    n_b = len(settings.blocks)
+    if plan is None:
+        return (0.0,) * (n_b - 1)
+    th, om = float(xhat[0]), float(xhat[1])
+    x = np.concatenate(([th - r, om], np.asarray(plan, dtype=float)[:n_b]))
+    theta = form.plan_angles @ x + r
+    u_s = feedforward(params, np.clip(theta, params.theta_min, params.theta_max), np)
+    u0 = float(feedforward(params, th, PY))
+    out, start = [], settings.blocks[0]
+    for length in settings.blocks[1:]:
+        out.append(float(np.mean(u_s[start:start + length])) - u0)
+        start += length
+    return tuple(out)
 
 
 def clip_reference(params: ThrottleParams, settings: MPCSettings, r: Any, xp: Any = PY) -> Any:
