@@ -38,9 +38,12 @@ from mpc_throttle.control.mpc import (
     OSQPSolver,
     build_explicit,
     evaluate,
+    clip_reference,
+    kink_offsets,
     observe,
     step_parameter,
 )
+from mpc_throttle.control.compensation import PY
 from mpc_throttle.control.setpoint import DEFAULT_REF_RATE_DEG_S, shape_reference
 from mpc_throttle.model.plant_py import step_py
 from mpc_throttle.model.presets import preset
@@ -60,13 +63,18 @@ def _record(params, settings: MPCSettings, ref: np.ndarray, target: np.ndarray,
     law = MPC(settings)
     y, om = float(ref[0]), 0.0
     st = law.init(params, y, y)
-    P = np.empty((len(ref), settings.n_parameters))
+    ts = st.t_settings or settings
+    P = np.empty((len(ref), ts.n_parameters))
     P_slice = np.empty((len(ref), slice_settings.n_parameters))
     Y = np.empty(len(ref))
     for k, (r, a) in enumerate(zip(ref, target, strict=True)):
         Y[k] = y
         xhat = observe(st.observer, st.xhat, st.v_prev, y)
-        P[k] = step_parameter(params, settings, st.preview, xhat, st.v_prev, float(r), float(a))[0]
+        form, pm = (st.t_form, st.t_preview) if st.t_settings is not None else (st.form, st.preview)
+        kappa = ()
+        if ts.kink_offsets:
+            kappa = kink_offsets(params, ts, form, xhat, float(clip_reference(params, ts, float(r))), st.plan)
+        P[k] = step_parameter(params, ts, pm, xhat, st.v_prev, float(r), float(a), PY, kappa)[0]
         P_slice[k] = step_parameter(params, slice_settings, st.preview, xhat, st.v_prev, float(r), float(a))[0]
         st, u = law.step(st, float(r), y, float(a))
         y, om = step_py(params, y, om, u)
@@ -79,8 +87,10 @@ def _widen(params, settings: MPCSettings, P_slice: np.ndarray) -> np.ndarray:
     if not settings.no_overshoot:
         return P_slice
     r = P_slice[:, P_R]
-    return np.column_stack([P_slice, params.theta_min + settings.angle_margin - r,
-                            params.theta_max - settings.angle_margin - r])
+    cols = [P_slice, params.theta_min + settings.angle_margin - r, params.theta_max - settings.angle_margin - r]
+    if settings.kink_offsets:
+        cols.append(np.zeros((len(P_slice), len(settings.blocks) - 1)))
+    return np.column_stack(cols)
 
 
 def _time_steps(step, state, ref: np.ndarray, target: np.ndarray, Y: np.ndarray) -> list[int]:
@@ -265,10 +275,15 @@ def main(argv: list[str] | None = None) -> None:
     P, P_e, Y = _record(params, settings, seg, alpha, es.mpc)
     print(f"\nper-step solve time over {len(P)} periods of {args.cycle} from t = {k0 * CONTROL_PERIOD_S:.1f} s "
           "(same QP sequence for every form)")
-    py = OSQPSolver(MPC(settings).init(params, 0.0, 0.0).form, settings)
-    print(f"  online OSQP, Python      {_stats(_time_calls(py.solve, P))}")
+    st0 = MPC(settings).init(params, 0.0, 0.0)
+    ts = st0.t_settings or settings
+    print(f"  (the online law given the target: {'its target QP, settings.with_target()' if st0.t_settings else 'the QP of the settings'}, "
+          f"{ts.n_parameters} parameters, {st0.t_form.m if st0.t_form is not None else st0.form.m} rows)")
+    py = OSQPSolver(st0.t_form if st0.t_form is not None else st0.form, ts)
+    print(f"  online OSQP, Python      {_stats(_time_calls(py.solve, P))}  ({py.n_rescued} solves by the "
+          "active-set rescue)")
     with tempfile.TemporaryDirectory() as tmp:
-        generate_osqp(py.form, f"{tmp}/osqp", settings=settings)
+        generate_osqp(py.form, f"{tmp}/osqp", settings=ts)
         c_osqp = OSQPC(build_osqp(f"{tmp}/osqp"))
         c_emp = ExplicitC(build_explicit_c(table, f"{tmp}/empc"))
         print(f"  generated OSQP C, ctypes {_stats(_time_calls(c_osqp.solve, P))}")
@@ -283,17 +298,26 @@ def main(argv: list[str] | None = None) -> None:
         print(f"  generated OSQP C, in C   {_stats(_in_c(tmp, c_osqp.library, 'thr_mpc_solve', P, py.form.nz))}")
         print(f"  explicit law C, in C     {_stats(_in_c(tmp, c_emp.library, 'thr_empc_eval', P_e))}")
         sub = P_e[:: max(len(P_e) // 500, 1)]
-        worst = max(abs(c_osqp.solve(pw)[0][0] - evaluate(table, pe)[0])
+        plain = None
+        if st0.t_form is not None:  # the QP without the target (a loop that passes none; the explicit law's)
+            generate_osqp(st0.form, f"{tmp}/osqp_plain", settings=settings)
+            plain = OSQPC(build_osqp(f"{tmp}/osqp_plain"))
+            print(f"  generated OSQP C, in C, the QP without the target "
+                  f"{_stats(_in_c(tmp, plain.library, 'thr_mpc_solve', _widen(params, settings, P_e), st0.form.nz))}")
+        c_cmp = plain if plain is not None else c_osqp
+        worst = max(abs(c_cmp.solve(pw)[0][0] - evaluate(table, pe)[0])
                     for pw, pe in zip(_widen(params, settings, sub), sub, strict=True))
-        print(f"  generated OSQP vs explicit C on the explicit law's slice (no hull): max |Δw₀| = {worst:.2e} % "
-              "on 500 of the states")
+        print(f"  generated OSQP (the QP without the target) vs explicit C on the explicit law's QP: max |Δw₀| = "
+              f"{worst:.2e} % on 500 of the states")
 
         print("\nwhole period (observer + compensation + QP), replayed on the recorded measurements")
         mpc, emp = MPC(settings), ExplicitMPC(es)
         y0 = float(Y[0])
         st_py = mpc.init(params, y0, y0)
         print(f"  MPC.step, Python OSQP          {_stats(_time_steps(mpc.step, st_py, seg, alpha, Y))}")
-        st_c = with_generated_osqp(mpc.init(params, y0, y0), c_osqp)
+        st_c = mpc.init(params, y0, y0)
+        st_c = (with_generated_osqp(st_c, plain, target=c_osqp) if plain is not None
+                else with_generated_osqp(st_c, c_osqp))
         print(f"  MPC.step, generated OSQP C     {_stats(_time_steps(mpc.step, st_c, seg, alpha, Y))}")
         st_e = emp.init(params, y0, y0, table=table)
         print(f"  ExplicitMPC.step, NumPy        {_stats(_time_steps(emp.step, st_e, seg, alpha, Y))}")

@@ -49,6 +49,9 @@ def seeded_points(params, settings: MPCSettings, form: QPForm, n: int, seed: int
     if settings.no_overshoot:
         parts.append(np.array([hull_bounds(params, settings, e0, float(t - rr) if settings.preview else 0.0, rr)
                                for e0, t, rr in zip(theta - r, target, r, strict=True)]))
+    if settings.kink_offsets:  # changes of the spring feed-forward: up to the limp-home step and more
+        step = (params.m_lh_plus + params.m_lh_minus) / params.K
+        parts.append(rng.uniform(-1.5 * step, 1.5 * step, (n, len(settings.blocks) - 1)))
     return np.hstack(parts), target
 
 
@@ -78,12 +81,14 @@ def cvxpy_condensed(form: QPForm):
 
 
 def cvxpy_uncondensed(params, settings: MPCSettings, phi: np.ndarray, gamma: np.ndarray):
-    """(e₀, ω₀, w₋₁, c, r, target) -> (w₀*, s*) of the MPC problem written out with states.
+    """(e₀, ω₀, w₋₁, c, r, target[, κ]) -> (w₀*, s*) of the MPC problem written out with states.
 
     The tracked state of step k is (r + R_k, (R_{k+1} − R_k)/dt) with R the shaped reference
     ahead (:func:`preview_reference`; R = 0 without the preview); cost, limits and move blocks
     as documented in :mod:`mpc_throttle.control.mpc.qp`, the terminal weight the DARE of (Φ, Γ);
-    with ``no_overshoot`` the angle rows bound θ_k − r by the hull (:func:`hull_bounds`).
+    with ``no_overshoot`` the angle rows bound θ_k − r by the hull (:func:`hull_bounds`); with
+    ``kink_offsets`` the duty of block j ≥ 1 is w_j + c + κ_j (κ: the change of the compensation
+    over the plan, given).
     """
     s = settings
     n = s.horizon
@@ -107,8 +112,9 @@ def cvxpy_uncondensed(params, settings: MPCSettings, phi: np.ndarray, gamma: np.
             cons += [x[k, 0] <= a_hi + sl, x[k, 0] >= a_lo - sl]
         else:
             cons += [x[k, 0] + r <= hi + sl, x[k, 0] + r >= lo - sl]
+    kap = cp.Parameter(len(s.blocks))  # κ_0 = 0: the first block is applied at the angle of now
     for i in range(len(s.blocks)):
-        cons += [w[i] + c <= 100.0, w[i] + c >= -100.0]
+        cons += [w[i] + c + kap[i] <= 100.0, w[i] + c + kap[i] >= -100.0]
     err = x - ref
     # ‖L e‖² with LᵀL = Q (and the terminal P): the same cost as quad_form, written so that the
     # problem is DPP and cvxpy compiles it once for all the points
@@ -119,7 +125,9 @@ def cvxpy_uncondensed(params, settings: MPCSettings, phi: np.ndarray, gamma: np.
     prob = cp.Problem(cp.Minimize(cost), cons)
     step = s.preview_rate * s.dt
 
-    def solve(e0, om0, w_prev, c_val, r_val, target):
+    def solve(e0, om0, w_prev, c_val, r_val, target, kappa=()):
+        kap.value = np.concatenate(([0.0], np.asarray(kappa, dtype=float),
+                                    np.zeros(len(s.blocks) - 1 - len(kappa))))
         R = np.zeros(n + 2)
         if s.preview:
             R[1:] = preview_reference(step, target - r_val, n + 1)

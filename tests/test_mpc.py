@@ -87,15 +87,103 @@ def test_law_set_params_updates_in_place_without_a_new_setup():
     np.testing.assert_allclose(st.form.H, build_qp(preset("aged_350k"), TIGHT).H)
 
 
-def test_iteration_cap_falls_back_and_is_counted():
+def test_iteration_cap_is_answered_by_the_active_set_method_and_counted():
+    p = preset("new")
+    capped, tight = MPC(MPCSettings(max_iter=1, polish=False)), MPC(TIGHT)
+    st = capped.init(p, math.radians(20.0), math.radians(20.0))
+    st_t = tight.init(p, math.radians(20.0), math.radians(20.0))
+    for _ in range(2):
+        st, u = capped.step(st, math.radians(60.0), math.radians(20.0))
+        st_t, u_t = tight.step(st_t, math.radians(60.0), math.radians(20.0))
+        assert u == pytest.approx(u_t, abs=1e-5)  # DAQP on the same QP: the exact answer
+    assert st.n_fallback == 0 and st.solver.n_rescued == 2 and st.n_steps == 2
+
+
+def test_a_solve_no_method_finishes_falls_back_to_the_lqr_tail_law(monkeypatch):
+    from mpc_throttle.control.mpc.online import OSQPSolver as Solver
+
     law = MPC(MPCSettings(max_iter=1, polish=False))
     p = preset("new")
     st = law.init(p, math.radians(20.0), math.radians(20.0))
+    monkeypatch.setattr(Solver, "_active_set", lambda self, pv: (np.full(self.form.nz, np.nan), False))
     st, u = law.step(st, math.radians(60.0), math.radians(20.0))
-    assert st.n_fallback == 1 and st.n_steps == 1
+    assert st.n_fallback == 1 and st.n_steps == 1 and st.plan is None
     assert 0.0 < u <= 100.0  # the saturated LQR tail law pushes towards the target
     st, _ = law.step(st, math.radians(60.0), math.radians(20.0))
     assert st.n_fallback == 2
+
+
+def test_without_a_target_the_law_is_the_qp_of_its_settings_and_with_one_the_target_qp():
+    """A loop that passes no target gets the law it always had (step for step the law built
+    without the target QP); given the target, the law solves the QP of settings.with_target()."""
+    from mpc_throttle.model.plant_py import step_py
+
+    p = preset("new")
+    both, plain = MPC(), MPC(with_target=False)
+    st_b, st_p = (law.init(p, math.radians(15.0), math.radians(15.0)) for law in (both, plain))
+    y, om = math.radians(15.0), 0.0
+    for k in range(150):
+        r = math.radians(15.0 if k < 10 else 40.0)
+        st_b, u_b = both.step(st_b, r, y)
+        st_p, u_p = plain.step(st_p, r, y)
+        assert u_b == u_p
+        y, om = step_py(p, y, om, u_b)
+    assert st_p.t_settings is None
+    ts = MPCSettings().with_target()
+    assert st_b.t_settings == ts and ts.no_overshoot and ts.kink_offsets
+    np.testing.assert_allclose(st_b.t_form.H, build_qp(p, ts).H)
+    # with the target: its own QP, and set_params moves both QPs to the new parameters
+    st_b2, u_t = both.step(st_b, math.radians(40.0), y, target=math.radians(40.0))
+    assert st_b2.plan is not None and len(st_b2.plan) == len(ts.blocks)
+    st_b3 = both.set_params(st_b2, preset("aged_350k"))
+    np.testing.assert_allclose(st_b3.t_form.H, build_qp(preset("aged_350k"), ts).H)
+    np.testing.assert_allclose(st_b3.form.H, build_qp(preset("aged_350k"), MPCSettings()).H)
+
+
+@pytest.mark.parametrize("name", ["new", "cold"])
+def test_kink_offsets_are_the_spring_change_along_the_shifted_previous_plan(name):
+    """κ_j = the mean over block j of T_s(θ_k)/K − T_s(θ̂)/K, θ_k simulated here period by period
+    with the previous plan's inputs shifted by one (its last block held)."""
+    from mpc_throttle.control.compensation import feedforward
+    from mpc_throttle.control.mpc import kink_offsets
+
+    p = preset(name)
+    s = MPCSettings().with_target()
+    form = build_qp(p, s)
+    rng = np.random.default_rng(7)
+    for _ in range(20):
+        r = rng.uniform(math.radians(5.0), math.radians(60.0))
+        th, om = r + rng.uniform(-0.3, 0.3), rng.uniform(-20.0, 20.0)
+        plan = rng.uniform(-120.0, 120.0, len(s.blocks))
+        w_full = np.repeat(plan, s.blocks)
+        w_shift = np.concatenate([w_full[1:], w_full[-1:]])
+        x, angles = np.array([th, om]), []
+        for k in range(s.horizon):
+            angles.append(x[0])
+            x = form.phi @ x + form.gamma * w_shift[k]
+        u_s = [feedforward(p, float(np.clip(a, p.theta_min, p.theta_max))) for a in angles]
+        starts = np.cumsum((0,) + s.blocks)
+        want = [np.mean(u_s[starts[j]:starts[j + 1]]) - feedforward(p, th) for j in range(1, len(s.blocks))]
+        got = kink_offsets(p, s, form, (th, om, 0.0), r, plan)
+        np.testing.assert_allclose(got, want, rtol=1e-9, atol=1e-9)
+    assert kink_offsets(p, s, form, (0.3, 0.0, 0.0), 0.3, None) == (0.0,) * (len(s.blocks) - 1)
+
+
+@pytest.mark.parametrize("name,moves", [("hot", ("80→10", "9→11")), ("fleet", ("20→21", "5→15"))])
+def test_with_the_target_the_steps_meet_issue_16(name, moves):
+    """Built from the throttle's own parameters and given the target: the move within 1.3× of
+    the time-optimal bound (large ones 1.12×), no overshoot past the ±0.1° band, sse ≤ 0.02°
+    (hot: the weak braking that overshot 0.64° before the hull; a seeded fleet throttle)."""
+    from benchmarks.loop.steps import STEP_SUITE, run_step_suite
+    from mpc_throttle.model.fleet import sample_fleet
+
+    p = preset(name) if name != "fleet" else sample_fleet(3, seed=5).members[2]
+    law = MPC()
+    res = run_step_suite(law, p, backend="python", cases=tuple(c for c in STEP_SUITE if c.name in moves),
+                         step_fn=lambda st, r, y: law.step(st, r, y, target=r))
+    for m in res.metrics:
+        assert m.ratio <= (1.12 if m.case.large else 1.3), (m.case.name, m.ratio)
+        assert m.overshoot_deg <= 0.1 and m.sse_deg <= 0.02, (m.case.name, m.overshoot_deg, m.sse_deg)
 
 
 def test_infeasible_hard_angle_limits_fall_back_and_are_counted():
@@ -206,7 +294,7 @@ def test_setup_happens_once_and_steps_are_warm_started(monkeypatch):
         iters.append(st.solver.solver.solve(raise_error=False).info.iter)  # re-solve from the warm start
     st = law.set_params(st, preset("aged_350k"))
     st, _ = law.step(st, 0.6, 0.5)
-    assert calls["setup"] == 1
+    assert calls["setup"] == 2  # once for each QP (without and with the target), never again
     assert ("Ax", "Px") in calls["update"]  # the parameter change, in place
     assert all(u in (("q", "u"), ("Ax", "Px")) for u in calls["update"])
     assert max(iters) <= 50  # solving again from the previous solution converges at once

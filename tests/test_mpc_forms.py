@@ -6,6 +6,7 @@ tracked closer with the preview than without, and the end of the ramp is not ove
 """
 
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -28,6 +29,7 @@ from mpc_throttle.control.mpc import (
     evaluate_jax,
     hull_index,
     jax_table,
+    kink_index,
     preview_forces,
     preview_forces_dense,
     preview_map,
@@ -36,8 +38,9 @@ from mpc_throttle.model.plant_py import step_py
 from mpc_throttle.model.presets import preset
 
 TIGHT = MPCSettings(eps_abs=1e-9, eps_rel=1e-9)
-#: the online law's QP with the no-overshoot hull, its bounds (a⁻, a⁺) as parameters
-TIGHT_HULL = MPCSettings(eps_abs=1e-9, eps_rel=1e-9, no_overshoot=True)
+#: the online law's QP with the target: the no-overshoot hull's bounds (a⁻, a⁺) and the kink
+#: offsets κ as parameters, the hull at every step, the weights at the settle band's scale
+TIGHT_HULL = TIGHT.with_target()
 
 
 @pytest.mark.parametrize("name", ["new", "cold"])
@@ -56,19 +59,21 @@ def test_preview_forces_by_table_equal_the_direct_sum(name):
 
 
 @pytest.mark.parametrize("name,preview,hull", [("new", True, True), ("aged_350k", True, True), ("new", False, True),
-                                               ("new", True, False)])
+                                               ("new", True, False), ("cold", True, "target")])
 def test_condensed_qp_is_the_mpc_problem_written_out_with_states(name, preview, hull):
-    """build_qp (condensing, move blocking, preview forces, soft limits, no-overshoot hull) = the
-    problem with states."""
+    """build_qp (condensing, move blocking, preview forces, soft limits, no-overshoot hull, kink
+    offsets) = the problem with states."""
     p = preset(name)
-    s = MPCSettings(preview=preview, no_overshoot=hull)
+    s = MPCSettings(preview=preview).with_target() if hull == "target" else MPCSettings(preview=preview,
+                                                                                          no_overshoot=hull)
     form = build_qp(p, s)
     ref = cvxpy_uncondensed(p, s, form.phi, form.gamma)
-    P, targets = seeded_points(p, s, form, 75, seed=41)  # 4 variants: 300 Clarabel solves
+    P, targets = seeded_points(p, s, form, 60, seed=41)  # 5 variants: 300 Clarabel solves
+    n_k = len(s.blocks) - 1 if s.kink_offsets else 0
     worst = 0.0
     for pv, t in zip(P, targets, strict=True):
         z = daqp_solve(form, pv)
-        w0, _slack = ref(*pv[:N_BASE], t)
+        w0, _slack = ref(*pv[:N_BASE], t, pv[len(pv) - n_k:] if n_k else ())
         worst = max(worst, abs(z[0] - w0))
     assert worst < 1e-4  # Clarabel's tolerance (interior point, ≈ 1e-5 % inside an active bound)
 
@@ -129,22 +134,30 @@ def test_every_form_solves_the_same_qp_on_1000_seeded_points(forms_new):
         assert abs(z_c[0] - z_d[0]) <= 1e-2  # % duty: its u is the cost gap seen through a flat direction
 
 
-def test_online_forms_solve_the_qp_with_the_hull_on_1000_seeded_points(forms_new, tmp_path):
-    """The online law's QP (the no-overshoot hull's bounds a± as parameters): OSQP and the
-    generated OSQP C against DAQP wherever they report solved (≥ 98 % of the points: on these
-    random states the hull often cannot be kept, and ADMM at 1e-9 with the slack active exceeds
-    its cap on a few; the law falls back there), and the explicit law's QP is its slice a± = the
-    soft limits."""
-    p, form_slice, *_ = forms_new
+def test_online_forms_solve_the_qp_with_the_target_on_1000_seeded_points(forms_new, tmp_path):
+    """The online law's QP with the target (the no-overshoot hull's bounds a± and the kink
+    offsets κ as parameters): OSQP (with its active-set rescue) and the generated OSQP C against
+    DAQP wherever they report solved (≥ 98 % of the points for the C: on these random states the
+    hull often cannot be kept, and ADMM at 1e-9 with the slack active exceeds its cap on a few; the
+    law falls back there).  Its slice a± = the soft limits, κ = 0 is the QP of the same weights
+    with the angle limits at the same steps, without hull or kink."""
+    p, *_ = forms_new
     form = build_qp(p, TIGHT_HULL)
-    assert form.G.shape == form_slice.G.shape and np.allclose(form.H, form_slice.H)  # no row, no variable more
     P, _ = seeded_points(p, TIGHT_HULL, form, 1000, seed=43)
     exact = np.array([daqp_solve(form, pv)[0] for pv in P])
     osqp = OSQPSolver(form, TIGHT_HULL)
     sol = [osqp.solve(pv) for pv in P]
     ok = np.array([o for _, o in sol])
-    assert ok.mean() >= 0.98
-    np.testing.assert_allclose(np.array([z[0] for z, _ in sol])[ok], exact[ok], rtol=0, atol=1e-5)
+    assert ok.all()
+    z_o = np.array([z for z, _ in sol])
+    dw = np.abs(z_o[:, 0] - exact)
+    # ADMM stops on its residuals at 1e-9: on the few points where polishing fails and the cost is
+    # nearly flat along an active bound, u slides (≤ 1e-3 %) at the same optimal cost (≤ 1e-6)
+    assert np.mean(dw <= 1e-5) >= 0.99 and dw.max() <= 1e-3, np.sort(dw)[-5:]
+    for i in np.nonzero(dw > 1e-5)[0]:
+        z_d, pv = daqp_solve(form, P[i]), P[i]
+        j_o, j_d = (0.5 * z @ form.H @ z + (form.F @ pv + form.f) @ z for z in (z_o[i], z_d))
+        assert j_o - j_d <= 1e-6 * (1.0 + abs(j_d)), (j_o, j_d)
     if gcc_available():
         from mpc_throttle.codegen.osqp_c import OSQPC, build_osqp, generate_osqp
 
@@ -154,12 +167,16 @@ def test_online_forms_solve_the_qp_with_the_hull_on_1000_seeded_points(forms_new
         ok_c = np.array([st == 1 for _, st in sol_c])
         assert ok_c.mean() >= 0.98
         np.testing.assert_allclose(np.array([z[0] for z, _ in sol_c])[ok_c], exact[ok_c], rtol=0, atol=1e-5)
-    # the slice: a⁻ = θ_min + m − r, a⁺ = θ_max − m − r is the QP without the hull
+    # the slice: a⁻ = θ_min + m − r, a⁺ = θ_max − m − r, κ = 0 is the QP without hull and kink
+    plain = replace(TIGHT_HULL, no_overshoot=False, kink_offsets=False,
+                    angle_steps=TIGHT_HULL.constrained_steps)
+    form_slice = build_qp(p, plain)
     i_h = hull_index(TIGHT_HULL)
     r = P[:, P_R]
     wide = P.copy()
     wide[:, i_h] = p.theta_min + TIGHT_HULL.angle_margin - r
     wide[:, i_h + 1] = p.theta_max - TIGHT_HULL.angle_margin - r
+    wide[:, kink_index(TIGHT_HULL):] = 0.0
     np.testing.assert_allclose([daqp_solve(form, pv)[0] for pv in wide],
                                [daqp_solve(form_slice, pv)[0] for pv in P[:, :i_h]], rtol=0, atol=1e-8)
     # and the hull binds: on the points whose plan leaves it, the hull's solution differs
@@ -206,7 +223,7 @@ def test_preview_tracks_the_shaped_ramp_closer_without_overshooting_its_end(a0, 
 def test_explicit_law_with_preview_runs_the_same_loop_as_online_osqp(forms_new):
     p, _form, law, *_ = forms_new
     a0, a1 = math.radians(15.0), math.radians(70.0)
-    th_o, _ = _ramp_run(MPC(TIGHT), p, True, a0, a1, 150)
+    th_o, _ = _ramp_run(MPC(TIGHT, with_target=False), p, True, a0, a1, 150)  # the table's QP
     th_e, _ = _ramp_run(_Explicit(law), p, True, a0, a1, 150)
     np.testing.assert_allclose(th_e, th_o, rtol=0, atol=1e-7)
 

@@ -33,6 +33,7 @@ class GeneratedOSQPSolver:
 
     def __init__(self, c: OSQPC):
         self.c = c
+        self.n_rescued = 0  # the generated C has no second method: what it does not solve falls back
 
     def solve(self, p: np.ndarray) -> tuple[np.ndarray, bool]:
         z, status = self.c.solve(p)
@@ -43,14 +44,24 @@ class GeneratedOSQPSolver:
 
 
 def with_generated_osqp(state: MPCState, library: str | os.PathLike[str] | OSQPC,
-                        prefix: str = "thr_") -> MPCState:
+                        prefix: str = "thr_", target: str | os.PathLike[str] | OSQPC | None = None) -> MPCState:
     """The online MPC state with its Python OSQP replaced by the generated C solver.
 
     ``MPC.step`` and ``MPC.set_params`` then run on the C (set_params pushes new matrices).
+    ``library`` is the C of the QP without the target (``state.form``); ``target``, if given, the
+    C of the QP the law solves when given the target (``state.t_form``, generated from
+    ``settings.with_target()``), else that one stays on Python's OSQP.
     """
     c = library if isinstance(library, OSQPC) else OSQPC(library, prefix)
     c.update_form(state.form)  # the state's current parameters, whatever the C was generated from
-    return state._replace(solver=GeneratedOSQPSolver(c))
+    state = state._replace(solver=GeneratedOSQPSolver(c))
+    if target is not None:
+        if state.t_form is None:
+            raise ValueError("target= is the C of the law's target QP, and this law has none (with_target=False)")
+        ct = target if isinstance(target, OSQPC) else OSQPC(target, prefix)
+        ct.update_form(state.t_form)
+        state = state._replace(t_solver=GeneratedOSQPSolver(ct))
+    return state
 
 
 StepFn = Callable[..., tuple[Any, float]]
