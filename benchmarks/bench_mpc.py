@@ -28,6 +28,7 @@ from mpc_throttle.codegen.casadi_c import CasadiPrep, build_prep
 from mpc_throttle.codegen.explicit_c import ExplicitC, build_explicit_c
 from mpc_throttle.codegen.loop import explicit_c_step, full_c_step, with_generated_osqp
 from mpc_throttle.codegen.osqp_c import OSQPC, build_osqp, generate_osqp
+from mpc_throttle.control.compensation import PY
 from mpc_throttle.control.mpc import (
     MPC,
     P_R,
@@ -37,13 +38,12 @@ from mpc_throttle.control.mpc import (
     MPCSettings,
     OSQPSolver,
     build_explicit,
-    evaluate,
     clip_reference,
+    evaluate,
     kink_offsets,
     observe,
     step_parameter,
 )
-from mpc_throttle.control.compensation import PY
 from mpc_throttle.control.setpoint import DEFAULT_REF_RATE_DEG_S, shape_reference
 from mpc_throttle.model.plant_py import step_py
 from mpc_throttle.model.presets import preset
@@ -277,8 +277,9 @@ def main(argv: list[str] | None = None) -> None:
           "(same QP sequence for every form)")
     st0 = MPC(settings).init(params, 0.0, 0.0)
     ts = st0.t_settings or settings
-    print(f"  (the online law given the target: {'its target QP, settings.with_target()' if st0.t_settings else 'the QP of the settings'}, "
-          f"{ts.n_parameters} parameters, {st0.t_form.m if st0.t_form is not None else st0.form.m} rows)")
+    which = "its target QP, settings.with_target()" if st0.t_settings else "the QP of the settings"
+    n_rows = st0.t_form.m if st0.t_form is not None else st0.form.m
+    print(f"  (the online law given the target: {which}, {ts.n_parameters} parameters, {n_rows} rows)")
     py = OSQPSolver(st0.t_form if st0.t_form is not None else st0.form, ts)
     print(f"  online OSQP, Python      {_stats(_time_calls(py.solve, P))}  ({py.n_rescued} solves by the "
           "active-set rescue)")
