@@ -74,7 +74,7 @@ def _record(params, settings: MPCSettings, ref: np.ndarray, target: np.ndarray,
         kappa = ()
         if ts.kink_offsets:
             kappa = kink_offsets(params, ts, form, xhat, float(clip_reference(params, ts, float(r))), st.plan)
-        P[k] = step_parameter(params, ts, pm, xhat, st.v_prev, float(r), float(a), PY, kappa)[0]
+        P[k] = step_parameter(params, ts, pm, xhat, st.v_prev, float(r), float(a), PY, kappa=kappa)[0]
         P_slice[k] = step_parameter(params, slice_settings, st.preview, xhat, st.v_prev, float(r), float(a))[0]
         st, u = law.step(st, float(r), y, float(a))
         y, om = step_py(params, y, om, u)
