@@ -42,8 +42,9 @@ import scipy.linalg
 from mpc_throttle.model.timing import CONTROL_PERIOD_S
 
 from ...model.params import ThrottleParams
+from ...model.spring import spring_torque_scalar
 from ..base import U_MAX
-from ..compensation import PY, Compensation, compensation, feedforward
+from ..compensation import PY, Compensation, compensation
 from ..setpoint import DEFAULT_REF_RATE_DEG_S
 
 __all__ = [
@@ -463,12 +464,14 @@ def kink_offsets(params: ThrottleParams, settings: MPCSettings, form: QPForm, xh
         return (0.0,) * (n_b - 1)
     th, om = float(xhat[0]), float(xhat[1])
     x = np.concatenate(([th - r, om], np.asarray(plan, dtype=float)[:n_b]))
-    theta = form.plan_angles @ x + r
-    u_s = feedforward(params, np.clip(theta, params.theta_min, params.theta_max), np)
-    u0 = float(feedforward(params, th, PY))
+    lo, hi = float(params.theta_min), float(params.theta_max)
+    theta = (form.plan_angles @ x + r).tolist()  # plain floats: the scalar spring is the fast path
+    u_s = [spring_torque_scalar(params, min(max(a, lo), hi)) for a in theta]
+    u0 = spring_torque_scalar(params, th)
+    inv_k = 1.0 / float(params.K)
     out, start = [], settings.blocks[0]
     for length in settings.blocks[1:]:
-        out.append(float(np.mean(u_s[start:start + length])) - u0)
+        out.append((sum(u_s[start:start + length]) / length - u0) * inv_k)
         start += length
     return tuple(out)
 
