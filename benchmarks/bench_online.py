@@ -100,7 +100,7 @@ def report(members, est, res) -> None:
     c = est.constants
     names = core.FIGURES
     short = ("J/K", "Kfv/K", "Tc/K", "m-/K", "m+/K", "k-/K", "k+/K", "lh-°", "lh+°")
-    err, ident, z_s, z_r = [], [], [], []
+    err, ident, z_t, z_s, z_r = [], [], [], [], []
     for i, truth in enumerate(members):
         held = ThrottleParams(**{k: float(v[i]) for k, v in res.law_state.params.as_dict().items()})
         h, t = np.asarray(held.to_vector(names)), np.asarray(truth.to_vector(names))
@@ -110,9 +110,10 @@ def report(members, est, res) -> None:
         q = np.asarray(core.estimate(c, st, np))
         err.append(e)
         ident.append(np.asarray(core.identified(c, st, np)))
-        z_s.append((q - t) / np.asarray(core.std(c, st, np)))
+        z_t.append((q - t) / np.asarray(core.std(c, st, np)))
+        z_s.append((q - t) / np.asarray(core.std(c, st, np, systematic=False)))
         z_r.append((q - t) / np.sqrt(np.diag(np.linalg.inv(st.R))))
-    err, ident, z_s, z_r = map(np.asarray, (err, ident, z_s, z_r))
+    err, ident, z_t, z_s, z_r = map(np.asarray, (err, ident, z_t, z_s, z_r))
     tol = np.r_[np.full(7, 0.05), 0.2, 0.2]
     print("held at the end: error (relative; edges °), · = not identified (the prior's value kept)")
     print("member " + " ".join(f"{s:>8}" for s in short))
@@ -124,8 +125,10 @@ def report(members, est, res) -> None:
     print("within 5 % / 0.2°   " + " ".join(f"{100 * v:7.0f}%" for v in within.mean(0))
           + f"   all: {100 * np.mean(within.all(1)):.0f} % (issue 12 needs ≥ 90 %)")
     print("identified          " + " ".join(f"{100 * v:7.0f}%" for v in ident.mean(0)))
+    print("|z| ≤ 2, reported   " + " ".join(f"{100 * v:7.0f}%" for v in (np.abs(z_t) <= 2).mean(0)))
     print("|z| ≤ 2, sandwich   " + " ".join(f"{100 * v:7.0f}%" for v in (np.abs(z_s) <= 2).mean(0)))
     print("|z| ≤ 2, R⁻¹ only   " + " ".join(f"{100 * v:7.0f}%" for v in (np.abs(z_r) <= 2).mean(0)))
+    print("median |z| reported " + " ".join(f"{v:8.2f}" for v in np.median(np.abs(z_t), 0)))
     print("median |z| sandwich " + " ".join(f"{v:8.2f}" for v in np.median(np.abs(z_s), 0)))
     print("rows accepted / refused by the innovation gate, and the sandwich variance over the prior's:")
     for i in range(len(members)):

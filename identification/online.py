@@ -27,7 +27,12 @@ depend on q (the window, its filtered derivatives, the filtered duty, the gate) 
 sample (:func:`regression_row`) and applied by :func:`update_row`, so a loop may form a block's
 rows first and apply them after the block (the block form of :mod:`.online_jax`, same numbers).
 A Gauss–Newton step moves an edge correctly only while the kink does not pass a sample of the
-window, so each row's edge step is capped at the window's mean sample spacing.
+window, so each row's edge step is capped at the window's mean sample spacing.  An edge further
+off than that is found by the global kink search (:func:`kink_search`): the moving rows near each
+edge are buffered before the innovation gate, and where the gate refuses too many of them the
+rows' robust loss is profiled over candidate edge angles (linear least squares in the torque
+figures for each) and the edge re-centred at the minimum; the gate then judges the rows around
+the re-centred model.
 
 **Sensor age.**  The angle sampled at control instant k was converted τ = ``sensor_age_s`` earlier
 (ADS1115 in continuous mode), so the duty is integrated against the kernel shifted by τ (exact for
@@ -65,7 +70,9 @@ travel with a band at least ``min_band`` wide.
 
 **Uncertainty**: the sandwich covariance R⁻¹·(R₀ + G)·R⁻¹ (:func:`covariance`), G the forgotten
 sum of g·gᵀ over publication blocks, g a block's score Σ w·H·e/s²: rows share their windows and
-the model's leftovers are correlated over many rows, so R⁻¹ alone was 2–10 times too small.
+the model's leftovers are correlated over many rows, so R⁻¹ alone was 2–10 times too small; plus
+the loss's systematic share b·bᵀ, b = R⁻¹·d the step plain least squares would take on the same
+rows (the skewed row errors bias the Huber estimate by about as much).
 
 **Publication** every ``publish_every_s``, if ``min_rows`` rows came in since the last offer:
 figures whose variance (the sandwich's) fell below ``identified_ratio``·prior variance
@@ -94,6 +101,7 @@ from .regressors import NAMES, Kernel
 
 __all__ = ["OnlineSettings", "OnlineConstants", "OnlineState", "Row", "build_constants", "init_state",
            "shift", "regression_row", "linearise", "count_rejected", "update_row", "close_block", "step",
+           "search_due", "judged", "kink_search",
            "estimate", "covariance", "std", "identified", "shifted_duty_weights",
            "OnlineEstimator", "OnlineError", "prior_vector", "default_angle_noise", "FIGURES"]
 
@@ -147,6 +155,11 @@ class OnlineSettings:
         max_angle_step: largest change of a published limp-home edge per offer [rad].
         identified_ratio: a figure is published once its variance < ratio·prior variance [-].
         min_rows: accepted rows needed since the last offer before a new one is made.
+        kink_rows: moving rows kept per limp-home edge for the kink search (:func:`kink_search`).
+        kink_range: the search looks for each edge within ± this of its current estimate [rad]
+            (3°: twice the spread of the limp-home edges between units and with age,
+            ±1.5° around the nominal in :mod:`mpc_throttle.model.fleet`).
+        kink_step: the coarse grid of the search [rad]; the fine grid is a tenth of it.
     """
 
     dt: float = CONTROL_PERIOD_S
@@ -168,6 +181,9 @@ class OnlineSettings:
     max_angle_step: float = math.radians(0.2)
     identified_ratio: float = 0.05
     min_rows: int = 20
+    kink_rows: int = 256
+    kink_range: float = math.radians(3.0)
+    kink_step: float = math.radians(0.25)
 
     def __post_init__(self) -> None:
         def fin(x):
@@ -192,6 +208,9 @@ class OnlineSettings:
             "max_angle_step": fin(self.max_angle_step) and self.max_angle_step > 0,
             "identified_ratio": fin(self.identified_ratio) and 0.0 < self.identified_ratio <= 1.0,
             "min_rows": isinstance(self.min_rows, int) and self.min_rows >= 0,
+            "kink_rows": isinstance(self.kink_rows, int) and self.kink_rows >= 16,
+            "kink_range": fin(self.kink_range) and self.kink_range > 0,
+            "kink_step": fin(self.kink_step) and 0 < self.kink_step <= self.kink_range,
         }
         bad = [k for k, ok in checks.items() if not ok]
         if bad:
@@ -237,6 +256,12 @@ class OnlineConstants(NamedTuple):
     max_step: float
     identified_ratio: float
     min_rows: int
+    kink_rows: int
+    kink_range: float
+    kink_coarse: np.ndarray  # offsets [rad] of the coarse grid around the current edge (0 included)
+    kink_fine: np.ndarray  # offsets [rad] of the fine grid around the coarse minimum (0 included)
+    kink_gain: float  # robust-loss decrease a re-centred edge must bring [-]
+    kink_trigger: int  # new rows in an edge's buffer that start a search
     prior: ThrottleParams
 
 
@@ -258,6 +283,15 @@ class OnlineState(NamedTuple):
         g: the score Σ w·H·e/s² of the rows accepted since the last publication instant (9,).
         G: Σ over past publication blocks of g·gᵀ, forgotten as R is (9×9): the measured
             covariance of the scores, for the sandwich covariance (:func:`covariance`).
+        kb_w, kb_a2, kb_a1, kb_sign, kb_y: the kink search's buffers (one per edge, lower first:
+            (2, kink_rows, W) and (2, kink_rows)), the last moving rows near each edge, taken before
+            the innovation gate.  kb_n: rows ever put in each (2,); kb_new: since the last judgement,
+            kb_out: of those, the ones the innovation gate refused; far: moving rows away from
+            both edges (beyond ``kink_range``) and of those the refused ones (2,); recentred:
+            searches that moved the edge (2,).
+        d: Σ w_LS·H·e/s² − Σ w·H·e/s² over the accepted rows (w_LS = 1), forgotten as R is (9,):
+            the score the Huber weights took away; R⁻¹·d is how far plain least squares on the
+            same rows would move the estimate (:func:`covariance`).
     """
 
     theta: Any
@@ -275,6 +309,17 @@ class OnlineState(NamedTuple):
     published: Any
     g: Any
     G: Any
+    d: Any
+    kb_w: Any
+    kb_a2: Any
+    kb_a1: Any
+    kb_sign: Any
+    kb_y: Any
+    kb_n: Any
+    kb_new: Any
+    kb_out: Any
+    far: Any
+    recentred: Any
 
 
 class Row(NamedTuple):
@@ -348,6 +393,9 @@ def build_constants(prior: ThrottleParams, settings: OnlineSettings = OnlineSett
     lower = np.r_[1e-6, 1e-6, np.zeros(_NP - 2), th_min + s.stop_margin, th_min + s.stop_margin + s.min_band]
     upper = np.r_[np.full(_NP, np.inf), th_max - s.stop_margin - s.min_band, th_max - s.stop_margin]
     step_abs = np.r_[np.zeros(_NP), s.max_angle_step, s.max_angle_step]
+    nc = int(math.floor(s.kink_range / s.kink_step + 1e-9))
+    coarse = s.kink_step * np.arange(-nc, nc + 1, dtype=float)
+    fine = 0.1 * s.kink_step * np.arange(-10, 11, dtype=float)
     return OnlineConstants(
         M=s.M, W=W, span=sp, nbuf=W + 2 * sp, publish_every=max(int(round(s.publish_every_s / s.dt)), 1),
         w0=ker.w0, w1=ker.w1, w2=ker.w2, wu=shifted_duty_weights(s.M, s.dt, age, before=sp), d_scale=2 * sp * s.dt,
@@ -357,6 +405,8 @@ def build_constants(prior: ThrottleParams, settings: OnlineSettings = OnlineSett
         log_s0=math.log(sigma_e0), lam=s.forgetting, innovation_gate=float(s.innovation_gate), huber=s.huber_k,
         alpha=s.scale_rate,
         blend=s.blend, max_step=s.max_step, identified_ratio=s.identified_ratio, min_rows=s.min_rows,
+        kink_rows=s.kink_rows, kink_range=s.kink_range, kink_coarse=coarse, kink_fine=fine,
+        kink_gain=0.5 * float(s.innovation_gate) ** 2 * W, kink_trigger=s.kink_rows // 2,
         prior=prior,
     )
 
@@ -370,7 +420,11 @@ def init_state(c: OnlineConstants, xp: Any = np) -> OnlineState:
         theta=xp.zeros(c.nbuf), u=xp.zeros(c.nbuf), count=zero, q=xp.asarray(c.q0),
         R=xp.asarray(c.R0), log_s=xp.full(3, c.log_s0),  rows=zero, rejected=zero, outliers=zero, gaps=zero,
         rows_at_publish=zero, since_publish=zero, published=xp.asarray(c.q0),
-        g=xp.zeros(_NQ), G=xp.zeros((_NQ, _NQ)),
+        g=xp.zeros(_NQ), G=xp.zeros((_NQ, _NQ)), d=xp.zeros(_NQ),
+        kb_w=xp.zeros((2, c.kink_rows, c.W)), kb_a2=xp.zeros((2, c.kink_rows)), kb_a1=xp.zeros((2, c.kink_rows)),
+        kb_sign=xp.zeros((2, c.kink_rows)), kb_y=xp.zeros((2, c.kink_rows)), kb_n=xp.zeros(2, dtype=i64),
+        kb_new=xp.zeros(2, dtype=i64), kb_out=xp.zeros(2, dtype=i64), far=xp.zeros(2, dtype=i64),
+        recentred=xp.zeros(2, dtype=i64),
     )
 
 
@@ -462,9 +516,144 @@ def update_row(c: OnlineConstants, st: OnlineState, row: Row, xp: Any = np) -> O
     q = xp.concatenate([q[:_IA], xp.stack([a, b])])
     log_s = st.log_s + xp.where(ok & onehot, c.alpha * (xp.where(az > _Z_MEDIAN, 1.0, 0.0) - 0.5), 0.0)
     i64 = st.rows.dtype
+    # the kink search's buffers take the moving row before the innovation gate judges it
+    near = ok & (xp.abs(centre - st.q[_IA:]) <= c.kink_range)  # (2,): lower, upper edge
+    slot = (xp.arange(c.kink_rows) == (st.kb_n % c.kink_rows)[:, None]) & near[:, None]  # (2, NR)
     return st._replace(q=q, R=R, log_s=log_s, rows=st.rows + inlier.astype(i64),
                        outliers=st.outliers + (ok & ~inlier).astype(i64),
-                       g=st.g + xp.where(inlier, score, 0.0), G=xp.where(inlier, c.lam * st.G, st.G))
+                       g=st.g + xp.where(inlier, score, 0.0), G=xp.where(inlier, c.lam * st.G, st.G),
+                       d=xp.where(inlier, c.lam * st.d + H * ((1.0 - w) * e / s2), st.d),
+                       kb_w=xp.where(slot[..., None], row.w, st.kb_w), kb_a2=xp.where(slot, row.a2, st.kb_a2),
+                       kb_a1=xp.where(slot, row.a1, st.kb_a1), kb_sign=xp.where(slot, row.sign, st.kb_sign),
+                       kb_y=xp.where(slot, row.y, st.kb_y), kb_n=st.kb_n + near.astype(i64),
+                       kb_new=st.kb_new + near.astype(i64), kb_out=st.kb_out + (near & ~inlier).astype(i64),
+                       far=st.far + (ok & ~xp.any(near) & xp.stack([True, ~inlier])).astype(i64))
+
+
+# the figures each edge's search moves: (torque at the edge, spring slope beyond it, edge), q indices
+_SIDES = ((3, 5, _IA), (4, 6, _IB))
+
+
+def search_due(c: OnlineConstants, st: OnlineState, xp: Any = np) -> Any:
+    """Which edges (2,) need a search: their buffer took ``kink_trigger`` new rows since the last
+    judgement and the innovation gate refused more than twice the share it refuses of the rows away
+    from both edges (a model that fits its edge's rows needs no search; the far rows measure the
+    rows' own tails, bursts and braking; (refused + 1)/(rows + 2), so no far rows, no search)."""
+    far = (st.far[1] + 1) * st.kb_new  # kb_out / kb_new > 2·(far refused + 1)/(far rows + 2)
+    return (st.kb_new >= c.kink_trigger) & (st.kb_out * (st.far[0] + 2) > 2 * far)
+
+
+def judged(c: OnlineConstants, st: OnlineState, xp: Any = np) -> OnlineState:
+    """Restart the counts of the edges judged at this publication instant (searched or not)."""
+    done = st.kb_new >= c.kink_trigger
+    return st._replace(kb_new=xp.where(done, 0, st.kb_new), kb_out=xp.where(done, 0, st.kb_out))
+
+
+def _profile(c: OnlineConstants, st: OnlineState, e: int, cand: Any, A0: Any, s: Any, xp: Any):
+    """The robust profile of edge ``e`` (0 lower, 1 upper) at the candidate angles ``cand`` (Nc,).
+
+    For each candidate the row model (R1) is linear in the seven torque figures p; they are solved
+    by Huber IRLS (three reweightings from the current estimate) on the edge's buffered rows, with
+    the current information ``A0`` about p as a Gaussian penalty around the current estimate.
+    Returns (objective (Nc,), p (Nc, 7), residuals (Nc, NR) [%], the rows' mask (NR,)).
+    """
+    mask = (xp.arange(c.kink_rows) < st.kb_n[e]).astype(float)
+    w = st.kb_w[e][None]  # (1, NR, W)
+    a = cand[:, None, None] if e == 0 else st.q[_IA]
+    b = st.q[_IB] if e == 0 else cand[:, None, None]
+    lo, up = w < a, w > b
+    mid = ~(lo | up)
+    sfrac = (w - a) / (b - a)
+    cols = [xp.where(mid, -1.0 + sfrac, xp.where(lo, -1.0, 0.0)), xp.where(mid, sfrac, xp.where(up, 1.0, 0.0)),
+            xp.where(lo, w - a, 0.0), xp.where(up, w - b, 0.0)]
+    nc = cand.shape[0]
+    ones = xp.ones((nc, c.kink_rows))
+    Phi = xp.stack([ones * st.kb_a2[e], ones * st.kb_a1[e], ones * st.kb_sign[e]]
+                   + [xp.broadcast_to(col @ c.w0, (nc, c.kink_rows)) for col in cols], axis=-1)  # (Nc, NR, 7)
+    y = st.kb_y[e]
+    q7 = st.q[:_NP]
+    b0 = A0 @ q7
+    p = xp.broadcast_to(q7, (nc, _NP))
+    for _ in range(3):
+        r = y - xp.einsum("cni,ci->cn", Phi, p)
+        wgt = mask * xp.minimum(1.0, c.huber / xp.maximum(xp.abs(r / s), 1e-300))
+        A = A0 + xp.einsum("cn,cni,cnj->cij", wgt, Phi, Phi) / s**2
+        rhs = b0 + xp.einsum("cn,cni,n->ci", wgt, Phi, y) / s**2
+        p = xp.linalg.solve(A, rhs[..., None])[..., 0]
+    r = y - xp.einsum("cni,ci->cn", Phi, p)
+    az = xp.abs(r / s)
+    rho = xp.where(az <= c.huber, 0.5 * az**2, c.huber * az - 0.5 * c.huber**2)
+    dp = p - q7
+    obj = xp.sum(mask * rho, axis=-1) + 0.5 * xp.einsum("ci,ij,cj->c", dp, A0, dp)
+    return obj, p, r, mask
+
+
+def _search_edge(c: OnlineConstants, st: OnlineState, e: int, xp: Any) -> OnlineState:
+    im, ik, ie = _SIDES[e]
+    due = search_due(c, st, xp)[e]
+    s = xp.exp(xp.min(st.log_s))
+    # what the drive says about the torque figures, except the torque at this edge: it slides with the
+    # edge along the band's line, and what R knows of it was linearised at the edge as it was (the
+    # slopes beyond the edges are seen away from them, wherever they are)
+    keep = xp.asarray([0.0 if i == im else 1.0 for i in range(_NP)])
+    r0 = xp.diag(c.R0)[:_NP]
+    A0 = st.R[:_NP, :_NP] * keep[:, None] * keep[None, :] + xp.diag((1.0 - keep) * r0)
+    lo_b = c.edge_lo if e == 0 else st.q[_IA] + c.min_band
+    hi_b = st.q[_IB] - c.min_band if e == 0 else c.edge_hi
+    here = st.q[ie]
+    cand = xp.clip(here + c.kink_coarse, lo_b, hi_b)
+    obj, _, _, _ = _profile(c, st, e, cand, A0, s, xp)
+    now = obj[c.kink_coarse.size // 2]  # offset 0: the edge where it is
+    centre = cand[xp.argmin(obj)]
+    cand = xp.clip(centre + c.kink_fine, lo_b, hi_b)
+    obj, p, r, mask = _profile(c, st, e, cand, A0, s, xp)
+    j = xp.argmin(obj)
+    best, gain = cand[j], now - obj[j]
+    move = due & (gain > c.kink_gain) & (xp.abs(best - here) > 0.05 * (c.kink_fine[1] - c.kink_fine[0]))
+    # re-centre: the edge and the torque at it at the profile's minimum.  R keeps what the drive
+    # taught; the recursion refines from there.
+    sel = xp.asarray([i in (im, ie) for i in range(_NQ)])
+    q = xp.where(sel, xp.concatenate([p[j], xp.stack([best, best])]), st.q)
+    # the equation-error scales, measured on the buffered rows at the re-centred model, where they are
+    # smaller than the tracked ones (which grew while the rows missed the model)
+    a_new = best if e == 0 else st.q[_IA]
+    b_new = st.q[_IB] if e == 0 else best
+    centres = st.kb_w[e] @ c.w0
+    region = xp.where(centres < a_new, 0, xp.where(centres > b_new, 2, 1))
+    log_s = st.log_s
+    for k in range(3):
+        inr = (mask > 0) & (region == k)
+        n = xp.sum(inr.astype(st.kb_n.dtype))
+        srt = xp.sort(xp.where(inr, xp.abs(r[j]), xp.inf))
+        med = srt[xp.minimum(n // 2, c.kink_rows - 1)]
+        meas = xp.log(xp.maximum(med, 1e-300) / _Z_MEDIAN)
+        log_s = xp.where((xp.arange(3) == k) & (n >= 16), xp.minimum(meas, log_s), log_s)
+    i64 = st.kb_n.dtype
+    one = (xp.arange(2) == e)
+    return st._replace(
+        q=xp.where(move, q, st.q), log_s=xp.where(move, log_s, st.log_s),
+        recentred=st.recentred + (one & move).astype(i64))
+
+
+def kink_search(c: OnlineConstants, st: OnlineState, xp: Any = np) -> OnlineState:
+    """The global search for the limp-home edges (the spring's kinks) on the buffered rows.
+
+    The recursive Gauss–Newton step cannot carry an edge across samples of the window, and rows
+    between a wrong edge and the true one miss the model by the band's slope times the distance
+    (≈ 6.5 % of duty per degree for ``new``), far beyond the innovation gate: they are refused,
+    and the edge stays where it was.  So, for each edge whose buffer took ``kink_trigger`` new
+    moving rows (taken before the gate) and refused too many of them (:func:`search_due`), the
+    rows' robust loss is profiled over candidate edge
+    angles (a coarse grid ± ``kink_range`` around the current edge, then a fine one around its
+    minimum), the seven torque figures solved for each candidate (:func:`_profile`).  The edge is
+    re-centred at the minimum when that lowers the loss by more than ``kink_gain`` = gate²·W/2:
+    the likelihood-ratio statistic 2·Δloss of one added parameter beyond the innovation gate's
+    level (gate² for one independent row) for W rows, which is about how many consecutive rows
+    share each one's window.  The recursion then gates its rows around the re-centred model.
+    """
+    for e in (0, 1, 0, 1):  # twice round: each edge's band line depends on where the other is
+        st = _search_edge(c, st, e, xp)
+    return st
 
 
 def count_rejected(c: OnlineConstants, st: OnlineState, row: Row) -> OnlineState:
@@ -512,16 +701,24 @@ def close_block(c: OnlineConstants, st: OnlineState, xp: Any = np) -> tuple[Onli
         since_publish=xp.zeros_like(st.since_publish)), publish
 
 
-def step(c: OnlineConstants, st: OnlineState, u: Any, theta: Any, xp: Any = np) -> tuple[OnlineState, Any]:
+def step(c: OnlineConstants, st: OnlineState, u: Any, theta: Any, xp: Any = np,
+         run_if: Any = None) -> tuple[OnlineState, Any]:
     """One sample as pure function (every branch evaluated; the NumPy class skips the no-ops).
 
+    ``run_if(pred, f, state)``: f(state) where pred, else state (default: both evaluated and
+    selected; the JAX binding passes one that skips f when no lane needs it).
     Returns (state, published now).
     """
+    if run_if is None:
+        def run_if(pred, f, x):
+            fx = f(x)
+            return type(x)(*(xp.where(pred, a, b) for a, b in zip(fx, x)))
     st = shift(c, st, u, theta, xp)
     row = regression_row(c, st, xp)
     st = update_row(c, count_rejected(c, st, row), row, xp)
     due = st.since_publish >= c.publish_every
-    closed, publish = close_block(c, st, xp)
+    st = run_if(due & xp.any(search_due(c, st, xp)), lambda x: kink_search(c, x, xp), st)
+    closed, publish = close_block(c, judged(c, st, xp), xp)
     st = type(st)(*(xp.where(due, a, b) for a, b in zip(closed, st)))
     return st, due & publish
 
@@ -531,8 +728,9 @@ def estimate(c: OnlineConstants, st: OnlineState, xp: Any = np) -> Any:
     return xp.clip(st.q, c.lower, c.upper)
 
 
-def covariance(c: OnlineConstants, st: OnlineState, xp: Any = np) -> Any:
-    """The sandwich covariance of the estimate, R⁻¹·(R₀ + G)·R⁻¹ (order :data:`FIGURES`).
+def covariance(c: OnlineConstants, st: OnlineState, xp: Any = np, systematic: bool = True) -> Any:
+    """The covariance of the estimate: the sandwich R⁻¹·(R₀ + G)·R⁻¹ plus, with ``systematic``, the
+    loss's share b·bᵀ, b = R⁻¹·d (order :data:`FIGURES`).
 
     R⁻¹ alone is the covariance only if the rows' errors are independent with the measured scale s.
     They are not: neighbouring rows share most of their window, and what the model leaves out
@@ -542,14 +740,27 @@ def covariance(c: OnlineConstants, st: OnlineState, xp: Any = np) -> Any:
     R in the middle of the sandwich (batch means; Huber–White with blocks), forgotten as R is.  With
     independent rows of scale s, E[G] is that data part and the sandwich is R⁻¹; the prior keeps its
     own information R₀ (regularised forgetting holds R − R₀ to the data).
+
+    The sandwich measures spread, not bias, and the estimate has one that every block shares: the
+    rows' errors at the true parameters are skewed and heavy-tailed (the kernel's rectangle rule on
+    a plate whose acceleration jumps with each duty step, hard braking; docs/identification.md), and
+    the Huber weights turn the skew into an offset of the estimate.  Its size is measured by what
+    the weights take away: b = R⁻¹·d is how far plain least squares on the same accepted rows would
+    move the estimate (one Newton step; d in :class:`OnlineState`).  With symmetric errors both
+    losses estimate the same parameters and b is spread of the order of the sandwich's; with skewed
+    ones the two disagree by about the bias either has.  b·bᵀ is added as a systematic covariance.
     """
     Ri = xp.linalg.inv(st.R)
-    return Ri @ (c.R0 + st.G) @ Ri
+    cov = Ri @ (c.R0 + st.G) @ Ri
+    if systematic:
+        b = Ri @ st.d
+        cov = cov + b[:, None] * b[None, :]
+    return cov
 
 
-def std(c: OnlineConstants, st: OnlineState, xp: Any = np) -> Any:
+def std(c: OnlineConstants, st: OnlineState, xp: Any = np, systematic: bool = True) -> Any:
     """Standard deviations of the estimate, sqrt(diag(:func:`covariance`)), order :data:`FIGURES`."""
-    return xp.sqrt(xp.diag(covariance(c, st, xp)))
+    return xp.sqrt(xp.diag(covariance(c, st, xp, systematic)))
 
 
 def params_of(c: OnlineConstants, v: Any) -> ThrottleParams:
@@ -592,7 +803,9 @@ class OnlineEstimator:
                 st = st._replace(rejected=st.rejected + 1)
         out = None
         if st.since_publish >= c.publish_every:
-            st, publish = close_block(c, st, np)
+            if np.any(search_due(c, st, np)):
+                st = kink_search(c, st, np)
+            st, publish = close_block(c, judged(c, st, np), np)
             if publish:
                 out = params_of(c, st.published)
         self.state = st

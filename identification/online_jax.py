@@ -71,8 +71,14 @@ def online_estimator(prior: ThrottleParams, settings: OnlineSettings | None = No
     def params_of(v) -> ThrottleParams:
         return c.prior.with_vector(v, core.FIGURES)
 
+    def run_if(pred, f, x):
+        """f(x) where pred, else x; under vmap f runs only when some lane needs it (a cond would
+        evaluate it for every lane)."""
+        return jax.lax.while_loop(lambda cr: cr[0], lambda cr: (jnp.asarray(False), f(cr[1])),
+                                  (jnp.asarray(pred), x))[1]
+
     def step(est: OnlineState, u, theta):
-        est, publish = core.step(c, est, u, theta, jnp)
+        est, publish = core.step(c, est, u, theta, jnp, run_if)
         return est, params_of(est.published), publish
 
     def sample(est: OnlineState, u, theta):
@@ -91,7 +97,8 @@ def online_estimator(prior: ThrottleParams, settings: OnlineSettings | None = No
             return i + 1, core.update_row(c, st, jax.tree.map(lambda a: a[j], rows), jnp)
 
         _, est = jax.lax.while_loop(lambda cr: cr[0] < n_ok, body, (jnp.asarray(0, jnp.int64), est))
-        est, publish = core.close_block(c, est, jnp)
+        est = run_if(jnp.any(core.search_due(c, est, jnp)), lambda x: core.kink_search(c, x, jnp), est)
+        est, publish = core.close_block(c, core.judged(c, est, jnp), jnp)
         return est, params_of(est.published), publish
 
     return OnlineJax(core.init_state(c, jnp), step, c.publish_every, sample, close, c)

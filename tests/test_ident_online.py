@@ -83,7 +83,7 @@ def test_learns_the_figures_of_a_throttle_unlike_its_prior(logs, seed):
 
 
 def test_numpy_and_jax_agree_sample_for_sample(logs):
-    truth, log = logs[1]
+    truth, log = logs[2]
     n = 15000
     u, y = log.u_pct[:n], log.theta_rad[:n]
     np_est = OnlineEstimator(NEW, S0)
@@ -98,6 +98,8 @@ def test_numpy_and_jax_agree_sample_for_sample(logs):
             np.testing.assert_allclose(np.asarray(st.q), np_est.state.q, rtol=1e-9, atol=1e-12)
             np.testing.assert_allclose(np.asarray(st.published), np_est.state.published, rtol=1e-9, atol=1e-12)
     assert int(st.rows) == np_est.rows > 1000
+    assert int(np.sum(np_est.state.recentred)) >= 1  # a kink search moved an edge in both forms
+    np.testing.assert_array_equal(np.asarray(st.recentred), np_est.state.recentred)
     np.testing.assert_allclose(np.asarray(st.R), np_est.state.R, rtol=1e-8)
 
 
@@ -268,3 +270,63 @@ def test_sandwich_std_covers_the_truth_with_correlated_row_errors():
     z_s, z_r = _synthetic_coverage(0.9)
     assert np.mean(z_s <= 2.0) >= 0.75
     assert np.mean(z_r <= 2.0) < 0.5
+
+
+def _ramp_rows(c, truth, low_deg=2.0, high_deg=18.0, rate_deg_s=5.0, passes=2, seed=0):
+    """The rows of slow ramps through both limp-home edges (the key-off check's motion): windows of
+    the ramp, their filtered derivatives, and the duty the truth's row model (R1) gives plus noise
+    at the rows' measured scale (0.07 %, docs/identification.md) with 1 % of gross outliers."""
+    rng = np.random.default_rng(seed)
+    step = math.radians(rate_deg_s) * DT
+    path = []
+    for _ in range(passes):
+        up = np.arange(math.radians(low_deg), math.radians(high_deg), step)
+        path += [up, up[::-1]]
+    q_true = np.asarray(truth.to_vector(FIGURES))
+    rows = []
+    for leg in path:
+        for k in range(leg.size - c.W):
+            w = leg[k:k + c.W]
+            row = core.Row(w, c.w2 @ w, c.w1 @ w, float(np.sign(w[-1] - w[0])), 0.0, True)
+            h, _ = core.linearise(c, row, q_true, np)
+            e = 0.07 * rng.standard_normal() + (rng.random() < 0.01) * 5.0 * rng.standard_normal()
+            rows.append(row._replace(y=float(h + e)))
+    return rows
+
+
+def _feed(c, rows, search=True):
+    """The rows through the NumPy form as OnlineEstimator feeds them (the search and the offer at
+    each publication instant)."""
+    st = core.init_state(c, np)
+    for k, row in enumerate(rows):
+        st = core.update_row(c, st, row, np)
+        if (k + 1) % c.publish_every == 0:
+            if search and np.any(core.search_due(c, st, np)):
+                st = core.kink_search(c, st, np)
+            st, _ = core.close_block(c, core.judged(c, st, np), np)
+    return st
+
+
+@pytest.mark.parametrize("seed", [5, 6])
+def test_kink_search_finds_edges_the_recursion_cannot_reach(seed):
+    """Fleet throttles whose limp-home edges lie 0.3–1.5° from the prior's, seen through slow ramps:
+    with the kink search both edges end within issue 12's 0.2° (measured ≤ 0.11°) and the torques at them,
+    m±/K, within 5 %, on every member whose edges the recursion alone leaves > 0.2° off (at least
+    one per seed: what the search is for).  The slopes k±/K are not asserted here: ramps at one
+    speed make K_fv/K·θ' and T_c/K·sign(θ') collinear, and the slopes share their error (the
+    closed-loop drive, bench_online, measures them)."""
+    c = core.build_constants(NEW, S0)
+    lost = 0
+    for i, truth in enumerate(sample_fleet(3, seed).members):
+        t = np.asarray(truth.to_vector(FIGURES))
+        rows = _ramp_rows(c, truth, seed=10 * seed + i)
+        plain = np.asarray(core.estimate(c, _feed(c, rows, search=False)))
+        if np.max(np.abs(np.degrees(plain[7:] - t[7:]))) <= 0.2:
+            continue
+        lost += 1
+        st = _feed(c, rows)
+        q = np.asarray(core.estimate(c, st))
+        assert int(np.sum(st.recentred)) >= 1
+        np.testing.assert_array_less(np.abs(np.degrees(q[7:] - t[7:])), 0.2)
+        np.testing.assert_array_less(np.abs(q[3:5] / t[3:5] - 1.0), 0.05)
+    assert lost >= 1
