@@ -12,7 +12,9 @@ controller holds at the end (K-normalised figures relative, the limp-home edges 
 figures the estimator reports identified (the others keep the prior's value, marked ``·``), and
 over the fleet per figure: the share within issue 12's tolerances (5 %, 0.2°), the share
 identified, and the coverage of the estimate's reported std — the share of members whose truth
-lies within ±2 std — for the sandwich covariance the estimator reports and for sqrt(diag R⁻¹).
+lies within ±2 std — for the covariance the estimator reports (the sandwich plus the loss's
+systematic share, :func:`identification.online.covariance`), for the sandwich alone and for
+sqrt(diag R⁻¹).
 
 ``--key-off-check`` ends the drive with the throttle check an ECU runs in the after-run of a trip
 (:func:`key_off_check`: slow closed-loop ramps to 2° above the closed stop and up to 18°, both ways

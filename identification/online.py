@@ -262,6 +262,7 @@ class OnlineConstants(NamedTuple):
     kink_fine: np.ndarray  # offsets [rad] of the fine grid around the coarse minimum (0 included)
     kink_gain: float  # robust-loss decrease a re-centred edge must bring [-]
     kink_trigger: int  # new rows in an edge's buffer that start a search
+    far_lam: float  # forgetting of the far rows' counts per far row
     prior: ThrottleParams
 
 
@@ -287,7 +288,8 @@ class OnlineState(NamedTuple):
             (2, kink_rows, W) and (2, kink_rows)), the last moving rows near each edge, taken before
             the innovation gate.  kb_n: rows ever put in each (2,); kb_new: since the last judgement,
             kb_out: of those, the ones the innovation gate refused; far: moving rows away from
-            both edges (beyond ``kink_range``) and of those the refused ones (2,); recentred:
+            both edges (beyond ``kink_range``) and of those the refused ones (2,), forgotten over
+            4·kink_rows far rows (what the gate refuses as the estimate converges ages out); recentred:
             searches that moved the edge (2,).
         d: Σ w_LS·H·e/s² − Σ w·H·e/s² over the accepted rows (w_LS = 1), forgotten as R is (9,):
             the score the Huber weights took away; R⁻¹·d is how far plain least squares on the
@@ -407,6 +409,7 @@ def build_constants(prior: ThrottleParams, settings: OnlineSettings = OnlineSett
         blend=s.blend, max_step=s.max_step, identified_ratio=s.identified_ratio, min_rows=s.min_rows,
         kink_rows=s.kink_rows, kink_range=s.kink_range, kink_coarse=coarse, kink_fine=fine,
         kink_gain=0.5 * float(s.innovation_gate) ** 2 * W, kink_trigger=s.kink_rows // 2,
+        far_lam=1.0 - 1.0 / (4 * s.kink_rows),
         prior=prior,
     )
 
@@ -423,7 +426,7 @@ def init_state(c: OnlineConstants, xp: Any = np) -> OnlineState:
         g=xp.zeros(_NQ), G=xp.zeros((_NQ, _NQ)), d=xp.zeros(_NQ),
         kb_w=xp.zeros((2, c.kink_rows, c.W)), kb_a2=xp.zeros((2, c.kink_rows)), kb_a1=xp.zeros((2, c.kink_rows)),
         kb_sign=xp.zeros((2, c.kink_rows)), kb_y=xp.zeros((2, c.kink_rows)), kb_n=xp.zeros(2, dtype=i64),
-        kb_new=xp.zeros(2, dtype=i64), kb_out=xp.zeros(2, dtype=i64), far=xp.zeros(2, dtype=i64),
+        kb_new=xp.zeros(2, dtype=i64), kb_out=xp.zeros(2, dtype=i64), far=xp.zeros(2),
         recentred=xp.zeros(2, dtype=i64),
     )
 
@@ -527,7 +530,8 @@ def update_row(c: OnlineConstants, st: OnlineState, row: Row, xp: Any = np) -> O
                        kb_a1=xp.where(slot, row.a1, st.kb_a1), kb_sign=xp.where(slot, row.sign, st.kb_sign),
                        kb_y=xp.where(slot, row.y, st.kb_y), kb_n=st.kb_n + near.astype(i64),
                        kb_new=st.kb_new + near.astype(i64), kb_out=st.kb_out + (near & ~inlier).astype(i64),
-                       far=st.far + (ok & ~xp.any(near) & xp.stack([True, ~inlier])).astype(i64))
+                       far=xp.where(ok & ~xp.any(near),
+                                    c.far_lam * st.far + xp.stack([1.0, xp.where(inlier, 0.0, 1.0)]), st.far))
 
 
 # the figures each edge's search moves: (torque at the edge, spring slope beyond it, edge), q indices

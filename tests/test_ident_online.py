@@ -273,12 +273,16 @@ def test_sandwich_std_covers_the_truth_with_correlated_row_errors():
 
 
 def _ramp_rows(c, truth, low_deg=2.0, high_deg=18.0, rate_deg_s=5.0, passes=2, seed=0):
-    """The rows of slow ramps through both limp-home edges (the key-off check's motion): windows of
-    the ramp, their filtered derivatives, and the duty the truth's row model (R1) gives plus noise
-    at the rows' measured scale (0.07 %, docs/identification.md) with 1 % of gross outliers."""
+    """The rows of a drive above the band (ramps between 20° and 40° at 20–80 °/s), then slow ramps
+    through both limp-home edges (the key-off check's motion): windows of the ramps, their
+    filtered derivatives, and the duty the truth's row model (R1) gives plus noise at the rows'
+    measured scale (0.07 %, docs/identification.md) with 1 % of gross outliers."""
     rng = np.random.default_rng(seed)
-    step = math.radians(rate_deg_s) * DT
     path = []
+    for rate in (20.0, 40.0, 80.0, 30.0, 60.0):
+        up = np.arange(math.radians(20.0), math.radians(40.0), math.radians(rate) * DT)
+        path += [up, up[::-1]]
+    step = math.radians(rate_deg_s) * DT
     for _ in range(passes):
         up = np.arange(math.radians(low_deg), math.radians(high_deg), step)
         path += [up, up[::-1]]
@@ -309,7 +313,8 @@ def _feed(c, rows, search=True):
 
 @pytest.mark.parametrize("seed", [5, 6])
 def test_kink_search_finds_edges_the_recursion_cannot_reach(seed):
-    """Fleet throttles whose limp-home edges lie 0.3–1.5° from the prior's, seen through slow ramps:
+    """Fleet throttles whose limp-home edges lie 0.3–1.5° from the prior's, seen through a drive above
+    the band and then slow ramps:
     with the kink search both edges end within issue 12's 0.2° (measured ≤ 0.11°) and the torques at them,
     m±/K, within 5 %, on every member whose edges the recursion alone leaves > 0.2° off (at least
     one per seed: what the search is for).  The slopes k±/K are not asserted here: ramps at one
