@@ -42,7 +42,7 @@ class GeneratedMPC:
             cause = " ".join(str(exc).split()).rsplit(": ", 1)[-1][:80]  # the loader's reason, not the path again
             raise GeneratedLibraryError(f"c_library {path!r} cannot be loaded as the generated MPC ({cause}); "
                                         f"{_HOW}") from None
-        self.law = MPC() if law is None else law
+        self.law = MPC(with_target=False) if law is None else law  # the QP the generated library solves
         self.name = f"{self.law.name} (generated OSQP C)"
 
     def init(self, params: ThrottleParams, y0: float, r0: float) -> Any:

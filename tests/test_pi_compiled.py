@@ -11,13 +11,16 @@ from mpc_throttle import MPC
 from mpc_throttle.model.plant_py import step_py
 from mpc_throttle.model.presets import preset
 
+#: the Pi's online MPC (the catalogue's deployable form): the QP the C runtime solves, the target as its preview
+MPC_PI = MPC(with_target=False)
+
 pytestmark = pytest.mark.skipif(shutil.which("gcc") is None, reason="gcc not installed")
 
 
 def test_generated_mpc_matches_the_python_law_in_closed_loop(tmp_path):
     p = preset("new")
     lib = build_generated_mpc(p, tmp_path / "osqp")
-    c_law, py_law = GeneratedMPC(lib), MPC()
+    c_law, py_law = GeneratedMPC(lib), MPC_PI
     y0 = float(p.theta_lh)
     sc, sp = c_law.init(p, y0, y0), py_law.init(p, y0, y0)
     th, om = y0, 0.0

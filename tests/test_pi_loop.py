@@ -82,8 +82,10 @@ def test_estimator_needs_a_cheap_set_params():
     from identification.online import OnlineEstimator
     from mpc_throttle import MPC
 
+    MPC_PI = MPC(with_target=False)  # the Pi's online MPC (the catalogue's deployable form)
+
     p = preset("new")
     rig = sim_rig(p)
     with pytest.raises(LoopError, match="set_params_py"):
         ControlLoop(rig.io, rig.calibration, p, SafetyMonitor(SafetySettings(), p.theta_min, p.theta_max),
-                    law=MPC(), estimator=OnlineEstimator(p))
+                    law=MPC_PI, estimator=OnlineEstimator(p))

@@ -22,6 +22,9 @@ from mpc_throttle.model.plant_py import PlantPy
 from mpc_throttle.model.presets import preset
 from mpc_throttle.model.sensors import ADS1115, DEFAULT_SENSORS, Calibration
 
+#: the Pi's online MPC (the catalogue's deployable form): the QP the C runtime solves, the target as its preview
+MPC_PI = MPC(with_target=False)
+
 P_NEW = preset("new")
 DEG = math.pi / 180
 CONTROLLERS = ("pid", "mpc", "mpc-daqp", "empc")
@@ -115,7 +118,7 @@ def _c_block(lib, controller, spec, safety=None, params=P_NEW, **kw):
 
 @pytest.mark.parametrize("controller,law,tol", [
     ("pid", PID(), 1e-9), ("empc", ExplicitMPC(), 1e-9),
-    ("mpc", MPC(), 1e-4), ("mpc-daqp", MPC(), 1e-4)])
+    ("mpc", MPC_PI, 1e-4), ("mpc-daqp", MPC_PI, 1e-4)])
 @pytest.mark.parametrize("seed", [3, 11])
 def test_controller_outputs_equal_the_python_loop(libs, controller, law, tol, seed):
     """Same sensor sequence (recorded from the Python loop on the simulated rig, 20/45/75/30/10.5°
@@ -341,7 +344,7 @@ def test_the_c_law_with_targets_equals_the_python_law_step_for_step(libs, lead_p
     C), two seeds each.  The PID runs the same arithmetic (1e-9 %: its ṙ feed-forward and, with the
     leads, r(t + τ)); the online MPC's preview goes through the QP solved by another solver (1e-4 %).
     The target is not a no-op: without it (target = r) the duties differ by far more."""
-    law = {"pid": PID(), "pid-leads": lead_pid_lib[0]}.get(controller, MPC())
+    law = {"pid": PID(), "pid-leads": lead_pid_lib[0]}.get(controller, MPC_PI)
     lib = lead_pid_lib[1] if controller == "pid-leads" else libs[controller]
     c = "pid" if controller.startswith("pid") else controller
     for name, p in _throttles():
@@ -366,7 +369,7 @@ def test_the_explicit_c_law_with_targets_equals_the_python_law(libs):
         assert err.max() <= 1e-9, (seed, err.max(), int(err.argmax()))
 
 
-@pytest.mark.parametrize("controller,law,tol", [("pid", PID(), 1e-9), ("mpc-daqp", MPC(), 1e-4)])
+@pytest.mark.parametrize("controller,law,tol", [("pid", PID(), 1e-9), ("mpc-daqp", MPC_PI, 1e-4)])
 def test_both_loops_agree_with_targets_on_fleet_throttles(libs, controller, law, tol):
     """Both loops on a seeded fleet throttle (the plant, the calibration the law is built from and
     the parameter set packed for the C are that throttle's), the steps shaped and passed as the

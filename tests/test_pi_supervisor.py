@@ -23,6 +23,9 @@ from mpc_throttle import MPC, PID
 from mpc_throttle.model.presets import preset
 from mpc_throttle.model.sensors import DEFAULT_SENSORS, Calibration
 
+#: the Pi's online MPC (the catalogue's deployable form): the QP the C runtime solves, the target as its preview
+MPC_PI = MPC(with_target=False)
+
 P_NEW = preset("new")
 DEG = math.pi / 180
 NEW_LH_DEG = math.degrees(P_NEW.theta_lh_minus)
@@ -69,7 +72,8 @@ SWAPS = [(preset("aged_350k"), K0), (preset("hot"), K0 + 37), (preset("cold"), K
          _static_change(1), _static_change(2), _static_change(3)]
 
 
-@pytest.mark.parametrize("controller,law,tol", [("pid", PID(), 1e-9), ("mpc", MPC(), 1e-4), ("mpc-daqp", MPC(), 1e-4)])
+@pytest.mark.parametrize("controller,law,tol",
+                         [("pid", PID(), 1e-9), ("mpc", MPC_PI, 1e-4), ("mpc-daqp", MPC_PI, 1e-4)])
 @pytest.mark.parametrize("swap", range(len(SWAPS)))
 def test_a_parameter_swap_follows_the_python_set_params(built, controller, law, tol, swap):
     """New parameters swapped in through the double buffer at a cycle boundary: the C follows the

@@ -21,6 +21,9 @@ from mpc_throttle import MPC, PID
 from mpc_throttle.control.setpoint import DEFAULT_REF_RATE_DEG_S, shape_reference
 from mpc_throttle.model.presets import preset
 
+#: the Pi's online MPC (the catalogue's deployable form): the QP the C runtime solves, the target as its preview
+MPC_PI = MPC(with_target=False)
+
 P_NEW = preset("new")
 DEG = math.pi / 180
 STEP = math.radians(DEFAULT_REF_RATE_DEG_S) * 0.002
@@ -69,7 +72,7 @@ def _alpha(t):
     return float(rng.uniform(8.0, 80.0)) * DEG
 
 
-@pytest.mark.parametrize("law", [PID(), MPC()], ids=["pid", "mpc"])
+@pytest.mark.parametrize("law", [PID(), MPC_PI], ids=["pid", "mpc"])
 def test_the_law_gets_the_shaped_reference_and_the_target(law):
     rec = Recorder(law)
     rt, _ = _run(rec, _alpha, 0.9)
@@ -151,7 +154,7 @@ def test_without_the_setpoint_limit_the_reference_is_applied_as_it_comes():
 
 def test_a_law_without_a_target_parameter_runs_without_one():
     rec = Recorder(target=False)
-    assert not takes_target(rec) and takes_target(PID()) and takes_target(MPC())
+    assert not takes_target(rec) and takes_target(PID()) and takes_target(MPC_PI)
     rt, _ = _run(rec, _alpha, 0.3)
     assert rt.monitor.ok and all(target is None for *_, target in rec.steps)
     assert np.abs(np.diff([r for r, *_ in rec.steps])).max() <= STEP * (1 + 1e-12)  # still shaped
@@ -166,3 +169,18 @@ def test_a_pid_with_the_trend_predictor_gets_its_target_in_the_loop():
     rt, _ = _run(rec, _alpha, 0.9)
     assert rt.monitor.ok and all(target is not None for *_, target in rec.steps)
     assert abs(rt.rig.sim.theta - _alpha(0.898)) < 1.0 * DEG
+
+
+def test_the_pi_mpc_solves_the_qp_of_the_c_runtime():
+    """The catalogue's deployable MPC and the generated library's law solve the QP without the
+    target's hull (the one the C runtime's prep solves), with the target as the preview: with a
+    target, their step is that of MPC(with_target=False), not the target QP of the benchmarks."""
+    from deploy_pi.compiled import GeneratedMPC
+    from mpc_throttle.control.catalog import pi_law
+
+    assert pi_law("mpc") == MPC_PI and GeneratedMPC.__init__.__defaults__[-1] is None
+    law = pi_law("mpc")
+    s = law.init(P_NEW, 0.2, 0.2)
+    assert s.t_settings is None and s.t_form is None
+    s_bench = MPC().init(P_NEW, 0.2, 0.2)
+    assert s_bench.t_settings is not None  # the benchmarks' online MPC has the target QP

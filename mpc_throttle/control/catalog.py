@@ -159,9 +159,13 @@ def _mpc_jax(p: ThrottleParams, dt: float, settings: dict[str, Any] | None = Non
 
 
 def _mpc_pi(dt: float, settings: dict[str, Any] | None = None) -> Any:
+    """The Pi's online MPC solves the QP without the target's hull and kink offsets
+    (``with_target=False``), the QP that the C runtime's prep and the bundle's generated OSQP
+    solve, with the target as the preview; the target QP's C is not in ``deploy-pi build`` yet,
+    and on Python's OSQP its solve is over the 2 ms period in the tail (docs/mpc.md)."""
     from .mpc import MPC
 
-    return MPC(_mpc_settings(dt, settings, "mpc"))
+    return MPC(_mpc_settings(dt, settings, "mpc"), with_target=False)
 
 
 def _empc_pi(dt: float, settings: dict[str, Any] | None = None) -> Any:
