@@ -262,7 +262,6 @@ class OnlineConstants(NamedTuple):
     kink_fine: np.ndarray  # offsets [rad] of the fine grid around the coarse minimum (0 included)
     kink_gain: float  # robust-loss decrease a re-centred edge must bring [-]
     kink_trigger: int  # new rows in an edge's buffer that start a search
-    far_lam: float  # forgetting of the far rows' counts per far row
     prior: ThrottleParams
 
 
@@ -287,10 +286,8 @@ class OnlineState(NamedTuple):
         kb_w, kb_a2, kb_a1, kb_sign, kb_y: the kink search's buffers (one per edge, lower first:
             (2, kink_rows, W) and (2, kink_rows)), the last moving rows near each edge, taken before
             the innovation gate.  kb_n: rows ever put in each (2,); kb_new: since the last judgement,
-            kb_out: of those, the ones the innovation gate refused; far: moving rows away from
-            both edges (beyond ``kink_range``) and of those the refused ones (2,), forgotten over
-            4·kink_rows far rows (what the gate refuses as the estimate converges ages out); recentred:
-            searches that moved the edge (2,).
+            kb_out: of those, the ones the innovation gate refused; recentred: searches that moved
+            the edge (2,).
         d: Σ w_LS·H·e/s² − Σ w·H·e/s² over the accepted rows (w_LS = 1), forgotten as R is (9,):
             the score the Huber weights took away; R⁻¹·d is how far plain least squares on the
             same rows would move the estimate (:func:`covariance`).
@@ -320,7 +317,6 @@ class OnlineState(NamedTuple):
     kb_n: Any
     kb_new: Any
     kb_out: Any
-    far: Any
     recentred: Any
 
 
@@ -409,7 +405,6 @@ def build_constants(prior: ThrottleParams, settings: OnlineSettings = OnlineSett
         blend=s.blend, max_step=s.max_step, identified_ratio=s.identified_ratio, min_rows=s.min_rows,
         kink_rows=s.kink_rows, kink_range=s.kink_range, kink_coarse=coarse, kink_fine=fine,
         kink_gain=0.5 * float(s.innovation_gate) ** 2 * W, kink_trigger=s.kink_rows // 2,
-        far_lam=1.0 - 1.0 / (4 * s.kink_rows),
         prior=prior,
     )
 
@@ -426,7 +421,7 @@ def init_state(c: OnlineConstants, xp: Any = np) -> OnlineState:
         g=xp.zeros(_NQ), G=xp.zeros((_NQ, _NQ)), d=xp.zeros(_NQ),
         kb_w=xp.zeros((2, c.kink_rows, c.W)), kb_a2=xp.zeros((2, c.kink_rows)), kb_a1=xp.zeros((2, c.kink_rows)),
         kb_sign=xp.zeros((2, c.kink_rows)), kb_y=xp.zeros((2, c.kink_rows)), kb_n=xp.zeros(2, dtype=i64),
-        kb_new=xp.zeros(2, dtype=i64), kb_out=xp.zeros(2, dtype=i64), far=xp.zeros(2),
+        kb_new=xp.zeros(2, dtype=i64), kb_out=xp.zeros(2, dtype=i64),
         recentred=xp.zeros(2, dtype=i64),
     )
 
@@ -529,9 +524,7 @@ def update_row(c: OnlineConstants, st: OnlineState, row: Row, xp: Any = np) -> O
                        kb_w=xp.where(slot[..., None], row.w, st.kb_w), kb_a2=xp.where(slot, row.a2, st.kb_a2),
                        kb_a1=xp.where(slot, row.a1, st.kb_a1), kb_sign=xp.where(slot, row.sign, st.kb_sign),
                        kb_y=xp.where(slot, row.y, st.kb_y), kb_n=st.kb_n + near.astype(i64),
-                       kb_new=st.kb_new + near.astype(i64), kb_out=st.kb_out + (near & ~inlier).astype(i64),
-                       far=xp.where(ok & ~xp.any(near),
-                                    c.far_lam * st.far + xp.stack([1.0, xp.where(inlier, 0.0, 1.0)]), st.far))
+                       kb_new=st.kb_new + near.astype(i64), kb_out=st.kb_out + (near & ~inlier).astype(i64))
 
 
 # the figures each edge's search moves: (torque at the edge, spring slope beyond it, edge), q indices
@@ -540,11 +533,11 @@ _SIDES = ((3, 5, _IA), (4, 6, _IB))
 
 def search_due(c: OnlineConstants, st: OnlineState, xp: Any = np) -> Any:
     """Which edges (2,) need a search: their buffer took ``kink_trigger`` new rows since the last
-    judgement and the innovation gate refused more than twice the share it refuses of the rows away
-    from both edges (a model that fits its edge's rows needs no search; the far rows measure the
-    rows' own tails, bursts and braking; (refused + 1)/(rows + 2), so no far rows, no search)."""
-    far = (st.far[1] + 1) * st.kb_new  # kb_out / kb_new > 2·(far refused + 1)/(far rows + 2)
-    return (st.kb_new >= c.kink_trigger) & (st.kb_out * (st.far[0] + 2) > 2 * far)
+    judgement and the innovation gate refused more than twice the share of them that it refused of
+    all the drive's moving rows (a model that fits its edge's rows needs no search; the drive's
+    share measures the rows' own tails: braking, bursts)."""
+    drive = st.outliers * st.kb_new  # kb_out / kb_new > 2·outliers / (rows + outliers), no division
+    return (st.kb_new >= c.kink_trigger) & (st.kb_out * (st.rows + st.outliers) > 2 * drive)
 
 
 def judged(c: OnlineConstants, st: OnlineState, xp: Any = np) -> OnlineState:
