@@ -43,7 +43,7 @@ from ..model.params import ThrottleParams
 from ..model.sensors import ADS1115, conversion_age
 from .base import U_MAX
 from .compensation import PY, Compensation, compensation, friction_compensation
-from .rls import RLSState, rls_init, rls_update
+from .rls import RLSState, motion_threshold, rls_init, rls_update
 from .tuning import (
     PoleSpec,
     bandwidth,
@@ -164,7 +164,10 @@ class STR:
         lam: forgetting factor λ (dimensionless, 0.9–1).
         p0: initial covariance of the scaled estimate (dimensionless: the safe start is trusted).
         trace_max: bound on the covariance trace (dimensionless).
-        dy_min: smallest motion per period for an update [rad] (excitation dead zone).
+        dy_min: smallest motion per period for an update [rad] (excitation dead zone).  Default:
+            3σ of the change of two readings of the default sensor chain
+            (:func:`.rls.motion_threshold`, ≈ 0.0126°); the former 0.002° lay below the reading's
+            noise and let a stuck plate's noise through as motion.
         phi_min: smallest norm of the scaled regressor for an update (dimensionless).
         adapt: False freezes the estimate at the safe start (a fixed pole-placement RST): the RLS
             never updates, so its estimate and covariance stay bit for bit what :meth:`init`
@@ -188,7 +191,7 @@ class STR:
     lam: float = 0.995
     p0: float = 0.1
     trace_max: float = 10.0
-    dy_min: float = 0.002 * _DEG
+    dy_min: float = motion_threshold()
     phi_min: float = 0.05
     adapt: bool = True
     comp: Compensation = Compensation()
