@@ -38,6 +38,7 @@ from typing import Any
 
 from mpc_throttle.control.setpoint import DEFAULT_REF_RATE_DEG_S, shape_step_py
 from mpc_throttle.model.params import ThrottleParams
+from mpc_throttle.model.timing import CONTROL_PERIOD_S
 
 __all__ = ["LoopReference", "reference_in_travel"]
 
@@ -58,7 +59,7 @@ class LoopReference:
     """
 
     def __init__(self, params: ThrottleParams, local: Callable[[float], float] | None, link: Any,
-                 period_s: float = 0.002, limit: bool = True):
+                 period_s: float = CONTROL_PERIOD_S, limit: bool = True):
         self.local, self.link = local, link
         #: the setpoint limit per period [rad] (None: no shaping)
         self.max_step = math.radians(DEFAULT_REF_RATE_DEG_S) * period_s if limit else None
