@@ -37,6 +37,18 @@ _LEADS = PIDSpace(leads=True)  # the gains and the reference leads: every PID pa
 _VG = loss_and_grad(_LEADS, _S, CostSettings())  # one compile for every seed (same shapes)
 
 
+def _central_differences(vg, z, batch, norms, eps=1e-5):
+    """The cost's central differences in each entry of z (step eps), the reference of the gradients."""
+    fd = np.zeros_like(z)
+    for i in range(z.size):
+        zp, zm = z.copy(), z.copy()
+        zp[i] += eps
+        zm[i] -= eps
+        cp, cm = (float(vg(jnp.asarray(zz), batch, norms)[0][0]) for zz in (zp, zm))
+        fd[i] = (cp - cm) / (2 * eps)
+    return fd
+
+
 @pytest.mark.parametrize("seed", [3, 11])
 def test_gradient_matches_central_differences(seed):
     s = _S
@@ -50,15 +62,7 @@ def test_gradient_matches_central_differences(seed):
     z = np.random.default_rng(seed).normal(0.0, 0.2, space.size)
     (_, _), g = vg(jnp.asarray(z), batch, norms)
     g = np.asarray(g)
-    fd = np.zeros_like(z)
-    eps = 1e-5
-    for i in range(z.size):
-        zp, zm = z.copy(), z.copy()
-        zp[i] += eps
-        zm[i] -= eps
-        cp = float(vg(jnp.asarray(zp), batch, norms)[0][0])
-        cm = float(vg(jnp.asarray(zm), batch, norms)[0][0])
-        fd[i] = (cp - cm) / (2 * eps)
+    fd = _central_differences(vg, z, batch, norms)
     assert np.all(np.isfinite(g)) and np.linalg.norm(fd) > 0
     assert np.linalg.norm(g - fd) / np.linalg.norm(fd) <= 1e-3, (g, fd)
 
@@ -174,14 +178,7 @@ def test_trend_gradient_matches_central_differences():
     norms = {k: jnp.asarray(np.float64(1.0)) for k in NORMED}
     z = np.random.default_rng(seed).normal(0.0, 0.3, sp.size)
     g = np.asarray(vg(jnp.asarray(z), batch, norms)[1])
-    fd = np.zeros_like(z)
-    eps = 1e-5
-    for i in range(z.size):
-        zp, zm = z.copy(), z.copy()
-        zp[i] += eps
-        zm[i] -= eps
-        cp, cm = (float(vg(jnp.asarray(zz), batch, norms)[0][0]) for zz in (zp, zm))
-        fd[i] = (cp - cm) / (2 * eps)
+    fd = _central_differences(vg, z, batch, norms)
     assert np.all(np.isfinite(g)) and np.all(np.abs(fd) > 0), fd  # every parameter moves the cost
     assert np.linalg.norm(g - fd) / np.linalg.norm(fd) <= 1e-3, (g, fd)
 

@@ -164,15 +164,7 @@ class PIDSpace:
             z += [self._lead_inv(v) - l0 for v, l0 in zip(leads, lead0)]
         elif any(leads):
             raise ValueError(f"the settings have reference leads {leads} s, the space has none (use leads=True)")
-        tr = settings.get("trend")
-        if self.trend:
-            g_phi = [float(v) for v in (tr if tr is not None else _TREND0)][:2]
-            if not all(0.0 < v < 1.0 for v in g_phi):
-                raise ValueError(f"the trend's gain and damping {g_phi} are outside the map's range (0, 1)")
-            z += [math.log(v / (1.0 - v)) - l0 for v, l0 in zip(g_phi, _TREND_LOGIT0)]
-        elif tr is not None:
-            raise ValueError(f"the settings have a trend predictor {tr}, the space has none (use trend=True)")
-        return np.array(z)
+        return np.array(z + _trend_inv(settings.get("trend"), self.trend))
 
     def _lead_inv(self, tau: float) -> float:
         x = tau / self.lead_max_s
@@ -186,6 +178,20 @@ class PIDSpace:
         from mpc_throttle.control.pid import PID
 
         return PID(dt=dt, **self.settings(z, dt))
+
+
+def _trend_inv(tr: Any, enabled: bool) -> list[float]:
+    """The z entries of a tuning's "trend" (g, φ): the logit map's inverse, offset by the start
+    point ([] for a space without the trend; ValueError for a value outside the map or a trend
+    the space does not have)."""
+    if not enabled:
+        if tr is not None:
+            raise ValueError(f"the settings have a trend predictor {tr}, the space has none (use trend=True)")
+        return []
+    g_phi = [float(v) for v in (tr if tr is not None else _TREND0)][:2]
+    if not all(0.0 < v < 1.0 for v in g_phi):
+        raise ValueError(f"the trend's gain and damping {g_phi} are outside the map's range (0, 1)")
+    return [math.log(v / (1.0 - v)) - l0 for v, l0 in zip(g_phi, _TREND_LOGIT0)]
 
 
 @dataclass(frozen=True)
@@ -233,15 +239,7 @@ class MPCSpace:
     def from_settings(self, settings: dict[str, Any]) -> np.ndarray:
         h = self.hand()
         z = [_bounded_log_inv(float(settings.get(k, v0)) / v0, self.half_width) for k, v0 in h.items()]
-        tr = settings.get("trend")
-        if self.trend:
-            g_phi = [float(v) for v in (tr if tr is not None else _TREND0)][:2]
-            if not all(0.0 < v < 1.0 for v in g_phi):
-                raise ValueError(f"the trend's gain and damping {g_phi} are outside the map's range (0, 1)")
-            z += [math.log(v / (1.0 - v)) - l0 for v, l0 in zip(g_phi, _TREND_LOGIT0)]
-        elif tr is not None:
-            raise ValueError(f"the settings have a trend predictor {tr}, the space has none (use trend=True)")
-        return np.array(z)
+        return np.array(z + _trend_inv(settings.get("trend"), self.trend))
 
     def law(self, z: Any, dt: float) -> Any:
         from mpc_throttle.control.mpc import MPCSettings
